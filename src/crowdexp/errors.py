@@ -1,0 +1,12 @@
+"""One exception type for bad user input; the CLI prints it as a single line."""
+
+
+class ConfigError(ValueError):
+    """Bad user input (unknown name, out-of-range value, impossible scenario)."""
+
+
+def check_choice(key: str, value: str, allowed) -> None:
+    """Raise ConfigError naming `key` and the allowed values when `value` is not one of them."""
+    allowed = sorted(allowed)
+    if value not in allowed:
+        raise ConfigError(f"{key}={value!r} is not known; allowed values: {', '.join(allowed)}")
