@@ -1,0 +1,365 @@
+"""Simplified reward model (SPEC section 10): one agent walks a distance d at constant speed v.
+
+R(v) = gamma^T c_g [if it arrives within T_max]
+       + sum_{i=0}^{T} gamma^i (c_p v dt - c_v |v - v_0|^c_e - c_t),
+with T = min(T_max, ceil(d / (v dt))). Interpretations made here:
+
+- The sum runs from i = 0 to T inclusive (T + 1 terms) exactly as written, also for the progress
+  term, so the undiscounted progress is c_p v dt (T + 1), slightly more than d.
+- ceil() is taken with a 1e-9 tolerance so that float noise (8 / (2 / 12) = 48.000000000000007)
+  does not add a step; the agent arrives iff ceil(d / (v dt)) <= T_max.
+- Walk energy (SPEC 7) is E(v) dt summed over the T steps walked, E = e_s + e_w v^2, undiscounted.
+- Energy-based reward (d): the SPEC 6 energy option replaces R_v and R_t by -E dt, so the goal and
+  progress terms stay: gamma^T c_g [arrived] + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt). Its
+  optimum is searched over the speed grid plus v = 0 (standing still: never arrives, T = T_max,
+  no progress, pays e_s dt per step).
+- Normalisation is min-max to [0, 1] (a constant curve maps to 0); for (b) over 1 < v < 2
+  (strict, configurable), for (a) over the whole plotted speed grid.
+- Grids: speeds from v_min to v_max with step <= v_step (both ends included); ties in argmax go
+  to the slowest speed.
+- cv_threshold: because progress is not capped at d, the ceil() sawtooth makes a speed just below
+  v_max (1.999 m/s, one step more) beat v_max = 2 m/s itself even at c_v = 0, so the literal test
+  "v* == v_max" would give 0. v* therefore counts as "at v_max" when it needs at most
+  vmax_band_steps (default 1) more steps than v_max does; vmax_band_steps=0 is the literal test.
+  It is None in the JSON when no c_v in 0..cv_max qualifies.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from crowdexp.errors import ConfigError
+
+_EPS = 1e-9
+
+
+@dataclass
+class RewardModelParams:
+    c_g: float = 10.0  # goal reward, paid once on arrival (discounted by gamma^T)
+    c_p: float = 1.0  # progress reward per metre walked
+    c_v: float = 0.75  # comfort-speed penalty weight
+    c_e: float = 1.0  # comfort-speed penalty exponent
+    c_t: float = 0.005  # urgency penalty per step
+    v_0: float = 1.33  # comfortable speed, m/s
+    gamma: float = 0.99  # discount factor, in (0, 1]
+    T_max: int = 200  # episode length, steps
+    d: float = 8.0  # distance to the goal, m
+    dt: float = 1.0 / 12.0  # decision interval, s
+    e_s: float = 2.23  # standing energy rate, J/(kg s)
+    e_w: float = 1.26  # walking energy coefficient, J s/(kg m^2)
+    v_min: float = 0.001  # slowest speed of the grid, m/s (> 0)
+    v_max: float = 2.0  # fastest speed of the grid, m/s
+    v_step: float = 0.001  # speed grid step (or finer), m/s
+    ce_min: float = 1.0  # lower end of the c_e search for (b)
+    ce_max: float = 3.0  # upper end of the c_e search for (b)
+    ce_step: float = 0.01  # c_e search step (or finer)
+    window_min: float = 1.0  # (b) normalisation window lower bound (exclusive), m/s
+    window_max: float = 2.0  # (b) normalisation window upper bound (exclusive), m/s
+    cv_max: float = 5.0  # upper end of the c_v threshold search (from 0)
+    cv_step: float = 0.001  # c_v threshold search step (or finer)
+    vmax_band_steps: int = 1  # v* counts as v_max if it needs <= this many more steps than v_max
+    cv_plot_max: float = 1.5  # upper end of the c_v axis of figure (c)
+    ce_values: list[float] = field(default_factory=lambda: [1.0, 1.5, 2.0, 3.0])  # (c) c_e curves
+    gammas: list[float] = field(default_factory=lambda: [0.9, 0.95, 0.99, 0.999])  # (c), (d)
+    out_dir: str = "results/figures"  # where figures and reward_model.json are written
+
+
+HEADLINE_KEYS = ("ce_opt", "v_opt", "v_opt_ce2", "cv_threshold", "energy_reward_opt_v")
+
+
+def _grid(lo: float, hi: float, step: float) -> np.ndarray:
+    """lo..hi inclusive with a spacing of at most `step`."""
+    return np.round(np.linspace(lo, hi, max(2, math.ceil((hi - lo) / step - _EPS) + 1)), 10)
+
+
+def speed_grid(p: RewardModelParams, include_zero: bool = False) -> np.ndarray:
+    v = _grid(p.v_min, p.v_max, p.v_step)
+    return np.concatenate([[0.0], v]) if include_zero else v
+
+
+def _steps_needed(v, p: RewardModelParams) -> np.ndarray:
+    """ceil(d / (v dt)) (inf for v <= 0)."""
+    v = np.asarray(v, dtype=float)
+    with np.errstate(divide="ignore"):
+        x = np.where(v > 0, p.d / (np.where(v > 0, v, 1.0) * p.dt), np.inf)
+    return np.ceil(x - _EPS)
+
+
+def arrives(v, p: RewardModelParams) -> np.ndarray:
+    """Whether walking at speed v reaches the goal within T_max steps."""
+    return _steps_needed(v, p) <= p.T_max
+
+
+def walk_steps(v, p: RewardModelParams) -> np.ndarray:
+    """T = min(T_max, ceil(d / (v dt))) as integers (T_max for v <= 0)."""
+    return np.minimum(_steps_needed(v, p), p.T_max).astype(int)
+
+
+def _disc_sum(n_terms, gamma: float) -> np.ndarray:
+    """sum_{i=0}^{n-1} gamma^i."""
+    n = np.asarray(n_terms, dtype=float)
+    return n if gamma == 1.0 else (1.0 - gamma**n) / (1.0 - gamma)
+
+
+def _goal(v, p: RewardModelParams) -> np.ndarray:
+    return np.where(arrives(v, p), p.gamma ** walk_steps(v, p) * p.c_g, 0.0)
+
+
+def _out(x):
+    return float(x) if np.ndim(x) == 0 else x
+
+
+def reward(v, p: RewardModelParams):
+    """R(v) of SPEC 10 (vectorised over v)."""
+    v = np.asarray(v, dtype=float)
+    per_step = p.c_p * v * p.dt - p.c_v * np.abs(v - p.v_0) ** p.c_e - p.c_t
+    return _out(_goal(v, p) + _disc_sum(walk_steps(v, p) + 1, p.gamma) * per_step)
+
+
+def walk_energy(v, p: RewardModelParams):
+    """Energy of the walk, J/kg: (e_s + e_w v^2) dt over the T steps walked."""
+    v = np.asarray(v, dtype=float)
+    return _out(walk_steps(v, p) * (p.e_s + p.e_w * v**2) * p.dt)
+
+
+def energy_reward(v, p: RewardModelParams):
+    """Discounted energy-based reward: goal + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt)."""
+    v = np.asarray(v, dtype=float)
+    per_step = (p.c_p * v - (p.e_s + p.e_w * v**2)) * p.dt
+    return _out(_goal(v, p) + _disc_sum(walk_steps(v, p) + 1, p.gamma) * per_step)
+
+
+def optimal_speed(p: RewardModelParams) -> float:
+    """Reward-optimal speed on the speed grid."""
+    v = speed_grid(p)
+    return float(v[np.argmax(reward(v, p))])
+
+
+def optimal_speed_vs_cv(c_vs, p: RewardModelParams, chunk: int = 512) -> np.ndarray:
+    """v* for each c_v (R is linear in c_v, so this is a matrix argmax)."""
+    v = speed_grid(p)
+    base = reward(v, replace(p, c_v=0.0))
+    slope = _disc_sum(walk_steps(v, p) + 1, p.gamma) * np.abs(v - p.v_0) ** p.c_e
+    c_vs = np.asarray(c_vs, dtype=float)
+    out = [
+        v[np.argmax(base[None, :] - c[:, None] * slope[None, :], axis=1)]
+        for c in np.array_split(c_vs, max(1, math.ceil(c_vs.size / chunk)))
+    ]
+    return np.concatenate(out)
+
+
+def normalise(x: np.ndarray) -> np.ndarray:
+    span = np.max(x) - np.min(x)
+    return (x - np.min(x)) / span if span > 0 else np.zeros_like(x)
+
+
+def normalised_mse(c_e: float, p: RewardModelParams) -> float:
+    """MSE between normalised R(v) (with this c_e) and normalised -energy over the window."""
+    v = speed_grid(p)
+    v = v[(v > p.window_min) & (v < p.window_max)]
+    r = normalise(reward(v, replace(p, c_e=c_e)))
+    return float(np.mean((r - normalise(-walk_energy(v, p))) ** 2))
+
+
+def mse_curve(p: RewardModelParams) -> tuple[np.ndarray, np.ndarray]:
+    ces = _grid(p.ce_min, p.ce_max, p.ce_step)
+    return ces, np.array([normalised_mse(c, p) for c in ces])
+
+
+def ce_opt(p: RewardModelParams) -> float:
+    ces, mses = mse_curve(p)
+    return float(ces[np.argmin(mses)])
+
+
+def at_vmax(v, p: RewardModelParams) -> np.ndarray:
+    """Whether speed v counts as v_max: at most vmax_band_steps more steps than v_max needs."""
+    return walk_steps(v, p) <= walk_steps(speed_grid(p)[-1], p) + p.vmax_band_steps
+
+
+def cv_threshold(p: RewardModelParams) -> float:
+    """Smallest c_v in 0..cv_max (grid) where, with c_e = 1, v* is no longer at v_max (or nan)."""
+    q = replace(p, c_e=1.0)
+    c_vs = _grid(0.0, p.cv_max, p.cv_step)
+    left = ~at_vmax(optimal_speed_vs_cv(c_vs, q), q)
+    return float(c_vs[np.argmax(left)]) if left.any() else math.nan
+
+
+def energy_reward_opt_v(p: RewardModelParams) -> float:
+    v = speed_grid(p, include_zero=True)
+    return float(v[np.argmax(energy_reward(v, p))])
+
+
+def headline(p: RewardModelParams) -> dict:
+    return {
+        "ce_opt": ce_opt(p),
+        "v_opt": optimal_speed(p),
+        "v_opt_ce2": optimal_speed(replace(p, c_e=2.0)),
+        "cv_threshold": cv_threshold(p),
+        "energy_reward_opt_v": energy_reward_opt_v(p),
+    }
+
+
+def make_figures(p: RewardModelParams) -> list[Path]:
+    """Write reward_model_{a,b,c,d}.png into p.out_dir; return their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import seaborn as sns
+
+    out = Path(p.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    v, paths = speed_grid(p), []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        paths.append(out / name)
+
+    with sns.axes_style("whitegrid"), sns.plotting_context("notebook"):
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for c_e in (1.0, 2.0):
+            ax.plot(v, normalise(reward(v, replace(p, c_e=c_e))), label=f"reward, $c_e$={c_e:g}")
+        ax.plot(v, normalise(-walk_energy(v, p)), "k--", label="negative energy")
+        ax.set(xlabel="speed v (m/s)", ylabel="normalised value (0-1)")
+        ax.set_title("(a) Normalised reward and negative walk energy")
+        ax.legend()
+        save(fig, "reward_model_a.png")
+
+        ces, mses = mse_curve(p)
+        i = int(np.argmin(mses))
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        ax.plot(ces, mses)
+        ax.plot(ces[i], mses[i], "ro", label=f"minimum: $c_e$={ces[i]:.2f}, MSE={mses[i]:.2g}")
+        ax.set(xlabel="comfort exponent $c_e$", ylabel="MSE (normalised reward vs -energy)")
+        ax.set_title(f"(b) MSE over {p.window_min:g} < v < {p.window_max:g} m/s")
+        ax.legend()
+        save(fig, "reward_model_b.png")
+
+        c_vs = _grid(0.0, p.cv_plot_max, p.cv_plot_max / 300)
+        thr = cv_threshold(p)
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+        for c_e in p.ce_values:
+            axes[0].plot(c_vs, optimal_speed_vs_cv(c_vs, replace(p, c_e=c_e)), label=f"{c_e:g}")
+        if math.isfinite(thr):
+            axes[0].axvline(thr, color="grey", ls=":", label=f"threshold {thr:.3f}")
+        axes[0].legend(title="$c_e$")
+        axes[0].set_title(f"(c) v* vs $c_v$ ($\\gamma$={p.gamma:g})")
+        for g in p.gammas:
+            axes[1].plot(c_vs, optimal_speed_vs_cv(c_vs, replace(p, gamma=g)), label=f"{g:g}")
+        axes[1].legend(title="$\\gamma$")
+        axes[1].set_title(f"(c) v* vs $c_v$ ($c_e$={p.c_e:g})")
+        axes[0].set_ylabel("reward-optimal speed v* (m/s)")
+        for ax in axes:
+            ax.set_xlabel("comfort weight $c_v$")
+        save(fig, "reward_model_c.png")
+
+        v0 = speed_grid(p, include_zero=True)
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for g in p.gammas:
+            q = replace(p, gamma=g)
+            er = energy_reward(v0, q)
+            i = int(np.argmax(er))
+            (line,) = ax.plot(v0, er, label=f"$\\gamma$={g:g}: v*={v0[i]:.3f}")
+            ax.plot(v0[i], er[i], "o", color=line.get_color())
+        ax.set(xlabel="speed v (m/s)", ylabel="discounted energy-based reward")
+        ax.set_title("(d) Energy-based reward (goal + progress - E dt)")
+        ax.legend()
+        save(fig, "reward_model_d.png")
+    return paths
+
+
+def write_json(p: RewardModelParams, head: dict) -> tuple[Path, str]:
+    """Write reward_model.json (headline numbers + parameters); return its path and text."""
+    doc = {
+        k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in head.items()
+    }
+    text = json.dumps({**doc, "params": asdict(p)}, indent=2)
+    path = Path(p.out_dir) / "reward_model.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text + "\n")
+    return path, text
+
+
+def validate(p: RewardModelParams) -> None:
+    checks = [
+        ("gamma", 0 < p.gamma <= 1, "in (0, 1]"),
+        ("d", p.d > 0, "> 0"),
+        ("dt", p.dt > 0, "> 0"),
+        ("T_max", p.T_max >= 1, ">= 1"),
+        ("c_e", p.c_e > 0, "> 0"),
+        ("v_min", 0 < p.v_min < p.v_max, "in (0, v_max)"),
+        ("v_step", p.v_step > 0, "> 0"),
+        ("ce_step", p.ce_step > 0, "> 0"),
+        ("ce_min", 0 < p.ce_min <= p.ce_max, "in (0, ce_max]"),
+        ("cv_step", p.cv_step > 0, "> 0"),
+        ("cv_max", p.cv_max > 0, "> 0"),
+        ("cv_plot_max", p.cv_plot_max > 0, "> 0"),
+        ("vmax_band_steps", p.vmax_band_steps >= 0, ">= 0"),
+        ("window_min", p.window_min < p.window_max, "< window_max"),
+        ("gammas", all(0 < g <= 1 for g in p.gammas), "all in (0, 1]"),
+        ("ce_values", all(c > 0 for c in p.ce_values), "all > 0"),
+    ]
+    for key, ok, rule in checks:
+        if not ok:
+            raise ConfigError(f"{key}={getattr(p, key)!r} is invalid: must be {rule}")
+    v = speed_grid(p)
+    if np.count_nonzero((v > p.window_min) & (v < p.window_max)) < 2:
+        raise ConfigError("window_min/window_max: the window holds fewer than 2 grid speeds")
+
+
+def parse_params(overrides: list[str]) -> RewardModelParams:
+    """key=value overrides -> validated RewardModelParams (ConfigError on any problem)."""
+    allowed = [f.name for f in fields(RewardModelParams)]
+    for item in overrides:
+        key = item.split("=", 1)[0]
+        if "=" not in item or key not in allowed:
+            raise ConfigError(
+                f"unknown override {item!r} (key {key!r}); allowed keys: {', '.join(allowed)}"
+            )
+    try:
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(RewardModelParams), OmegaConf.from_dotlist(overrides)
+        )
+        p = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None) or "?"
+        msg = str(e).splitlines()[0]
+        raise ConfigError(
+            f"bad value for {key}: {msg}; allowed keys: {', '.join(allowed)}"
+        ) from None
+    validate(p)
+    return p
+
+
+def main(args: list[str]) -> int:
+    """`crowdexp analyze reward-model [key=value ...] [--json] [--no-figures]`."""
+    flags = {a for a in args if a.startswith("--")}
+    unknown = flags - {"--json", "--no-figures"}
+    if unknown:
+        raise ConfigError(
+            f"unknown flag {sorted(unknown)[0]!r}; allowed flags: --json, --no-figures"
+        )
+    p = parse_params([a for a in args if not a.startswith("--")])
+    head = headline(p)
+    figs = [] if "--no-figures" in flags else make_figures(p)
+    path, text = write_json(p, head)
+    if "--json" in flags:
+        print(text)
+    else:
+        nums = ", ".join(f"{k}={head[k]:.4g}" for k in HEADLINE_KEYS)
+        print(f"reward model: {nums}; wrote {path} and {len(figs)} figures to {p.out_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

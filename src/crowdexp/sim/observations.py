@@ -1,0 +1,182 @@
+"""Observation models (SPEC section 5): reference frames x perception models.
+
+An observation is a dict of per-agent tensors with fixed keys:
+
+- ``self`` ``[B, N, 8]``: proprioception in the chosen frame, every entry of order 1;
+- ``neighbours`` ``[B, N, K, 4]`` and ``neighbour_mask`` ``[B, N, K]`` (perception ``agents``,
+  ``hybrid``): the K nearest live agents (and pillars) within the sight radius, nearest first;
+- ``rays`` ``[B, N, stack * R * 2]`` (perception ``rays``, ``hybrid``): per ray (hit flag,
+  1 - distance / max distance), the last ``stack`` decisions, newest first.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sim.rays import cast_rays, ray_features
+from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
+
+FRAMES = ("absolute", "relative", "egocentric")
+PERCEPTIONS = ("agents", "rays", "hybrid")
+POS_SCALE = ARENA_HALF  # positions and offsets are divided by this
+VEL_SCALE = V_MAX  # velocities are divided by this
+
+
+@dataclass
+class ObservationConfig:
+    """Frame and perception model; the ray and neighbour settings of each model."""
+
+    frame: str = "egocentric"  # absolute | relative | egocentric
+    perception: str = "agents"  # agents | rays | hybrid
+    k_neighbours: int = 10  # K nearest agents/pillars perceived (agents, hybrid)
+    sight_radius: float = 10.0  # neighbours farther than this are not perceived [m]
+    n_rays: int = 21  # rays of the `rays` model
+    ray_half_angle: float = 90.0  # rays spread over +- this around the heading [deg]
+    ray_max_dist: float = 4.0  # ray length [m]
+    ray_stack: int = 4  # decisions of rays stacked so that motion can be perceived
+    hybrid_n_rays: int = 21  # wall/pillar rays of the `hybrid` model
+    hybrid_half_angle: float = 80.0  # [deg]
+    hybrid_max_dist: float = 16.0  # [m]
+    hybrid_stack: int = 1  # walls and pillars do not move: one decision is enough
+
+    def __post_init__(self):
+        check_choice("frame", self.frame, FRAMES)
+        check_choice("perception", self.perception, PERCEPTIONS)
+        for key in ("k_neighbours", "n_rays", "ray_stack", "hybrid_n_rays", "hybrid_stack"):
+            if getattr(self, key) < 1:
+                raise ConfigError(f"perception.{key}={getattr(self, key)} must be >= 1")
+        for key in ("sight_radius", "ray_max_dist", "hybrid_max_dist"):
+            if getattr(self, key) <= 0:
+                raise ConfigError(f"perception.{key}={getattr(self, key)} must be > 0")
+
+
+def to_frame(vec: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
+    """Rotate world vectors into the agent frame (R_phi v).
+
+    vec ``[B, N, ..., 2]``, heading ``[B, N]`` -> ``[B, N, ..., 2]``.
+    """
+    c, s = heading.cos(), heading.sin()
+    while c.dim() < vec.dim() - 1:
+        c, s = c[..., None], s[..., None]
+    x, y = vec[..., 0], vec[..., 1]
+    return torch.stack([c * x + s * y, -s * x + c * y], -1)
+
+
+def proprioception(frame: str, pos, heading, vel, goal) -> torch.Tensor:
+    """``[B, N, 8]``: position, (cos, sin) heading, goal (absolute) or goal offset, velocity."""
+    angle = torch.stack([heading.cos(), heading.sin()], -1)
+    if frame == "absolute":
+        parts = [pos / POS_SCALE, goal / POS_SCALE, angle, vel / VEL_SCALE]
+    elif frame == "relative":
+        parts = [pos / POS_SCALE, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
+    else:
+        offset, v = to_frame(goal - pos, heading), to_frame(vel, heading)
+        parts = [pos / POS_SCALE, angle, offset / POS_SCALE, v / VEL_SCALE]
+    return torch.cat(parts, -1)
+
+
+def nearest_neighbours(
+    frame: str, pos, heading, vel, live, pillars, k: int, sight_radius: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The K nearest other live agents and pillars within ``sight_radius``, nearest first.
+
+    pos, vel ``[B, N, 2]``, heading ``[B, N]``, live ``[B, N]``, pillars ``[B, P, 2]``.
+    Returns features ``[B, N, K, 4]`` (position and velocity in the frame) and mask ``[B, N, K]``.
+    """
+    b, n = live.shape
+    others = torch.cat([pos, pillars], 1)  # [B, M, 2], M = N + P
+    others_vel = torch.cat([vel, torch.zeros_like(pillars)], 1)
+    visible = torch.cat(
+        [live, torch.ones(pillars.shape[:2], dtype=torch.bool, device=pos.device)], 1
+    )
+    offset = others[:, None] - pos[:, :, None]  # [B, N, M, 2]
+    dist = offset.norm(dim=-1)
+    valid = visible[:, None] & (dist <= sight_radius)
+    valid[:, torch.arange(n), torch.arange(n)] = False  # not oneself
+    m = others.shape[1]
+    kk = min(k, m)
+    d, idx = torch.where(valid, dist, math.inf).topk(kk, dim=-1, largest=False)  # [B, N, kk]
+    mask = torch.isfinite(d)
+    rel = offset.gather(2, idx[..., None].expand(b, n, kk, 2))
+    v = others_vel.gather(1, idx.reshape(b, -1, 1).expand(b, n * kk, 2)).reshape(b, n, kk, 2)
+    if frame == "absolute":
+        p_feat = rel + pos[:, :, None]
+    elif frame == "relative":
+        p_feat = rel
+    else:
+        p_feat, v = to_frame(rel, heading), to_frame(v, heading)
+    feat = torch.cat([p_feat / POS_SCALE, v / VEL_SCALE], -1) * mask[..., None]
+    if kk < k:  # pad empty slots
+        feat = torch.cat([feat, feat.new_zeros(b, n, k - kk, 4)], 2)
+        mask = torch.cat([mask, mask.new_zeros(b, n, k - kk)], 2)
+    return feat, mask
+
+
+class Observer:
+    """Builds observations for one :class:`~crowdexp.sim.env.CrowdEnv`; keeps the ray history."""
+
+    def __init__(self, cfg: ObservationConfig, env):
+        self.cfg, self.env = cfg, env
+        self.uses_agents = cfg.perception in ("agents", "hybrid")
+        self.uses_rays = cfg.perception in ("rays", "hybrid")
+        if cfg.perception == "rays":
+            self.ray_params = (cfg.n_rays, cfg.ray_half_angle, cfg.ray_max_dist, cfg.ray_stack)
+        else:
+            self.ray_params = (
+                cfg.hybrid_n_rays, cfg.hybrid_half_angle, cfg.hybrid_max_dist, cfg.hybrid_stack
+            )  # fmt: skip
+        self.shapes: dict[str, tuple[int, ...]] = {"self": (8,)}
+        if self.uses_agents:
+            self.shapes["neighbours"] = (cfg.k_neighbours, 4)
+            self.shapes["neighbour_mask"] = (cfg.k_neighbours,)
+        if self.uses_rays:
+            n_rays, _, _, stack = self.ray_params
+            self.shapes["rays"] = (stack * n_rays * 2,)
+        self.history: torch.Tensor | None = None  # [B, N, stack, R * 2]
+
+    def _rays(self, s) -> torch.Tensor:
+        """Ray features of this decision ``[B, N, R * 2]``."""
+        n_rays, half_angle, max_dist, _ = self.ray_params
+        live = ~s.done
+        if self.cfg.perception == "rays":  # agents and pillars, never oneself or done agents
+            centres = torch.cat([s.pos, s.pillars], 1)
+            n = live.shape[1]
+            seen = torch.cat([live, torch.ones_like(s.pillars[..., 0], dtype=torch.bool)], 1)
+            valid = seen[:, None].expand(-1, n, -1).clone()
+            valid[:, torch.arange(n), torch.arange(n)] = False
+        else:  # hybrid: walls and pillars only
+            centres = s.pillars
+            valid = torch.ones(
+                *live.shape, s.pillars.shape[1], dtype=torch.bool, device=live.device
+            )
+        dist = cast_rays(
+            s.pos, s.heading, n_rays, math.radians(half_angle), max_dist,
+            self.env.segments, centres, RADIUS, valid,
+        )  # fmt: skip
+        return ray_features(dist, max_dist).flatten(-2)
+
+    def reset(self, s) -> None:
+        self.history = None
+
+    def observe(self, s) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        obs = {"self": proprioception(cfg.frame, s.pos, s.heading, s.vel, s.goal)}
+        if self.uses_agents:
+            pillars = s.pillars if cfg.perception == "agents" else s.pillars[:, :0]
+            obs["neighbours"], obs["neighbour_mask"] = nearest_neighbours(
+                cfg.frame, s.pos, s.heading, s.vel, ~s.done, pillars,
+                cfg.k_neighbours, cfg.sight_radius,
+            )  # fmt: skip
+        if self.uses_rays:
+            now = self._rays(s)
+            stack = self.ray_params[3]
+            if self.history is None:  # first decision: repeat the current rays
+                self.history = now[:, :, None].expand(-1, -1, stack, -1).clone()
+            else:
+                self.history = torch.cat([now[:, :, None], self.history[:, :, :-1]], 2)
+            obs["rays"] = self.history.flatten(-2)
+        return obs

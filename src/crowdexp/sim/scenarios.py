@@ -1,0 +1,311 @@
+"""Scenarios (SPEC section 2): start positions, headings, goals and pillars for a batch.
+
+A scenario is a small class: static blocks (``boxes``) and a seeded ``sample`` that returns a
+:class:`Layout` for ``B`` environments. Names map to classes in :data:`SCENARIOS`; the experiment
+presets (``circle12`` ...) live in :data:`PRESETS`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sim.world import ARENA_HALF, POINT_GOAL_HALF, RADIUS
+
+MIN_GAP = 2 * RADIUS + 0.05  # minimum centre distance between two start positions [m]
+MAX_TRIES = 200  # rejection-sampling rounds before a layout is declared impossible
+
+
+@dataclass
+class Layout:
+    """Initial state of ``B`` environments of ``N`` agents.
+
+    start ``[B, N, 2]``, heading ``[B, N]``, goal ``[B, N, 2]`` (centre of the goal region),
+    goal_half ``[B, N, 2]`` (half extents of the goal region per axis), pillars ``[B, P, 2]``.
+    """
+
+    start: torch.Tensor
+    heading: torch.Tensor
+    goal: torch.Tensor
+    goal_half: torch.Tensor
+    pillars: torch.Tensor
+
+
+def _uniform(g: torch.Generator, shape: tuple[int, ...], low: float, high: float) -> torch.Tensor:
+    return low + (high - low) * torch.rand(shape, generator=g)
+
+
+def _too_close(
+    pts: torch.Tensor, min_dist: float, fixed: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Which points lie closer than ``min_dist`` to an earlier point or to a fixed point.
+
+    Only the later point of a close pair is flagged, so redrawing the flagged ones keeps the
+    earlier ones and the sampling converges like sequential placement.
+    pts ``[B, n, 2]``, fixed ``[B, m, 2]`` -> ``[B, n]`` bool.
+    """
+    n = pts.shape[1]
+    d = torch.cdist(pts, pts)  # [B, n, n]
+    earlier = torch.ones(n, n, dtype=torch.bool).tril(-1)  # j < i
+    bad = ((d < min_dist) & earlier).any(-1)
+    if fixed is not None and fixed.shape[1] > 0:
+        bad |= (torch.cdist(pts, fixed) < min_dist).any(-1)
+    return bad
+
+
+def _rejection_sample(sample, min_dist: float, what: str, fixed: torch.Tensor | None = None):
+    """Draw points with ``sample()`` -> ``[B, n, 2]``, redrawing the ones too close to others."""
+    pts = sample()
+    for _ in range(MAX_TRIES):
+        bad = _too_close(pts, min_dist, fixed)
+        if not bad.any():
+            return pts
+        pts = torch.where(bad[..., None], sample(), pts)
+    raise ConfigError(f"could not place {what} {min_dist:.2f} m apart in {MAX_TRIES} tries")
+
+
+def _heading_to(start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    d = goal - start
+    return torch.atan2(d[..., 1], d[..., 0])
+
+
+def _check_count(n_agents: int) -> None:
+    if not isinstance(n_agents, int) or n_agents <= 0:
+        raise ConfigError(f"scenario.n_agents={n_agents!r} must be a positive integer")
+
+
+class Scenario:
+    """Base class. Subclasses set ``name`` and implement :meth:`sample`."""
+
+    name = "base"
+
+    def __init__(self, n_agents: int):
+        _check_count(n_agents)
+        self.n_agents = n_agents
+
+    def boxes(self) -> torch.Tensor:
+        """Solid axis-aligned blocks ``[M, 4]`` as (xmin, ymin, xmax, ymax)."""
+        return torch.zeros(0, 4)
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _random_pillars(g, batch, count, half, avoid: torch.Tensor | None = None) -> torch.Tensor:
+    if count == 0:
+        return torch.zeros(batch, 0, 2)
+    return _rejection_sample(
+        lambda: _uniform(g, (batch, count, 2), -half, half), MIN_GAP, f"{count} pillars", avoid
+    )
+
+
+class Circle(Scenario):
+    """Agents on a circle of radius R walk to the antipodal point (noise +-noise m per axis)."""
+
+    name = "circle"
+
+    def __init__(self, n_agents: int, radius: float = 6.0, noise: float = 0.5, pillars: int = 0):
+        super().__init__(n_agents)
+        if radius <= 0:
+            raise ConfigError(f"scenario.radius={radius} must be positive")
+        if radius + noise + RADIUS > ARENA_HALF:
+            raise ConfigError(f"scenario.radius={radius} does not fit in the 20 m arena")
+        spacing = 2 * radius * math.sin(math.pi / n_agents) if n_agents > 1 else math.inf
+        if spacing < MIN_GAP:
+            n_max = int(math.pi / math.asin(min(1.0, MIN_GAP / (2 * radius))))
+            raise ConfigError(
+                f"scenario.n_agents={n_agents} does not fit on a circle of radius {radius} m "
+                f"(at most {n_max})"
+            )
+        self.radius, self.noise, self.n_pillars = radius, noise, pillars
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:
+        n, r, e = self.n_agents, self.radius, self.noise
+        angle = 2 * math.pi * torch.arange(n) / n
+        ring = r * torch.stack([angle.cos(), angle.sin()], -1).expand(batch, n, 2)
+        start = _rejection_sample(
+            lambda: ring + _uniform(g, (batch, n, 2), -e, e), MIN_GAP, "starts"
+        )
+        goal = _rejection_sample(
+            lambda: -ring + _uniform(g, (batch, n, 2), -e, e), MIN_GAP, "goals"
+        )
+        pillars = _random_pillars(g, batch, self.n_pillars, r / 2, torch.cat([start, goal], 1))
+        half = torch.full((batch, n, 2), POINT_GOAL_HALF)
+        return Layout(start, _heading_to(start, goal), goal, half, pillars)
+
+
+class _TwoGroups(Scenario):
+    """Shared code of Corridor and Crossway: two groups, each starting in a 3 m x 3 m square."""
+
+    formations = ("grid", "random")
+    side = 3.0  # start square side [m]
+
+    def __init__(self, n_agents: int, formation: str = "grid"):
+        super().__init__(n_agents)
+        check_choice("scenario.formation", formation, self.formations)
+        self.formation = formation
+        self.group_sizes = ((n_agents + 1) // 2, n_agents // 2)
+        n = self.group_sizes[0]
+        per_side = math.ceil(math.sqrt(n))
+        max_grid = int(self.side / MIN_GAP) + 1
+        # random sequential packing jams near 55 % area coverage; stay well below it
+        max_random = int(0.3 * (self.side + MIN_GAP) ** 2 / (math.pi * (MIN_GAP / 2) ** 2))
+        if formation == "grid" and per_side > max_grid:
+            raise ConfigError(
+                f"scenario.n_agents={n_agents} does not fit: a grid start holds at most "
+                f"{2 * max_grid**2} agents"
+            )
+        if formation == "random" and n > max_random:
+            raise ConfigError(
+                f"scenario.n_agents={n_agents} does not fit: a random start holds at most "
+                f"{2 * max_random} agents (use scenario.formation=grid)"
+            )
+
+    def _square(self, g, batch: int, n: int) -> torch.Tensor:
+        """``[B, n, 2]`` positions in the unit-centred square [-side/2, side/2]^2."""
+        h = self.side / 2
+        if self.formation == "random":
+            return _rejection_sample(lambda: _uniform(g, (batch, n, 2), -h, h), MIN_GAP, "starts")
+        k = math.ceil(math.sqrt(n))
+        ticks = torch.linspace(-h, h, k) if k > 1 else torch.zeros(1)
+        gx, gy = torch.meshgrid(ticks, ticks, indexing="ij")
+        cells = torch.stack([gx.flatten(), gy.flatten()], -1)[:n]
+        return cells.expand(batch, n, 2).clone()
+
+    def _group(self, g, batch, n, centre, heading, goal) -> tuple[torch.Tensor, ...]:
+        start = self._square(g, batch, n) + torch.tensor(centre)
+        return (
+            start,
+            torch.full((batch, n), heading),
+            torch.tensor(goal).expand(batch, n, 2),
+        )
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:
+        (na, nb), groups = self.group_sizes, self.groups()
+        a = self._group(g, batch, na, *groups[0])
+        b = self._group(g, batch, nb, *groups[1])
+        start, heading, goal = (torch.cat([x, y], 1) for x, y in zip(a, b, strict=True))
+        half = torch.full((batch, self.n_agents, 2), 2.0)  # 4 m x 4 m goal boxes
+        return Layout(start, heading, goal.clone(), half, torch.zeros(batch, 0, 2))
+
+
+class Corridor(_TwoGroups):
+    """A 4 m wide corridor along x; two groups walk towards each other's end."""
+
+    name = "corridor"
+
+    def boxes(self) -> torch.Tensor:
+        h = ARENA_HALF
+        return torch.tensor([[-h, 2.0, h, h], [-h, -h, h, -2.0]])
+
+    def groups(self):
+        return ((-7.5, 0.0), 0.0, (10.0, 0.0)), ((7.5, 0.0), math.pi, (-10.0, 0.0))
+
+
+class Crossway(_TwoGroups):
+    """Two 4 m wide corridors crossing at right angles; group A walks +x, group B walks +y."""
+
+    name = "crossway"
+
+    def boxes(self) -> torch.Tensor:
+        return torch.tensor(
+            [[2.0, 2.0, 10.0, 10.0], [-10.0, 2.0, -2.0, 10.0], [-10.0, -10.0, -2.0, -2.0],
+             [2.0, -10.0, 10.0, -2.0]]
+        )  # fmt: skip
+
+    def groups(self):
+        return ((-7.5, 0.0), 0.0, (10.0, 0.0)), ((0.0, -7.5), math.pi / 2, (0.0, 10.0))
+
+
+class RandomScenario(Scenario):
+    """Starts and goals uniform in [-S, S]^2, 0.5 m apart from each other and from pillars."""
+
+    name = "random"
+    min_sep = 0.5
+
+    def __init__(self, n_agents: int, half_size: float = 4.0, pillars: int = 0):
+        super().__init__(n_agents)
+        if not 0 < half_size <= ARENA_HALF - RADIUS:
+            raise ConfigError(
+                f"scenario.half_size={half_size} must lie in (0, {ARENA_HALF - RADIUS}]"
+            )
+        if pillars < 0:
+            raise ConfigError(f"scenario.pillars={pillars} must be >= 0")
+        capacity = int(0.3 * (2 * half_size) ** 2 / (math.pi * (self.min_sep / 2) ** 2))
+        if n_agents + pillars > capacity:
+            raise ConfigError(
+                f"scenario.n_agents={n_agents} with {pillars} pillars does not fit in "
+                f"[-{half_size}, {half_size}]^2 (at most {capacity} in all)"
+            )
+        self.half_size, self.n_pillars = half_size, pillars
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:
+        n, s = self.n_agents, self.half_size
+        pillars = _random_pillars(g, batch, self.n_pillars, s)
+
+        def draw():
+            return _uniform(g, (batch, n, 2), -s, s)
+
+        start = _rejection_sample(draw, self.min_sep, "starts", pillars)
+        goal = _rejection_sample(draw, self.min_sep, "goals", pillars)
+        heading = _uniform(g, (batch, n), -math.pi, math.pi)
+        half = torch.full((batch, n, 2), POINT_GOAL_HALF)
+        return Layout(start, heading, goal, half, pillars)
+
+
+class FixedLayout(Scenario):
+    """A hand-placed layout, the same in every environment (for hand-worked tests and demos).
+
+    start, goal: ``[N, 2]``; heading ``[N]``; pillars ``[P, 2]``; boxes ``[M, 4]``.
+    """
+
+    name = "fixed"
+
+    def __init__(self, start, goal, heading=None, pillars=(), boxes=(), goal_half=POINT_GOAL_HALF):
+        self.start = torch.as_tensor(start, dtype=torch.float32).reshape(-1, 2)
+        super().__init__(self.start.shape[0])
+        self.goal = torch.as_tensor(goal, dtype=torch.float32).reshape(-1, 2)
+        self.heading = torch.zeros(self.n_agents) if heading is None else torch.as_tensor(heading)
+        self.pillars = torch.as_tensor(pillars, dtype=torch.float32).reshape(-1, 2)
+        self._boxes = torch.as_tensor(boxes, dtype=torch.float32).reshape(-1, 4)
+        self.goal_half = goal_half
+
+    def boxes(self) -> torch.Tensor:
+        return self._boxes
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:
+        def rep(x):
+            return x.float().expand(batch, *x.shape).clone()
+
+        half = torch.full((self.n_agents, 2), self.goal_half)
+        return Layout(
+            rep(self.start), rep(self.heading), rep(self.goal), rep(half), rep(self.pillars)
+        )
+
+
+SCENARIOS: dict[str, type[Scenario]] = {
+    c.name: c for c in (Circle, Corridor, Crossway, RandomScenario)
+}
+
+PRESETS: dict[str, tuple[str, dict]] = {
+    "circle12": ("circle", {"n_agents": 12, "radius": 6.0}),
+    "circle30": ("circle", {"n_agents": 30, "radius": 6.0}),
+    "corridor50": ("corridor", {"n_agents": 50}),
+    "crossway50": ("crossway", {"n_agents": 50}),
+    "random20": ("random", {"n_agents": 20, "pillars": 18}),
+}
+
+
+def make_scenario(kind: str, **params) -> Scenario:
+    """Build a scenario by class name (``circle``) with its parameters; a preset name also works."""
+    if kind in PRESETS:
+        base_kind, base = PRESETS[kind]
+        return make_scenario(base_kind, **{**base, **params})
+    check_choice("scenario", kind, list(SCENARIOS) + list(PRESETS))
+    try:
+        return SCENARIOS[kind](**params)
+    except TypeError as e:
+        raise ConfigError(f"scenario {kind!r}: {e}") from None
