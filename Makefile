@@ -1,0 +1,46 @@
+# crowdexp — `make help` lists the targets.
+PY ?= python3.11
+VENV ?= .venv
+BIN := $(VENV)/bin
+export PYTHONUNBUFFERED := 1
+
+.PHONY: help install test test-fast lint format bench bench-ppo figures reward-model clean
+
+help: ## list the targets
+	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
+
+install: ## create .venv and install crowdexp with its test, postgres and dask extras (CPU torch)
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test,postgres,dask]'
+
+test: ## run the whole test suite (the CI command)
+	$(BIN)/pytest -q
+
+test-fast: ## skip the slow tests (learning, sweeps)
+	$(BIN)/pytest -q -m "not slow"
+
+lint: ## ruff lint and format check
+	$(BIN)/ruff check src tests
+	$(BIN)/ruff format --check src tests
+
+format: ## ruff format and autofix
+	$(BIN)/ruff format src tests
+	$(BIN)/ruff check --fix src tests
+
+bench: ## simulator throughput table -> results/bench/sim_cpu.csv
+	$(BIN)/crowdexp bench what=sim
+
+bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench/ppo_cpu.csv
+	$(BIN)/crowdexp bench what=ppo
+
+reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
+	$(BIN)/crowdexp analyze reward-model
+
+figures: ## every figure that the existing runs allow -> results/figures/
+	$(BIN)/crowdexp analyze reward-model
+	$(BIN)/crowdexp figures
+
+clean: ## remove caches (keeps outputs/)
+	rm -rf .pytest_cache .ruff_cache .hypothesis

@@ -1,0 +1,1 @@
+name: polar_vel

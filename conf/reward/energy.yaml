@@ -1,0 +1,2 @@
+# pay -E_t dt per decision instead of the comfort-speed and urgency terms
+energy: true

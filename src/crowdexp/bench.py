@@ -1,0 +1,170 @@
+"""``crowdexp bench``: simulator and training throughput, written to ``results/bench/``.
+
+Simulator: agent-decisions per second (one decision = 10 physics substeps) with random actions,
+per scenario, batch size B and perception model (``physics`` = physics and rewards only, no
+observation). Each cell: warm-up, then the median of several timed blocks.
+
+Training (``what=ppo``): end-to-end samples/s of circle12 with the reference PPO settings, next
+to the samples/s of the PPO update alone (the learner bound), and the projected wall time of a
+full 1000-iteration run.
+"""
+
+from __future__ import annotations
+
+import csv
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from crowdexp.errors import ConfigError
+from crowdexp.sim.env import CrowdEnv
+from crowdexp.sim.observations import ObservationConfig
+from crowdexp.sim.scenarios import make_scenario
+
+DEFAULTS = {
+    "what": "sim",  # sim | ppo | all
+    "scenarios": "circle12,crossway50,corridor50",
+    "batches": "1,16,64,256",
+    "perceptions": "physics,agents,rays,hybrid",
+    "dynamics": "polar_vel",
+    "threads": "1",
+    "device": "cpu",
+    "blocks": "5",
+    "steps": "10",
+    "iterations": "3",
+    "out": "results/bench",
+}
+
+
+def parse(args: list[str]) -> dict[str, str]:
+    opts = dict(DEFAULTS)
+    for a in args:
+        key, sep, value = a.partition("=")
+        if not sep or key not in DEFAULTS:
+            raise ConfigError(f"bench: unknown option {a!r}; allowed keys: {', '.join(DEFAULTS)}")
+        opts[key] = value
+    return opts
+
+
+def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, device: str,
+                   blocks: int, steps: int) -> float:  # fmt: skip
+    """Median agent-decisions/s of ``env.step`` with random actions."""
+    obs_cfg = ObservationConfig(perception="agents" if perception == "physics" else perception)
+    env = CrowdEnv(make_scenario(scenario), dynamics, batch, observation=obs_cfg, device=device)
+    if perception == "physics":
+        env.observer.observe = lambda s: {}  # physics and rewards only
+    env.reset(0)
+    g = torch.Generator(device=device).manual_seed(0)
+    shape = (batch, env.num_agents, 2)
+    for _ in range(3):  # warm-up
+        env.step(torch.randn(shape, generator=g, device=device))
+    rates = []
+    for _ in range(blocks):
+        actions = [torch.randn(shape, generator=g, device=device) for _ in range(steps)]
+        if env.state.t + steps > env.max_steps:
+            env.reset(0)
+        _sync(device)
+        t0 = time.perf_counter()
+        for a in actions:
+            env.step(a)
+        _sync(device)
+        rates.append(batch * env.num_agents * steps / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def bench_sim(opts: dict[str, str]) -> list[dict]:
+    rows = []
+    for scenario in opts["scenarios"].split(","):
+        for perception in opts["perceptions"].split(","):
+            for b in (int(x) for x in opts["batches"].split(",")):
+                rate = sim_throughput(
+                    scenario, b, perception, opts["dynamics"], opts["device"],
+                    int(opts["blocks"]), int(opts["steps"]),
+                )  # fmt: skip
+                row = {"scenario": scenario, "perception": perception, "B": b,
+                       "agent_decisions_per_s": round(rate)}  # fmt: skip
+                print(f"{scenario:11s} {perception:8s} B={b:<4d} {rate:>12,.0f} agent-decisions/s",
+                      flush=True)  # fmt: skip
+                rows.append(row)
+    return rows
+
+
+def bench_ppo(opts: dict[str, str]) -> list[dict]:
+    """circle12, reference PPO: end-to-end samples/s vs the update alone."""
+    from crowdexp.config import RunConfig, build_env
+    from crowdexp.rl.networks import ActorCritic
+    from crowdexp.rl.ppo import collect_rollout, ppo_update
+
+    cfg = RunConfig(device=opts["device"])
+    env = build_env(cfg)
+    model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.ppo.lr, eps=1e-5)
+    rows = []
+    for it in range(int(opts["iterations"]) + 1):
+        t0 = time.perf_counter()
+        rollout, _ = collect_rollout(env, model, seed=it)
+        t1 = time.perf_counter()
+        stats = ppo_update(model, opt, rollout, cfg.ppo, cfg.ppo.ent_coef)
+        t2 = time.perf_counter()
+        if it == 0:
+            continue  # warm-up
+        rows.append({
+            "samples": int(rollout.live.sum()), "rollout_s": t1 - t0, "update_s": t2 - t1,
+            "epochs_done": stats["losses/epochs_done"],
+        })  # fmt: skip
+    samples = statistics.median(r["samples"] for r in rows)
+    rollout_s = statistics.median(r["rollout_s"] for r in rows)
+    update_s = statistics.median(r["update_s"] for r in rows)
+    epochs = statistics.median(r["epochs_done"] for r in rows)
+    # the learner bound: the full 20 epochs, no KL stop, on the same batch
+    cfg_full = RunConfig()
+    cfg_full.ppo.target_kl = float("inf")
+    t0 = time.perf_counter()
+    ppo_update(model, opt, rollout, cfg_full.ppo, cfg.ppo.ent_coef)
+    full_s = time.perf_counter() - t0
+    out = {
+        "scenario": "circle12",
+        "samples_per_iteration": samples,
+        "rollout_s": round(rollout_s, 3),
+        "update_s": round(update_s, 3),
+        "epochs_done_median": round(epochs, 2),
+        "end_to_end_samples_per_s": round(samples / (rollout_s + update_s)),
+        "update_only_samples_per_s": round(samples / update_s),
+        "rollout_only_samples_per_s": round(samples / rollout_s),
+        "update_20_epochs_s": round(full_s, 3),
+        "projected_1000_iterations_min": round(1000 * (rollout_s + update_s) / 60, 1),
+        "projected_1000_iterations_20_epochs_min": round(1000 * (rollout_s + full_s) / 60, 1),
+    }
+    for k, v in out.items():
+        print(f"{k:42s} {v}")
+    return [out]
+
+
+def write(rows: list[dict], path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {path}")
+
+
+def bench_main(args: list[str]) -> int:
+    opts = parse(args)
+    torch.set_num_threads(int(opts["threads"]))
+    out = Path(opts["out"])
+    print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+          f"{opts['threads']} thread(s), device {opts['device']}")  # fmt: skip
+    if opts["what"] in ("sim", "all"):
+        write(bench_sim(opts), out / f"sim_{opts['device'].split(':')[0]}.csv")
+    if opts["what"] in ("ppo", "all"):
+        write(bench_ppo(opts), out / f"ppo_{opts['device'].split(':')[0]}.csv")
+    return 0

@@ -1,0 +1,88 @@
+"""``crowdexp`` command line. Hydra-style ``key=value`` overrides after each sub-command.
+
+    crowdexp train [dynamics=polar_vel] [scenario=crossway50] [ppo.lr=3e-4] [seeds=8 n_jobs=4]
+    crowdexp evaluate RUN_DIR [episodes=8]          # or: crowdexp evaluate policy=orca ...
+    crowdexp bench [quick=true]
+    crowdexp show scenario=crossway50 [perception=rays agent=0]
+    crowdexp analyze reward-model [c_v=0.5 ...] [--json]
+
+Bad input exits with status 2 and one line naming the key and the allowed values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from crowdexp.errors import ConfigError
+
+COMMANDS = ("train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render")
+
+
+def cmd_train(args: list[str]) -> int:
+    from crowdexp.compose import compose_run
+    from crowdexp.rl.train import train_seeds
+
+    cfg = compose_run(args)
+    summaries = train_seeds(cfg)
+    for s in summaries:
+        print(json.dumps({"run_dir": s["run_dir"], "sampled": s["sampled"]}, default=str))
+    return 0
+
+
+def cmd_evaluate(args: list[str]) -> int:
+    from crowdexp.evaluate import evaluate_main
+
+    print(json.dumps(evaluate_main(args), indent=2, default=str))
+    return 0
+
+
+def cmd_bench(args: list[str]) -> int:
+    from crowdexp.bench import bench_main
+
+    return bench_main(args)
+
+
+def cmd_show(args: list[str]) -> int:
+    from crowdexp.viz.scene import show_main
+
+    return show_main(args)
+
+
+def cmd_analyze(args: list[str]) -> int:
+    if not args or args[0] != "reward-model":
+        raise ConfigError("analyze: unknown analysis; allowed values: reward-model")
+    from crowdexp.analysis.reward_model import main
+
+    return main(args[1:])
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="crowdexp", description=__doc__.split("\n")[0])
+    parser.add_argument("command", choices=COMMANDS)
+    parser.add_argument("args", nargs=argparse.REMAINDER)
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0
+    if argv[0] not in COMMANDS:
+        print(f"error: unknown command {argv[0]!r}; allowed values: {', '.join(COMMANDS)}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    command, rest = argv[0], argv[1:]
+    handler = globals().get(f"cmd_{command}")
+    try:
+        if handler is None:
+            raise ConfigError(f"command {command!r} is not available in this version")
+        return handler(rest)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished work is kept; rerun with resume=true", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

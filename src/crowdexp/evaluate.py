@@ -1,0 +1,65 @@
+"""``crowdexp evaluate``: re-evaluate a trained run, or a classical baseline, as JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
+
+from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.errors import ConfigError
+from crowdexp.rl.train import evaluate_policy, load_model, model_policy, record_trajectory
+
+BASELINES = ("orca", "social_force")
+
+
+def _options(args: list[str]) -> tuple[dict[str, str], list[str]]:
+    """Split ``episodes=``, ``trajectory=``, ``policy=`` from the other overrides."""
+    own, rest = {}, []
+    for a in args:
+        key = a.split("=", 1)[0]
+        if key in ("episodes", "trajectory", "policy") and "=" in a:
+            own[key] = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+    return own, rest
+
+
+def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
+    if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoint.pt").exists():
+        raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
+    cfg: RunConfig = OmegaConf.to_object(
+        OmegaConf.merge(OmegaConf.structured(RunConfig), OmegaConf.load(run_dir / "config.yaml"))
+    )
+    env = build_env(cfg)
+    model = load_model(run_dir, cfg, env)
+    out = {
+        "run_dir": str(run_dir),
+        "choices": flat_choices(cfg),
+        "sampled": evaluate_policy(env, model_policy(model, "sampled"), episodes),
+        "mean_action": evaluate_policy(env, model_policy(model, "mean"), episodes),
+    }
+    if trajectory:
+        path = run_dir / "trajectory.npz"
+        np.savez_compressed(path, **record_trajectory(env, model_policy(model, "mean")))
+        out["trajectory"] = str(path)
+    return out
+
+
+def evaluate_main(args: list[str]) -> dict:
+    own, rest = _options(args)
+    episodes = int(own.get("episodes", 4))
+    trajectory = own.get("trajectory", "false").lower() in ("1", "true", "yes")
+    if "policy" in own:
+        from crowdexp.baselines.evaluate import evaluate_baseline
+
+        if own["policy"] not in BASELINES:
+            raise ConfigError(
+                f"policy={own['policy']!r} is not known; allowed values: {', '.join(BASELINES)}"
+            )
+        return evaluate_baseline(own["policy"], rest, episodes)
+    dirs = [a for a in rest if "=" not in a]
+    if len(dirs) != 1 or len(rest) != 1:
+        raise ConfigError("evaluate takes one run directory, or policy=orca|social_force")
+    return evaluate_run(Path(dirs[0]), episodes, trajectory)

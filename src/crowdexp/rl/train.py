@@ -1,0 +1,261 @@
+"""Training runs: one seeded PPO run per directory, resumable, with logs and a final evaluation.
+
+A run directory holds ``config.yaml`` (the resolved config), ``metrics.csv`` (one row per
+iteration), ``tb/`` (TensorBoard events), ``checkpoint.pt`` (the latest checkpoint),
+``summary.json`` (the final evaluation, sampled and mean actions) and ``trajectory.npz`` (one
+evaluation episode, for pictures). Each iteration derives its seeds from (run seed, iteration),
+so a resumed run continues exactly as if it had never stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.rl.networks import ActorCritic
+from crowdexp.rl.ppo import collect_rollout, entropy_coef, ppo_update
+
+METRICS = (
+    "reward", "energy", "success_rate", "contacts_per_agent", "mean_speed", "path_length",
+    "time_to_goal", "efficiency", "energy_lower_bound", "total_goal", "total_progress",
+    "total_comfort", "total_collision", "total_urgency", "total_energy",
+)  # fmt: skip
+EVAL_SEED = 10**9  # evaluation episodes use seeds EVAL_SEED + k, never seen in training
+
+
+def iteration_seed(seed: int, iteration: int) -> int:
+    return seed * 1_000_003 + iteration
+
+
+def run_directory(cfg: RunConfig) -> Path:
+    if cfg.run_dir:
+        return Path(cfg.run_dir)
+    return Path(cfg.out_root) / cfg.label() / f"seed{cfg.seed}"
+
+
+def episode_metrics(env) -> dict[str, float]:
+    """Metrics of the episode just played, averaged over environments (NaN-aware)."""
+    out = {}
+    for k, v in env.metrics().items():
+        v = v.float()
+        ok = ~torch.isnan(v)
+        out[k] = float(v[ok].mean()) if ok.any() else math.nan
+    return out
+
+
+# ----------------------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate_policy(env, policy, episodes: int, seed: int = EVAL_SEED) -> dict[str, float]:
+    """Mean metrics over ``episodes`` episodes of ``policy(obs) -> action [B, N, 2]``."""
+    rows = []
+    for k in range(episodes):
+        obs = env.reset(seed + k)
+        for _ in range(env.max_steps):
+            obs, _, done, _ = env.step(policy(obs))
+            if bool(done.all()):
+                break
+        rows.append(episode_metrics(env))
+    return {key: _nanmean([r[key] for r in rows]) for key in rows[0]} if rows else {}
+
+
+def _nanmean(values: list[float]) -> float:
+    ok = [v for v in values if not math.isnan(v)]
+    return sum(ok) / len(ok) if ok else math.nan
+
+
+def model_policy(model: ActorCritic, mode: str, generator: torch.Generator | None = None):
+    """``obs -> action`` for a trained model: ``sampled`` (Gaussian) or ``mean`` action."""
+
+    def policy(obs):
+        b, n = obs["self"].shape[:2]
+        flat = {k: v.reshape(b * n, *v.shape[2:]) for k, v in obs.items()}
+        if mode == "mean":
+            action = model.mean_action(flat)
+        else:
+            action = model.act(flat, generator)[0]
+        return action.view(b, n, -1)
+
+    return policy
+
+
+@torch.no_grad()
+def record_trajectory(env, policy, seed: int = EVAL_SEED) -> dict[str, np.ndarray]:
+    """One episode of environment 0: positions, headings and done flags at every decision."""
+    env.reset(seed)
+    s = env.state
+    frames = {"pos": [s.pos[0].cpu()], "heading": [s.heading[0].cpu()], "done": [s.done[0].cpu()]}
+    obs = env.observer.observe(s)
+    for _ in range(env.max_steps):
+        obs, _, done, _ = env.step(policy(obs))
+        frames["pos"].append(env.state.pos[0].cpu())
+        frames["heading"].append(env.state.heading[0].cpu())
+        frames["done"].append(env.state.done[0].cpu())
+        if bool(done[0].all()):
+            break
+    traj = {k: torch.stack(v).numpy() for k, v in frames.items()}
+    traj.update(
+        goal=s.goal[0].cpu().numpy(),
+        goal_half=(s.goal_half[0] - 0.2).cpu().numpy(),  # the region itself, without the radius
+        boxes=env.boxes.cpu().numpy(),
+        pillars=s.pillars[0].cpu().numpy(),
+    )
+    return traj
+
+
+# -------------------------------------------------------------------------------------- logging
+class MetricsLog:
+    """Append-only ``metrics.csv``; on resume, rows at or after the resumed iteration are cut."""
+
+    def __init__(self, path: Path, start_iteration: int):
+        self.path = path
+        self.fields: list[str] | None = None
+        if path.exists():
+            with path.open() as f:
+                rows = list(csv.DictReader(f))
+            keep = [r for r in rows if int(r["iteration"]) < start_iteration]
+            self.fields = list(rows[0].keys()) if rows else None
+            tmp = path.with_suffix(".tmp")
+            with tmp.open("w", newline="") as f:
+                if self.fields:
+                    w = csv.DictWriter(f, self.fields)
+                    w.writeheader()
+                    w.writerows(keep)
+            os.replace(tmp, path)
+
+    def append(self, row: dict) -> None:
+        new = self.fields is None or not self.path.exists() or self.path.stat().st_size == 0
+        if self.fields is None:
+            self.fields = list(row.keys())
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict()}
+    torch.save({**state, "iteration": iteration, "elapsed": elapsed}, tmp)
+    os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
+
+
+def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
+    model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
+    ckpt = torch.load(run_dir / "checkpoint.pt", map_location=env.device, weights_only=True)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+# ------------------------------------------------------------------------------------- training
+def train(cfg: RunConfig) -> dict:
+    """Train one seeded run; returns its summary (also written to ``summary.json``)."""
+    from omegaconf import OmegaConf
+    from torch.utils.tensorboard import SummaryWriter
+
+    cfg.validate()
+    torch.set_num_threads(cfg.threads)
+    run_dir = run_directory(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    summary_path = run_dir / "summary.json"
+    if cfg.resume and summary_path.exists():
+        return json.loads(summary_path.read_text())  # finished already
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
+
+    torch.manual_seed(cfg.seed)
+    env = build_env(cfg)
+    model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.ppo.lr, eps=1e-5)
+    start, elapsed = 0, 0.0
+    ckpt_path = run_dir / "checkpoint.pt"
+    if cfg.resume and ckpt_path.exists():
+        ckpt = torch.load(ckpt_path, map_location=env.device, weights_only=True)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start, elapsed = ckpt["iteration"], ckpt["elapsed"]
+    elif not cfg.resume:
+        for stale in ("metrics.csv", "checkpoint.pt"):
+            (run_dir / stale).unlink(missing_ok=True)
+    log = MetricsLog(run_dir / "metrics.csv", start)
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
+
+    iterations = cfg.ppo.iterations
+    t_run = time.perf_counter()
+    for it in range(start, iterations):
+        t0 = time.perf_counter()
+        # rollout: one full episode of every environment
+        rollout, _ = collect_rollout(env, model, seed=iteration_seed(cfg.seed, it))
+        episode = episode_metrics(env)
+        t1 = time.perf_counter()
+        # update
+        gen = torch.Generator(device=env.device).manual_seed(iteration_seed(cfg.seed, it))
+        stats = ppo_update(model, optimizer, rollout, cfg.ppo, entropy_coef(cfg.ppo, it), gen)
+        t2 = time.perf_counter()
+        samples = int(rollout.live.sum())
+        elapsed += t2 - t0
+        row = {"iteration": it, "samples": samples, "time": elapsed, **episode, **stats}
+        row["charts/samples_per_s"] = samples / (t2 - t0)
+        row["charts/rollout_s"], row["charts/update_s"] = t1 - t0, t2 - t1
+        row["charts/entropy_coef"] = entropy_coef(cfg.ppo, it)
+        log.append(row)
+        for k, v in row.items():
+            if k != "iteration" and isinstance(v, float) and math.isfinite(v):
+                writer.add_scalar(k if "/" in k else f"episode/{k}", v, it)
+        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
+            _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed)
+        if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
+            done_its = it + 1 - start
+            eta = (time.perf_counter() - t_run) / done_its * (iterations - it - 1)
+            print(
+                f"[{cfg.label()} seed {cfg.seed}] it {it + 1}/{iterations} "
+                f"reward {episode['reward']:.2f} energy {episode['energy']:.1f} "
+                f"success {episode['success_rate']:.2f} {row['charts/samples_per_s']:.0f} "
+                f"samples/s ETA {eta / 60:.1f} min",
+                flush=True,
+            )
+    writer.close()
+    summary = finish(cfg, run_dir, env, model, elapsed)
+    return summary
+
+
+def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
+    """Final evaluation (sampled and mean action), ``summary.json`` and ``trajectory.npz``."""
+    gen = torch.Generator(device=env.device).manual_seed(EVAL_SEED)
+    summary = {
+        "run_dir": str(run_dir),
+        "choices": flat_choices(cfg),
+        "iterations": cfg.ppo.iterations,
+        "train_time_s": elapsed,
+        "sampled": evaluate_policy(env, model_policy(model, "sampled", gen), cfg.eval_episodes),
+        "mean_action": evaluate_policy(env, model_policy(model, "mean"), cfg.eval_episodes),
+        "config": asdict(cfg),
+    }
+    traj = record_trajectory(env, model_policy(model, "mean"))
+    np.savez_compressed(run_dir / "trajectory.npz", **traj)
+    tmp = run_dir / "summary.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    os.replace(tmp, run_dir / "summary.json")
+    return summary
+
+
+def train_seeds(cfg: RunConfig) -> list[dict]:
+    """``cfg.seeds`` seeded copies (seed, seed + 1, ...) in parallel through joblib."""
+    from dataclasses import replace
+
+    from joblib import Parallel, delayed
+
+    runs = [replace(cfg, seed=cfg.seed + k, seeds=1) for k in range(cfg.seeds)]
+    if cfg.seeds == 1:
+        return [train(runs[0])]
+    if cfg.run_dir:
+        runs = [replace(r, run_dir=str(Path(cfg.run_dir) / f"seed{r.seed}")) for r in runs]
+    return Parallel(n_jobs=cfg.n_jobs)(delayed(train)(r) for r in runs)
