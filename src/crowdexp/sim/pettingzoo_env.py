@@ -1,0 +1,149 @@
+"""A PettingZoo ``ParallelEnv`` over one environment (B = 1) of the batched :class:`CrowdEnv`.
+
+One agent id per pedestrian (``agent_0`` ...). An agent that reaches its goal is terminated and
+leaves ``agents`` after that step; when ``max_steps`` decisions have been taken, every remaining
+agent is truncated. Observations are per-agent dicts of float32 numpy arrays with the keys and
+shapes of :attr:`CrowdEnv.observation_shapes`; actions are 2 unbounded floats (SPEC section 3).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from crowdexp.errors import ConfigError
+from crowdexp.sim.env import CrowdEnv
+from crowdexp.sim.observations import ObservationConfig
+from crowdexp.sim.reward import RewardConfig
+from crowdexp.sim.scenarios import Scenario
+from crowdexp.sim.world import T_MAX
+
+# Value ranges of the observation entries (for the Box spaces); the rest are unbounded.
+_BOUNDS = {"neighbour_mask": (0.0, 1.0), "rays": (0.0, 1.0)}
+
+
+def _observation_space(shapes: dict[str, tuple[int, ...]]) -> spaces.Dict:
+    boxes = {}
+    for key, shape in shapes.items():
+        low, high = _BOUNDS.get(key, (-np.inf, np.inf))
+        boxes[key] = spaces.Box(low, high, shape, dtype=np.float32)
+    return spaces.Dict(boxes)
+
+
+class CrowdParallelEnv(ParallelEnv):
+    """PettingZoo parallel API for one crowd environment.
+
+    Args:
+        scenario: where agents start and where they go.
+        dynamics: action model name (``cart_vel``, ``cart_acc``, ``polar_vel``, ``polar_acc``).
+        observation: frame and perception model (default egocentric ``agents``).
+        reward: reward coefficients (default SPEC section 6).
+        max_steps: decisions per episode; remaining agents are truncated after it.
+        seed: seed of the layout generator; ``reset(seed=...)`` reseeds it.
+        render_mode: None or ``"rgb_array"`` (a picture of the scene as ``[H, W, 3]`` uint8).
+
+    Actions missing from the dict passed to :meth:`step` count as zero; ids that are not in
+    ``possible_agents`` raise ``KeyError``. Actions of agents already done are ignored.
+    """
+
+    metadata = {
+        "name": "crowdexp_v0",
+        "render_modes": ["rgb_array"],
+        "render_fps": 12,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        dynamics: str = "polar_vel",
+        observation: ObservationConfig | None = None,
+        reward: RewardConfig | None = None,
+        max_steps: int = T_MAX,
+        seed: int = 0,
+        render_mode: str | None = None,
+    ):
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ConfigError(f"render_mode={render_mode!r} is not known; allowed: 'rgb_array'")
+        self.env = CrowdEnv(
+            scenario, dynamics, num_envs=1, reward=reward, observation=observation,
+            max_steps=max_steps, seed=seed,
+        )  # fmt: skip
+        self.render_mode = render_mode
+        self.possible_agents = [f"agent_{i}" for i in range(scenario.n_agents)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agents: list[str] = []
+        # one space object per agent, so that each can be seeded on its own
+        self.observation_spaces = {
+            a: _observation_space(self.env.observation_shapes) for a in self.possible_agents
+        }
+        self.action_spaces = {
+            a: spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32) for a in self.possible_agents
+        }
+
+    def observation_space(self, agent: str) -> spaces.Dict:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ helpers
+    def _split(self, obs: dict[str, torch.Tensor], agents: list[str]) -> dict[str, dict]:
+        """Batched obs (``[1, N, ...]``) -> ``{agent: {key: float32 array}}``."""
+        arrays = {k: v[0].to(torch.float32).cpu().numpy() for k, v in obs.items()}
+        return {a: {k: x[self._index[a]] for k, x in arrays.items()} for a in agents}
+
+    # --------------------------------------------------------------------- API
+    def reset(
+        self, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, dict], dict[str, dict]]:
+        """Sample a new layout; returns (observations, infos) of every agent."""
+        obs = self.env.reset(seed)
+        self.agents = list(self.possible_agents)
+        return self._split(obs, self.agents), {a: {} for a in self.agents}
+
+    def step(self, actions: dict[str, Any]):
+        """One decision for every live agent.
+
+        Returns (observations, rewards, terminations, truncations, infos), keyed by the agents
+        that were live before the step; ``infos[agent]`` holds the unweighted reward terms.
+        """
+        if not self.agents:
+            return {}, {}, {}, {}, {}
+        act = torch.zeros(1, self.env.num_agents, 2)
+        live, live_set = self.agents, set(self.agents)
+        for agent, a in actions.items():
+            i = self._index[agent]  # KeyError for an unknown id
+            if agent in live_set:
+                act[0, i] = torch.as_tensor(np.asarray(a, dtype=np.float32))
+        obs, reward, done, info = self.env.step(act)
+        idx = [self._index[a] for a in live]
+        reward = reward[0, idx].tolist()
+        done = done[0, idx].tolist()
+        over = bool(info["episode_over"])
+        terms = {k: v[0, idx].tolist() for k, v in info["terms"].items()}
+        rewards = dict(zip(live, reward, strict=True))
+        terminations = dict(zip(live, done, strict=True))
+        truncations = {a: over and not d for a, d in zip(live, done, strict=True)}
+        infos = {a: {k: v[j] for k, v in terms.items()} for j, a in enumerate(live)}
+        observations = self._split(obs, live)
+        self.agents = [a for a in live if not (terminations[a] or truncations[a])]
+        return observations, rewards, terminations, truncations, infos
+
+    def render(self) -> np.ndarray | None:
+        """``[H, W, 3]`` uint8 picture of the scene (render_mode ``"rgb_array"``), else None."""
+        if self.render_mode != "rgb_array" or self.env.state is None:
+            return None
+        from crowdexp.viz.scene import render_rgb  # matplotlib only when asked for
+
+        return render_rgb(self.env)
+
+    def state(self) -> np.ndarray:
+        """Global state: position, velocity, heading, goal and done of every agent ``[N, 8]``."""
+        s = self.env.state
+        parts = [s.pos[0], s.vel[0], s.heading[0, :, None], s.goal[0], s.done[0, :, None]]
+        return torch.cat([p.to(torch.float32) for p in parts], -1).cpu().numpy()

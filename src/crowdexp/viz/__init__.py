@@ -1,0 +1,1 @@
+"""Pictures of scenes, perception and trajectories (matplotlib, Agg)."""

@@ -1,0 +1,418 @@
+"""Pictures of the crowd world: scenes, one agent's perception, trajectories and animations.
+
+Figures are built with :class:`matplotlib.figure.Figure` on an Agg canvas (no pyplot, no GUI,
+no global backend switch). Inputs are numpy arrays or tensors of one environment: boxes
+``[M, 4]``, pillars ``[P, 2]``, pos and goal ``[N, 2]``, heading and done ``[N]``. Every
+``goal_half`` is the env's (``env.state.goal_half``, which includes the agent radius); the drawn
+goal region is ``goal_half - RADIUS``, the region of SPEC section 2.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from matplotlib import colormaps
+from matplotlib.animation import PillowWriter
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, Rectangle
+
+from crowdexp.errors import ConfigError
+from crowdexp.sim.rays import ray_directions
+from crowdexp.sim.world import ARENA_HALF, RADIUS
+
+WALL, BLOCK, PILLAR = "0.15", "0.62", "0.3"  # greys
+HIT, MISS, SEEN = "tab:red", "tab:blue", "darkorange"
+PRESET_OVERVIEW = ("circle12", "crossway50", "corridor50", "random20")
+
+
+def _np(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+    return np.asarray(x, dtype=np.float64)
+
+
+def agent_colours(n: int) -> np.ndarray:
+    """``[N, 4]`` RGBA, one hue per agent around the colour wheel."""
+    return colormaps["hsv"](np.arange(n) / max(n, 1) * 0.9)
+
+
+def _new_figure(size=(6.0, 6.0)) -> Figure:
+    fig = Figure(figsize=size, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+# ------------------------------------------------------------------------ scene parts
+def draw_static(ax: Axes, boxes, pillars, arena_half: float = ARENA_HALF) -> None:
+    """Arena walls, solid blocks (filled grey) and pillars; sets limits, aspect and labels."""
+    boxes, pillars = _np(boxes).reshape(-1, 4), _np(pillars).reshape(-1, 2)
+    blocks = [Rectangle((x0, y0), x1 - x0, y1 - y0) for x0, y0, x1, y1 in boxes]
+    ax.add_collection(PatchCollection(blocks, facecolor=BLOCK, edgecolor="0.45", lw=0.8))
+    h = arena_half
+    ax.add_patch(Rectangle((-h, -h), 2 * h, 2 * h, fill=False, edgecolor=WALL, lw=2.5))
+    discs = [Circle(p, RADIUS) for p in pillars]
+    ax.add_collection(PatchCollection(discs, facecolor=PILLAR, edgecolor="black", lw=0.5))
+    m = h + 0.6
+    ax.set_xlim(-m, m)
+    ax.set_ylim(-m, m)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _goal_regions(goal, goal_half):
+    """Distinct goal regions: centres ``[G, 2]``, drawn half extents ``[G, 2]``, the first agent
+    of each ``[G]`` and how many agents share it ``[G]``."""
+    goal, half = _np(goal).reshape(-1, 2), _np(goal_half).reshape(-1, 2) - RADIUS
+    regions = np.round(np.concatenate([goal, half], 1), 4)
+    _, first, count = np.unique(regions, axis=0, return_index=True, return_counts=True)
+    return goal[first], half[first], first, count
+
+
+def draw_goals(
+    ax: Axes, goal, goal_half, colours: np.ndarray | None = None, arena_half: float = ARENA_HALF
+) -> None:
+    """Goal regions as squares (clipped to the arena); a region shared by several agents is
+    drawn once, in green; an agent's own region takes the agent's colour."""
+    n = len(_np(goal).reshape(-1, 2))
+    colours = agent_colours(n) if colours is None else colours
+    h = arena_half
+    for (gx, gy), (hx, hy), i, c in zip(*_goal_regions(goal, goal_half), strict=True):
+        x0, y0 = max(gx - hx, -h), max(gy - hy, -h)
+        x1, y1 = min(gx + hx, h), min(gy + hy, h)
+        colour = "tab:green" if c > 1 else colours[i]
+        ax.add_patch(
+            Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=colour, alpha=0.35,
+                      edgecolor=colour, lw=1.0, zorder=1)
+        )  # fmt: skip
+
+
+def draw_agents(ax: Axes, pos, heading, done=None, colours: np.ndarray | None = None) -> list:
+    """Agents as discs with a heading tick; done agents faded. Returns the artists made."""
+    pos, heading = _np(pos).reshape(-1, 2), _np(heading).reshape(-1)
+    n = len(pos)
+    done = np.zeros(n, bool) if done is None else _np(done).reshape(-1).astype(bool)
+    colours = agent_colours(n).copy() if colours is None else np.array(colours, copy=True)
+    colours[done, 3] = 0.25
+    discs = PatchCollection(
+        [Circle(p, RADIUS) for p in pos], facecolor=colours, edgecolor="black", lw=0.5, zorder=3
+    )
+    tip = pos + (RADIUS + 0.15) * np.stack([np.cos(heading), np.sin(heading)], -1)
+    ticks = LineCollection(np.stack([pos, tip], 1)[~done], colors="black", lw=1.0, zorder=4)
+    ax.add_collection(discs)
+    ax.add_collection(ticks)
+    return [discs, ticks]
+
+
+def draw_scene(
+    ax: Axes, boxes, pillars, pos, heading, goal, goal_half, done=None,
+    arena_half: float = ARENA_HALF,
+) -> None:  # fmt: skip
+    """Walls, blocks, pillars, goal regions and agents (coloured by agent) of one environment."""
+    draw_static(ax, boxes, pillars, arena_half)
+    draw_goals(ax, goal, goal_half)
+    draw_agents(ax, pos, heading, done)
+
+
+def _scene_of(ax: Axes, env, env_index: int = 0) -> None:
+    s, b = env.state, env_index
+    draw_scene(
+        ax, env.boxes, s.pillars[b], s.pos[b], s.heading[b], s.goal[b], s.goal_half[b], s.done[b]
+    )
+
+
+# ------------------------------------------------------------------------- perception
+def perceived_rays(env, agent: int, env_index: int = 0):
+    """The rays one agent perceived at the last observation (newest entry of the stack).
+
+    Returns origin ``[2]``, unit directions ``[R, 2]``, hit distance ``[R]`` [m] and hit flags
+    ``[R]`` (numpy), recovered from the observer's ray features (1 - d / max_dist).
+    """
+    obs = env.observer
+    if not obs.uses_rays:
+        raise ValueError(f"perception {obs.cfg.perception!r} casts no rays")
+    if obs.history is None:
+        raise RuntimeError("call env.reset() first")
+    n_rays, half_angle, max_dist, _ = obs.ray_params
+    s, b = env.state, env_index
+    feat = obs.history[b, agent, 0].reshape(n_rays, 2)  # newest decision first
+    dist = (1 - feat[:, 1]) * max_dist
+    dirs = ray_directions(s.heading[b, agent][None, None], n_rays, math.radians(half_angle))
+    return _np(s.pos[b, agent]), _np(dirs[0, 0]), _np(dist), _np(feat[:, 0]) > 0.5
+
+
+def perceived_neighbours(env, agent: int, env_index: int = 0) -> np.ndarray:
+    """Which bodies one agent perceives (perception ``agents``/``hybrid``), nearest first.
+
+    The rule of :func:`crowdexp.sim.observations.nearest_neighbours`: the K nearest other live
+    agents (and pillars, in ``agents`` mode) within the sight radius. Returns indices into
+    ``cat([pos, pillars])`` of that environment: ``< N`` an agent, ``>= N`` a pillar.
+    """
+    cfg, s, b = env.observer.cfg, env.state, env_index
+    if not env.observer.uses_agents:
+        raise ValueError(f"perception {cfg.perception!r} perceives no agents")
+    pillars = s.pillars[b] if cfg.perception == "agents" else s.pillars[b, :0]
+    bodies = torch.cat([s.pos[b], pillars], 0)  # [M, 2]
+    live = torch.cat([~s.done[b], torch.ones(len(pillars), dtype=torch.bool)], 0)
+    dist = (bodies - s.pos[b, agent]).norm(dim=-1)
+    ok = live & (dist <= cfg.sight_radius)
+    ok[agent] = False
+    order = torch.argsort(torch.where(ok, dist, math.inf), stable=True)
+    return order[: min(cfg.k_neighbours, int(ok.sum()))].numpy()
+
+
+def draw_perception(ax: Axes, env, agent: int, env_index: int = 0) -> None:
+    """Overlay what one agent perceives: its rays (hits red, misses blue, drawn to the hit
+    distance) and orange rings around its perceived neighbours and pillars."""
+    s, b = env.state, env_index
+    me, goal = _np(s.pos[b, agent]), _np(s.goal[b, agent])
+    ax.add_patch(Circle(me, RADIUS + 0.12, fill=False, edgecolor="black", lw=2.0, zorder=5))
+    ax.plot(*np.stack([me, goal], 1), color="black", lw=0.8, ls=":", zorder=2)
+    if env.observer.uses_rays:
+        origin, dirs, dist, hit = perceived_rays(env, agent, env_index)
+        ends = origin + dirs * dist[:, None]
+        segs = np.stack([np.broadcast_to(origin, ends.shape), ends], 1)
+        colours = np.where(hit[:, None], [[0.84, 0.15, 0.16]], [[0.12, 0.47, 0.71]])
+        ax.add_collection(LineCollection(segs, colors=colours, lw=0.9, alpha=0.8, zorder=2))
+        ax.scatter(*ends[hit].T, s=8, color=HIT, zorder=6)
+    if env.observer.uses_agents:
+        bodies = torch.cat([s.pos[b], s.pillars[b]], 0)
+        seen = _np(bodies[torch.as_tensor(perceived_neighbours(env, agent, env_index))])
+        for p in seen.reshape(-1, 2):
+            ax.add_patch(Circle(p, RADIUS + 0.15, fill=False, edgecolor=SEEN, lw=1.6, zorder=5))
+        sight = env.observer.cfg.sight_radius
+        ax.add_patch(
+            Circle(me, sight, fill=False, edgecolor=SEEN, lw=0.8, ls="--", alpha=0.6, zorder=2)
+        )
+
+
+def _title(env, agent: int | None) -> str:
+    cfg = env.observer.cfg
+    title = f"{env.scenario.name}, N={env.num_agents}, {env.dynamics.name}, t={env.state.t}"
+    if agent is not None:
+        title += f"\nagent {agent}: {cfg.perception} perception, {cfg.frame} frame"
+    return title
+
+
+def show_state(env, path, env_index: int = 0, agent: int | None = None) -> Path:
+    """Write a PNG of the current state of one environment; with ``agent``, overlay what that
+    agent perceives. Returns the path."""
+    if env.state is None:
+        raise RuntimeError("call env.reset() first")
+    if agent is None:
+        fig = _new_figure()
+        ax = fig.add_subplot()
+        _scene_of(ax, env, env_index)
+        ax.set_title(_title(env, None), fontsize=10)
+        return _save(fig, path, dpi=100)
+    fig = _new_figure((11.0, 6.0))
+    full, zoom = fig.subplots(1, 2)
+    for ax in (full, zoom):
+        _scene_of(ax, env, env_index)
+        draw_perception(ax, env, agent, env_index)
+    r = _zoom_radius(env)
+    edge = ARENA_HALF + 0.6  # keep the window inside the drawn arena
+    x, y = (min(max(c, r - edge), edge - r) for c in _np(env.state.pos[env_index, agent]))
+    zoom.set_xlim(x - r, x + r)
+    zoom.set_ylim(y - r, y + r)
+    zoom.set_title(f"around agent {agent} ({2 * r:.0f} m x {2 * r:.0f} m)", fontsize=10)
+    fig.suptitle(_title(env, agent).replace("\n", "; "), fontsize=11)
+    return _save(fig, path, dpi=90)
+
+
+def _zoom_radius(env) -> float:
+    """Half width of the zoom window: the ray range (``rays``) or 5 m, plus a margin."""
+    obs = env.observer
+    reach = obs.ray_params[2] if obs.cfg.perception == "rays" else 5.0
+    return min(reach, ARENA_HALF) + 0.8
+
+
+def render_rgb(env, env_index: int = 0) -> np.ndarray:
+    """The current scene as an ``[H, W, 3]`` uint8 image (for ``render_mode="rgb_array"``)."""
+    fig = _new_figure((5.0, 5.0))
+    ax = fig.add_subplot()
+    _scene_of(ax, env, env_index)
+    ax.set_title(_title(env, None), fontsize=9)
+    fig.set_dpi(80)
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def _save(fig: Figure, path, dpi: int) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    return path
+
+
+# ----------------------------------------------------------------------- trajectories
+def record_episode(env, policy, seed: int = 0) -> dict[str, np.ndarray]:
+    """Run one episode of ``env`` (B = 1) with ``policy(obs) -> action [1, N, 2]``.
+
+    Stops at ``max_steps`` or once every agent is done. Returns numpy arrays: pos
+    ``[T+1, N, 2]``, heading and done ``[T+1, N]``, reward ``[T, N]``, goal and goal_half
+    ``[N, 2]`` (goal_half includes the agent radius), boxes ``[M, 4]``, pillars ``[P, 2]``.
+    """
+    if env.num_envs != 1:
+        raise ValueError(f"record_episode needs num_envs=1, got {env.num_envs}")
+    obs = env.reset(seed)
+    s = env.state
+    pos, heading, done, reward = [s.pos[0].clone()], [s.heading[0].clone()], [s.done[0]], []
+    with torch.no_grad():
+        while s.t < env.max_steps and not bool(s.done.all()):
+            obs, r, d, _ = env.step(policy(obs))
+            pos.append(s.pos[0].clone())
+            heading.append(s.heading[0].clone())
+            done.append(d[0].clone())
+            reward.append(r[0].clone())
+    return {
+        "pos": torch.stack(pos).numpy(),
+        "heading": torch.stack(heading).numpy(),
+        "done": torch.stack(done).numpy(),
+        "reward": torch.stack(reward).numpy() if reward else np.zeros((0, env.num_agents)),
+        "goal": s.goal[0].numpy().copy(),
+        "goal_half": s.goal_half[0].numpy().copy(),
+        "boxes": env.boxes.numpy().copy(),
+        "pillars": s.pillars[0].numpy().copy(),
+    }
+
+
+def draw_trajectories(ax: Axes, positions, done, boxes, pillars, goal, goal_half) -> None:
+    """Paths ``positions [T, N, 2]`` coloured by agent (small dot at the start, disc at the end,
+    faded where the agent arrived), over the static scene and goal regions."""
+    positions, done = _np(positions), _np(done).astype(bool)
+    colours = agent_colours(positions.shape[1])
+    draw_static(ax, boxes, pillars)
+    draw_goals(ax, goal, goal_half, colours)
+    ax.add_collection(
+        LineCollection(positions.transpose(1, 0, 2), colors=colours, lw=1.2, alpha=0.9, zorder=2)
+    )
+    ax.scatter(*positions[0].T, s=6, color=colours, zorder=3)
+    end = positions[-1]
+    final = colours.copy()
+    final[done[-1], 3] = 0.35
+    discs = [Circle(p, RADIUS) for p in end]
+    ax.add_collection(PatchCollection(discs, facecolor=final, edgecolor="black", lw=0.4, zorder=3))
+
+
+def save_trajectory_png(traj: dict, path) -> Path:
+    """Write a PNG of the paths of a :func:`record_episode` result."""
+    fig = _new_figure()
+    ax = fig.add_subplot()
+    draw_trajectories(
+        ax, traj["pos"], traj["done"], traj["boxes"], traj["pillars"], traj["goal"],
+        traj["goal_half"],
+    )  # fmt: skip
+    t, n = traj["pos"].shape[0] - 1, traj["pos"].shape[1]
+    ax.set_title(f"{n} agents, {t} steps, {traj['done'][-1].mean():.0%} arrived", fontsize=10)
+    return _save(fig, path, dpi=100)
+
+
+def save_trajectory_gif(traj: dict, path, fps: int = 12, stride: int = 2) -> Path:
+    """Write an animated GIF of a :func:`record_episode` result: every ``stride``-th decision
+    (and the last), short fading trails, 5 x 5 in at 80 dpi."""
+    pos, heading, done = _np(traj["pos"]), _np(traj["heading"]), _np(traj["done"]).astype(bool)
+    frames = list(range(0, len(pos), stride))
+    if frames[-1] != len(pos) - 1:
+        frames.append(len(pos) - 1)
+    fig = _new_figure((5.0, 5.0))
+    ax = fig.add_subplot()
+    colours = agent_colours(pos.shape[1])
+    draw_static(ax, traj["boxes"], traj["pillars"])
+    draw_goals(ax, traj["goal"], traj["goal_half"], colours)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = PillowWriter(fps=fps)
+    trail = 12  # decisions of trail behind each agent (1 s)
+    with writer.saving(fig, str(path), dpi=80):
+        artists: list = []
+        for t in frames:
+            for a in artists:
+                a.remove()
+            tail = pos[max(0, t - trail) : t + 1].transpose(1, 0, 2)
+            lines = LineCollection(tail, colors=colours, lw=1.0, alpha=0.6, zorder=2)
+            ax.add_collection(lines)
+            artists = [lines, *draw_agents(ax, pos[t], heading[t], done[t], colours)]
+            ax.set_title(f"t = {t} ({t / 12:.1f} s)", fontsize=9)
+            writer.grab_frame()
+    return path
+
+
+# ----------------------------------------------------------------------------- overview
+def scenario_overview(path, names=PRESET_OVERVIEW, seed: int = 0) -> Path:
+    """A 2 x 2 figure of the initial positions and goals of four presets (seed 0), with a
+    thin line from each agent to its goal where the goal is its own."""
+    from crowdexp.sim.env import CrowdEnv
+    from crowdexp.sim.scenarios import make_scenario
+
+    fig = _new_figure((9.0, 9.0))
+    axes = fig.subplots(2, 2).ravel()
+    for ax, name in zip(axes, names, strict=True):
+        env = CrowdEnv(make_scenario(name), seed=seed)
+        env.reset(seed)
+        s = env.state
+        _, _, first, count = _goal_regions(s.goal[0], s.goal_half[0])
+        own = first[count == 1]  # agents with a goal of their own
+        links = np.stack([_np(s.pos[0]), _np(s.goal[0])], 1)[own]
+        colours = agent_colours(env.num_agents)[own]
+        ax.add_collection(LineCollection(links, colors=colours, lw=0.6, alpha=0.6, zorder=1))
+        _scene_of(ax, env)
+        ax.set_title(f"{name} (N={env.num_agents})", fontsize=10)
+    return _save(fig, path, dpi=90)
+
+
+# ---------------------------------------------------------------------------------- CLI
+SHOW_KEYS = ("scenario", "dynamics", "perception", "frame", "agent", "seed", "out")
+
+
+def _parse_show(args: list[str]) -> dict[str, str]:
+    opts: dict[str, str] = {}
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if not sep:
+            raise ConfigError(f"argument {arg!r} is not key=value; keys: {', '.join(SHOW_KEYS)}")
+        if key not in SHOW_KEYS:
+            raise ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(SHOW_KEYS)}")
+        opts[key] = value
+    return opts
+
+
+def _int(opts: dict[str, str], key: str, default: int | None) -> int | None:
+    if key not in opts:
+        return default
+    try:
+        return int(opts[key])
+    except ValueError:
+        raise ConfigError(f"{key}={opts[key]!r} must be an integer") from None
+
+
+def show_main(args: list[str]) -> int:
+    """``crowdexp show scenario=crossway50 [dynamics=polar_vel] [perception=agents]
+    [frame=egocentric] [agent=3] [seed=0] [out=results/figures/scene_<scenario>.png]``:
+    reset one environment and write a PNG of it (with ``agent``: that agent's perception)."""
+    from crowdexp.sim.env import CrowdEnv
+    from crowdexp.sim.observations import ObservationConfig
+    from crowdexp.sim.scenarios import make_scenario
+
+    opts = _parse_show(args)
+    name = opts.get("scenario", "crossway50")
+    seed, agent = _int(opts, "seed", 0), _int(opts, "agent", None)
+    observation = ObservationConfig(
+        frame=opts.get("frame", "egocentric"), perception=opts.get("perception", "agents")
+    )
+    env = CrowdEnv(
+        make_scenario(name), opts.get("dynamics", "polar_vel"), observation=observation,
+        seed=seed,
+    )  # fmt: skip
+    if agent is not None and not 0 <= agent < env.num_agents:
+        raise ConfigError(f"agent={agent} must lie in [0, {env.num_agents - 1}]")
+    env.reset(seed)
+    out = opts.get("out", f"results/figures/scene_{name}.png")
+    print(show_state(env, out, agent=agent))
+    return 0
