@@ -58,6 +58,30 @@ def cmd_analyze(args: list[str]) -> int:
     return main(args[1:])
 
 
+def cmd_figures(args: list[str]) -> int:
+    from crowdexp.analysis.figures import figures_main
+
+    return figures_main(args)
+
+
+def cmd_render(args: list[str]) -> int:
+    from crowdexp.analysis.figures import render_main
+
+    return render_main(args)
+
+
+def cmd_sweep(args: list[str]) -> int:
+    from crowdexp.sweep import sweep_main
+
+    return sweep_main(args)
+
+
+def cmd_run(args: list[str]) -> int:
+    from crowdexp.study import run_main
+
+    return run_main(args)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="crowdexp", description=__doc__.split("\n")[0])

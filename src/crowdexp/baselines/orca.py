@@ -1,0 +1,415 @@
+"""Optimal Reciprocal Collision Avoidance (ORCA), batched over environments and agents.
+
+A tensor transcription of the RVO2 library (van den Berg, Guy, Lin, Manocha, "Reciprocal n-body
+collision avoidance", 2011; ``Agent::computeNewVelocity``, ``linearProgram1/2/3``). Every one of the
+``M = B * N`` agents solves its own small linear program at once; Python loops run only over the
+constraint index (at most ``K = max_segments + max_pillars + max_neighbours`` lines per agent) and
+never over agents or environments.
+
+Constraints ("ORCA lines") of one agent, in the order the LP sees them:
+
+1. walls (hard): for each of the ``max_segments`` nearest segments within reach
+   (``time_horizon_obst * max_speed + radius``), the closest point ``q`` of the segment at distance
+   ``d`` along the unit normal ``n`` (agent -> q) gives the half-plane
+   ``v . n <= (d - radius) / time_horizon_obst``. This replaces RVO2's polygon-obstacle lines
+   (legs, foreign legs, cut-off of the segment's velocity obstacle): for a long wall it is exactly
+   the cut-off line of the wall's velocity obstacle, near a segment end it is more conservative
+   (the agent may slide along and around the end, but never approach faster than that). Because the
+   distance to a segment is convex, one decision of length ``dt <= time_horizon_obst`` at a feasible
+   velocity can shrink the gap ``d - radius`` at most by the factor ``1 - dt / time_horizon_obst``:
+   an agent never reaches, let alone crosses, a wall (unless the hard lines contradict each other,
+   e.g. a pillar wedged against a wall closer than an agent's width). An agent already overlapping
+   a wall is asked to move out at ``(radius - d) / time_horizon_obst``.
+2. pillars (hard): each of the ``max_pillars`` nearest pillars within reach is a static disc, the
+   RVO2 agent-agent formulas with the pillar's velocity 0, ``time_horizon_obst`` and full
+   responsibility (no reciprocity); the collision case (overlap) uses ``dt`` as RVO2 does.
+3. agents (soft): the ``max_neighbours`` nearest other live agents within ``neighbour_dist``, RVO2's
+   formulas with ``time_horizon``, responsibility 0.5, and the collision case projected on the
+   cut-off circle of time ``dt``.
+
+The LP (``linearProgram2``) minimises ``|v - pref_vel|`` over the half-planes and the disc
+``|v| <= max_speed``, adding lines one at a time; when it is infeasible, ``linearProgram3``
+keeps walls and pillars hard and minimises the largest violation of the agent lines, as RVO2 does.
+Both are vectorised: the candidate solution of every ``linearProgram1`` call depends only on the
+lines, not on the running result, so they are computed for all lines at once and the sequential
+part of ``linearProgram2`` is a cheap loop that picks the candidates (same results as RVO2's
+loops); ``linearProgram3`` runs only for the agents whose LP failed, and at each line only for
+those that need it. Line slots that are empty for every agent (out-of-reach walls and pillars,
+missing neighbours) are dropped first.
+
+Like RVO2, ORCA deadlocks in perfectly symmetric scenes (a noise-free circle swap: every agent's
+neighbourhood is mirror-symmetric, so nobody turns aside). Scenario noise breaks the symmetry; so
+does rotating every preferred velocity by a tiny common angle (0.01 rad suffices).
+"""
+
+from __future__ import annotations
+
+import torch
+
+RVO_EPSILON = 1e-5  # RVO2's threshold for (almost) parallel lines
+
+
+def preferred_velocity(
+    pos: torch.Tensor, goal: torch.Tensor, speed: float = 1.33, slow_radius: float = 0.5
+) -> torch.Tensor:
+    """Velocity pointing at the goal with the given speed, slowed down linearly near the goal.
+
+    Within ``slow_radius`` of the goal the speed is ``speed * dist / slow_radius`` so that one
+    decision never overshoots the goal (``slow_radius=0`` keeps the full speed everywhere); at the
+    goal itself the velocity is zero.
+
+    Args:
+        pos: ``[B, N, 2]`` positions.
+        goal: ``[B, N, 2]`` goal points.
+        speed: cruising speed [m/s] (1.33 m/s is the energy-optimal walking speed).
+        slow_radius: distance [m] below which the speed decreases linearly to 0.
+    Returns:
+        ``[B, N, 2]`` preferred velocities.
+    """
+    offset = goal - pos
+    dist = offset.norm(dim=-1, keepdim=True)  # [B, N, 1]
+    scale = speed / dist.clamp_min(1e-9)
+    if slow_radius > 0:
+        scale = scale * (dist / slow_radius).clamp(max=1.0)
+    return offset * scale
+
+
+def _det(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """2D cross product ``a.x * b.y - a.y * b.x`` over the last axis."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return (a * b).sum(-1)
+
+
+def _orca_lines(
+    rel_pos: torch.Tensor,
+    rel_vel: torch.Tensor,
+    vel: torch.Tensor,
+    combined_radius: float,
+    inv_tau: float,
+    inv_dt: float,
+    responsibility: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """RVO2's ORCA line of an agent against a disc (another agent or a pillar).
+
+    Args:
+        rel_pos: ``[..., 2]`` other position minus own position.
+        rel_vel: ``[..., 2]`` own velocity minus other velocity.
+        vel: ``[..., 2]`` own velocity (broadcastable).
+        combined_radius: sum of both radii.
+        inv_tau: 1 / time horizon; inv_dt: 1 / time step (collision case).
+        responsibility: share of the avoidance taken by this agent (0.5 reciprocal, 1 static).
+    Returns:
+        ``(point, direction)`` ``[..., 2]`` each; the feasible side is left of ``direction``.
+    """
+    tiny = torch.finfo(rel_pos.dtype).tiny
+    r = combined_radius
+    dist_sq = _dot(rel_pos, rel_pos)
+    # no collision: vector from the cut-off centre to the relative velocity
+    w = rel_vel - inv_tau * rel_pos
+    w_len_sq = _dot(w, w)
+    dot1 = _dot(w, rel_pos)
+    on_cutoff = (dot1 < 0) & (dot1 * dot1 > r * r * w_len_sq)
+    w_len = w_len_sq.sqrt().clamp_min(tiny)
+    unit_w = w / w_len[..., None]
+    dir_cut = torch.stack([unit_w[..., 1], -unit_w[..., 0]], -1)
+    u_cut = (r * inv_tau - w_len)[..., None] * unit_w
+    # project on the legs
+    leg = (dist_sq - r * r).clamp_min(0).sqrt()
+    x, y = rel_pos[..., 0], rel_pos[..., 1]
+    ds = dist_sq.clamp_min(tiny)
+    dir_left = torch.stack([x * leg - y * r, x * r + y * leg], -1) / ds[..., None]
+    dir_right = -torch.stack([x * leg + y * r, -x * r + y * leg], -1) / ds[..., None]
+    dir_leg = torch.where((_det(rel_pos, w) > 0)[..., None], dir_left, dir_right)
+    u_leg = _dot(rel_vel, dir_leg)[..., None] * dir_leg - rel_vel
+    # collision: project on the cut-off circle of time dt
+    w_c = rel_vel - inv_dt * rel_pos
+    w_c_len = w_c.norm(dim=-1).clamp_min(tiny)
+    unit_c = w_c / w_c_len[..., None]
+    dir_col = torch.stack([unit_c[..., 1], -unit_c[..., 0]], -1)
+    u_col = (r * inv_dt - w_c_len)[..., None] * unit_c
+
+    collide = (dist_sq <= r * r)[..., None]
+    cut = on_cutoff[..., None]
+    direction = torch.where(collide, dir_col, torch.where(cut, dir_cut, dir_leg))
+    u = torch.where(collide, u_col, torch.where(cut, u_cut, u_leg))
+    return vel + responsibility * u, direction
+
+
+def _linear_program1_all(
+    point: torch.Tensor,
+    direction: torch.Tensor,
+    valid: torch.Tensor,
+    radius: float,
+    opt: torch.Tensor,
+    direction_opt: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """RVO2's ``linearProgram1`` for every line k, against the valid lines before it.
+
+    Args:
+        point, direction: ``[..., K, 2]`` lines; valid: ``[..., K]``.
+        radius: radius of the speed disc.
+        opt: ``[..., 2]`` optimisation velocity (or direction when ``direction_opt``).
+    Returns:
+        ``feasible [..., K]`` (LP1 of line k succeeds) and ``candidate [..., K, 2]`` (its result).
+    """
+    k = point.shape[-2]
+    dot = _dot(point, direction)
+    # RVO2: dot^2 + r^2 - |point|^2; the same for unit directions, without the cancellation
+    disc = radius * radius - _det(direction, point).square()
+    sq = disc.clamp_min(0).sqrt()
+    t_left, t_right = -dot - sq, -dot + sq  # [..., K]
+    d_k, d_i = direction[..., :, None, :], direction[..., None, :, :]
+    denom = _det(d_k, d_i)  # [..., K(line k), K(line i)]
+    numer = _det(d_i, point[..., :, None, :] - point[..., None, :, :])
+    prev = torch.ones(k, k, dtype=torch.bool, device=point.device).tril(-1) & valid[..., None, :]
+    par = denom.abs() <= RVO_EPSILON
+    par_fail = (prev & par & (numer < 0)).any(-1)
+    t = numer / torch.where(par, torch.ones_like(denom), denom)
+    bound = prev & ~par
+    inf = torch.full_like(t, float("inf"))
+    t_right = torch.minimum(t_right, torch.where(bound & (denom >= 0), t, inf).amin(-1))
+    t_left = torch.maximum(t_left, torch.where(bound & (denom < 0), t, -inf).amax(-1))
+    feasible = (disc >= 0) & ~par_fail & (t_left <= t_right)
+    if direction_opt:
+        t_opt = torch.where(_dot(opt[..., None, :], direction) > 0, t_right, t_left)
+    else:
+        t_opt = _dot(direction, opt[..., None, :] - point)
+        t_opt = torch.maximum(torch.minimum(t_opt, t_right), t_left)
+    return feasible, point + t_opt[..., None] * direction
+
+
+def _linear_program2(
+    point: torch.Tensor,
+    direction: torch.Tensor,
+    valid: torch.Tensor,
+    radius: float,
+    opt: torch.Tensor,
+    direction_opt: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """RVO2's ``linearProgram2``: incremental 2D LP over lines ``[..., K, 2]`` and the speed disc.
+
+    Returns:
+        ``result [..., 2]`` and ``fail [...]`` (long): the index of the first line whose LP1
+        failed, ``K`` when all lines are satisfied. On failure the result before that line is kept.
+    """
+    k_lines = point.shape[-2]
+    if direction_opt:
+        result = opt * radius
+    else:
+        speed = opt.norm(dim=-1, keepdim=True)
+        result = torch.where(speed > radius, opt / speed.clamp_min(1e-30) * radius, opt)
+    fail = torch.full(result.shape[:-1], k_lines, dtype=torch.long, device=point.device)
+    if k_lines == 0:
+        return result, fail
+    feasible, candidate = _linear_program1_all(point, direction, valid, radius, opt, direction_opt)
+    # per-line views, taken once: the loop below is the only sequential part
+    dirs = direction.unbind(-2)
+    points = point.unbind(-2)
+    valids, feasibles, candidates = valid.unbind(-1), feasible.unbind(-1), candidate.unbind(-2)
+    active = torch.ones_like(fail, dtype=torch.bool)
+    for k in range(k_lines):  # each violated line moves the result onto it, or fails
+        violated = active & valids[k] & (_det(dirs[k], points[k] - result) > 0)
+        result = torch.where((violated & feasibles[k])[..., None], candidates[k], result)
+        failed = violated & ~feasibles[k]
+        fail = torch.where(failed, k, fail)
+        active = active & ~failed
+    return result, fail
+
+
+def _linear_program3(
+    point: torch.Tensor,
+    direction: torch.Tensor,
+    valid: torch.Tensor,
+    n_obst: torch.Tensor,
+    begin: torch.Tensor,
+    radius: float,
+    result: torch.Tensor,
+) -> torch.Tensor:
+    """RVO2's ``linearProgram3`` for ``F`` agents whose LP2 failed at line ``begin [F]``.
+
+    Lines ``[F, K, 2]``; the first ``n_obst [F]`` lines of each agent (walls, pillars) stay hard
+    constraints. Sequential over the line index i like RVO2; at each i the projected 2D LP is built
+    and solved only for the agents whose current result violates line i by more than ``distance``.
+    """
+    k_lines = point.shape[-2]
+    width_obst = int(n_obst.max())  # projected LPs hold all hard lines, and the soft ones before i
+    idx = torch.arange(k_lines, device=point.device)
+    distance = torch.zeros_like(result[:, 0])
+    for i in range(int(begin.min()), k_lines):  # sequential: distance and result change
+        need = valid[:, i] & (begin <= i) & (_det(direction[:, i], point[:, i] - result) > distance)
+        rows = need.nonzero().squeeze(1)
+        if rows.numel() == 0:
+            continue
+        w = max(i, width_obst)
+        p_i, d_i = point[rows, i][:, None], direction[rows, i][:, None]  # [F_i, 1, 2]
+        p_j, d_j, v_j = point[rows, :w], direction[rows, :w], valid[rows, :w]  # [F_i, w(, 2)]
+        determinant = _det(d_i, d_j)  # [F_i, w]
+        par = determinant.abs() <= RVO_EPSILON
+        safe = torch.where(par, torch.ones_like(determinant), determinant)
+        proj_p = torch.where(
+            par[..., None], 0.5 * (p_i + p_j), p_i + (_det(d_j, p_i - p_j) / safe)[..., None] * d_i
+        )
+        diff = d_j - d_i
+        proj_d = diff / diff.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(diff.dtype).tiny)
+        obst = idx[:w] < n_obst[rows, None]  # [F_i, w]: hard lines are copied as they are
+        derived = ~obst & (idx[:w] < i) & v_j & ~(par & (_dot(d_i, d_j) > 0))
+        proj_p = torch.where(obst[..., None], p_j, proj_p)
+        proj_d = torch.where(obst[..., None], d_j, proj_d)
+        proj_v = torch.where(obst, v_j, derived)
+        opt = torch.stack([-d_i[:, 0, 1], d_i[:, 0, 0]], -1)  # [F_i, 2] inward normal of line i
+        new, fail = _linear_program2(proj_p, proj_d, proj_v, radius, opt, True)
+        new = torch.where((fail == w)[:, None], new, result[rows])  # on failure keep the result
+        result = result.index_put((rows,), new)
+        distance = distance.index_put((rows,), _det(d_i[:, 0], p_i[:, 0] - new))
+    return result
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x [B, N, S, 2]`` (possibly expanded), ``idx [B, N, k]`` -> ``[B, N, k, 2]``."""
+    return torch.gather(x, 2, idx[..., None].expand(*idx.shape, x.shape[-1]))
+
+
+def orca_velocity(
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    pref_vel: torch.Tensor,
+    live: torch.Tensor,
+    segments: torch.Tensor | None,
+    pillars: torch.Tensor | None,
+    radius: float,
+    max_speed: float,
+    time_horizon: float = 2.0,
+    time_horizon_obst: float = 1.0,
+    dt: float = 1.0 / 12.0,
+    neighbour_dist: float = 5.0,
+    max_neighbours: int = 10,
+    *,
+    max_segments: int = 6,
+    max_pillars: int = 6,
+    pillar_radius: float | None = None,
+) -> torch.Tensor:
+    """ORCA velocities of every agent of a batch of environments.
+
+    Args:
+        pos: ``[B, N, 2]`` positions [m].
+        vel: ``[B, N, 2]`` current velocities [m/s].
+        pref_vel: ``[B, N, 2]`` preferred velocities (e.g. :func:`preferred_velocity`).
+        live: ``[B, N]`` bool; agents that are not live get velocity 0 and are not neighbours.
+        segments: ``[S, 4]`` wall segments (x1, y1, x2, y2) shared by all environments, or None.
+        pillars: ``[B, P, 2]`` pillar centres per environment, or None.
+        radius: agent radius [m].
+        max_speed: speed limit [m/s].
+        time_horizon: agent-agent time horizon tau [s].
+        time_horizon_obst: time horizon for walls and pillars [s].
+        dt: decision time step [s] (collision case of the ORCA lines).
+        neighbour_dist: agents farther than this [m] are ignored.
+        max_neighbours: at most this many nearest agents give constraints.
+        max_segments: at most this many nearest wall segments within reach give constraints.
+        max_pillars: at most this many nearest pillars within reach give constraints.
+        pillar_radius: pillar radius [m]; defaults to ``radius`` (pillars are agent-sized).
+    Returns:
+        ``[B, N, 2]`` new velocities, ``|v| <= max_speed``.
+    """
+    b, n, _ = pos.shape
+    m = b * n
+    dtype, device = pos.dtype, pos.device
+    pillar_radius = radius if pillar_radius is None else pillar_radius
+    reach = time_horizon_obst * max_speed + radius
+    vel_ = vel[:, :, None, :]  # [B, N, 1, 2]
+    points, directions, valids = [], [], []
+
+    # walls: closest-point half-planes (see module docstring)
+    if segments is not None and segments.shape[0] > 0 and max_segments > 0:
+        seg = segments.to(device=device, dtype=dtype)
+        a, ab = seg[:, :2], seg[:, 2:] - seg[:, :2]  # [S, 2]
+        t = _dot(pos[:, :, None, :] - a, ab) / _dot(ab, ab).clamp_min(1e-12)
+        off = a + t.clamp(0, 1)[..., None] * ab - pos[:, :, None, :]  # [B, N, S, 2] agent -> q
+        dist = off.norm(dim=-1)
+        k = min(seg.shape[0], max_segments)
+        d_sel, idx = torch.topk(dist, k, dim=-1, largest=False)  # [B, N, k] ascending
+        off_sel = _gather(off, idx)
+        seg_len = ab.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        normal_sel = (torch.stack([-ab[:, 1], ab[:, 0]], -1) / seg_len)[idx]  # centre on segment
+        nrm = torch.where(
+            (d_sel > 1e-9)[..., None], off_sel / d_sel.clamp_min(1e-9)[..., None], normal_sel
+        )
+        points.append(nrm * ((d_sel - radius) / time_horizon_obst)[..., None])
+        directions.append(torch.stack([-nrm[..., 1], nrm[..., 0]], -1))
+        valids.append(d_sel < reach)
+
+    # pillars: static discs, full responsibility
+    if pillars is not None and pillars.shape[1] > 0 and max_pillars > 0:
+        rel = pillars.to(device=device, dtype=dtype)[:, None, :, :] - pos[:, :, None, :]
+        dist = rel.norm(dim=-1)  # [B, N, P]
+        k = min(pillars.shape[1], max_pillars)
+        d_sel, idx = torch.topk(dist, k, dim=-1, largest=False)
+        rel_sel = _gather(rel, idx)
+        p, d = _orca_lines(
+            rel_sel, vel_, vel_, radius + pillar_radius, 1.0 / time_horizon_obst, 1.0 / dt, 1.0
+        )
+        points.append(p)
+        directions.append(d)
+        valids.append(d_sel < reach + pillar_radius)
+    n_obst = sum(p.shape[2] for p in points)
+
+    # agents: nearest live neighbours, reciprocal
+    k = min(max_neighbours, n - 1)
+    if k > 0:
+        rel = pos[:, None, :, :] - pos[:, :, None, :]  # [B, N(i), N(j), 2] p_j - p_i
+        dist_sq = _dot(rel, rel)
+        eye = torch.eye(n, dtype=torch.bool, device=device)
+        ok = live[:, :, None] & live[:, None, :] & ~eye & (dist_sq < neighbour_dist**2)
+        d_sel, idx = torch.topk(
+            torch.where(ok, dist_sq, torch.full_like(dist_sq, float("inf"))),
+            k,
+            dim=-1,
+            largest=False,
+        )
+        rel_sel = _gather(rel, idx)
+        vel_j = _gather(vel[:, None, :, :].expand(b, n, n, 2), idx)
+        p, d = _orca_lines(
+            rel_sel, vel_ - vel_j, vel_, 2 * radius, 1.0 / time_horizon, 1.0 / dt, 0.5
+        )
+        points.append(p)
+        directions.append(d)
+        valids.append(torch.isfinite(d_sel))
+
+    opt = pref_vel.reshape(m, 2)
+    if points:
+        valid = torch.cat(valids, 2).reshape(m, -1) & live.reshape(m, 1)  # [M, K]
+        lines = torch.cat([torch.cat(points, 2), torch.cat(directions, 2)], -1).reshape(m, -1, 4)
+    else:
+        valid, lines = live.new_zeros(m, 0), opt.new_zeros(m, 0, 4)
+    # compact: valid lines first, order kept (walls, pillars, agents), then drop the columns that
+    # are invalid for every agent (most wall and pillar slots are out of reach)
+    n_obst_valid = valid[:, :n_obst].sum(1)  # [M] hard lines per agent
+    order = torch.argsort((~valid).to(torch.uint8), dim=1, stable=True)
+    k_lines = int(valid.sum(1).max()) if m > 0 and valid.shape[1] > 0 else 0
+    order = order[:, :k_lines]
+    valid = torch.gather(valid, 1, order)
+    lines = torch.gather(lines, 1, order[..., None].expand(-1, -1, 4))
+    # invalid slots become harmless finite lines (they are masked everywhere anyway)
+    harmless = torch.tensor([0.0, 0.0, 1.0, 0.0], dtype=dtype, device=device)
+    lines = torch.where(valid[..., None], lines, harmless)
+    point, direction = lines[..., :2], lines[..., 2:]
+
+    result, fail = _linear_program2(point, direction, valid, max_speed, opt, False)
+    failing = fail < k_lines
+    if bool(failing.any()):
+        rows = failing.nonzero().squeeze(1)
+        result[rows] = _linear_program3(
+            point[rows],
+            direction[rows],
+            valid[rows],
+            n_obst_valid[rows],
+            fail[rows],
+            max_speed,
+            result[rows],
+        )
+    # float32 round-off can leave a result a hair outside the speed disc
+    speed = result.norm(dim=-1, keepdim=True)
+    result = result * (max_speed / speed.clamp_min(1e-30)).clamp(max=1.0)
+    return torch.where(live[..., None], result.reshape(b, n, 2), 0.0)
