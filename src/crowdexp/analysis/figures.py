@@ -400,14 +400,9 @@ def figures_main(args: list[str]) -> int:
 
 # ------------------------------------------------------------------------------- per run
 def load_trajectory(run_dir: str | Path) -> dict[str, np.ndarray]:
-    """A run's ``trajectory.npz`` in the form of :func:`crowdexp.viz.scene.record_episode`:
-    the file stores the goal region itself, the scene functions take it with the agent radius."""
-    from crowdexp.sim.world import RADIUS
-
+    """A run's ``trajectory.npz`` (written by :func:`crowdexp.sim.record.record_episode`)."""
     with np.load(Path(run_dir) / "trajectory.npz") as data:
-        traj = {k: data[k] for k in data.files}
-    traj["goal_half"] = traj["goal_half"] + RADIUS
-    return traj
+        return {k: data[k] for k in data.files}
 
 
 def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,

@@ -23,6 +23,7 @@ import torch
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.rl.networks import ActorCritic
 from crowdexp.rl.ppo import collect_rollout, entropy_coef, ppo_update
+from crowdexp.sim.record import record_episode
 
 METRICS = (
     "reward", "energy", "success_rate", "contacts_per_agent", "mean_speed", "path_length",
@@ -87,28 +88,9 @@ def model_policy(model: ActorCritic, mode: str, generator: torch.Generator | Non
     return policy
 
 
-@torch.no_grad()
 def record_trajectory(env, policy, seed: int = EVAL_SEED) -> dict[str, np.ndarray]:
-    """One episode of environment 0: positions, headings and done flags at every decision."""
-    env.reset(seed)
-    s = env.state
-    frames = {"pos": [s.pos[0].cpu()], "heading": [s.heading[0].cpu()], "done": [s.done[0].cpu()]}
-    obs = env.observer.observe(s)
-    for _ in range(env.max_steps):
-        obs, _, done, _ = env.step(policy(obs))
-        frames["pos"].append(env.state.pos[0].cpu())
-        frames["heading"].append(env.state.heading[0].cpu())
-        frames["done"].append(env.state.done[0].cpu())
-        if bool(done[0].all()):
-            break
-    traj = {k: torch.stack(v).numpy() for k, v in frames.items()}
-    traj.update(
-        goal=s.goal[0].cpu().numpy(),
-        goal_half=(s.goal_half[0] - 0.2).cpu().numpy(),  # the region itself, without the radius
-        boxes=env.boxes.cpu().numpy(),
-        pillars=s.pillars[0].cpu().numpy(),
-    )
-    return traj
+    """One evaluation episode of environment 0 (see :func:`crowdexp.sim.record.record_episode`)."""
+    return record_episode(env, policy, seed)
 
 
 # -------------------------------------------------------------------------------------- logging

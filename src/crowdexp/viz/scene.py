@@ -24,6 +24,7 @@ from matplotlib.patches import Circle, Rectangle
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.rays import ray_directions
+from crowdexp.sim.record import record_episode  # noqa: F401  (re-exported)
 from crowdexp.sim.world import ARENA_HALF, RADIUS
 
 WALL, BLOCK, PILLAR = "0.15", "0.62", "0.3"  # greys
@@ -252,37 +253,6 @@ def _save(fig: Figure, path, dpi: int) -> Path:
 
 
 # ----------------------------------------------------------------------- trajectories
-def record_episode(env, policy, seed: int = 0) -> dict[str, np.ndarray]:
-    """Run one episode of ``env`` (B = 1) with ``policy(obs) -> action [1, N, 2]``.
-
-    Stops at ``max_steps`` or once every agent is done. Returns numpy arrays: pos
-    ``[T+1, N, 2]``, heading and done ``[T+1, N]``, reward ``[T, N]``, goal and goal_half
-    ``[N, 2]`` (goal_half includes the agent radius), boxes ``[M, 4]``, pillars ``[P, 2]``.
-    """
-    if env.num_envs != 1:
-        raise ValueError(f"record_episode needs num_envs=1, got {env.num_envs}")
-    obs = env.reset(seed)
-    s = env.state
-    pos, heading, done, reward = [s.pos[0].clone()], [s.heading[0].clone()], [s.done[0]], []
-    with torch.no_grad():
-        while s.t < env.max_steps and not bool(s.done.all()):
-            obs, r, d, _ = env.step(policy(obs))
-            pos.append(s.pos[0].clone())
-            heading.append(s.heading[0].clone())
-            done.append(d[0].clone())
-            reward.append(r[0].clone())
-    return {
-        "pos": torch.stack(pos).numpy(),
-        "heading": torch.stack(heading).numpy(),
-        "done": torch.stack(done).numpy(),
-        "reward": torch.stack(reward).numpy() if reward else np.zeros((0, env.num_agents)),
-        "goal": s.goal[0].numpy().copy(),
-        "goal_half": s.goal_half[0].numpy().copy(),
-        "boxes": env.boxes.numpy().copy(),
-        "pillars": s.pillars[0].numpy().copy(),
-    }
-
-
 def draw_trajectories(ax: Axes, positions, done, boxes, pillars, goal, goal_half) -> None:
     """Paths ``positions [T, N, 2]`` coloured by agent (small dot at the start, disc at the end,
     faded where the agent arrived), over the static scene and goal regions."""
