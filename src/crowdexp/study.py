@@ -1,0 +1,457 @@
+"""``crowdexp run experiment=<preset>``: the study presets of SPEC section 9, run through joblib.
+
+A preset is a grid description in ``conf/experiment/<name>.yaml``, loaded with OmegaConf (it is
+not a Hydra patch of the run config: a grid is not one run). Its keys:
+
+- ``kind``: ``train`` (train every run of the grids) or ``evaluate`` (re-evaluate trained runs);
+- ``seeds``: seeded runs per grid cell (seeds ``seed``, ``seed + 1``, ..., each its own run);
+- ``out_root``: runs go to ``<out_root>/<preset>/<grid>/<axis values>/seed<k>``;
+- ``hparams``: a sweep directory whose ``best/<dynamics>-<frame>.yaml`` give each pair's
+  hyperparameters (the reference ones of ``conf/ppo/reference.yaml`` for a pair without one);
+- ``overrides``: Hydra overrides of every run; ``grids``: ``name -> {overrides, axes}``, where
+  ``axes`` maps an override key to its values (the grid is their product);
+- evaluate presets: ``source`` (an experiment name under ``out_root``, or a directory of trained
+  runs) and ``episodes`` per action mode.
+
+Each run is composed with the Hydra compose API from, in order: the pair's best hyperparameters,
+the preset's and the grid's overrides, the cell's axis values, the command line's run overrides,
+``seed=<k>``. On the command line an axis key restricts or replaces that axis
+(``dynamics=polar_vel,cart_vel``), ``grids=`` picks grids, ``seeds=`` the seed count, and any
+other ``key=value`` (``ppo.iterations=3``) is a run override of every run: quick runs of any
+preset need no other file.
+
+Runs go through ``joblib.Parallel``: local processes (``loky``) by default, a Dask cluster with
+``backend=dask scheduler=tcp://host:8786`` (joblib's dask backend on a ``distributed.Client``;
+the workers need crowdexp installed and ``out_root`` on a shared file system). A run whose
+``summary.json`` exists is skipped, a run with a checkpoint resumes, so an interrupted grid
+continues where it stopped. ``runs.csv`` indexes every finished run.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import os
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sweep import best_overrides, split_options
+
+KINDS = ("train", "evaluate")
+BACKENDS = ("loky", "threading", "dask")
+PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides", "grids",
+               "source", "episodes")  # fmt: skip
+CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
+
+
+@dataclass
+class StudyOptions:
+    """Options of ``crowdexp run``; every other ``key=value`` is a run override."""
+
+    experiment: str = ""  # preset: conf/experiment/<name>.yaml
+    grids: str = ""  # comma-separated grids of the preset to run; empty: all
+    seeds: int = -1  # seeds per grid cell; -1: the preset's
+    seed: int = 0  # first seed
+    hparams: str = ""  # sweep directory (best/*.yaml); reference: none; empty: the preset's
+    backend: str = "loky"  # joblib backend: loky (local processes) | threading | dask
+    scheduler: str = ""  # dask scheduler address (tcp://host:8786); empty: a local cluster
+    n_jobs: int = -1  # parallel runs for loky/threading (-1: one per core); dask: its workers
+    out_root: str = ""  # empty: the preset's
+    dry_run: bool = False  # list the runs without running them
+    episodes: int = -1  # evaluate presets: episodes per action mode; -1: the preset's
+    source: str = ""  # evaluate presets: trained runs to evaluate; empty: the preset's
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a preset: its Hydra overrides, directory and grid coordinates."""
+
+    name: str  # <grid>/<axis values>/seed<k>, the run directory below the preset's
+    run_dir: str  # absolute
+    overrides: tuple[str, ...]
+    cell: tuple[tuple[str, str], ...]  # (("grid", g), (axis key, value), ..., ("seed", k))
+
+    def config(self):
+        """The run's RunConfig, composed with Hydra (resuming a partial run)."""
+        from crowdexp.compose import compose_run
+
+        cfg = compose_run(list(self.overrides))
+        return dataclasses.replace(cfg, run_dir=self.run_dir, resume=True, seeds=1)
+
+
+# --------------------------------------------------------------------------------------- presets
+def preset_names() -> list[str]:
+    from crowdexp.compose import group_options
+
+    return group_options("experiment")
+
+
+def load_preset(name: str) -> dict:
+    """The preset ``conf/experiment/<name>.yaml`` as a plain dict (checked)."""
+    from omegaconf import OmegaConf
+
+    from crowdexp.compose import check_override, conf_dir
+
+    if not name:
+        raise ConfigError(
+            f"run needs experiment=<name>; allowed values: {', '.join(preset_names())}"
+        )
+    check_override(f"experiment={name}")  # unknown name: one line with the allowed ones
+    preset = OmegaConf.to_container(OmegaConf.load(conf_dir() / "experiment" / f"{name}.yaml"))
+    unknown = sorted(set(preset) - set(PRESET_KEYS))
+    if unknown:
+        raise ConfigError(
+            f"preset {name}: unknown keys {unknown}; allowed: {', '.join(PRESET_KEYS)}"
+        )
+    if preset.get("kind", "train") not in KINDS:
+        raise ConfigError(
+            f"preset {name}: kind={preset['kind']!r}; allowed values: train, evaluate"
+        )
+    return preset
+
+
+def _is_axis_override(override: str, grids: dict) -> bool:
+    key = override.split("=", 1)[0].lstrip("+")
+    return any(key in (g.get("axes") or {}) for g in grids.values())
+
+
+def _canonical(value: str, axis_values: list[str]) -> str:
+    """An axis value as the preset spells it when it is numerically one of them (0.0 -> 0)."""
+    for v in axis_values:
+        try:
+            if float(v) == float(value):
+                return v
+        except ValueError:
+            if v == value:
+                return v
+    return value
+
+
+def _dir_part(key: str, value: str) -> str:
+    from crowdexp.config import GROUPS
+
+    return value if key in GROUPS else f"{key}={value}"
+
+
+def _pair(overrides: list[str], default: tuple[str, str]) -> tuple[str, str]:
+    dynamics, frame = default
+    for o in overrides:
+        key, value = o.split("=", 1)
+        key = key.lstrip("+")
+        dynamics = value if key in ("dynamics", "dynamics.name") else dynamics
+        frame = value if key in ("frame", "frame.name") else frame
+    return dynamics, frame
+
+
+def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[RunSpec]:
+    """Every run of the preset's (chosen) grids, seeds as separate runs."""
+    from crowdexp.compose import check_override, compose_run
+
+    grids = {str(k): dict(v or {}) for k, v in (preset.get("grids") or {}).items()}
+    if opts.grids:
+        chosen = [g.strip() for g in opts.grids.split(",") if g.strip()]
+        for g in chosen:
+            if g not in grids:
+                raise ConfigError(f"grids={g!r} is not known; allowed values: {', '.join(grids)}")
+        grids = {g: grids[g] for g in chosen}
+    axis_args = [o for o in run_overrides if _is_axis_override(o, grids)]
+    plain = [check_override(o) for o in run_overrides if o not in axis_args]
+    replaced: dict[str, list[str]] = {}
+    for o in axis_args:
+        key, value = o.split("=", 1)
+        replaced[key.lstrip("+")] = [v.strip() for v in value.split(",") if v.strip()]
+    hparams = _hparams_dir(opts, preset)
+    default_pair = _pair([], _default_pair())
+    n_seeds = opts.seeds if opts.seeds >= 0 else int(preset.get("seeds", 1))
+    out = out_root(opts, preset)
+    base = [str(o) for o in preset.get("overrides") or []]
+    runs, missing = [], set()
+    for gname, grid in grids.items():
+        axes = {str(k): [str(v) for v in vs] for k, vs in (grid.get("axes") or {}).items()}
+        for key, values in replaced.items():
+            if key in axes:
+                axes[key] = [_canonical(v, axes[key]) for v in values]
+        for key, values in axes.items():
+            for v in values:
+                check_override(f"{key}={v}")
+        grid_overrides = [*base, *[str(o) for o in grid.get("overrides") or []]]
+        for values in itertools.product(*axes.values()):
+            cell = list(zip(axes, values, strict=True))
+            cell_overrides = [*grid_overrides, *[f"{k}={v}" for k, v in cell], *plain]
+            pair = _pair(cell_overrides, default_pair)
+            best = best_overrides(hparams, *pair) if hparams else None
+            if hparams and best is None:
+                missing.add(f"{pair[0]}-{pair[1]}")
+            parts = [gname, *[_dir_part(k, v) for k, v in cell]]
+            for k in range(n_seeds):
+                seed = opts.seed + k
+                name = "/".join([*parts, f"seed{seed}"])
+                overrides = (*(best or []), *cell_overrides, f"seed={seed}")
+                coords = (("grid", gname), *cell, ("seed", str(seed)))
+                runs.append(RunSpec(name, str(out / opts.experiment / name), overrides, coords))
+    if missing:
+        print(f"note: no sweep result in {hparams} for {', '.join(sorted(missing))}: "
+              "reference hyperparameters for those pairs", flush=True)  # fmt: skip
+    first = {}
+    for r in runs:
+        first.setdefault(r.cell[0], r)
+    for r in first.values():
+        compose_run(list(r.overrides))  # fail fast on a bad override, before any run starts
+    return runs
+
+
+def out_root(opts: StudyOptions, preset: dict) -> Path:
+    return Path(opts.out_root or preset.get("out_root", "outputs/experiments")).resolve()
+
+
+def _default_pair() -> tuple[str, str]:
+    from crowdexp.compose import compose_run
+
+    cfg = compose_run([])
+    return cfg.dynamics.name, cfg.frame.name
+
+
+def _hparams_dir(opts: StudyOptions, preset: dict) -> Path | None:
+    if opts.hparams == "reference":
+        return None
+    path = Path(opts.hparams or preset.get("hparams") or "")
+    if not str(path) or str(path) == ".":
+        return None
+    if not (path / "best").is_dir():
+        if opts.hparams:
+            raise ConfigError(f"hparams={opts.hparams}: no best/ in that sweep directory")
+        print(f"note: no sweep results in {path}: reference hyperparameters", flush=True)
+        return None
+    return path.resolve()
+
+
+# ----------------------------------------------------------------------------------------- tasks
+def train_one(spec: RunSpec) -> dict:
+    """Train one run (resuming a partial one); a short status, never an exception."""
+    from omegaconf import OmegaConf
+
+    from crowdexp.rl.train import train
+
+    t0 = time.time()
+    try:
+        cfg = spec.config()
+        Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
+        record = OmegaConf.create({"overrides": list(spec.overrides)})
+        OmegaConf.save(record, Path(spec.run_dir) / "overrides.yaml")
+        summary = train(cfg)
+        reward = summary.get("sampled", {}).get("reward")
+        return {"name": spec.name, "status": "done", "seconds": time.time() - t0, "reward": reward}
+    except Exception as e:  # noqa: BLE001 - one failed run does not stop the grid
+        return {"name": spec.name, "status": "failed", "error": f"{type(e).__name__}: {e}"}
+
+
+def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
+    """Evaluate a trained run with sampled and mean actions into ``out_path`` (JSON)."""
+    import torch
+
+    from crowdexp.evaluate import evaluate_run
+
+    t0 = time.time()
+    try:
+        torch.set_num_threads(1)
+        result = evaluate_run(Path(run_dir), episodes, trajectory=False)
+        result["episodes"] = episodes
+        path = Path(out_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(result, indent=2, default=str))
+        os.replace(tmp, path)
+        return {"name": name, "status": "done", "seconds": time.time() - t0}
+    except Exception as e:  # noqa: BLE001
+        return {"name": name, "status": "failed", "error": f"{type(e).__name__}: {e}"}
+
+
+@contextmanager
+def joblib_backend(opts: StudyOptions):
+    """Yield ``n_jobs`` inside the chosen joblib backend (a Dask client for ``dask``)."""
+    import joblib
+
+    if opts.backend != "dask":
+        with joblib.parallel_config(backend=opts.backend):
+            yield opts.n_jobs
+        return
+    from distributed import Client
+
+    try:
+        if opts.scheduler:
+            client = Client(opts.scheduler, timeout="10s")
+        else:
+            n = opts.n_jobs if opts.n_jobs > 0 else os.cpu_count() or 1
+            client = Client(n_workers=n, threads_per_worker=1, dashboard_address=None)
+    except (OSError, TimeoutError) as e:
+        raise ConfigError(f"cannot reach the dask scheduler {opts.scheduler!r}: {e}") from None
+    with client, joblib.parallel_config(backend="dask"):
+        yield -1
+
+
+def run_tasks(label: str, tasks: list, total: int, opts: StudyOptions) -> list[dict]:
+    """Run ``delayed`` tasks in parallel, printing runs done / total and an ETA."""
+    from joblib import Parallel
+
+    skipped, results, t0 = total - len(tasks), [], time.time()
+    print(f"[{label}] {total} runs: {skipped} finished already, {len(tasks)} to run "
+          f"({opts.backend})", flush=True)  # fmt: skip
+    if not tasks:
+        return results
+    with joblib_backend(opts) as n_jobs:
+        parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
+        for res in parallel(tasks):
+            results.append(res)
+            failed = sum(r["status"] != "done" for r in results)
+            left = len(tasks) - len(results)
+            eta = (time.time() - t0) / len(results) * left
+            what = f"{res['seconds']:.0f} s" if res["status"] == "done" else res["error"]
+            print(f"[{label}] {skipped + len(results)}/{total} done ({skipped} skipped, "
+                  f"{failed} failed); {res['name']}: {what}; ETA {_duration(eta)}",
+                  flush=True)  # fmt: skip
+    return results
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
+
+
+# ---------------------------------------------------------------------------------------- tables
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, columns or ["run"])
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def _metrics(prefix: str, values: dict) -> dict:
+    return {f"{prefix}{k}": v for k, v in values.items() if isinstance(v, (int, float))}
+
+
+def index_runs(path: Path, runs: list[RunSpec]) -> int:
+    """``runs.csv``: one row per finished run (grid cell, choices, final evaluation)."""
+    rows = []
+    for r in runs:
+        summary_path = Path(r.run_dir) / "summary.json"
+        if not summary_path.exists():
+            continue
+        s = json.loads(summary_path.read_text())
+        row = {"run": r.name, **dict(r.cell), **{f"choice.{k}": v for k, v in s["choices"].items()}}
+        row.update(_metrics("sampled.", s.get("sampled", {})))
+        row.update(_metrics("mean_action.", s.get("mean_action", {})))
+        rows.append(row)
+    _write_csv(path, rows)
+    return len(rows)
+
+
+# ------------------------------------------------------------------------------------------ main
+def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int:
+    from joblib import delayed
+
+    runs = expand(opts, preset, ["progress=false", *run_overrides])
+    root = out_root(opts, preset) / opts.experiment
+    if opts.dry_run or not runs:
+        for r in runs:
+            print(r.name, " ".join(r.overrides))
+        print(f"[{opts.experiment}] {len(runs)} runs under {root}")
+        return 0
+    done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists()]
+    stale = sum(_trained_otherwise(r) for r in done)
+    if stale:
+        print(f"note: {stale} finished runs were trained with other overrides; they are kept "
+              "(use another out_root= to train them again)", flush=True)  # fmt: skip
+    todo = [r for r in runs if r not in done]
+    results = run_tasks(opts.experiment, [delayed(train_one)(r) for r in todo], len(runs), opts)
+    n = index_runs(root / "runs.csv", runs)
+    failed = [r for r in results if r["status"] != "done"]
+    print(f"[{opts.experiment}] {n}/{len(runs)} runs finished; index {root / 'runs.csv'}")
+    for r in failed:
+        print(f"failed: {r['name']}: {r['error']}")
+    return 1 if failed else 0
+
+
+def _trained_otherwise(spec: RunSpec) -> bool:
+    from omegaconf import OmegaConf
+
+    path = Path(spec.run_dir) / "overrides.yaml"
+    if not path.exists():
+        return False
+    return [str(o) for o in OmegaConf.load(path).get("overrides", [])] != list(spec.overrides)
+
+
+def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int:
+    """Evaluate every trained run under the source with sampled and mean actions; CSV."""
+    from joblib import delayed
+
+    filters = {}
+    for o in run_overrides:
+        key, value = o.split("=", 1)
+        if key not in CHOICE_KEYS:
+            raise ConfigError(f"{opts.experiment} evaluates trained runs; {key}= is not an "
+                              f"option; allowed filters: {', '.join(CHOICE_KEYS)}")  # fmt: skip
+        filters[key] = {v.strip() for v in value.split(",")}
+    root = out_root(opts, preset)
+    source = opts.source or str(preset.get("source", ""))
+    src = Path(source) if "/" in source or not source else root / source
+    if not source or not src.is_dir():
+        raise ConfigError(f"no trained runs at {src}; train them first (or give source=<dir>)")
+    episodes = opts.episodes if opts.episodes > 0 else int(preset.get("episodes", 16))
+    out = root / opts.experiment
+    items = []
+    for summary_path in sorted(src.rglob("summary.json")):
+        run_dir = summary_path.parent
+        if not (run_dir / "checkpoint.pt").exists():
+            continue
+        choices = json.loads(summary_path.read_text()).get("choices", {})
+        if any(str(choices.get(k)) not in vs for k, vs in filters.items()):
+            continue
+        name = str(run_dir.relative_to(src))
+        items.append((name, run_dir.resolve(), out / "evals" / name / "eval.json"))
+    if opts.dry_run:
+        for name, _, _ in items:
+            print(name)
+        print(f"[{opts.experiment}] {len(items)} runs from {src}")
+        return 0
+    todo = [delayed(evaluate_one)(str(d), episodes, str(p), n) for n, d, p in items
+            if not p.exists()]  # fmt: skip
+    results = run_tasks(opts.experiment, todo, len(items), opts)
+    rows = []
+    for name, _, path in items:
+        if not path.exists():
+            continue
+        e = json.loads(path.read_text())
+        for mode in ("sampled", "mean_action"):
+            row = {"run": name, **e.get("choices", {}), "mode": mode, "episodes": e.get("episodes")}
+            rows.append({**row, **_metrics("", e.get(mode, {}))})
+    table = out / f"{opts.experiment}.csv"
+    _write_csv(table, rows)
+    failed = [r for r in results if r["status"] != "done"]
+    print(f"[{opts.experiment}] {len(rows) // 2}/{len(items)} runs evaluated; table {table}")
+    for r in failed:
+        print(f"failed: {r['name']}: {r['error']}")
+    return 1 if failed else 0
+
+
+def run_main(args: list[str]) -> int:
+    """``crowdexp run experiment=<preset> [grids=...] [seeds=N] [backend=dask ...] [overrides]``."""
+    opts, _, rest = split_options(args, StudyOptions)
+    preset = load_preset(opts.experiment)
+    check_choice("backend", opts.backend, BACKENDS)
+    if opts.seeds == 0 or opts.seeds < -1:
+        raise ConfigError(f"seeds={opts.seeds} must be >= 1")
+    if preset.get("kind", "train") == "evaluate":
+        return run_evaluate(opts, preset, rest)
+    return run_train(opts, preset, rest)

@@ -1,0 +1,145 @@
+"""Study presets: grid expansion, best hyperparameters, joblib/Dask runs, skip on rerun."""
+
+import csv
+import os
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from crowdexp.cli import main
+from crowdexp.compose import group_options
+from crowdexp.errors import ConfigError
+from crowdexp.study import StudyOptions, expand, load_preset
+
+TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1", "eval_episodes=1",
+        "ppo.minibatch_size=512"]  # fmt: skip
+SMALL_GRID = ["scenario=circle6", "perception=agents", "frame=egocentric",
+              "dynamics=polar_vel,cart_vel", "seeds=1"]  # fmt: skip
+
+
+def runs_of(name: str, *args: str, **opts):
+    o = StudyOptions(experiment=name, hparams=opts.pop("hparams", "reference"), **opts)
+    return expand(o, load_preset(name), list(args))
+
+
+def test_presets_expand_to_the_spec_grids(tmp_path):
+    assert group_options("experiment") == ["all_scenarios", "collision", "exponent",
+                                           "mean_vs_sampling"]  # fmt: skip
+    runs = runs_of("all_scenarios", out_root=str(tmp_path))
+    assert len(runs) == 4 * 3 * 4 * 3 * 8  # scenarios x perceptions x dynamics x frames x seeds
+    assert len({r.run_dir for r in runs}) == len(runs)
+    assert {dict(r.cell)["scenario"] for r in runs} == {"circle12", "crossway50", "corridor50",
+                                                        "random20"}  # fmt: skip
+    assert runs[0].run_dir == str(
+        tmp_path / "all_scenarios/all/circle12/agents/cart_vel/absolute/seed0"
+    )
+    exponent = runs_of("exponent")
+    c_e = sorted({float(dict(r.cell)["reward.c_e"]) for r in exponent})
+    assert c_e == pytest.approx([1.0 + 0.1 * k for k in range(11)]) and len(exponent) == 2 * 11 * 8
+    assert {dict(r.cell)["grid"] for r in exponent} == {"circle30", "crossway50"}
+    collision = runs_of("collision")
+    by_grid: dict[str, set] = {"circle12": set(), "crossway50": set()}
+    for r in collision:
+        by_grid[dict(r.cell)["grid"]].add(float(dict(r.cell)["reward.c_c"]))
+    by_grid = {g: sorted(v) for g, v in by_grid.items()}
+    assert by_grid["circle12"] == [0, 0.001, 0.005, 0.01, 0.05, 0.1, 0.2]
+    assert by_grid["crossway50"][-1] == 20 and len(collision) == (7 + 13) * 8
+    cfg = [r for r in collision if r.name == "crossway50/reward.c_c=20/seed3"][0].config()
+    assert (cfg.scenario.name, cfg.frame.name, cfg.dynamics.name) == ("crossway50", "egocentric",
+                                                                      "polar_vel")  # fmt: skip
+    assert cfg.reward.c_c == 20 and cfg.seed == 3 and cfg.resume
+
+
+def test_axis_overrides_restrict_the_grid_and_budget_overrides_reach_every_run():
+    runs = runs_of("all_scenarios", "scenario=circle12", "dynamics=polar_vel,cart_vel",
+                   "ppo.iterations=3", seeds=2, seed=5)  # fmt: skip
+    assert len(runs) == 1 * 3 * 2 * 3 * 2
+    assert {dict(r.cell)["seed"] for r in runs} == {"5", "6"}
+    assert all("ppo.iterations=3" in r.overrides for r in runs)
+    cfg = runs[-1].config()
+    assert cfg.ppo.iterations == 3 and cfg.seed == 6 and cfg.scenario.name == "circle12"
+    one = runs_of("collision", "reward.c_c=0.0", grids="circle12")  # 0.0 is the preset's 0
+    assert [r.name for r in one][:1] == ["circle12/reward.c_c=0/seed0"] and len(one) == 8
+
+
+def test_best_hyperparameters_of_a_sweep_are_used(tmp_path):
+    best = tmp_path / "sweep" / "best"
+    best.mkdir(parents=True)
+    record = {"overrides": ["ppo.lr=0.00123", "model.activation=relu", "ppo.gamma=0.95"]}
+    OmegaConf.save(OmegaConf.create(record), best / "polar_vel-egocentric.yaml")
+    runs = runs_of("all_scenarios", "scenario=circle12", "perception=agents",
+                   "frame=egocentric", "dynamics=polar_vel,cart_vel", "ppo.gamma=0.9",
+                   hparams=str(tmp_path / "sweep"), seeds=1)  # fmt: skip
+    polar, cart = (next(r for r in runs if dict(r.cell)["dynamics"] == d).config()
+                   for d in ("polar_vel", "cart_vel"))  # fmt: skip
+    assert polar.ppo.lr == 0.00123 and polar.model.activation == "relu"
+    assert polar.ppo.gamma == 0.9  # a command-line override beats the sweep's value
+    assert cart.ppo.lr == 8.75e-5 and cart.model.activation == "tanh"  # reference
+    with pytest.raises(ConfigError, match="no best"):
+        runs_of("collision", hparams=str(tmp_path / "nowhere"))
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["experiment=nope"], ["experiment", "all_scenarios", "mean_vs_sampling"]),
+        ([], ["experiment=", "collision"]),
+        (["experiment=collision", "grids=circle99"], ["grids", "crossway50"]),
+        (["experiment=collision", "backend=spark"], ["backend", "dask"]),
+        (["experiment=collision", "ppo.lrr=1"], ["ppo.lrr"]),
+        (["experiment=collision", "reward.c_c=-1"], ["c_c"]),
+        (["experiment=mean_vs_sampling", "ppo.lr=1"], ["filters", "scenario"]),
+    ],
+)
+def test_bad_input_is_one_line(args, words, tmp_path, capsys):
+    assert main(["run", f"out_root={tmp_path}", "hparams=reference", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
+    for w in words:
+        assert w in err
+
+
+@pytest.mark.slow
+def test_tiny_grid_through_a_dask_cluster_skips_finished_runs(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    args = ["run", "experiment=all_scenarios", *SMALL_GRID, *TINY, f"out_root={tmp_path}",
+            "hparams=reference", "backend=dask"]  # fmt: skip
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:  # fmt: skip
+        args.append(f"scheduler={cluster.scheduler_address}")
+        assert main(args) == 0
+        summaries = sorted((tmp_path / "all_scenarios").rglob("summary.json"))
+        assert len(summaries) == 2
+        assert all((s.parent / "config.yaml").exists() for s in summaries)
+        stamps = {s: os.stat(s).st_mtime_ns for s in summaries}
+        capsys.readouterr()
+        assert main(args) == 0  # rerun: nothing to do
+        assert "2 finished already, 0 to run" in capsys.readouterr().out
+        assert {s: os.stat(s).st_mtime_ns for s in summaries} == stamps
+        summaries[0].unlink()  # an interrupted grid: only the missing run trains again
+        assert main(args) == 0
+        assert "1 finished already, 1 to run" in capsys.readouterr().out
+        assert os.stat(summaries[1]).st_mtime_ns == stamps[summaries[1]]
+    with (tmp_path / "all_scenarios" / "runs.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert {r["dynamics"] for r in rows} == {"polar_vel", "cart_vel"}
+    assert all(r["sampled.energy"] and r["mean_action.energy"] for r in rows)
+
+    # mean action versus sampling on the runs just trained (local processes)
+    evaluate = ["run", "experiment=mean_vs_sampling", f"out_root={tmp_path}", "episodes=1",
+                "n_jobs=2"]  # fmt: skip
+    assert main(evaluate) == 0
+    table = tmp_path / "mean_vs_sampling" / "mean_vs_sampling.csv"
+    with table.open() as f:
+        rows = list(csv.DictReader(f))
+    assert sorted((r["dynamics"], r["mode"]) for r in rows) == [
+        ("cart_vel", "mean_action"), ("cart_vel", "sampled"),
+        ("polar_vel", "mean_action"), ("polar_vel", "sampled"),
+    ]  # fmt: skip
+    assert all(r["energy"] and r["success_rate"] for r in rows)
+    capsys.readouterr()
+    assert main([*evaluate, "dynamics=polar_vel"]) == 0
+    out = capsys.readouterr().out
+    assert "1 runs: 1 finished already, 0 to run" in out
+    assert Path(table).exists()

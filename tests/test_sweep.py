@@ -1,0 +1,323 @@
+"""The hyperparameter sweep: search space, cap with racing workers, dead workers, storages."""
+
+import csv
+import math
+import os
+import pwd
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from glob import glob
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from crowdexp.cli import main
+from crowdexp.compose import compose_run
+from crowdexp.errors import ConfigError
+from crowdexp.sweep import (
+    BASE_OVERRIDES,
+    HOST,
+    PID_NS,
+    SPACE,
+    build_space,
+    fail_dead_trials,
+    objective_from_metrics,
+    open_storage,
+    process_start,
+    takes_slot,
+)
+
+TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1", "eval_episodes=1",
+        "ppo.minibatch_size=512"]  # fmt: skip
+PAIRS = "pairs=polar_vel:egocentric,cart_acc:absolute"
+
+
+def sweep_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "crowdexp.cli", "sweep", *args]
+
+
+def studies(storage) -> dict[str, list]:
+    return {n: optuna.load_study(study_name=n, storage=storage).get_trials()
+            for n in optuna.get_all_study_names(storage)}  # fmt: skip
+
+
+def check_finished_sweep(storage, sweep_dir: Path, cap: int, n_pairs: int) -> dict[str, int]:
+    """Every study at its cap, every trial distinct and saved; returns over-cap placeholders."""
+    found = studies(storage)
+    assert len(found) == n_pairs
+    over = {}
+    for name, trials in found.items():
+        done = [t for t in trials if t.state == TrialState.COMPLETE]
+        assert len(done) == cap, (name, [(t.number, t.state, t.user_attrs) for t in trials])
+        assert len({tuple(sorted(t.params.items())) for t in done}) == cap  # distinct params
+        assert len({t.user_attrs["run_dir"] for t in done}) == cap
+        for t in done:
+            run_dir = Path(t.user_attrs["run_dir"])
+            assert run_dir.is_relative_to(sweep_dir) and (run_dir / "config.yaml").exists()
+            assert (run_dir / "summary.json").exists() and math.isfinite(t.value)
+        assert not [t for t in trials if t.state == TrialState.RUNNING]
+        over[name] = sum(t.user_attrs.get("fail_kind") == "over_cap" for t in trials)
+    with (sweep_dir / "top5.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == n_pairs * min(cap, 5)
+    assert {r["rank"] for r in rows} == {str(k) for k in range(1, min(cap, 5) + 1)}
+    assert all(r["energy"] and r["param.lr"] for r in rows)
+    assert len(list((sweep_dir / "best").glob("*.yaml"))) == n_pairs
+    return over
+
+
+# ---------------------------------------------------------------------------------- search space
+def test_search_space_is_the_spec_one_and_maps_to_overrides():
+    space, rest = build_space({}, [])
+    assert rest == [] and set(space.searched) == set(SPACE)
+    d = space.searched
+    assert (d["lr"].low, d["lr"].high, d["lr"].log) == (1e-5, 1e-2, True)
+    assert (d["one_minus_gamma"].low, d["one_minus_gamma"].high, d["one_minus_gamma"].log) == (
+        1e-4, 0.1, True
+    )  # fmt: skip
+    assert (d["epochs"].low, d["epochs"].high) == (15, 40)
+    assert set(d["activation"].choices) == {"relu", "leaky_relu", "tanh"}
+    assert len(d["common_layers"].choices) == 5
+    params = {"lr": 3e-4, "one_minus_gamma": 0.01, "gae_lambda": 0.9, "clip_coef": 0.1,
+              "target_kl": 0.02, "ent_coef": 0.0, "epochs": 17, "activation": "leaky_relu",
+              "proprio_layers": "32x32x32", "neighbour_layers": "128x128",
+              "common_layers": "64x64"}  # fmt: skip
+    trial = optuna.trial.FixedTrial(params)
+    cfg = compose_run([*BASE_OVERRIDES, *space.hparams(space.suggest(trial))])
+    assert cfg.scenario.name == "circle12_r4" and cfg.perception.kind == "agents"
+    assert cfg.ppo.lr == 3e-4 and cfg.ppo.gamma == pytest.approx(0.99)  # gamma = 1 - 0.01
+    assert cfg.ppo.epochs == 17 and cfg.ppo.ent_coef == 0.0
+    assert cfg.model.activation == "leaky_relu"
+    assert cfg.model.proprio_layers == [32, 32, 32] and cfg.model.neighbour_layers == [128, 128]
+    assert cfg.model.common_layers == [64, 64]
+
+
+def test_space_options_change_ranges_fix_and_pin():
+    space, rest = build_space(
+        {"lr": "[1e-4,1e-3]", "activation": "tanh", "common_layers": "[64x64,256x256]"},
+        ["ppo.epochs=1", "max_steps=10"],
+    )
+    assert (space.searched["lr"].low, space.searched["lr"].high, space.searched["lr"].log) == (
+        1e-4, 1e-3, True
+    )  # fmt: skip
+    assert "activation" not in space.searched and space.fixed == {"activation": "tanh"}
+    assert "epochs" not in space.searched and space.pinned == ["ppo.epochs=1"]
+    assert rest == ["max_steps=10"]
+    hp = space.hparams({"lr": 2e-4, "common_layers": "256x256"})
+    assert hp == ["ppo.lr=0.0002", "model.activation=tanh", "model.common_layers=[256,256]",
+                  "ppo.epochs=1"]  # fmt: skip
+    with pytest.raises(ConfigError, match="allowed keys"):
+        build_space({"lrr": "1"}, [])
+
+
+def test_objective_is_the_mean_over_the_last_five_percent(tmp_path):
+    path = tmp_path / "metrics.csv"
+    # 40 iterations, reward = iteration: window ceil(0.05 * 40) = 2 rows (38, 39) -> mean 38.5,
+    # standard error stdev(38, 39) / sqrt(2) = 0.7071 / 1.4142 = 0.5
+    lines = ["iteration,reward,energy,success_rate"]
+    lines += [f"{i},{i},{2 * i},0.5" for i in range(40)]
+    path.write_text("\n".join(lines) + "\n")
+    out = objective_from_metrics(path)
+    assert out["window"] == 2 and out["reward"] == 38.5 and out["reward_se"] == pytest.approx(0.5)
+    assert out["energy"] == 77.0 and out["success_rate"] == 0.5
+
+
+# -------------------------------------------------------------------------------------- liveness
+def test_running_trials_of_dead_workers_are_failed_and_free_their_slot(tmp_path):
+    storage = open_storage("", tmp_path)
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
+    gone = subprocess.Popen(["true"])
+    gone.wait()
+    me = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(), "start": process_start(os.getpid())}
+    attrs = {
+        "dead_here": {"process": {**me, "pid": gone.pid}},
+        "silent_elsewhere": {
+            "process": {"host": "elsewhere", "pid": 1, "start": "1"},
+            "heartbeat": time.time() - 1000,
+        },  # fmt: skip
+        "alive_here": {"process": me, "heartbeat": time.time()},
+        "alive_elsewhere": {
+            "process": {"host": "elsewhere", "pid": 1, "start": "1"},
+            "heartbeat": time.time(),
+        },  # fmt: skip
+        "just_asked": {},  # no attributes yet: alive until stale_after past its start
+    }
+    for values in attrs.values():
+        trial = study.ask()
+        for k, v in values.items():
+            trial.set_user_attr(k, v)
+    done = study.ask()
+    study.tell(done, 1.0)
+    assert fail_dead_trials(study, stale_after=600) == [0, 1]
+    trials = study.get_trials()
+    running, fail, complete = TrialState.RUNNING, TrialState.FAIL, TrialState.COMPLETE
+    assert [t.state for t in trials] == [fail, fail, running, running, running, complete]
+    assert (
+        trials[0].user_attrs["fail_kind"] == "died"
+        and "gone" in trials[0].user_attrs["fail_reason"]
+    )
+    assert "heartbeat" in trials[1].user_attrs["fail_reason"]
+    assert [takes_slot(t) for t in trials] == [False, False, True, True, True, True]
+
+
+# ------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["storage=postgresql://nobody@127.0.0.1:1/x"], ["cannot open storage", "127.0.0.1"]),
+        (["space.learning_rate=[1e-4,1e-3]"], ["space.learning_rate", "allowed keys", "lr"]),
+        (["space.lr=[1e-4]"], ["space.lr", "two numbers"]),
+        (["pairs=polar_vel:ego"], ["frame", "egocentric"]),
+        (["dynamics=polar_vel"], ["pairs="]),
+        (["trials=many"], ["trials"]),
+        (["ppo.lrr=1"], ["ppo.lrr", "lr"]),
+    ],
+)
+def test_bad_input_is_one_line(args, words, tmp_path, capsys):
+    assert main(["sweep", f"dir={tmp_path}", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
+    for w in words:
+        assert w in err
+
+
+def test_a_study_refuses_other_overrides(tmp_path, capsys):
+    args = ["sweep", "pairs=polar_vel:egocentric", "trials=1", f"dir={tmp_path}", *TINY]
+    assert main(args) == 0
+    assert main([*args[:-1], "ppo.minibatch_size=256"]) == 2
+    assert "other overrides" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- concurrent workers
+@pytest.mark.slow
+def test_two_concurrent_workers_on_a_journal_file(tmp_path):
+    d = tmp_path / "sweep"
+    args = sweep_cmd(PAIRS, "trials=3", f"dir={d}", *TINY)
+    logs = [(tmp_path / f"w{k}.log").open("w") for k in range(2)]
+    procs = [subprocess.Popen(args, cwd=tmp_path, stdout=f, stderr=subprocess.STDOUT) for f in logs]
+    codes = [p.wait(timeout=240) for p in procs]
+    assert codes == [0, 0], [(tmp_path / f"w{k}.log").read_text() for k in range(2)]
+    storage = open_storage("", d)
+    over = check_finished_sweep(storage, d, cap=3, n_pairs=2)
+    assert all(n <= 1 for n in over.values())  # at most workers - 1 placeholders per study
+    workers = {t.user_attrs["worker"] for trials in studies(storage).values() for t in trials
+               if t.state == TrialState.COMPLETE}  # fmt: skip
+    assert len(workers) == 2  # both worked
+    # a rerun trains nothing and exports again
+    (d / "top5.csv").unlink()
+    assert main(["sweep", PAIRS, "trials=3", f"dir={d}", *TINY]) == 0
+    assert check_finished_sweep(storage, d, cap=3, n_pairs=2) == over
+
+
+@pytest.mark.slow
+def test_killed_worker_restarts_without_losing_or_repeating_trials(tmp_path):
+    d = tmp_path / "sweep"
+    budget = ["ppo.iterations=8", "ppo.epochs=1", "max_steps=20", "ppo.num_envs=1",
+              "eval_episodes=1"]  # fmt: skip
+    args = sweep_cmd("pairs=polar_vel:egocentric", "trials=4", f"dir={d}", "worker=0", *budget)
+    log = (tmp_path / "first.log").open("w")
+    proc = subprocess.Popen(args, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
+    storage, deadline, running = None, time.time() + 180, []
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        if not (d / "journal.log").exists():
+            continue
+        storage = storage or open_storage("", d)
+        trials = sum(studies(storage).values(), [])
+        done = [t for t in trials if t.state == TrialState.COMPLETE]
+        running = [t for t in trials if t.state == TrialState.RUNNING and "process" in t.user_attrs]
+        if done and running:
+            break
+    assert running and proc.poll() is None, (tmp_path / "first.log").read_text()
+    os.kill(proc.pid, signal.SIGKILL)  # mid-trial
+    proc.wait()
+    before = {t.number: t for t in sum(studies(storage).values(), [])}
+    finished = {n: t for n, t in before.items() if t.state == TrialState.COMPLETE}
+    killed = [n for n, t in before.items() if t.state == TrialState.RUNNING]
+    assert finished and len(killed) == 1
+    stamps = {n: os.stat(Path(t.user_attrs["run_dir"]) / "summary.json").st_mtime_ns
+              for n, t in finished.items()}  # fmt: skip
+
+    r = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"trial {killed[0]} marked failed" in r.stdout
+    after = {t.number: t for t in sum(studies(storage).values(), [])}
+    assert after[killed[0]].state == TrialState.FAIL
+    assert after[killed[0]].user_attrs["fail_kind"] == "died"
+    for n, t in finished.items():  # finished trials kept as they were, not rerun
+        assert after[n].state == TrialState.COMPLETE and after[n].value == t.value
+        assert after[n].params == t.params
+        assert os.stat(Path(t.user_attrs["run_dir"]) / "summary.json").st_mtime_ns == stamps[n]
+    check_finished_sweep(storage, d, cap=4, n_pairs=1)
+
+
+# ---------------------------------------------------------------------------------------- postgres
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def postgres_url():
+    """A throwaway PostgreSQL server on 127.0.0.1 (or CROWDEXP_TEST_POSTGRES_URL)."""
+    if os.environ.get("CROWDEXP_TEST_POSTGRES_URL"):
+        yield os.environ["CROWDEXP_TEST_POSTGRES_URL"]
+        return
+    bindir = os.environ.get("CROWDEXP_PG_BIN") or next(
+        iter(sorted(glob("/usr/lib/postgresql/*/bin"), reverse=True)), ""
+    )
+    if not (Path(bindir) / "initdb").exists() or not (Path(bindir) / "pg_ctl").exists():
+        pytest.skip(
+            "no PostgreSQL server binaries (apt-get install postgresql, or CROWDEXP_PG_BIN)"
+        )
+    pytest.importorskip("psycopg2", reason="the postgres extra (psycopg2) is not installed")
+    root = Path(tempfile.mkdtemp(prefix="crowdexp-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses root
+        try:
+            pw = pwd.getpwnam("postgres")
+        except KeyError:
+            shutil.rmtree(root)
+            pytest.skip("running as root and there is no user postgres to run the server")
+        os.chown(root, pw.pw_uid, pw.pw_gid)
+        as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = root / "data", _free_port()
+
+    def pg(*args: str) -> None:
+        r = subprocess.run([*as_user, *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, f"{args[0]} failed: {r.stdout}{r.stderr}"
+
+    pg(f"{bindir}/initdb", "-D", str(data), "-U", "postgres", "--auth=trust", "--locale=C",
+       "-E", "UTF8")  # fmt: skip
+    pg(f"{bindir}/pg_ctl", "-D", str(data), "-l", str(root / "server.log"), "-w", "-t", "60",
+       "-o", f"-h 127.0.0.1 -p {port} -k {root}", "start")  # fmt: skip
+    try:
+        pg(f"{bindir}/createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres",
+           "crowdexp_test")  # fmt: skip
+        yield f"postgresql://postgres@127.0.0.1:{port}/crowdexp_test"
+    finally:
+        subprocess.run([*as_user, f"{bindir}/pg_ctl", "-D", str(data), "-m", "fast", "-w", "stop"],
+                       capture_output=True, timeout=120)  # fmt: skip
+        shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.mark.slow
+@pytest.mark.postgres
+def test_two_workers_on_a_postgres_server(postgres_url, tmp_path):
+    d = tmp_path / "sweep"
+    args = sweep_cmd(PAIRS, "trials=3", f"dir={d}", f"storage={postgres_url}", "n_workers=2",
+                     "name=pg", *TINY)  # fmt: skip
+    r = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    storage = open_storage(postgres_url, d)
+    over = check_finished_sweep(storage, d, cap=3, n_pairs=2)
+    assert all(n <= 1 for n in over.values())
+    assert all(name.startswith("pg/") for name in optuna.get_all_study_names(storage))
