@@ -2,7 +2,10 @@
 
 Simulator: agent-decisions per second (one decision = 10 physics substeps) with random actions,
 per scenario, batch size B and perception model (``physics`` = physics and rewards only, no
-observation). Each cell: warm-up, then the median of several timed blocks.
+observation). Each cell: warm-up, then the median of several timed blocks, both per second of
+wall time and per second of this process's CPU time (``time.process_time``): on a shared
+machine the CPU rate is the one to compare (it ignores time the process spent waiting for a
+core), with ``threads=1``. ``quick=true`` runs a small table (B in 1, 64; fewer blocks).
 
 Training (``what=ppo``): end-to-end samples/s of circle12 with the reference PPO settings, next
 to the samples/s of the PPO update alone (the learner bound), and the projected wall time of a
@@ -36,22 +39,28 @@ DEFAULTS = {
     "steps": "10",
     "iterations": "3",
     "out": "results/bench",
+    "quick": "false",
 }
+QUICK = {"batches": "1,64", "blocks": "3", "steps": "5"}
 
 
 def parse(args: list[str]) -> dict[str, str]:
-    opts = dict(DEFAULTS)
+    given = {}
     for a in args:
         key, sep, value = a.partition("=")
         if not sep or key not in DEFAULTS:
             raise ConfigError(f"bench: unknown option {a!r}; allowed keys: {', '.join(DEFAULTS)}")
-        opts[key] = value
-    return opts
+        given[key] = value
+    if given.get("quick", "false") not in ("true", "false"):
+        raise ConfigError(f"bench: quick={given['quick']!r}; allowed values: true, false")
+    quick = QUICK if given.get("quick") == "true" else {}
+    return {**DEFAULTS, **quick, **given}
 
 
 def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, device: str,
-                   blocks: int, steps: int) -> float:  # fmt: skip
-    """Median agent-decisions/s of ``env.step`` with random actions."""
+                   blocks: int, steps: int) -> tuple[float, float]:  # fmt: skip
+    """Median agent-decisions per wall second and per CPU second of ``env.step`` with random
+    actions."""
     obs_cfg = ObservationConfig(perception="agents" if perception == "physics" else perception)
     env = CrowdEnv(make_scenario(scenario), dynamics, batch, observation=obs_cfg, device=device)
     if perception == "physics":
@@ -61,18 +70,20 @@ def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, de
     shape = (batch, env.num_agents, 2)
     for _ in range(3):  # warm-up
         env.step(torch.randn(shape, generator=g, device=device))
-    rates = []
+    wall, cpu = [], []
     for _ in range(blocks):
         actions = [torch.randn(shape, generator=g, device=device) for _ in range(steps)]
         if env.state.t + steps > env.max_steps:
             env.reset(0)
         _sync(device)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for a in actions:
             env.step(a)
         _sync(device)
-        rates.append(batch * env.num_agents * steps / (time.perf_counter() - t0))
-    return statistics.median(rates)
+        t1, c1 = time.perf_counter(), time.process_time()
+        wall.append(batch * env.num_agents * steps / (t1 - t0))
+        cpu.append(batch * env.num_agents * steps / max(c1 - c0, 1e-9))
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def _sync(device: str) -> None:
@@ -85,14 +96,15 @@ def bench_sim(opts: dict[str, str]) -> list[dict]:
     for scenario in opts["scenarios"].split(","):
         for perception in opts["perceptions"].split(","):
             for b in (int(x) for x in opts["batches"].split(",")):
-                rate = sim_throughput(
+                rate, cpu_rate = sim_throughput(
                     scenario, b, perception, opts["dynamics"], opts["device"],
                     int(opts["blocks"]), int(opts["steps"]),
                 )  # fmt: skip
                 row = {"scenario": scenario, "perception": perception, "B": b,
-                       "agent_decisions_per_s": round(rate)}  # fmt: skip
-                print(f"{scenario:11s} {perception:8s} B={b:<4d} {rate:>12,.0f} agent-decisions/s",
-                      flush=True)  # fmt: skip
+                       "agent_decisions_per_s": round(rate),
+                       "agent_decisions_per_cpu_s": round(cpu_rate)}  # fmt: skip
+                print(f"{scenario:11s} {perception:8s} B={b:<4d} {rate:>12,.0f} agent-decisions/s"
+                      f"  {cpu_rate:>12,.0f} per CPU s", flush=True)  # fmt: skip
                 rows.append(row)
     return rows
 

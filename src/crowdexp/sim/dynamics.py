@@ -4,6 +4,10 @@ Each dynamics is a tiny strategy: :meth:`Dynamics.command` squashes the action o
 :meth:`Dynamics.velocity` turns the held command into this substep's velocity (updating heading
 and the carried speed), and :meth:`Dynamics.carries_velocity` says whether the velocity after
 collisions feeds back into the state (acceleration models).
+
+:meth:`Dynamics.plan` is the fast path of :func:`crowdexp.sim.env.advance`: the velocities of all
+substeps of a decision on flat complex vectors ``[B * N]`` (vx + i vy), with everything that does
+not depend on collisions (headings, unit vectors, scaled commands) computed once per decision.
 """
 
 from __future__ import annotations
@@ -40,6 +44,94 @@ class Dynamics:
         """One substep: returns (velocity ``[B, N, 2]``, heading ``[B, N]``, speed ``[B, N]``)."""
         raise NotImplementedError
 
+    def plan(self, cmd, vel, heading, speed, substeps: int) -> Plan:
+        """The substeps of one decision (see :class:`Plan`); subclasses may vectorise it."""
+        return _StepwisePlan(self, cmd, vel, heading, speed)
+
+
+class Plan:
+    """Velocities of the substeps of one decision on flat complex vectors ``[B * N]``.
+
+    ``velocity(k, vel)``: the velocity of substep k, given ``vel``, the velocity after collisions
+    of substep k - 1 (complex ``[B * N]``; ``None`` for k = 0, or where the model does not carry
+    velocity, i.e. ``needs_vel`` is False). ``finish(vel)``: heading and speed ``[B, N]`` after
+    the last substep, given the final velocity after collisions.
+    """
+
+    needs_vel = False
+
+    def velocity(self, k: int, vel: torch.Tensor | None) -> torch.Tensor:
+        raise NotImplementedError
+
+    def finish(self, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+
+def _flat_complex(v: torch.Tensor) -> torch.Tensor:
+    """``[B, N, 2]`` real -> ``[B * N]`` complex (a view when contiguous)."""
+    return torch.view_as_complex(v.reshape(-1, 2).contiguous())
+
+
+class _StepwisePlan(Plan):
+    """Any dynamics, one :meth:`Dynamics.velocity` call per substep."""
+
+    def __init__(self, dyn, cmd, vel, heading, speed):
+        self.dyn, self.cmd, self.vel, self.heading, self.speed = dyn, cmd, vel, heading, speed
+        self.needs_vel = dyn.carries_velocity
+
+    def _after_collisions(self, vel):
+        self.vel = torch.view_as_real(vel).view(self.vel.shape)
+        if self.dyn.polar:  # speed along the heading after collisions
+            self.speed = (self.vel * unit(self.heading)).sum(-1).clamp_min(0)
+
+    def velocity(self, k, vel):
+        if vel is not None and self.needs_vel:
+            self._after_collisions(vel)
+        v, self.heading, self.speed = self.dyn.velocity(
+            self.cmd, self.vel, self.heading, self.speed
+        )
+        return _flat_complex(v)
+
+    def finish(self, vel):
+        if self.needs_vel:
+            self._after_collisions(vel)
+        return self.heading, self.speed
+
+
+def _headings(heading, turn, substeps):
+    """``[K, B, N]`` headings after each of K substeps turning ``turn [B, N]`` per substep."""
+    k = torch.arange(1, substeps + 1, device=heading.device, dtype=heading.dtype)
+    return torch.addcmul(heading, turn, k[:, None, None])
+
+
+class _ConstantPlan(Plan):
+    """The same velocity in every substep (cart_vel)."""
+
+    def __init__(self, v, heading, speed):
+        self.v, self.heading, self.speed = _flat_complex(v), heading, speed
+
+    def velocity(self, k, vel):
+        return self.v
+
+    def finish(self, vel):
+        return self.heading, self.speed
+
+
+class _PolarVelPlan(Plan):
+    """Headings known up front: v_k = s exp(i phi_k), all K at once."""
+
+    def __init__(self, cmd, heading, speed, substeps):
+        phi = _headings(heading, cmd[..., 0], substeps)  # [K, B, N]
+        s = cmd[..., 1]
+        self.v = torch.complex(phi.cos() * s, phi.sin() * s).view(substeps, -1).unbind(0)
+        self.heading, self.speed = phi[-1], speed
+
+    def velocity(self, k, vel):
+        return self.v[k]
+
+    def finish(self, vel):
+        return self.heading, self.speed
+
 
 class CartVel(Dynamics):
     """Holonomic velocity: v = v_max * radial_tanh(a); the agent faces v."""
@@ -51,6 +143,9 @@ class CartVel(Dynamics):
 
     def velocity(self, cmd, vel, heading, speed):
         return cmd, heading, speed
+
+    def plan(self, cmd, vel, heading, speed, substeps):
+        return _ConstantPlan(cmd, heading, speed)
 
 
 class CartAcc(Dynamics):
@@ -64,6 +159,25 @@ class CartAcc(Dynamics):
 
     def velocity(self, cmd, vel, heading, speed):
         return vel + (cmd - DAMPING * vel) * H, heading, speed
+
+    def plan(self, cmd, vel, heading, speed, substeps):
+        return _CartAccPlan(cmd, vel, heading, speed)
+
+
+class _CartAccPlan(Plan):
+    """v_k = (1 - lambda h) v_{k-1} + a h, with v_{k-1} the velocity after collisions."""
+
+    needs_vel = True
+
+    def __init__(self, cmd, vel, heading, speed):
+        self.ah, self.vel0 = _flat_complex(cmd * H), _flat_complex(vel)
+        self.heading, self.speed = heading, speed
+
+    def velocity(self, k, vel):
+        return torch.add(self.ah, self.vel0 if vel is None else vel, alpha=1 - DAMPING * H)
+
+    def finish(self, vel):
+        return self.heading, self.speed
 
 
 class PolarVel(Dynamics):
@@ -79,6 +193,9 @@ class PolarVel(Dynamics):
     def velocity(self, cmd, vel, heading, speed):
         heading = heading + cmd[..., 0]
         return cmd[..., 1:] * unit(heading), heading, speed
+
+    def plan(self, cmd, vel, heading, speed, substeps):
+        return _PolarVelPlan(cmd, heading, speed, substeps)
 
 
 class PolarAcc(Dynamics):
@@ -96,6 +213,34 @@ class PolarAcc(Dynamics):
         heading = heading + cmd[..., 0]
         speed = (speed + (cmd[..., 1] - DAMPING * speed) * H).clamp_min(0)
         return speed[..., None] * unit(heading), heading, speed
+
+    def plan(self, cmd, vel, heading, speed, substeps):
+        return _PolarAccPlan(cmd, heading, speed, substeps)
+
+
+class _PolarAccPlan(Plan):
+    """s_k = max(0, (1 - lambda h) s'_{k-1} + a h), v_k = s_k exp(i phi_k), where
+    s'_{k-1} = max(0, v_{k-1} . exp(i phi_{k-1})) is the speed after collisions."""
+
+    needs_vel = True
+
+    def __init__(self, cmd, heading, speed, substeps):
+        phi = _headings(heading, cmd[..., 0], substeps)  # [K, B, N]
+        c, s = phi.cos().view(substeps, -1), phi.sin().view(substeps, -1)
+        self.u = torch.complex(c, s).unbind(0)  # K x [B * N]
+        damp = 1 - DAMPING * H
+        self.cu = torch.complex(c * damp, s * -damp).unbind(0)  # projects and damps
+        self.ah = (cmd[..., 1] * H).reshape(-1)
+        self.s0 = speed.reshape(-1) * (1 - DAMPING * H)
+        self.heading, self.shape = phi[-1], speed.shape
+
+    def velocity(self, k, vel):
+        s = self.s0 if vel is None else (vel * self.cu[k - 1]).real.clamp_min(0)
+        return (s + self.ah).clamp_min_(0) * self.u[k]
+
+    def finish(self, vel):
+        speed = (vel * self.u[-1].conj()).real.clamp_min(0)
+        return self.heading, speed.reshape(self.shape)
 
 
 DYNAMICS: dict[str, type[Dynamics]] = {d.name: d for d in (CartVel, CartAcc, PolarVel, PolarAcc)}

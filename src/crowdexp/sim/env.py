@@ -14,7 +14,7 @@ import torch
 
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
 from crowdexp.sim.observations import ObservationConfig, Observer
-from crowdexp.sim.physics import EPS, find_candidates, resolve_contacts
+from crowdexp.sim.physics import EPS, ContactSolver, _sq, find_candidates
 from crowdexp.sim.reward import TERMS, RewardConfig, reward_terms
 from crowdexp.sim.scenarios import Scenario
 from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segments
@@ -185,33 +185,82 @@ def advance(
     pos, vel, heading, speed, done and, summed over the substeps while live: contacts, energy
     [J/kg], path [m], time walked [s]; and the arrival time [s] (0 unless the agent arrived
     during this decision).
+
+    Speed: positions live in one flat complex buffer ``X [SUBSTEPS + 1, B * N]`` (x + iy), the
+    dynamics plan the substeps' velocities up front (:meth:`Dynamics.plan`), the contact
+    projection reuses the decision's candidate lists (:class:`ContactSolver`), and energy and
+    path are computed from the displacements once per decision. Host syncs: whether anyone can
+    reach its goal box this decision; then, if so, the goal test of each substep (an arrival
+    updates the live masks); and the solver's stopping tests.
     """
-    cand = find_candidates(pos, ~done, segments, pillars, RADIUS, REACH)
-    zeros = torch.zeros_like(speed)
-    contacts, energy, path, walked, arrival_time = zeros, zeros, zeros, zeros, zeros
-    live_h = (~done).to(pos.dtype) * H  # [B, N] seconds walked per substep
-    for k in range(SUBSTEPS):
-        v_cmd, heading, speed = dyn.velocity(cmd, vel, heading, speed)
-        new_pos, c = resolve_contacts(
-            pos + v_cmd * live_h[..., None], live_h, cand, RADIUS, max_rounds=max_contact_rounds
-        )
-        vel = (new_pos - pos) * (1 / H)  # velocity after collisions; zero for done agents
-        pos = new_pos
-        if dyn.carries_velocity and dyn.polar:  # speed along the heading after collisions
-            speed = (vel * torch.stack([heading.cos(), heading.sin()], -1)).sum(-1).clamp_min(0)
-        sq = (vel * vel).sum(-1)
-        energy = energy + (e_s + e_w * sq) * live_h
-        path = path + (sq + EPS).sqrt() * live_h
-        walked = walked + live_h
-        contacts = contacts + c
-        arrived = ((pos - goal).abs() <= goal_half).all(-1) & (live_h > 0)
-        arrival_time = arrival_time.masked_fill(arrived, t0 + (k + 1) * H)
-        live_h = live_h.masked_fill(arrived, 0.0)
-    done = live_h == 0
+    b, n = done.shape
+    bn, k_sub = b * n, SUBSTEPS
+    live0 = ~done
+    cand = find_candidates(pos, live0, segments, pillars, RADIUS, REACH)
+    alive = live0.reshape(-1).to(pos.dtype)  # [B * N]
+    solver = ContactSolver(cand, alive, RADIUS, max_rounds=max_contact_rounds, lists_alive=True)
+    plan = dyn.plan(cmd, vel, heading, speed, k_sub)
+    x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
+    x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
+    step = (alive * H).to(x_all.dtype)  # [B * N] seconds walked per substep (0: done)
+    # goal boxes enlarged by nothing (goal_half already holds the radius); empty once done
+    lo = torch.where(live0[..., None], goal - goal_half, math.inf).reshape(-1, 2)
+    hi = torch.where(live0[..., None], goal + goal_half, math.inf).reshape(-1, 2)
+    rows = x_all.unbind(0)
+    # the goal test runs only if someone can reach its goal box during this decision
+    gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - rows[0]
+    goal_test = bool((_sq(gap) <= REACH**2).any())
+    n_live = None  # [B * N] substeps walked, where someone arrived during this decision
+    v_after = None  # velocity after collisions of the previous substep (carried models)
+    for k in range(k_sub):
+        x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
+        solver.solve(x)
+        if plan.needs_vel:
+            v_after = (x - rows[k]) * (1 / H)
+        if not goal_test:
+            continue
+        gap = torch.view_as_complex(torch.clamp(torch.view_as_real(x), lo, hi)) - x  # 0: inside
+        if torch.count_nonzero(gap).item() < bn:  # someone arrived: leaves the world
+            arrived = gap == 0
+            if n_live is None:
+                n_live = alive * k_sub
+            n_live = n_live.masked_fill(arrived, k + 1)
+            alive = alive.masked_fill(arrived, 0.0)
+            step = (alive * H).to(x_all.dtype)
+            lo = lo.masked_fill(arrived[:, None], math.inf)
+            hi = hi.masked_fill(arrived[:, None], math.inf)
+            solver.set_alive(alive)
+    # per decision: velocities, energy, path from the displacements [K, B * N]
+    disp = x_all[1:] - x_all[:-1]
+    sq = _sq(disp) * (1 / H**2)  # squared speed [K, B * N]
+    vel_c = disp[-1] * (1 / H)
+    heading, speed = plan.finish(vel_c)
+    speed_sq = sq.sum(0)
+    if n_live is None:  # nobody arrived: the agents live at the start walked every substep
+        walked = alive * (k_sub * H)
+        path = (sq + EPS).sqrt_().sum(0) * (alive * H)
+        arrival_time = torch.zeros_like(alive)
+    else:
+        walked = n_live * H
+        k_idx = torch.arange(k_sub, device=pos.device, dtype=pos.dtype)
+        walking = (k_idx[:, None] < n_live).to(pos.dtype)  # [K, B * N]
+        path = ((sq + EPS).sqrt_() * walking).sum(0) * H
+        arrived_now = live0.reshape(-1) & (alive <= 0)
+        arrival_time = torch.where(arrived_now, t0 + n_live * H, 0.0)
+    energy = e_s * walked + (e_w * H) * speed_sq
+    contacts = solver.contacts(bn)
+    vel = torch.view_as_real(vel_c).view(b, n, 2)
+    pos = torch.view_as_real(x_all[-1]).view(b, n, 2)
+    done = (alive <= 0).view(b, n)
     if not dyn.polar:  # holonomic agents face their velocity
         moving = (vel * vel).sum(-1) > 1e-12
         heading = torch.where(moving, torch.atan2(vel[..., 1], vel[..., 0]), heading)
-    return pos, vel, heading, speed, done, contacts, energy, path, walked, arrival_time
+    out = (contacts, energy, path, walked, arrival_time)
+    return (pos, vel, heading, speed, done, *(t.view(b, n) for t in out))
+
+
+def _complex_of(dtype: torch.dtype) -> torch.dtype:
+    return torch.complex128 if dtype == torch.float64 else torch.complex64
 
 
 def _unit(heading: torch.Tensor) -> torch.Tensor:

@@ -66,6 +66,16 @@ def to_frame(vec: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
     return torch.stack([c * x + s * y, -s * x + c * y], -1)
 
 
+def _cplx(v: torch.Tensor) -> torch.Tensor:
+    """``[..., 2]`` real -> ``[...]`` complex (a view when contiguous)."""
+    return torch.view_as_complex(v.contiguous())
+
+
+def _facing(heading: torch.Tensor) -> torch.Tensor:
+    """exp(-i phi) ``[B, N]``: multiplying a world vector (as x + iy) by it applies R_phi."""
+    return torch.complex(heading.cos(), -heading.sin())
+
+
 def proprioception(frame: str, pos, heading, vel, goal) -> torch.Tensor:
     """``[B, N, 8]``: position, (cos, sin) heading, goal (absolute) or goal offset, velocity."""
     angle = torch.stack([heading.cos(), heading.sin()], -1)
@@ -73,9 +83,11 @@ def proprioception(frame: str, pos, heading, vel, goal) -> torch.Tensor:
         parts = [pos / POS_SCALE, goal / POS_SCALE, angle, vel / VEL_SCALE]
     elif frame == "relative":
         parts = [pos / POS_SCALE, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
-    else:
-        offset, v = to_frame(goal - pos, heading), to_frame(vel, heading)
-        parts = [pos / POS_SCALE, angle, offset / POS_SCALE, v / VEL_SCALE]
+    else:  # R_phi (g - p), R_phi v as complex products with exp(-i phi)
+        rot = torch.complex(angle[..., 0], -angle[..., 1])
+        offset = (_cplx(goal) - _cplx(pos)) * (rot * (1 / POS_SCALE))
+        v = _cplx(vel) * (rot * (1 / VEL_SCALE))
+        parts = [pos / POS_SCALE, angle, torch.view_as_real(offset), torch.view_as_real(v)]
     return torch.cat(parts, -1)
 
 
@@ -86,30 +98,42 @@ def nearest_neighbours(
 
     pos, vel ``[B, N, 2]``, heading ``[B, N]``, live ``[B, N]``, pillars ``[B, P, 2]``.
     Returns features ``[B, N, K, 4]`` (position and velocity in the frame) and mask ``[B, N, K]``.
+
+    Offsets are complex ``[B, N, M]`` (M = N + P); the K nearest come from a top-k of the squared
+    distance, with +inf for done agents and for oneself.
     """
     b, n = live.shape
-    others = torch.cat([pos, pillars], 1)  # [B, M, 2], M = N + P
-    others_vel = torch.cat([vel, torch.zeros_like(pillars)], 1)
-    visible = torch.cat(
-        [live, torch.ones(pillars.shape[:2], dtype=torch.bool, device=pos.device)], 1
-    )
-    offset = others[:, None] - pos[:, :, None]  # [B, N, M, 2]
-    dist = offset.norm(dim=-1)
-    valid = visible[:, None] & (dist <= sight_radius)
-    valid[:, torch.arange(n), torch.arange(n)] = False  # not oneself
+    dt = pos.dtype
+    me = _cplx(pos)  # [B, N]
+    others = torch.cat([me, _cplx(pillars.to(dt))], 1)  # [B, M]
     m = others.shape[1]
+    offset = others[:, None] - me[:, :, None]  # [B, N, M]
+    hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
+    hidden[:, :n].masked_fill_(~live, math.inf)  # done agents are not perceived
+    d2 = torch.addcmul(hidden[:, None], offset.real, offset.real).addcmul_(
+        offset.imag, offset.imag
+    )  # [B, N, M]
+    d2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # not oneself
     kk = min(k, m)
-    d, idx = torch.where(valid, dist, math.inf).topk(kk, dim=-1, largest=False)  # [B, N, kk]
-    mask = torch.isfinite(d)
-    rel = offset.gather(2, idx[..., None].expand(b, n, kk, 2))
-    v = others_vel.gather(1, idx.reshape(b, -1, 1).expand(b, n * kk, 2)).reshape(b, n, kk, 2)
+    d2k, idx = d2.topk(kk, dim=-1, largest=False, sorted=True)  # [B, N, kk]
+    mask = d2k <= sight_radius**2
+    rel = offset.gather(2, idx)
+    flat = (idx + torch.arange(b, device=pos.device)[:, None, None] * m).view(-1)
+    others_vel = torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1)  # [B, M]
+    v = others_vel.view(-1).index_select(0, flat).view(b, n, kk)
+    scale = mask.to(dt)
     if frame == "absolute":
-        p_feat = rel + pos[:, :, None]
-    elif frame == "relative":
-        p_feat = rel
-    else:
-        p_feat, v = to_frame(rel, heading), to_frame(v, heading)
-    feat = torch.cat([p_feat / POS_SCALE, v / VEL_SCALE], -1) * mask[..., None]
+        rel = rel + me[:, :, None]
+    elif frame == "egocentric":
+        rot = _facing(heading)[:, :, None]
+        rel, v = rel * rot, v * rot
+    feat = torch.cat(
+        [
+            torch.view_as_real(rel * (scale * (1 / POS_SCALE))),
+            torch.view_as_real(v * (scale * (1 / VEL_SCALE))),
+        ],
+        -1,
+    )
     if kk < k:  # pad empty slots
         feat = torch.cat([feat, feat.new_zeros(b, n, k - kk, 4)], 2)
         mask = torch.cat([mask, mask.new_zeros(b, n, k - kk)], 2)

@@ -4,15 +4,26 @@ All functions are pure, broadcast over batch dims (no Python loops over agents, 
 obstacles) and create new tensors on the device/dtype of their inputs. Shapes: ``B`` envs, ``N``
 agents, ``R`` rays per agent, ``S`` segments ``(x1, y1, x2, y2)``, ``M`` discs per env.
 Elementwise (and complex) products are used instead of matmuls, so TF32 settings do not matter.
+
+Speed: the brute-force tests (:func:`ray_segment_distance`, :func:`ray_disc_distance`) touch every
+``[B, N, R, S]`` / ``[B, N, R, M]`` triple, tens of millions of elements for 50 agents.
+:func:`cast_rays` culls instead, with the same arithmetic on what is left: an obstacle is kept
+for an agent only if it is valid, within range and not behind it, and only the rays whose angle
+falls within the obstacle's angular extent (plus a margin) are tested against it; the hits are
+reduced per ray with ``scatter_reduce(amin)``. For fans wider than +-90 degrees, or one ray, it
+falls back to the brute force.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
 _PARALLEL_EPS = 1e-6  # |sin(angle)| below which a ray counts as parallel to a segment
 _BIG = 1e30  # penalty scale that turns a missed disc into an (effectively) infinite distance
+_MARGIN = 0.01  # [ray spacings] widening of the angular window of each obstacle (float safety)
 
 
 def ray_directions(heading: Tensor, n_rays: int, half_angle: float) -> Tensor:
@@ -133,14 +144,162 @@ def cast_rays(
         ``[B, N, R]`` distance to the nearest hit, at most ``max_dist``.
     """
     dirs = ray_directions(heading, n_rays, half_angle)
-    dist = ray_segment_distance(origins, dirs, segments, max_dist)
+    culled = n_rays > 1 and half_angle <= math.pi / 2
+    if culled:
+        dist = ray_segment_distance_culled(origins, heading, dirs, half_angle, segments, max_dist)
+    else:
+        dist = ray_segment_distance(origins, dirs, segments, max_dist)
     if centres is not None:
         if valid is None:
             valid = origins.new_ones((*origins.shape[:2], centres.shape[-2]), dtype=torch.bool)
-        dist = torch.minimum(
-            dist, ray_disc_distance(origins, dirs, centres, radius, valid, max_dist)
-        )
+        if culled:
+            disc = ray_disc_distance_culled(
+                origins, heading, dirs, half_angle, centres, radius, valid, max_dist
+            )
+        else:
+            disc = ray_disc_distance(origins, dirs, centres, radius, valid, max_dist)
+        dist = torch.minimum(dist, disc)
     return dist
+
+
+def _candidate_rays(
+    centre: Tensor, half_width: Tensor, half_angle: float, n_rays: int
+) -> tuple[Tensor, Tensor]:
+    """The rays of a fan that may point into angular windows, as (window, ray) index pairs.
+
+    Args:
+        centre: ``[I]`` window centre angles relative to the agent's heading, in (-pi, pi].
+        half_width: ``[I]`` window half widths [rad], at most about pi / 2, or pi (a window
+            covering every ray, then centred on the heading).
+        half_angle, n_rays: the fan (``n_rays > 1``, ``half_angle <= pi / 2``).
+    Returns:
+        window index ``[T]`` and ray index ``[T]`` (int64) of every candidate pair.
+
+    A window is not wrapped around +-pi: with half_angle <= pi / 2 and half widths <= pi / 2
+    the wrapped part of a window never reaches into the fan (up to the margin).
+    """
+    per_ray = (n_rays - 1) / (2 * half_angle)  # rays per radian
+    mid = (centre + half_angle) * per_ray  # window centre in ray units (ray 0 at -half_angle)
+    hw = half_width * per_ray + _MARGIN
+    lo = (mid - hw).ceil_().clamp_(0, n_rays).long()
+    hi = (mid + hw).floor_().clamp_(-1, n_rays - 1).long()
+    count = (hi - lo + 1).clamp_min_(0)
+    total = int(count.sum())
+    window = torch.repeat_interleave(
+        torch.arange(count.shape[0], device=count.device), count, output_size=total
+    )
+    first = (count.cumsum(0) - count - lo).index_select(0, window)
+    ray = torch.arange(total, device=count.device) - first
+    return window, ray
+
+
+def _rotate_into(z: Tensor, heading_c: Tensor) -> Tensor:
+    """World offsets ``[I]`` (complex) -> agent frame, given exp(i heading) ``[I]``."""
+    return z * heading_c.conj()
+
+
+def ray_disc_distance_culled(
+    origins: Tensor,
+    heading: Tensor,
+    dirs: Tensor,
+    half_angle: float,
+    centres: Tensor,
+    radius: float,
+    valid: Tensor,
+    max_dist: float,
+) -> Tensor:
+    """:func:`ray_disc_distance` for a fan of ``R > 1`` rays over +-``half_angle`` <= pi / 2
+    (``dirs`` from :func:`ray_directions`), evaluating only the rays that can touch each valid,
+    outside, in-range disc ahead of the agent; the same arithmetic per (ray, disc).
+
+    Shapes as :func:`ray_disc_distance`; heading ``[B, N]``. Returns ``[B, N, R]``.
+    """
+    b, n, n_rays = dirs.shape[:3]
+    m = centres.shape[-2]
+    if m == 0:
+        return dirs.new_full(dirs.shape[:-1], max_dist)
+    r2 = radius * radius
+    rel = _complex(centres)[:, None] - _complex(origins)[:, :, None]  # [B, N, M]
+    d2 = (rel * rel.conj()).real
+    inside = ((d2 < r2) & valid).any(-1)  # [B, N]
+    head = torch.polar(torch.ones_like(heading), heading)  # [B, N]
+    ahead = (rel * head.conj()[..., None]).real  # centre's distance along the heading
+    keep = valid & (d2 < (max_dist + radius) ** 2) & (d2 >= r2) & (ahead > -radius)
+    pick = keep.view(-1).nonzero().squeeze(1)  # [I] flat (b, n, m)
+    agent = pick // m  # b * N + n
+    q = rel.view(-1).index_select(0, pick)  # [I] centre relative to the origin
+    centre = torch.angle(_rotate_into(q, head.view(-1).index_select(0, agent)))
+    # the disc spans asin(r / |q|) either side of its centre as seen from the origin
+    half_width = (d2.view(-1).index_select(0, pick).rsqrt() * radius).clamp_max_(1).asin_()
+    win, ray = _candidate_rays(centre, half_width, half_angle, n_rays)
+    slot = agent.index_select(0, win) * n_rays + ray  # flat (b, n, ray)
+    # as in ray_disc_distance: b + i e = conj(d) q, t = b - sqrt(r^2 - e^2)
+    z = _complex(dirs).view(-1).index_select(0, slot).conj() * q.index_select(0, win)
+    bb, e = z.real, z.imag
+    h2 = r2 - e.square()
+    miss = torch.minimum(h2, bb).mul_(-_BIG)
+    t = h2.clamp_min_(1e-30).sqrt_().neg_().add_(bb)
+    t = torch.maximum(t, miss, out=miss)
+    out = dirs.new_full((b * n * n_rays,), max_dist).scatter_reduce_(0, slot, t, "amin")
+    return out.view(b, n, n_rays).masked_fill(inside[..., None], 0.0)
+
+
+def ray_segment_distance_culled(
+    origins: Tensor, heading: Tensor, dirs: Tensor, half_angle: float, segments: Tensor,
+    max_dist: float,
+) -> Tensor:  # fmt: skip
+    """:func:`ray_segment_distance` for a fan of ``R > 1`` rays over +-``half_angle`` <= pi / 2,
+    evaluating only the rays that point between the two ends of each in-range segment that is
+    not behind the agent; the same arithmetic per (ray, segment).
+
+    Shapes as :func:`ray_segment_distance`; heading ``[B, N]``. Returns ``[B, N, R]``.
+    """
+    b, n, n_rays = dirs.shape[:3]
+    s = segments.shape[0]
+    if s == 0:
+        return dirs.new_full(dirs.shape[:-1], max_dist)
+    segments = segments.to(device=dirs.device, dtype=dirs.dtype)
+    p1, p2 = _complex(segments[:, :2]), _complex(segments[:, 2:])  # [S]
+    sv = p2 - p1
+    o = _complex(origins)[..., None]  # [B, N, 1]
+    a, e = p1 - o, p2 - o  # [B, N, S] segment ends relative to the origin
+    # closest point of the segment to the origin
+    u = ((-a * sv.conj()).real / (sv * sv.conj()).real.clamp_min(1e-30)).clamp_(0, 1)
+    near = a + u * sv
+    head = torch.polar(torch.ones_like(heading), heading)[..., None]  # [B, N, 1]
+    hc = head.conj()
+    ahead = torch.maximum((a * hc).real, (e * hc).real)  # a ray sees ahead (cos >= 0) only
+    keep = ((near * near.conj()).real <= max_dist**2) & (ahead >= -1e-6 * max_dist)
+    pick = keep.view(-1).nonzero().squeeze(1)  # [I] flat (b, n, s)
+    agent, seg = pick // s, pick % s
+    hp = head.view(-1).index_select(0, agent)
+    qa = a.view(-1).index_select(0, pick)  # [I] segment start relative to the origin
+    la = _rotate_into(qa, hp)
+    le = _rotate_into(e.view(-1).index_select(0, pick), hp)
+    start = torch.angle(la)
+    sweep = torch.angle(le * la.conj())  # signed angle from the start to the end, (-pi, pi]
+    mid = torch.remainder(start + sweep / 2 + math.pi, 2 * math.pi) - math.pi  # (-pi, pi]
+    # an origin on the segment (sweep +-pi) is hit at t = 0 by every ray not along it: the
+    # window is then the whole circle, centred on the heading
+    part = sweep.abs() < math.pi - 1e-6
+    mid, half_width = torch.where(part, mid, 0.0), torch.where(part, sweep.abs() / 2, math.pi)
+    win, ray = _candidate_rays(mid, half_width, half_angle, n_rays)
+    slot = agent.index_select(0, win) * n_rays + ray
+    # as in ray_segment_distance: solve o + t d = p + u s with 2D cross products
+    d = torch.view_as_real(_complex(dirs).view(-1).index_select(0, slot))
+    dx, dy = d[:, 0], d[:, 1]
+    q = torch.view_as_real(qa.index_select(0, win))
+    qx, qy = q[:, 0], q[:, 1]
+    sw = seg.index_select(0, win)
+    sxy = segments[:, 2:] - segments[:, :2]
+    sx, sy = sxy[:, 0].index_select(0, sw), sxy[:, 1].index_select(0, sw)
+    denom = dx * sy - dy * sx
+    t = (qx * sy - qy * sx) / denom
+    uu = (qx * dy - qy * dx) / denom
+    hit = (denom.abs() > _PARALLEL_EPS * torch.hypot(sx, sy)) & (t >= 0) & (uu >= 0) & (uu <= 1)
+    t = torch.where(hit, t, torch.inf)
+    out = dirs.new_full((b * n * n_rays,), max_dist).scatter_reduce_(0, slot, t, "amin")
+    return out.view(b, n, n_rays)
 
 
 def ray_features(dist: Tensor, max_dist: float) -> Tensor:
