@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo figures reward-model clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines figures reward-model clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -34,6 +34,9 @@ bench: ## simulator throughput table -> results/bench/sim_cpu.csv
 
 bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench/ppo_cpu.csv
 	$(BIN)/crowdexp bench what=ppo
+
+bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
+	$(BIN)/crowdexp bench what=baselines
 
 reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
 	$(BIN)/crowdexp analyze reward-model

@@ -28,7 +28,7 @@ from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.scenarios import make_scenario
 
 DEFAULTS = {
-    "what": "sim",  # sim | ppo | all
+    "what": "sim",  # sim | ppo | baselines | all
     "scenarios": "circle12,crossway50,corridor50",
     "batches": "1,16,64,256",
     "perceptions": "physics,agents,rays,hybrid",
@@ -160,6 +160,39 @@ def bench_ppo(opts: dict[str, str]) -> list[dict]:
     return [out]
 
 
+def bench_baselines(opts: dict[str, str]) -> list[dict]:
+    """ORCA and social force driving the simulator (cart_vel): agent-decisions/s at B=64."""
+    from crowdexp.baselines.evaluate import baseline_policy
+
+    rows = []
+    batch = 64
+    for scenario in ("circle12", "crossway50"):
+        for name in ("orca", "social_force"):
+            env = CrowdEnv(make_scenario(scenario), "cart_vel", batch, device=opts["device"])
+            policy = baseline_policy(name, env)
+            obs = env.reset(0)
+            for _ in range(3):  # warm-up
+                obs = env.step(policy(obs))[0]
+            rates, policy_rates = [], []
+            for _ in range(int(opts["blocks"])):
+                t_policy, t0 = 0.0, time.perf_counter()
+                for _ in range(int(opts["steps"])):
+                    tp = time.perf_counter()
+                    action = policy(obs)
+                    t_policy += time.perf_counter() - tp
+                    obs = env.step(action)[0]
+                n = batch * env.num_agents * int(opts["steps"])
+                rates.append(n / (time.perf_counter() - t0))
+                policy_rates.append(n / t_policy)
+            rate, alone = round(statistics.median(rates)), round(statistics.median(policy_rates))
+            row = {"scenario": scenario, "policy": name, "B": batch, "agent_decisions_per_s": rate,
+                   "policy_only_agent_decisions_per_s": alone}  # fmt: skip
+            print(f"{scenario:11s} {name:13s} B={batch} {rate:>10,} agent-decisions/s "
+                  f"(policy alone {alone:,})")  # fmt: skip
+            rows.append(row)
+    return rows
+
+
 def write(rows: list[dict], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
@@ -179,4 +212,6 @@ def bench_main(args: list[str]) -> int:
         write(bench_sim(opts), out / f"sim_{opts['device'].split(':')[0]}.csv")
     if opts["what"] in ("ppo", "all"):
         write(bench_ppo(opts), out / f"ppo_{opts['device'].split(':')[0]}.csv")
+    if opts["what"] in ("baselines", "all"):
+        write(bench_baselines(opts), out / f"baselines_{opts['device'].split(':')[0]}.csv")
     return 0
