@@ -29,12 +29,10 @@ def test_orca_circle12_everyone_arrives_without_contact():
     assert m["efficiency"] < 1.2  # within 20 % of the straight-line energy bound
 
 
-def test_orca_crossway50_nearly_everyone_arrives_with_few_contacts():
-    # Known limit: with straight-line preferred velocities 1-2 of 50 agents get trapped at a block
-    # corner or arrive after the 16.7 s limit (README, "Baselines").
+def test_orca_crossway50_everyone_arrives_with_few_contacts():
     m = _evaluate("orca", "crossway50", num_envs=1)["sampled"]
-    assert m["success_rate"] >= 0.95
-    assert m["contacts_per_agent"] <= 5.0
+    assert m["success_rate"] == 1.0
+    assert m["contacts_per_agent"] <= 1.0  # measured 0.28: a few grazing touches in the crossing
 
 
 def test_social_force_circle12_everyone_arrives():

@@ -22,6 +22,9 @@ COMFORT_SPEED = 1.33  # preferred walking speed of both baselines [m/s]
 # with the exact radius leaves float32 round-off touching (measured on crossway50: 124 contacts
 # per agent per episode with 0.20 m, 1.8 with 0.21 m, 0 with 0.23 m but fewer arrivals).
 ORCA_SAFETY = 0.01
+# Wall time horizon [s]: with RVO2's usual 1 s, straight-line preferred velocities trapped an agent
+# at a crossway block corner (crossway50: 48/50 arrived); 0.5 s lets it slide round (50/50).
+ORCA_WALL_HORIZON = 0.5
 
 
 def baseline_policy(name: str, env):
@@ -34,7 +37,7 @@ def baseline_policy(name: str, env):
         pref = preferred_velocity(s.pos, s.goal, COMFORT_SPEED)
         v = orca_velocity(
             s.pos, s.vel, pref, ~s.done, env.segments, s.pillars, RADIUS + ORCA_SAFETY, V_MAX,
-            pillar_radius=RADIUS,
+            time_horizon_obst=ORCA_WALL_HORIZON, pillar_radius=RADIUS,
         )  # fmt: skip
         return velocity_to_cart_vel_action(v)
 
