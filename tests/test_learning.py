@@ -11,7 +11,7 @@ from crowdexp.rl.train import evaluate_policy, model_policy, train
 # A fast recipe for a small problem (the reference settings are tuned for 1000 iterations).
 RECIPE = [
     "scenario=circle6", "dynamics=cart_vel", "ppo.lr=1e-3", "ppo.epochs=8",
-    "ppo.minibatch_size=1024", "ppo.iterations=45", "ppo.target_kl=0.05", "ppo.gamma=0.98",
+    "ppo.minibatch_size=1024", "ppo.iterations=60", "ppo.target_kl=0.05", "ppo.gamma=0.98",
     "eval_episodes=2", "progress=false", "seed=0",
 ]  # fmt: skip
 
@@ -28,6 +28,6 @@ def test_ppo_learns_small_circle(tmp_path):
     after = summary["mean_action"]["success_rate"]
     sampled = summary["sampled"]["success_rate"]
     assert before < 0.3
-    assert after >= 0.8 and sampled >= 0.7, (before, after, sampled)
+    assert after >= 0.8 and sampled >= 0.8, (before, after, sampled)
     # it also walks efficiently: well under 2.5x the straight-line energy bound
     assert summary["mean_action"]["efficiency"] < 2.5
