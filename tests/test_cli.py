@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from crowdexp.cli import main
 from crowdexp.compose import compose_run
@@ -58,6 +59,11 @@ def test_registries_and_conf_agree():
         ("scenario.n_agents=400", ["scenario.n_agents", "fit"]),
         ("model.activation=gelu", ["activation", "tanh"]),
         ("device=tpu", ["device", "cpu"]),
+        pytest.param(
+            "device=cuda",
+            ["device", "CUDA"],
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present"),
+        ),
     ],
 )
 def test_bad_input_is_one_line_naming_the_key(override, words, capsys):

@@ -116,6 +116,11 @@ class RunConfig:
             raise ConfigError(f"eval_episodes={self.eval_episodes} must be >= 0")
         if not (self.device == "cpu" or self.device.startswith("cuda")):
             raise ConfigError(f"device={self.device!r} is not known; allowed values: cpu, cuda")
+        if self.device.startswith("cuda"):
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ConfigError(f"device={self.device!r} but no CUDA device is available")
         build_scenario(self.scenario)  # rejects layouts that cannot fit
 
     def label(self) -> str:
