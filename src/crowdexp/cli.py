@@ -1,10 +1,16 @@
-"""``crowdexp`` command line. Hydra-style ``key=value`` overrides after each sub-command.
+"""crowdexp: train and compare RL crowds. Hydra-style key=value overrides follow each command.
 
     crowdexp train [dynamics=polar_vel] [scenario=crossway50] [ppo.lr=3e-4] [seeds=8 n_jobs=4]
-    crowdexp evaluate RUN_DIR [episodes=8]          # or: crowdexp evaluate policy=orca ...
-    crowdexp bench [quick=true]
+    crowdexp evaluate RUN_DIR [episodes=8] [trajectory=true]   # or: evaluate policy=orca ...
+    crowdexp sweep [pairs=polar_vel:egocentric] [trials=150] [storage=postgresql://...]
+    crowdexp run experiment=all_scenarios|exponent|collision|mean_vs_sampling [seeds=2]
+    crowdexp figures [roots=outputs] [out=results/figures]
+    crowdexp render RUN_DIR
+    crowdexp bench [what=sim|ppo|baselines|all] [quick=true]
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
+
+Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 
 Bad input exits with status 2 and one line naming the key and the allowed values.
 """
@@ -84,7 +90,9 @@ def cmd_run(args: list[str]) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="crowdexp", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="crowdexp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("command", choices=COMMANDS)
     parser.add_argument("args", nargs=argparse.REMAINDER)
     if not argv or argv[0] in ("-h", "--help"):
