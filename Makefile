@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines figures reward-model clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines cuda-check figures reward-model clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -37,6 +37,12 @@ bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench
 
 bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
 	$(BIN)/crowdexp bench what=baselines
+
+cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
+	$(BIN)/pytest -q -k "cuda or CUDA" tests
+	$(BIN)/crowdexp bench what=sim device=cuda scenarios=circle12,crossway50 batches=64,256,1024
+	$(BIN)/crowdexp bench what=ppo device=cuda iterations=2
+	$(BIN)/crowdexp train device=cuda scenario=circle6 ppo.iterations=3 out_root=outputs/cuda-check
 
 reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
 	$(BIN)/crowdexp analyze reward-model
