@@ -130,6 +130,11 @@ def test_seeds_run_in_parallel_directories(tmp_path):
     assert sorted(p.name for p in tmp_path.glob("*/*/seed*")) == ["seed0", "seed1"]
 
 
+def test_seed_list_form(tmp_path):
+    assert main(["train", "seed=3,5", f"out_root={tmp_path}", *TINY]) == 0
+    assert sorted(p.name for p in tmp_path.glob("*/*/seed*")) == ["seed3", "seed5"]
+
+
 def test_evaluate_a_run_directory(tmp_path, capsys):
     assert main(["train", f"out_root={tmp_path}", *TINY]) == 0
     run = next(tmp_path.glob("*/*/seed0"))

@@ -30,8 +30,17 @@ def cmd_train(args: list[str]) -> int:
     from crowdexp.compose import compose_run
     from crowdexp.rl.train import train_seeds
 
+    # `seed=0,3,7` (Hydra's list form) trains those seeds, like seeds=N does for N in a row
+    lists = [a for a in args if a.startswith("seed=") and "," in a]
+    seed_list = None
+    if lists:
+        try:
+            seed_list = [int(x) for x in lists[-1].split("=", 1)[1].split(",")]
+        except ValueError:
+            raise ConfigError(f"{lists[-1]!r}: seeds must be integers, e.g. seed=0,1,2") from None
+        args = [a for a in args if a not in lists] + [f"seed={seed_list[0]}"]
     cfg = compose_run(args)
-    summaries = train_seeds(cfg)
+    summaries = train_seeds(cfg, seed_list)
     for s in summaries:
         print(json.dumps({"run_dir": s["run_dir"], "sampled": s["sampled"]}, default=str))
     return 0

@@ -229,14 +229,17 @@ def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
     return summary
 
 
-def train_seeds(cfg: RunConfig) -> list[dict]:
-    """``cfg.seeds`` seeded copies (seed, seed + 1, ...) in parallel through joblib."""
+def train_seeds(cfg: RunConfig, seed_list: list[int] | None = None) -> list[dict]:
+    """Seeded copies in parallel through joblib (``cfg.n_jobs`` workers, ``cfg.threads`` torch
+    threads each): the seeds of ``seed_list``, else ``cfg.seed, cfg.seed + 1, ...`` (``cfg.seeds``
+    of them). Each run gets its own directory."""
     from dataclasses import replace
 
     from joblib import Parallel, delayed
 
-    runs = [replace(cfg, seed=cfg.seed + k, seeds=1) for k in range(cfg.seeds)]
-    if cfg.seeds == 1:
+    seed_list = seed_list or [cfg.seed + k for k in range(cfg.seeds)]
+    runs = [replace(cfg, seed=s, seeds=1) for s in seed_list]
+    if len(runs) == 1:
         return [train(runs[0])]
     if cfg.run_dir:
         runs = [replace(r, run_dir=str(Path(cfg.run_dir) / f"seed{r.seed}")) for r in runs]
