@@ -263,10 +263,6 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
     return torch.complex128 if dtype == torch.float64 else torch.complex64
 
 
-def _unit(heading: torch.Tensor) -> torch.Tensor:
-    return torch.stack([heading.cos(), heading.sin()], -1)
-
-
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
     """Wrap to (-pi, pi]."""
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi

@@ -54,18 +54,6 @@ class ObservationConfig:
                 raise ConfigError(f"perception.{key}={getattr(self, key)} must be > 0")
 
 
-def to_frame(vec: torch.Tensor, heading: torch.Tensor) -> torch.Tensor:
-    """Rotate world vectors into the agent frame (R_phi v).
-
-    vec ``[B, N, ..., 2]``, heading ``[B, N]`` -> ``[B, N, ..., 2]``.
-    """
-    c, s = heading.cos(), heading.sin()
-    while c.dim() < vec.dim() - 1:
-        c, s = c[..., None], s[..., None]
-    x, y = vec[..., 0], vec[..., 1]
-    return torch.stack([c * x + s * y, -s * x + c * y], -1)
-
-
 def _cplx(v: torch.Tensor) -> torch.Tensor:
     """``[..., 2]`` real -> ``[...]`` complex (a view when contiguous)."""
     return torch.view_as_complex(v.contiguous())

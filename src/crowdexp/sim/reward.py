@@ -1,4 +1,5 @@
-"""The 5-term reward (SPEC section 6) and the Whittle energy rate (SPEC section 7)."""
+"""The 5-term reward (SPEC section 6). The Whittle energy E = e_s + e_w |v|^2 (SPEC section 7)
+is integrated over the substeps in :func:`crowdexp.sim.env.advance`."""
 
 from __future__ import annotations
 
@@ -32,11 +33,6 @@ class RewardConfig:
                 raise ConfigError(f"reward.{key}={getattr(self, key)} must be >= 0")
         if self.c_e <= 0:
             raise ConfigError(f"reward.c_e={self.c_e} must be > 0")
-
-
-def energy_rate_sq(speed_sq: torch.Tensor, e_s: float, e_w: float) -> torch.Tensor:
-    """Whittle's metabolic rate E = e_s + e_w |v|^2 [J/(kg s)], from the squared speed."""
-    return e_s + e_w * speed_sq
 
 
 def reward_terms(
