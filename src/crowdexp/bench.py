@@ -7,9 +7,7 @@ wall time and per second of this process's CPU time (``time.process_time``): on 
 machine the CPU rate is the one to compare (it ignores time the process spent waiting for a
 core), with ``threads=1``. ``quick=true`` runs a small table (B in 1, 64; fewer blocks).
 
-Training (``what=ppo``): end-to-end samples/s of circle12 with the reference PPO settings, next
-to the samples/s of the PPO update alone (the learner bound), and the projected wall time of a
-full 1000-iteration run.
+Training (``what=ppo``): see :mod:`crowdexp.rl.throughput`.
 """
 
 from __future__ import annotations
@@ -110,54 +108,10 @@ def bench_sim(opts: dict[str, str]) -> list[dict]:
 
 
 def bench_ppo(opts: dict[str, str]) -> list[dict]:
-    """circle12, reference PPO: end-to-end samples/s vs the update alone."""
-    from crowdexp.config import RunConfig, build_env
-    from crowdexp.rl.networks import ActorCritic
-    from crowdexp.rl.ppo import collect_rollout, ppo_update
+    """circle12, reference PPO: the update's ms per minibatch and GFLOP/s, rollout s/iteration."""
+    from crowdexp.rl.throughput import bench_ppo as run
 
-    cfg = RunConfig(device=opts["device"])
-    env = build_env(cfg)
-    model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.ppo.lr, eps=1e-5)
-    rows = []
-    for it in range(int(opts["iterations"]) + 1):
-        t0 = time.perf_counter()
-        rollout, _ = collect_rollout(env, model, seed=it)
-        t1 = time.perf_counter()
-        stats = ppo_update(model, opt, rollout, cfg.ppo, cfg.ppo.ent_coef)
-        t2 = time.perf_counter()
-        if it == 0:
-            continue  # warm-up
-        rows.append({
-            "samples": int(rollout.live.sum()), "rollout_s": t1 - t0, "update_s": t2 - t1,
-            "epochs_done": stats["losses/epochs_done"],
-        })  # fmt: skip
-    samples = statistics.median(r["samples"] for r in rows)
-    rollout_s = statistics.median(r["rollout_s"] for r in rows)
-    update_s = statistics.median(r["update_s"] for r in rows)
-    epochs = statistics.median(r["epochs_done"] for r in rows)
-    # the learner bound: the full 20 epochs, no KL stop, on the same batch
-    cfg_full = RunConfig()
-    cfg_full.ppo.target_kl = float("inf")
-    t0 = time.perf_counter()
-    ppo_update(model, opt, rollout, cfg_full.ppo, cfg.ppo.ent_coef)
-    full_s = time.perf_counter() - t0
-    out = {
-        "scenario": "circle12",
-        "samples_per_iteration": samples,
-        "rollout_s": round(rollout_s, 3),
-        "update_s": round(update_s, 3),
-        "epochs_done_median": round(epochs, 2),
-        "end_to_end_samples_per_s": round(samples / (rollout_s + update_s)),
-        "update_only_samples_per_s": round(samples / update_s),
-        "rollout_only_samples_per_s": round(samples / rollout_s),
-        "update_20_epochs_s": round(full_s, 3),
-        "projected_1000_iterations_min": round(1000 * (rollout_s + update_s) / 60, 1),
-        "projected_1000_iterations_20_epochs_min": round(1000 * (rollout_s + full_s) / 60, 1),
-    }
-    for k, v in out.items():
-        print(f"{k:42s} {v}")
-    return [out]
+    return run(opts["device"], int(opts["iterations"]))
 
 
 def bench_baselines(opts: dict[str, str]) -> list[dict]:

@@ -22,6 +22,7 @@ import json
 import sys
 
 from crowdexp.errors import ConfigError
+from crowdexp.runtime import configure
 
 COMMANDS = ("train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render")
 
@@ -113,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     command, rest = argv[0], argv[1:]
     handler = globals().get(f"cmd_{command}")
+    configure()  # one thread unless the command's own `threads=` says otherwise
     try:
         if handler is None:
             raise ConfigError(f"command {command!r} is not available in this version")

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.rl.set_mlp import masked_set_sum
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU}
 POOLINGS = ("sum", "mean")
@@ -93,12 +94,17 @@ class DeepSets(nn.Module):
         self.pooling = pooling
         self.out_dim = width
 
-    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
-        """``x [*L, K, F_n]``, ``mask [*L, K]`` (bool) -> ``[*L, H]``."""
-        m = mask.unsqueeze(-1).to(x.dtype)  # [*L, K, 1]
-        pooled = (self.psi(x) * m).sum(-2)  # [*L, H]
+    def forward(self, x: Tensor, mask: Tensor, masked_sum: Tensor | None = None) -> Tensor:
+        """``x [*L, K, F_n]``, ``mask [*L, K]`` (bool) -> ``[*L, H]``.
+
+        `masked_sum` ``[*L, H]``, when given, is ``sum_k mask_k psi(x_k)`` computed elsewhere
+        (by the set kernel, see :meth:`ActorCritic.features`).
+        """
+        if masked_sum is None:
+            masked_sum = (self.psi(x) * mask.unsqueeze(-1).to(x.dtype)).sum(-2)  # [*L, H]
+        pooled = masked_sum
         if self.pooling == "mean":
-            pooled = pooled / m.sum(-2).clamp_min(1.0)
+            pooled = pooled / mask.sum(-1, keepdim=True).to(x.dtype).clamp_min(1.0)
         return self.phi(pooled)
 
 
@@ -122,11 +128,12 @@ class Trunk(nn.Module):
             self.flat = mlp(flat_dim, cfg.ray_layers, cfg.activation)
             self.out_dim = int(cfg.ray_layers[-1])
 
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+    def forward(self, obs: dict[str, Tensor], masked_sum: Tensor | None = None) -> Tensor:
+        """Features ``[*L, out_dim]``; `masked_sum` as in :meth:`DeepSets.forward`."""
         x = torch.cat([obs["self"], obs["rays"]], -1) if self.has_rays else obs["self"]
         if not self.has_neighbours:
             return self.flat(x)
-        sets = self.neighbours(obs["neighbours"], obs["neighbour_mask"])  # [*L, H_n]
+        sets = self.neighbours(obs["neighbours"], obs["neighbour_mask"], masked_sum)  # [*L, H_n]
         return self.common(torch.cat([self.proprio(x), sets], -1))
 
 
@@ -150,6 +157,10 @@ class ActorCritic(nn.Module):
 
     All methods take an observation dict with leading dims ``[*L]`` (the caller usually flattens
     ``[B, N] -> [M]``) and return tensors with the same leading dims; ``A = action_dim``.
+
+    On the CPU the trunks' neighbour sums run through the set kernel
+    (:mod:`crowdexp.rl.set_mlp`): the same function with the same parameters, ~1.6x faster.
+    ``fast_kernel = False`` selects the plain modules, the reference the kernel is tested against.
     """
 
     def __init__(
@@ -168,14 +179,23 @@ class ActorCritic(nn.Module):
         self.actor_head = layer_init(nn.Linear(self.actor_trunk.out_dim, action_dim), std=0.01)
         self.critic_head = layer_init(nn.Linear(self.critic_trunk.out_dim, 1), std=1.0)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.log_std_init)))
+        self.fast_kernel = True
+
+    def _features(self, trunk: Trunk, obs: dict[str, Tensor]) -> Tensor:
+        """`trunk`'s features, its neighbour sum through the set kernel on the CPU."""
+        x = obs.get("neighbours")
+        masked_sum = None
+        if self.fast_kernel and x is not None and x.device.type == "cpu":
+            masked_sum = masked_set_sum(x, obs["neighbour_mask"], trunk.neighbours.psi)
+        return trunk(obs, masked_sum)
 
     def value(self, obs: dict[str, Tensor]) -> Tensor:
         """State value ``[*L]``."""
-        return self.critic_head(self.critic_trunk(obs)).squeeze(-1)
+        return self.critic_head(self._features(self.critic_trunk, obs)).squeeze(-1)
 
     def mean_action(self, obs: dict[str, Tensor]) -> Tensor:
         """Mean of the Gaussian policy ``[*L, A]`` (the deterministic action)."""
-        return self.actor_head(self.actor_trunk(obs))
+        return self.actor_head(self._features(self.actor_trunk, obs))
 
     def dist(self, obs: dict[str, Tensor]) -> Normal:
         """The policy ``Normal(mean [*L, A], std [A])``, independent per action dim."""
@@ -187,14 +207,20 @@ class ActorCritic(nn.Module):
         z = (action - mean) * torch.exp(-self.log_std)
         return (-0.5 * z.square() - self.log_std - LOG_SQRT_2PI).sum(-1)
 
-    def act(
+    def sample(
         self, obs: dict[str, Tensor], generator: torch.Generator | None = None
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """Sample ``action [*L, A]``; return it with its ``logprob [*L]`` and ``value [*L]``."""
+    ) -> tuple[Tensor, Tensor]:
+        """Sample ``action [*L, A]``; return it with its ``logprob [*L]`` (the actor only)."""
         mean = self.mean_action(obs)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
         action = mean + noise * self.log_std.exp()
-        return action, self._log_prob(mean, action), self.value(obs)
+        return action, self._log_prob(mean, action)
+
+    def act(
+        self, obs: dict[str, Tensor], generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """:meth:`sample`, plus the ``value [*L]`` of `obs`."""
+        return *self.sample(obs, generator), self.value(obs)
 
     def evaluate(self, obs: dict[str, Tensor], action: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``logprob [*L]``, ``entropy [*L]`` (summed over dims) and ``value [*L]`` of `action`."""

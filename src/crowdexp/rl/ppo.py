@@ -85,6 +85,12 @@ class PPOConfig:
                 raise ConfigError(f"ppo.{key}={getattr(self, key)!r} is out of range")
 
 
+def make_optimizer(model: nn.Module, lr: float) -> torch.optim.Adam:
+    """Adam (eps 1e-5, CleanRL), the fused single-kernel implementation where torch has one."""
+    device = next(model.parameters()).device.type
+    return torch.optim.Adam(model.parameters(), lr=lr, eps=1e-5, fused=device in ("cpu", "cuda"))
+
+
 def entropy_coef(cfg: PPOConfig, iteration: int) -> float:
     """Entropy coefficient at `iteration` (0-based): ``ent_coef * ent_decay ** (it // every)``."""
     return cfg.ent_coef * cfg.ent_decay ** (iteration // cfg.ent_decay_every)
@@ -115,6 +121,8 @@ def collect_rollout(env, model: ActorCritic, seed: int | None = None) -> tuple[R
     The action noise is drawn from a generator seeded with `seed` (global RNG when None), so a
     seeded rollout is reproducible. Returns the rollout and the list of the ``T`` step infos.
     The loop has no host syncs: everything is written into preallocated ``[T, M, ...]`` buffers.
+    Only the actor runs inside the loop; the critic values ``V_old(o_t)`` are computed after it
+    in one batched call (the weights do not change during the rollout).
     """
     B, N, T = env.num_envs, env.num_agents, env.max_steps
     M, device = B * N, env.device
@@ -124,7 +132,6 @@ def collect_rollout(env, model: ActorCritic, seed: int | None = None) -> tuple[R
     act_dim = model.log_std.numel()
     actions = torch.empty((T, M, act_dim), device=device)
     logprobs = torch.empty((T, M), device=device)
-    values = torch.empty((T, M), device=device)
     rewards = torch.empty((T, M), device=device)
     terminated = torch.empty((T, M), dtype=torch.bool, device=device)
     live = torch.empty((T, M), dtype=torch.bool, device=device)
@@ -136,16 +143,18 @@ def collect_rollout(env, model: ActorCritic, seed: int | None = None) -> tuple[R
             for k, v in obs.items():
                 obs_buf[k][t] = v.reshape(M, *v.shape[2:])
                 flat[k] = obs_buf[k][t]
-            action, logprob, value = model.act(flat, gen)
+            action, logprob = model.sample(flat, gen)
             obs, reward, done, info = env.step(action.view(B, N, act_dim))
             done = done.reshape(M)
-            actions[t], logprobs[t], values[t] = action, logprob, value
+            actions[t], logprobs[t] = action, logprob
             rewards[t] = reward.reshape(M)
             live[t] = ~done_before
             terminated[t] = done & ~done_before
             done_before = done_before | done
             infos.append(info)
-        # bootstrap value
+        # values of every visited observation, and the bootstrap value of the last one
+        values = model.value({k: v.reshape(T * M, *v.shape[2:]) for k, v in obs_buf.items()})
+        values = values.view(T, M)
         last_value = model.value({k: v.reshape(M, *v.shape[2:]) for k, v in obs.items()})
     rollout = Rollout(obs_buf, actions, logprobs, values, rewards, terminated, live, last_value)
     return rollout, infos

@@ -22,7 +22,8 @@ import torch
 
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.rl.networks import ActorCritic
-from crowdexp.rl.ppo import collect_rollout, entropy_coef, ppo_update
+from crowdexp.rl.ppo import collect_rollout, entropy_coef, make_optimizer, ppo_update
+from crowdexp.runtime import configure
 from crowdexp.sim.record import record_episode
 
 METRICS = (
@@ -145,7 +146,7 @@ def train(cfg: RunConfig) -> dict:
     from torch.utils.tensorboard import SummaryWriter
 
     cfg.validate()
-    torch.set_num_threads(cfg.threads)
+    configure(cfg.threads)
     run_dir = run_directory(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     summary_path = run_dir / "summary.json"
@@ -156,7 +157,7 @@ def train(cfg: RunConfig) -> dict:
     torch.manual_seed(cfg.seed)
     env = build_env(cfg)
     model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.ppo.lr, eps=1e-5)
+    optimizer = make_optimizer(model, cfg.ppo.lr)
     start, elapsed = 0, 0.0
     ckpt_path = run_dir / "checkpoint.pt"
     if cfg.resume and ckpt_path.exists():

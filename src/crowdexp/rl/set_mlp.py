@@ -1,0 +1,117 @@
+"""A fast CPU kernel for the Deep Sets sum ``pooled[l] = sum_k mask[l, k] * psi(x[l, k])``.
+
+The neighbour MLP ``psi`` runs on ``L * K`` rows (20,480 per 2048-sample minibatch at K = 10). In
+eager PyTorch each of its elementwise ops (bias, activation, mask, and their gradients) makes a
+pass over a ``[L * K, H]`` tensor that does not fit in cache. :class:`MaskedSetMLP` computes the
+same function with a hand-written backward that
+
+- packs the valid slots first: empty slots are never computed, and the mask multiply becomes a
+  scatter-add into the owning sample;
+- walks the rows in cache-sized chunks, so a matmul's output, its activation and its gradient are
+  still in cache when the next op reads them.
+
+It is an ``autograd.Function`` over the same ``nn.Linear`` parameters as the plain modules, so the
+model, its checkpoints and its gradients (up to float round-off) are unchanged;
+``tests/test_set_mlp.py`` checks outputs and gradients against the plain modules.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
+
+LEAKY_SLOPE = 0.01  # nn.LeakyReLU's default negative slope
+CHUNK_ROWS = 2048  # rows per chunk: a [2048, 64] fp32 block is 512 KiB, inside L2
+
+
+def _activate_(z: Tensor, activation: str) -> Tensor:
+    """`activation` applied in place to a pre-activation block ``[R, H]``."""
+    if activation == "tanh":
+        return z.tanh_()
+    if activation == "relu":
+        return z.relu_()
+    return nn.functional.leaky_relu_(z, LEAKY_SLOPE)
+
+
+def _activation_backward(grad: Tensor, out: Tensor, activation: str) -> Tensor:
+    """Gradient through `activation`, from its *output* ``out`` ``[R, H]``."""
+    if activation == "tanh":
+        return torch.ops.aten.tanh_backward(grad, out)
+    if activation == "relu":
+        return torch.ops.aten.threshold_backward(grad, out, 0.0)
+    return torch.ops.aten.leaky_relu_backward(grad, out, LEAKY_SLOPE, True)
+
+
+class MaskedSetMLP(torch.autograd.Function):
+    """``pooled [L, H] = sum_k mask[l, k] * mlp(x[l, k])`` for ``x [L, K, F]``, ``mask [L, K]``.
+
+    ``params`` are ``W_1, b_1, ..., W_n, b_n`` of the MLP's ``nn.Linear`` layers (weights
+    ``[out, in]``), each layer followed by `activation` (tanh | relu | leaky_relu).
+    """
+
+    @staticmethod
+    def forward(ctx, x: Tensor, mask: Tensor, activation: str, *params: Tensor) -> Tensor:
+        L, K, F = x.shape
+        weights, biases = params[0::2], params[1::2]
+        slots = mask.reshape(L * K).nonzero().squeeze(1)  # [V] valid slots
+        owner = torch.div(slots, K, rounding_mode="floor")  # [V] the sample of each slot
+        rows = x.reshape(L * K, F).index_select(0, slots)  # [V, F] packed inputs
+        V = rows.shape[0]
+        outs = [x.new_empty((V, w.shape[0])) for w in weights]  # [V, H_i] activations
+        pooled = x.new_zeros((L, weights[-1].shape[0]))  # [L, H]
+        for s in range(0, V, CHUNK_ROWS):
+            e = min(s + CHUNK_ROWS, V)
+            h = rows[s:e]
+            for w, b, out in zip(weights, biases, outs, strict=True):
+                h = _activate_(torch.addmm(b, h, w.t(), out=out[s:e]), activation)
+            pooled.index_add_(0, owner[s:e], h)
+        ctx.save_for_backward(rows, owner, *outs, *weights)
+        ctx.activation, ctx.layers = activation, len(weights)
+        return pooled
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_pooled: Tensor):
+        rows, owner, *rest = ctx.saved_tensors
+        n, activation = ctx.layers, ctx.activation
+        outs, weights = rest[:n], rest[n:]
+        grad_w = [torch.zeros_like(w) for w in weights]
+        grad_b = [w.new_zeros(w.shape[0]) for w in weights]
+        for s in range(0, rows.shape[0], CHUNK_ROWS):
+            e = min(s + CHUNK_ROWS, rows.shape[0])
+            g = grad_pooled.index_select(0, owner[s:e])  # [R, H]: d pooled / d psi(x) = 1
+            for i in reversed(range(n)):
+                g = _activation_backward(g, outs[i][s:e], activation)
+                grad_b[i] += g.sum(0)
+                grad_w[i].addmm_(g.t(), outs[i - 1][s:e] if i > 0 else rows[s:e])
+                if i > 0:
+                    g = g @ weights[i]
+        grads = [t for pair in zip(grad_w, grad_b, strict=True) for t in pair]
+        return (None, None, None, *grads)
+
+
+def activation_name(mlp: nn.Sequential) -> str:
+    """The activation of a ``Linear, activation, ...`` stack: tanh | relu | leaky_relu."""
+    act = mlp[1]
+    if isinstance(act, nn.Tanh):
+        return "tanh"
+    if isinstance(act, nn.ReLU):
+        return "relu"
+    if isinstance(act, nn.LeakyReLU) and act.negative_slope == LEAKY_SLOPE:
+        return "leaky_relu"
+    raise ValueError(f"no set kernel for activation {act!r}")
+
+
+def masked_set_sum(x: Tensor, mask: Tensor, mlp: nn.Sequential) -> Tensor:
+    """``sum_k mask * mlp(x)`` over slots: ``x [*L, K, F]``, ``mask [*L, K]`` -> ``[*L, H]``.
+
+    `mlp` is a ``Linear, activation, Linear, activation, ...`` stack (see
+    :func:`crowdexp.rl.networks.mlp`).
+    """
+    params = [p for m in mlp if isinstance(m, nn.Linear) for p in (m.weight, m.bias)]
+    lead = x.shape[:-2]
+    flat_x = x.reshape(-1, *x.shape[-2:])
+    flat_mask = mask.reshape(flat_x.shape[:2])
+    pooled = MaskedSetMLP.apply(flat_x, flat_mask, activation_name(mlp), *params)
+    return pooled.reshape(*lead, pooled.shape[-1])
