@@ -18,10 +18,10 @@ Bad input exits with status 2 and one line naming the key and the allowed values
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from crowdexp.errors import ConfigError
+from crowdexp.jsonio import dumps
 
 COMMANDS = ("train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render")
 
@@ -42,14 +42,14 @@ def cmd_train(args: list[str]) -> int:
     cfg = compose_run(args)
     summaries = train_seeds(cfg, seed_list)
     for s in summaries:
-        print(json.dumps({"run_dir": s["run_dir"], "sampled": s["sampled"]}, default=str))
+        print(dumps({"run_dir": s["run_dir"], "sampled": s["sampled"]}, default=str))
     return 0
 
 
 def cmd_evaluate(args: list[str]) -> int:
     from crowdexp.evaluate import evaluate_main
 
-    print(json.dumps(evaluate_main(args), indent=2, default=str))
+    print(dumps(evaluate_main(args), indent=2, default=str))
     return 0
 
 

@@ -33,6 +33,7 @@ import csv
 import dataclasses
 import itertools
 import json
+import math
 import os
 import time
 from contextlib import contextmanager
@@ -40,6 +41,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.jsonio import dumps
 from crowdexp.sweep import best_overrides, split_options
 
 KINDS = ("train", "evaluate")
@@ -264,7 +266,7 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
         path = Path(out_path)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2, default=str))
+        tmp.write_text(dumps(result, indent=2, default=str))
         os.replace(tmp, path)
         return {"name": name, "status": "done", "seconds": time.time() - t0}
     except Exception as e:  # noqa: BLE001
@@ -338,6 +340,8 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def _metrics(prefix: str, values: dict) -> dict:
+    """Numeric entries, prefixed; ``null`` (a non-finite value in strict JSON) reads as NaN."""
+    values = {k: math.nan if v is None else v for k, v in values.items()}
     return {f"{prefix}{k}": v for k, v in values.items() if isinstance(v, (int, float))}
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.jsonio import dumps
 from crowdexp.rl.networks import ActorCritic
 from crowdexp.rl.ppo import collect_rollout, entropy_coef, ppo_update
 from crowdexp.sim.record import record_episode
@@ -224,7 +225,7 @@ def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
     traj = record_trajectory(env, model_policy(model, "mean"))
     np.savez_compressed(run_dir / "trajectory.npz", **traj)
     tmp = run_dir / "summary.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.write_text(dumps(summary, indent=2, default=str))
     os.replace(tmp, run_dir / "summary.json")
     return summary
 
