@@ -18,7 +18,7 @@ from crowdexp.sim.observations import (
     proprioception,
 )
 from crowdexp.sim.rays import cast_rays
-from crowdexp.sim.scenarios import PRESETS, FixedLayout, make_scenario
+from crowdexp.sim.scenarios import FixedLayout, make_scenario, preset_names
 from crowdexp.sim.world import RADIUS, arena_segments
 
 B, N, P, K = 2, 9, 3, 5
@@ -322,7 +322,7 @@ def test_hybrid_stack_setting():
 
 
 # -------------------------------------------------------------------- shapes on every preset
-@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("preset", preset_names())
 @pytest.mark.parametrize("perception", PERCEPTIONS)
 def test_every_preset_and_model_gives_finite_observations(preset, perception):
     g = torch.Generator().manual_seed(0)

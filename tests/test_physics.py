@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.scenarios import PRESETS, FixedLayout, make_scenario
+from crowdexp.sim.scenarios import FixedLayout, make_scenario, preset_names
 from crowdexp.sim.world import ARENA_HALF, RADIUS
 
 # [m] largest overlap allowed after a decision. Random walks stay within ~2 mm; a crush (the
@@ -97,7 +97,9 @@ def test_done_agents_leave_the_world():
 
 
 SCENARIO_CASES = [
+    ("circle6", {}),
     ("circle12", {}),
+    ("circle12_r4", {}),
     ("circle30", {}),
     ("corridor50", {}),
     ("crossway50", {}),
@@ -134,4 +136,4 @@ def test_invariants_under_random_actions(name, params, dynamics, seed, bias):
 
 
 def test_every_preset_is_covered():
-    assert {c[0] for c in SCENARIO_CASES} >= set(PRESETS)
+    assert {c[0] for c in SCENARIO_CASES} >= set(preset_names())

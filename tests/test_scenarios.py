@@ -1,21 +1,24 @@
 """Scenario presets (SPEC section 2): geometry, seeding, and clear errors for impossible layouts."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.scenarios import PRESETS, SCENARIOS, make_scenario
+from crowdexp.sim.scenarios import SCENARIOS, make_scenario, preset_names
 from crowdexp.sim.world import ARENA_HALF, RADIUS
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
 
 
 def sample(name, batch=4, seed=0, **params):
     return make_scenario(name, **params).sample(batch, torch.Generator().manual_seed(seed))
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", preset_names())
 def test_presets_build_without_overlap(name):
     lay = sample(name)
     point_goals = bool((lay.goal_half < 1).all())  # corridor/crossway groups share a goal box
@@ -128,6 +131,47 @@ def test_impossible_scenarios_are_rejected_at_construction(name, params, words):
         make_scenario(name, **params)
     for w in words:
         assert w in str(e.value)
+
+
+@pytest.mark.parametrize("name", preset_names())
+def test_every_conf_preset_matches_the_command_line(name):
+    from crowdexp.compose import compose_run
+    from crowdexp.config import build_scenario
+
+    assert (CONF / "scenario" / f"{name}.yaml").is_file()
+    ours = make_scenario(name)
+    cli = build_scenario(compose_run([f"scenario={name}"]).scenario)
+    assert type(ours) is type(cli) and vars(ours) == vars(cli)
+    a, b = (s.sample(2, torch.Generator().manual_seed(5)) for s in (ours, cli))
+    assert all(torch.equal(x, y) for x, y in zip(vars(a).values(), vars(b).values(), strict=True))
+
+
+def test_preset_list_is_the_conf_directory():
+    assert preset_names() == sorted(p.stem for p in (CONF / "scenario").glob("*.yaml"))
+    assert {"circle6", "circle12_r4", "circle12", "random20"} <= set(preset_names())
+    assert make_scenario("circle12_r4").radius == 4.0
+    assert make_scenario("random20", pillars=0).n_pillars == 0  # keyword overrides the preset
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_starts_are_never_inside_their_own_goal(seed):
+    # Before the fix ~2 % of random20 agents started inside their goal region (done during the
+    # first decision without moving) and ~1.2 % within 0.5 m of their goal.
+    env = CrowdEnv(make_scenario("random20"), "cart_vel", num_envs=128, seed=seed)
+    env.reset()
+    s = env.state
+    assert ((s.start - s.goal).norm(dim=-1) >= 0.5).all()
+    # the env's own goal test: standing still for one decision must leave everyone not done
+    _, _, done, _ = env.step(torch.zeros(128, 20, 2))
+    assert not done.any()
+
+
+def test_random_start_goal_rule_holds_in_a_crowded_square():
+    # 30 agents in [-2.5, 2.5]^2: many first draws break the rule, the retries must fix it
+    lay = sample("random", batch=64, n_agents=30, half_size=2.5)
+    off = (lay.start - lay.goal).abs()
+    assert (off.max(-1).values > 0.375 + RADIUS).all()
+    assert (off.norm(dim=-1) >= 0.5).all()
 
 
 def test_registry_names():

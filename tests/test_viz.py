@@ -13,7 +13,7 @@ from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import PERCEPTIONS, ObservationConfig, nearest_neighbours
 from crowdexp.sim.rays import cast_rays
-from crowdexp.sim.scenarios import PRESETS, make_scenario
+from crowdexp.sim.scenarios import make_scenario, preset_names
 from crowdexp.sim.world import RADIUS
 from crowdexp.viz.scene import (
     perceived_neighbours,
@@ -37,7 +37,7 @@ def _is_png(path) -> bool:
         return im.format == "PNG" and im.size[0] > 100 and im.size[1] > 100
 
 
-@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("preset", preset_names())
 def test_show_state_every_preset(preset, tmp_path):
     env = _env(preset)
     env.reset(0)

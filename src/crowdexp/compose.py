@@ -8,22 +8,14 @@ the allowed values instead of a composition traceback. Both ``dynamics=polar_vel
 from __future__ import annotations
 
 import dataclasses
-import os
-from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from crowdexp.config import CONF_DIR, GROUPS, RunConfig
+from crowdexp.config import GROUPS, RunConfig
 from crowdexp.errors import ConfigError
+from crowdexp.paths import conf_dir
 
 SCHEMA = "run_schema"
-
-
-def conf_dir() -> Path:
-    path = Path(os.environ.get("CROWDEXP_CONF", CONF_DIR))
-    if not (path / "config.yaml").exists():
-        raise ConfigError(f"no Hydra config found at {path} (set CROWDEXP_CONF)")
-    return path
 
 
 def group_options(group: str) -> list[str]:

@@ -8,7 +8,6 @@ bridge: it composes ``conf/`` with overrides and returns a validated :class:`Run
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.rl.networks import ModelConfig
@@ -18,7 +17,6 @@ from crowdexp.sim.observations import FRAMES, PERCEPTIONS, ObservationConfig
 from crowdexp.sim.reward import RewardConfig
 from crowdexp.sim.scenarios import SCENARIOS, Scenario, make_scenario
 
-CONF_DIR = Path(__file__).resolve().parents[2] / "conf"  # the repository's conf/
 GROUPS = ("scenario", "perception", "frame", "dynamics", "reward", "model", "ppo")
 
 # which ScenarioConfig fields each scenario kind takes

@@ -2,7 +2,9 @@
 
 A scenario is a small class: static blocks (``boxes``) and a seeded ``sample`` that returns a
 :class:`Layout` for ``B`` environments. Names map to classes in :data:`SCENARIOS`; the experiment
-presets (``circle12`` ...) live in :data:`PRESETS`.
+presets (``circle12`` ...) are the Hydra files ``conf/scenario/<name>.yaml``, the one list that
+both the command line (``scenario=<name>``) and :func:`make_scenario` read (with omegaconf only:
+no Hydra in the simulator).
 """
 
 from __future__ import annotations
@@ -11,8 +13,10 @@ import math
 from dataclasses import dataclass
 
 import torch
+from omegaconf import OmegaConf
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.paths import conf_dir
 from crowdexp.sim.world import ARENA_HALF, POINT_GOAL_HALF, RADIUS
 
 MIN_GAP = 2 * RADIUS + 0.05  # minimum centre distance between two start positions [m]
@@ -56,11 +60,18 @@ def _too_close(
     return bad
 
 
-def _rejection_sample(sample, min_dist: float, what: str, fixed: torch.Tensor | None = None):
-    """Draw points with ``sample()`` -> ``[B, n, 2]``, redrawing the ones too close to others."""
+def _rejection_sample(
+    sample, min_dist: float, what: str, fixed: torch.Tensor | None = None, reject=None
+):
+    """Draw points with ``sample()`` -> ``[B, n, 2]``, redrawing the ones too close to others.
+
+    ``reject(pts)`` -> ``[B, n]`` bool, if given, flags more points to redraw (a per-point rule).
+    """
     pts = sample()
     for _ in range(MAX_TRIES):
         bad = _too_close(pts, min_dist, fixed)
+        if reject is not None:
+            bad |= reject(pts)
         if not bad.any():
             return pts
         pts = torch.where(bad[..., None], sample(), pts)
@@ -221,10 +232,17 @@ class Crossway(_TwoGroups):
 
 
 class RandomScenario(Scenario):
-    """Starts and goals uniform in [-S, S]^2, 0.5 m apart from each other and from pillars."""
+    """Starts and goals uniform in [-S, S]^2, 0.5 m apart from each other and from pillars.
+
+    Each goal is also redrawn until its own agent's start lies outside the goal region as the
+    env tests it (the 0.75 m square enlarged by the agent radius, so more than 0.575 m away on
+    some axis, plus ``goal_margin``) and at least ``min_sep`` from it: no agent is done at reset
+    or collects the goal reward without walking.
+    """
 
     name = "random"
     min_sep = 0.5
+    goal_margin = 1e-3  # [m] beyond the enlarged goal region, against float rounding
 
     def __init__(self, n_agents: int, half_size: float = 4.0, pillars: int = 0):
         super().__init__(n_agents)
@@ -249,8 +267,13 @@ class RandomScenario(Scenario):
         def draw():
             return _uniform(g, (batch, n, 2), -s, s)
 
+        def near_own_start(goal):  # [B, n]
+            off = goal - start
+            inside = (off.abs() <= POINT_GOAL_HALF + RADIUS + self.goal_margin).all(-1)
+            return inside | (off.norm(dim=-1) < self.min_sep)
+
         start = _rejection_sample(draw, self.min_sep, "starts", pillars)
-        goal = _rejection_sample(draw, self.min_sep, "goals", pillars)
+        goal = _rejection_sample(draw, self.min_sep, "goals", pillars, near_own_start)
         heading = _uniform(g, (batch, n), -math.pi, math.pi)
         half = torch.full((batch, n, 2), POINT_GOAL_HALF)
         return Layout(start, heading, goal, half, pillars)
@@ -290,21 +313,27 @@ SCENARIOS: dict[str, type[Scenario]] = {
     c.name: c for c in (Circle, Corridor, Crossway, RandomScenario)
 }
 
-PRESETS: dict[str, tuple[str, dict]] = {
-    "circle12": ("circle", {"n_agents": 12, "radius": 6.0}),
-    "circle30": ("circle", {"n_agents": 30, "radius": 6.0}),
-    "corridor50": ("corridor", {"n_agents": 50}),
-    "crossway50": ("crossway", {"n_agents": 50}),
-    "random20": ("random", {"n_agents": 20, "pillars": 18}),
-}
+
+def preset_names() -> list[str]:
+    """Names of the scenario presets: the files ``conf/scenario/<name>.yaml``."""
+    return sorted(p.stem for p in (conf_dir() / "scenario").glob("*.yaml"))
+
+
+def preset(name: str) -> tuple[str, dict]:
+    """(kind, parameters) of the preset ``conf/scenario/<name>.yaml`` (its ``scenario`` node)."""
+    node = OmegaConf.load(conf_dir() / "scenario" / f"{name}.yaml").get("scenario")
+    params = dict(OmegaConf.to_container(node, resolve=True))
+    params.pop("name", None)
+    return params.pop("kind"), params
 
 
 def make_scenario(kind: str, **params) -> Scenario:
-    """Build a scenario by class name (``circle``) with its parameters; a preset name also works."""
-    if kind in PRESETS:
-        base_kind, base = PRESETS[kind]
+    """Build a scenario by class name (``circle``) with its parameters, or by preset name
+    (``circle12``, any ``conf/scenario/*.yaml``; ``params`` override the preset's values)."""
+    if kind not in SCENARIOS and kind in preset_names():
+        base_kind, base = preset(kind)
         return make_scenario(base_kind, **{**base, **params})
-    check_choice("scenario", kind, list(SCENARIOS) + list(PRESETS))
+    check_choice("scenario", kind, list(SCENARIOS) + preset_names())
     try:
         return SCENARIOS[kind](**params)
     except TypeError as e:
