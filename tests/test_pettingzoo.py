@@ -3,17 +3,22 @@
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from pettingzoo.test import parallel_api_test, parallel_seed_test
+from pettingzoo import AECEnv
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from crowdexp.errors import ConfigError
+from crowdexp.sim import crowd_v0
+from crowdexp.sim.dynamics import make_dynamics
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import PERCEPTIONS, ObservationConfig
-from crowdexp.sim.pettingzoo_env import CrowdParallelEnv
+from crowdexp.sim.pettingzoo_env import ACTION_BOUND, CrowdParallelEnv
 from crowdexp.sim.scenarios import FixedLayout, make_scenario
+from crowdexp.sim.world import V_MAX
 
 MAX_STEPS = 12
 
@@ -144,3 +149,78 @@ def test_spaces_and_state():
     assert frame.min() < 128  # something was drawn
     with pytest.raises(ConfigError):
         _small(render_mode="human")
+
+
+# ------------------------------------------------------------ versioned module, names, bounds
+def test_scenario_name_is_accepted():
+    env = CrowdParallelEnv("circle12", max_steps=MAX_STEPS)
+    assert env.possible_agents == [f"agent_{i}" for i in range(12)]
+    obs, _ = env.reset(seed=0)
+    assert set(obs) == set(env.possible_agents)
+    ref = CrowdParallelEnv(make_scenario("circle12"), max_steps=MAX_STEPS)
+    np.testing.assert_array_equal(ref.reset(seed=0)[0]["agent_3"]["self"], obs["agent_3"]["self"])
+    with pytest.raises(ConfigError, match="circle12"):
+        CrowdParallelEnv("circle13")
+
+
+def test_versioned_parallel_env_passes_the_api_test():
+    env = crowd_v0.parallel_env(scenario="circle6", max_steps=MAX_STEPS)
+    assert isinstance(env, CrowdParallelEnv) and env.metadata["name"] == "crowd_v0"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        parallel_api_test(env, num_cycles=50)
+
+
+@pytest.mark.parametrize("scenario", ["circle6", "arrival"])
+def test_versioned_aec_env_passes_the_api_test(scenario):
+    layout = _arrival_layout() if scenario == "arrival" else scenario
+    env = crowd_v0.env(scenario=layout, max_steps=MAX_STEPS)
+    assert isinstance(env, AECEnv)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # the two soft notes that any Dict observation space draws from the AEC test
+        warnings.filterwarnings("ignore", "Observation is not a NumPy array")
+        warnings.filterwarnings("ignore", "Observation space for each agent probably")
+        api_test(env, num_cycles=60)
+    env.reset(seed=1)
+    for agent in env.agent_iter():  # the standard AEC loop runs to the end of the episode
+        _, _, term, trunc, _ = env.last()
+        env.step(None if term or trunc else env.action_space(agent).sample())
+    assert env.agents == []
+
+
+def test_action_space_is_bounded_and_covers_the_dynamics():
+    env = _small()
+    space = env.action_space("agent_0")
+    assert np.isfinite(space.low).all() and np.isfinite(space.high).all()
+    assert (space.low == -ACTION_BOUND).all() and (space.high == ACTION_BOUND).all()
+    assert space.contains(space.sample())
+    # the box's edge saturates tanh: every dynamics reaches its full command to within 0.01 %
+    edge = torch.tensor([[[ACTION_BOUND, ACTION_BOUND]]])
+    assert np.tanh(ACTION_BOUND) > 0.9999
+    assert make_dynamics("polar_vel").command(edge)[..., 1].item() > 0.9999 * V_MAX
+    along_x = torch.tensor([[[ACTION_BOUND, 0.0]]])
+    assert make_dynamics("cart_vel").command(along_x).norm().item() > 0.9999 * V_MAX
+
+
+def test_actions_outside_the_box_are_squashed_not_rejected():
+    # cart_vel from rest: a = (50, 0) and a = (5, 0) both walk at ~2 m/s for one decision
+    layout = FixedLayout(start=[[0.0, 0.0]], goal=[[5.0, 5.0]])
+    far = CrowdParallelEnv(layout, "cart_vel")
+    edge = CrowdParallelEnv(layout, "cart_vel")
+    far.reset(seed=0)
+    edge.reset(seed=0)
+    far.step({"agent_0": np.array([50.0, 0.0], np.float32)})
+    edge.step({"agent_0": np.array([ACTION_BOUND, 0.0], np.float32)})
+    x_far, x_edge = far.state()[0, 0], edge.state()[0, 0]
+    assert x_far == pytest.approx(2.0 / 12, rel=1e-6)  # tanh(50) = 1: the unclipped value
+    assert x_edge == pytest.approx(x_far, rel=2e-4)  # clipping to the box: immaterial
+
+
+def test_readme_pettingzoo_example_runs():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = [b.split("```")[0] for b in readme.split("```python\n")[1:]]
+    (code,) = [b for b in blocks if "crowd_v0.parallel_env" in b]
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)  # the reset/step loop to the episode's end
+    assert scope["env"].agents == [] and set(scope["rewards"]) <= set(scope["env"].possible_agents)

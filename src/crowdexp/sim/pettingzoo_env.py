@@ -3,7 +3,19 @@
 One agent id per pedestrian (``agent_0`` ...). An agent that reaches its goal is terminated and
 leaves ``agents`` after that step; when ``max_steps`` decisions have been taken, every remaining
 agent is truncated. Observations are per-agent dicts of float32 numpy arrays with the keys and
-shapes of :attr:`CrowdEnv.observation_shapes`; actions are 2 unbounded floats (SPEC section 3).
+shapes of :attr:`CrowdEnv.observation_shapes`.
+
+Actions are 2 floats that the dynamics squash with tanh (SPEC section 3). The action space is the
+finite box ``[-ACTION_BOUND, ACTION_BOUND]^2`` = [-5, 5]^2, so that clipping wrappers and
+SuperSuit-style pipelines have a range to work with: tanh(5) = 0.99991, so inside the box every
+command is reachable to within 0.01 % (a speed of 1.9998 of the 2 m/s maximum, 4.9995 of the
+5 m/s^2 acceleration, 0.9999 of the 1 degree per substep turn; the radial tanh of the Cartesian
+models reaches |u| = tanh(5) in every direction, since the disc of radius 5 lies in the box).
+Clipping to the box therefore changes nothing material. The env itself does not clip: a value
+outside the box is accepted and squashed as SPEC 3 says, exactly like the batched
+:class:`CrowdEnv` that training uses.
+
+:mod:`crowdexp.sim.crowd_v0` is the versioned PettingZoo entry point (``parallel_env``, ``env``).
 """
 
 from __future__ import annotations
@@ -19,8 +31,10 @@ from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.reward import RewardConfig
-from crowdexp.sim.scenarios import Scenario
+from crowdexp.sim.scenarios import Scenario, make_scenario
 from crowdexp.sim.world import T_MAX
+
+ACTION_BOUND = 5.0  # the action box is [-5, 5]^2: tanh(5) = 0.99991 (see the module docstring)
 
 # Value ranges of the observation entries (for the Box spaces); the rest are unbounded.
 _BOUNDS = {"neighbour_mask": (0.0, 1.0), "rays": (0.0, 1.0)}
@@ -38,7 +52,8 @@ class CrowdParallelEnv(ParallelEnv):
     """PettingZoo parallel API for one crowd environment.
 
     Args:
-        scenario: where agents start and where they go.
+        scenario: where agents start and where they go: a :class:`Scenario`, or a preset or
+            scenario name for :func:`make_scenario` (``"circle12"``, any ``conf/scenario`` name).
         dynamics: action model name (``cart_vel``, ``cart_acc``, ``polar_vel``, ``polar_acc``).
         observation: frame and perception model (default egocentric ``agents``).
         reward: reward coefficients (default SPEC section 6).
@@ -46,12 +61,13 @@ class CrowdParallelEnv(ParallelEnv):
         seed: seed of the layout generator; ``reset(seed=...)`` reseeds it.
         render_mode: None or ``"rgb_array"`` (a picture of the scene as ``[H, W, 3]`` uint8).
 
-    Actions missing from the dict passed to :meth:`step` count as zero; ids that are not in
+    Actions lie in ``Box(-5, 5, (2,))`` (values outside are accepted and squashed, not clipped);
+    actions missing from the dict passed to :meth:`step` count as zero; ids that are not in
     ``possible_agents`` raise ``KeyError``. Actions of agents already done are ignored.
     """
 
     metadata = {
-        "name": "crowdexp_v0",
+        "name": "crowd_v0",
         "render_modes": ["rgb_array"],
         "render_fps": 12,
         "is_parallelizable": True,
@@ -59,7 +75,7 @@ class CrowdParallelEnv(ParallelEnv):
 
     def __init__(
         self,
-        scenario: Scenario,
+        scenario: Scenario | str = "circle12",
         dynamics: str = "polar_vel",
         observation: ObservationConfig | None = None,
         reward: RewardConfig | None = None,
@@ -69,6 +85,8 @@ class CrowdParallelEnv(ParallelEnv):
     ):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ConfigError(f"render_mode={render_mode!r} is not known; allowed: 'rgb_array'")
+        if isinstance(scenario, str):
+            scenario = make_scenario(scenario)
         self.env = CrowdEnv(
             scenario, dynamics, num_envs=1, reward=reward, observation=observation,
             max_steps=max_steps, seed=seed,
@@ -82,7 +100,8 @@ class CrowdParallelEnv(ParallelEnv):
             a: _observation_space(self.env.observation_shapes) for a in self.possible_agents
         }
         self.action_spaces = {
-            a: spaces.Box(-np.inf, np.inf, (2,), dtype=np.float32) for a in self.possible_agents
+            a: spaces.Box(-ACTION_BOUND, ACTION_BOUND, (2,), dtype=np.float32)
+            for a in self.possible_agents
         }
 
     def observation_space(self, agent: str) -> spaces.Dict:
