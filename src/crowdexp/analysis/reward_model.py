@@ -9,10 +9,21 @@ with T = min(T_max, ceil(d / (v dt))). Interpretations made here:
 - ceil() is taken with a 1e-9 tolerance so that float noise (8 / (2 / 12) = 48.000000000000007)
   does not add a step; the agent arrives iff ceil(d / (v dt)) <= T_max.
 - Walk energy (SPEC 7) is E(v) dt summed over the T steps walked, E = e_s + e_w v^2, undiscounted.
-- Energy-based reward (d): the SPEC 6 energy option replaces R_v and R_t by -E dt, so the goal and
-  progress terms stay: gamma^T c_g [arrived] + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt). Its
-  optimum is searched over the speed grid plus v = 0 (standing still: never arrives, T = T_max,
-  no progress, pays e_s dt per step).
+- Energy-based reward (d), the SPEC form and headline (``energy_reward``): the energy term alone,
+  -sum_{i=0}^{T} gamma^i E(v) dt, with no goal, progress or other term. Like R(v) the sum has
+  T + 1 terms as written (``energy_terms="T+1"``), so at gamma = 1 it is -(T + 1) E(v) dt, one
+  step more than the walk energy, and its optimum lies a little below sqrt(e_s / e_w);
+  ``energy_terms="T"`` sums i = 0..T-1, the T steps walked, which makes gamma = 1 exactly minus
+  the walk energy. Optima are searched over the speed grid plus v = 0 (standing still: never
+  arrives, T = T_max, pays e_s dt per step).
+- The second, labelled variant (``energy_goal_progress_reward``) is what the SPEC 6 energy option
+  pays: -E dt replaces R_v and R_t while the goal and progress terms stay,
+  gamma^T c_g [arrived] + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt) (always T + 1 terms).
+- energy_reward_gamma_switch: the energy term alone never pays for arriving, so when discounting
+  makes the T_max standing steps cheaper than any walk, v* of (d) jumps from a walking speed to
+  v = 0. The key is the smallest gamma (bisection to gamma_tol) at which v* still walks to the
+  goal; below it v* = 0. Bisection assumes one switch: the tests check it on a gamma grid. None
+  in the JSON when v* does not walk even at gamma = 1.
 - Normalisation is min-max to [0, 1] (a constant curve maps to 0); for (b) over 1 < v < 2
   (strict, configurable), for (a) over the whole plotted speed grid.
 - Grids: speeds from v_min to v_max with step <= v_step (both ends included); ties in argmax go
@@ -26,7 +37,6 @@ with T = min(T_max, ceil(d / (v dt))). Interpretations made here:
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -36,7 +46,8 @@ import numpy as np
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, check_choice
+from crowdexp.jsonio import dumps
 
 _EPS = 1e-9
 
@@ -68,11 +79,26 @@ class RewardModelParams:
     vmax_band_steps: int = 1  # v* counts as v_max if it needs <= this many more steps than v_max
     cv_plot_max: float = 1.5  # upper end of the c_v axis of figure (c)
     ce_values: list[float] = field(default_factory=lambda: [1.0, 1.5, 2.0, 3.0])  # (c) c_e curves
-    gammas: list[float] = field(default_factory=lambda: [0.9, 0.95, 0.99, 0.999])  # (c), (d)
-    out_dir: str = "results/figures"  # where figures and reward_model.json are written
+    gammas: list[float] = field(default_factory=lambda: [0.9, 0.95, 0.99, 0.999, 1.0])  # (c), (d)
+    ce_gamma_panel: float = 2.0  # c_e of the gamma panel of (c) (at c_e = 1 gamma changes nothing)
+    energy_terms: str = "T+1"  # (d) sums i = 0..T ("T+1", as written) or the T walked steps ("T")
+    gamma_tol: float = 1e-6  # bisection tolerance of energy_reward_gamma_switch
+    d_gamma_min: float = 0.9  # lower end of the v*-versus-gamma curve of (d)
+    d_gamma_step: float = 0.0005  # gamma step (or finer) of that curve
+    out_dir: str = "results/figures"  # where figures, CSV data and reward_model.json are written
 
 
-HEADLINE_KEYS = ("ce_opt", "v_opt", "v_opt_ce2", "cv_threshold", "energy_reward_opt_v")
+HEADLINE_KEYS = (
+    "ce_opt",
+    "v_opt",
+    "v_opt_ce2",
+    "cv_threshold",
+    "energy_reward_opt_v",  # (d), SPEC form: the energy term alone, at gamma
+    "energy_reward_opt_v_gamma1",  # (d), SPEC form, at gamma = 1
+    "energy_reward_gamma_switch",  # (d): below this gamma v* = 0 (standing still)
+    "energy_goal_progress_reward_opt_v",  # (d) variant with goal and progress terms, at gamma
+)
+ENERGY_TERMS = ("T+1", "T")
 
 
 def _grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -131,7 +157,17 @@ def walk_energy(v, p: RewardModelParams):
 
 
 def energy_reward(v, p: RewardModelParams):
-    """Discounted energy-based reward: goal + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt)."""
+    """(d), SPEC form: the energy term alone, -sum_{i=0}^{T} gamma^i E(v) dt (vectorised).
+
+    T + 1 terms with ``energy_terms="T+1"`` (as written), T terms with ``"T"``.
+    """
+    v = np.asarray(v, dtype=float)
+    n_terms = walk_steps(v, p) + (1 if p.energy_terms == "T+1" else 0)
+    return _out(-_disc_sum(n_terms, p.gamma) * (p.e_s + p.e_w * v**2) * p.dt)
+
+
+def energy_goal_progress_reward(v, p: RewardModelParams):
+    """(d) variant, the SPEC 6 energy option: goal + sum_{i=0}^{T} gamma^i (c_p v dt - E(v) dt)."""
     v = np.asarray(v, dtype=float)
     per_step = (p.c_p * v - (p.e_s + p.e_w * v**2)) * p.dt
     return _out(_goal(v, p) + _disc_sum(walk_steps(v, p) + 1, p.gamma) * per_step)
@@ -193,8 +229,33 @@ def cv_threshold(p: RewardModelParams) -> float:
 
 
 def energy_reward_opt_v(p: RewardModelParams) -> float:
+    """v* of (d), SPEC form, over the speed grid plus v = 0 (ties: the slowest)."""
     v = speed_grid(p, include_zero=True)
     return float(v[np.argmax(energy_reward(v, p))])
+
+
+def energy_goal_progress_reward_opt_v(p: RewardModelParams) -> float:
+    """v* of the (d) variant with goal and progress terms, over the grid plus v = 0."""
+    v = speed_grid(p, include_zero=True)
+    return float(v[np.argmax(energy_goal_progress_reward(v, p))])
+
+
+def energy_reward_gamma_switch(p: RewardModelParams) -> float:
+    """Smallest gamma at which v* of (d) walks to the goal (below it v* = 0), or nan.
+
+    Bisection on gamma in (0, 1] to ``gamma_tol``; the predicate is "v* arrives within T_max".
+    """
+
+    def walks(gamma: float) -> bool:
+        return bool(arrives(energy_reward_opt_v(replace(p, gamma=gamma)), p))
+
+    if not walks(1.0):
+        return math.nan
+    lo, hi = 0.0, 1.0  # walks(hi) holds; at gamma -> 0 only E(v) dt of step 0 counts: v = 0
+    while hi - lo > p.gamma_tol:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if walks(mid) else (mid, hi)
+    return hi
 
 
 def headline(p: RewardModelParams) -> dict:
@@ -204,20 +265,92 @@ def headline(p: RewardModelParams) -> dict:
         "v_opt_ce2": optimal_speed(replace(p, c_e=2.0)),
         "cv_threshold": cv_threshold(p),
         "energy_reward_opt_v": energy_reward_opt_v(p),
+        "energy_reward_opt_v_gamma1": energy_reward_opt_v(replace(p, gamma=1.0)),
+        "energy_reward_gamma_switch": energy_reward_gamma_switch(p),
+        "energy_goal_progress_reward_opt_v": energy_goal_progress_reward_opt_v(p),
     }
 
 
-def make_figures(p: RewardModelParams) -> list[Path]:
-    """Write reward_model_{a,b,c,d}.png into p.out_dir; return their paths."""
+def _g(x: float) -> str:
+    return f"{x:g}"
+
+
+def cv_plot_grid(p: RewardModelParams) -> np.ndarray:
+    return _grid(0.0, p.cv_plot_max, p.cv_plot_max / 300)
+
+
+def d_gamma_grid(p: RewardModelParams) -> np.ndarray:
+    return _grid(p.d_gamma_min, 1.0, p.d_gamma_step)
+
+
+def figure_data(p: RewardModelParams) -> dict[str, dict[str, np.ndarray]]:
+    """The curves of figures (a)-(d): {table name: {column: values}}, one CSV file each.
+
+    - ``a``: per speed v, R(v) at c_e = 1 and 2, minus the walk energy, and each normalised.
+    - ``b``: per c_e, the normalised MSE of (b).
+    - ``c``: per c_v, v* for each c_e of ``ce_values`` (at gamma) and for each gamma of
+      ``gammas`` (at c_e = ``ce_gamma_panel``).
+    - ``d``: per speed v (0 included), (d) in SPEC form and the goal + progress variant, per gamma.
+    - ``d_opt``: per gamma (``d_gamma_min``..1), v* of both forms of (d).
+    """
+    v = speed_grid(p)
+    r1, r2 = (reward(v, replace(p, c_e=c)) for c in (1.0, 2.0))
+    neg_e = -walk_energy(v, p)
+    a = {"v": v, "reward_ce1": r1, "reward_ce2": r2, "neg_walk_energy": neg_e}
+    a |= {f"{k}_norm": normalise(a[k]) for k in ("reward_ce1", "reward_ce2", "neg_walk_energy")}
+    ces, mses = mse_curve(p)
+    c_vs = cv_plot_grid(p)
+    c = {"c_v": c_vs}
+    for c_e in p.ce_values:
+        c[f"v_star_ce{_g(c_e)}_gamma{_g(p.gamma)}"] = optimal_speed_vs_cv(c_vs, replace(p, c_e=c_e))
+    for g in p.gammas:
+        q = replace(p, gamma=g, c_e=p.ce_gamma_panel)
+        c[f"v_star_ce{_g(p.ce_gamma_panel)}_gamma{_g(g)}"] = optimal_speed_vs_cv(c_vs, q)
+    v0 = speed_grid(p, include_zero=True)
+    d = {"v": v0}
+    for g in p.gammas:
+        d[f"energy_reward_gamma{_g(g)}"] = energy_reward(v0, replace(p, gamma=g))
+    for g in p.gammas:
+        d[f"energy_goal_progress_reward_gamma{_g(g)}"] = energy_goal_progress_reward(
+            v0, replace(p, gamma=g)
+        )
+    gammas = d_gamma_grid(p)
+    d_opt = {
+        "gamma": gammas,
+        "energy_reward_opt_v": np.array([energy_reward_opt_v(replace(p, gamma=g)) for g in gammas]),
+        "energy_goal_progress_reward_opt_v": np.array(
+            [energy_goal_progress_reward_opt_v(replace(p, gamma=g)) for g in gammas]
+        ),
+    }
+    return {"a": a, "b": {"c_e": ces, "mse": mses}, "c": c, "d": d, "d_opt": d_opt}
+
+
+def write_data(p: RewardModelParams, data: dict) -> dict[str, Path]:
+    """Write each table of :func:`figure_data` as ``reward_model_<name>.csv`` into p.out_dir."""
+    out = Path(p.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name, cols in data.items():
+        path = out / f"reward_model_{name}.csv"
+        table = np.column_stack([np.asarray(x, dtype=float) for x in cols.values()])
+        np.savetxt(path, table, fmt="%.10g", delimiter=",", header=",".join(cols), comments="")
+        paths[name] = path
+    return paths
+
+
+def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
+    """Write reward_model_{a,b,c,d}.png into p.out_dir (from ``data``, else computed); return
+    their paths."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import seaborn as sns
 
+    data = figure_data(p) if data is None else data
     out = Path(p.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    v, paths = speed_grid(p), []
+    paths = []
 
     def save(fig, name):
         fig.tight_layout()
@@ -226,16 +359,17 @@ def make_figures(p: RewardModelParams) -> list[Path]:
         paths.append(out / name)
 
     with sns.axes_style("whitegrid"), sns.plotting_context("notebook"):
+        a = data["a"]
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for c_e in (1.0, 2.0):
-            ax.plot(v, normalise(reward(v, replace(p, c_e=c_e))), label=f"reward, $c_e$={c_e:g}")
-        ax.plot(v, normalise(-walk_energy(v, p)), "k--", label="negative energy")
+        for c_e in (1, 2):
+            ax.plot(a["v"], a[f"reward_ce{c_e}_norm"], label=f"reward, $c_e$={c_e}")
+        ax.plot(a["v"], a["neg_walk_energy_norm"], "k--", label="negative energy")
         ax.set(xlabel="speed v (m/s)", ylabel="normalised value (0-1)")
         ax.set_title("(a) Normalised reward and negative walk energy")
         ax.legend()
         save(fig, "reward_model_a.png")
 
-        ces, mses = mse_curve(p)
+        ces, mses = data["b"]["c_e"], data["b"]["mse"]
         i = int(np.argmin(mses))
         fig, ax = plt.subplots(figsize=(7, 4.5))
         ax.plot(ces, mses)
@@ -245,45 +379,59 @@ def make_figures(p: RewardModelParams) -> list[Path]:
         ax.legend()
         save(fig, "reward_model_b.png")
 
-        c_vs = _grid(0.0, p.cv_plot_max, p.cv_plot_max / 300)
+        c = data["c"]
         thr = cv_threshold(p)
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
         for c_e in p.ce_values:
-            axes[0].plot(c_vs, optimal_speed_vs_cv(c_vs, replace(p, c_e=c_e)), label=f"{c_e:g}")
+            axes[0].plot(c["c_v"], c[f"v_star_ce{_g(c_e)}_gamma{_g(p.gamma)}"], label=_g(c_e))
         if math.isfinite(thr):
             axes[0].axvline(thr, color="grey", ls=":", label=f"threshold {thr:.3f}")
         axes[0].legend(title="$c_e$")
         axes[0].set_title(f"(c) v* vs $c_v$ ($\\gamma$={p.gamma:g})")
         for g in p.gammas:
-            axes[1].plot(c_vs, optimal_speed_vs_cv(c_vs, replace(p, gamma=g)), label=f"{g:g}")
+            axes[1].plot(c["c_v"], c[f"v_star_ce{_g(p.ce_gamma_panel)}_gamma{_g(g)}"], label=_g(g))
         axes[1].legend(title="$\\gamma$")
-        axes[1].set_title(f"(c) v* vs $c_v$ ($c_e$={p.c_e:g})")
+        axes[1].set_title(f"(c) v* vs $c_v$ ($c_e$={p.ce_gamma_panel:g})")
         axes[0].set_ylabel("reward-optimal speed v* (m/s)")
         for ax in axes:
             ax.set_xlabel("comfort weight $c_v$")
         save(fig, "reward_model_c.png")
 
-        v0 = speed_grid(p, include_zero=True)
-        fig, ax = plt.subplots(figsize=(7, 4.5))
-        for g in p.gammas:
-            q = replace(p, gamma=g)
-            er = energy_reward(v0, q)
-            i = int(np.argmax(er))
-            (line,) = ax.plot(v0, er, label=f"$\\gamma$={g:g}: v*={v0[i]:.3f}")
-            ax.plot(v0[i], er[i], "o", color=line.get_color())
-        ax.set(xlabel="speed v (m/s)", ylabel="discounted energy-based reward")
-        ax.set_title("(d) Energy-based reward (goal + progress - E dt)")
-        ax.legend()
+        d, d_opt = data["d"], data["d_opt"]
+        fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
+        panels = (
+            ("energy_reward", "(d) $-\\sum_{i=0}^{T} \\gamma^i E(v)\\,dt$ (energy term alone)"),
+            ("energy_goal_progress_reward", "(d, variant) goal + progress $-$ E dt"),
+        )
+        for ax, (key, title) in zip(axes, panels, strict=False):
+            for g in p.gammas:
+                y = d[f"{key}_gamma{_g(g)}"]
+                i = int(np.argmax(y))
+                (line,) = ax.plot(d["v"], y, label=f"$\\gamma$={g:g}: v*={d['v'][i]:.3f}")
+                ax.plot(d["v"][i], y[i], "o", color=line.get_color())
+            ax.set(xlabel="speed v (m/s)", ylabel="discounted reward", title=title)
+            ax.legend(fontsize="small")
+        ax = axes[2]
+        ax.plot(d_opt["gamma"], d_opt["energy_reward_opt_v"], label="energy term alone (SPEC)")
+        ax.plot(d_opt["gamma"], d_opt["energy_goal_progress_reward_opt_v"], "--",
+                label="goal + progress - E dt")  # fmt: skip
+        switch = energy_reward_gamma_switch(p)
+        if math.isfinite(switch):
+            ax.axvline(switch, color="grey", ls=":", label=f"switch $\\gamma$={switch:.4f}")
+        ax.set(xlabel="discount $\\gamma$", ylabel="optimal speed v* (m/s)")
+        ax.set_title("(d) optimum vs $\\gamma$ (v* = 0: standing still)")
+        ax.legend(fontsize="small")
         save(fig, "reward_model_d.png")
     return paths
 
 
-def write_json(p: RewardModelParams, head: dict) -> tuple[Path, str]:
-    """Write reward_model.json (headline numbers + parameters); return its path and text."""
-    doc = {
-        k: (None if isinstance(x, float) and not math.isfinite(x) else x) for k, x in head.items()
-    }
-    text = json.dumps({**doc, "params": asdict(p)}, indent=2)
+def write_json(
+    p: RewardModelParams, head: dict, data_files: dict[str, Path] | None = None
+) -> tuple[Path, str]:
+    """Write reward_model.json (headline numbers, the CSV file of each figure's curves, the
+    parameters) as strict JSON (nan -> null); return its path and text."""
+    files = {k: Path(x).name for k, x in (data_files or {}).items()}
+    text = dumps({**head, "data_files": files, "params": asdict(p)}, indent=2)
     path = Path(p.out_dir) / "reward_model.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text + "\n")
@@ -308,7 +456,12 @@ def validate(p: RewardModelParams) -> None:
         ("window_min", p.window_min < p.window_max, "< window_max"),
         ("gammas", all(0 < g <= 1 for g in p.gammas), "all in (0, 1]"),
         ("ce_values", all(c > 0 for c in p.ce_values), "all > 0"),
+        ("ce_gamma_panel", p.ce_gamma_panel > 0, "> 0"),
+        ("gamma_tol", 0 < p.gamma_tol < 0.1, "in (0, 0.1)"),
+        ("d_gamma_min", 0 < p.d_gamma_min < 1, "in (0, 1)"),
+        ("d_gamma_step", p.d_gamma_step > 0, "> 0"),
     ]
+    check_choice("energy_terms", p.energy_terms, ENERGY_TERMS)
     for key, ok, rule in checks:
         if not ok:
             raise ConfigError(f"{key}={getattr(p, key)!r} is invalid: must be {rule}")
@@ -342,7 +495,10 @@ def parse_params(overrides: list[str]) -> RewardModelParams:
 
 
 def main(args: list[str]) -> int:
-    """`crowdexp analyze reward-model [key=value ...] [--json] [--no-figures]`."""
+    """`crowdexp analyze reward-model [key=value ...] [--json] [--no-figures]`.
+
+    Always writes reward_model.json and the CSV curves; the PNG figures unless --no-figures.
+    """
     flags = {a for a in args if a.startswith("--")}
     unknown = flags - {"--json", "--no-figures"}
     if unknown:
@@ -351,13 +507,18 @@ def main(args: list[str]) -> int:
         )
     p = parse_params([a for a in args if not a.startswith("--")])
     head = headline(p)
-    figs = [] if "--no-figures" in flags else make_figures(p)
-    path, text = write_json(p, head)
+    data = figure_data(p)
+    csvs = write_data(p, data)
+    figs = [] if "--no-figures" in flags else make_figures(p, data)
+    path, text = write_json(p, head, csvs)
     if "--json" in flags:
         print(text)
     else:
         nums = ", ".join(f"{k}={head[k]:.4g}" for k in HEADLINE_KEYS)
-        print(f"reward model: {nums}; wrote {path} and {len(figs)} figures to {p.out_dir}")
+        print(
+            f"reward model: {nums}; wrote {path}, {len(csvs)} CSV files and {len(figs)} figures "
+            f"to {p.out_dir}"
+        )
     return 0
 
 
