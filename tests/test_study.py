@@ -2,8 +2,10 @@
 
 import csv
 import os
+import shutil
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
@@ -25,7 +27,7 @@ def runs_of(name: str, *args: str, **opts):
 
 def test_presets_expand_to_the_spec_grids(tmp_path):
     assert group_options("experiment") == ["all_scenarios", "collision", "exponent",
-                                           "mean_vs_sampling"]  # fmt: skip
+                                           "mean_vs_sampling", "study_small"]  # fmt: skip
     runs = runs_of("all_scenarios", out_root=str(tmp_path))
     assert len(runs) == 4 * 3 * 4 * 3 * 8  # scenarios x perceptions x dynamics x frames x seeds
     assert len({r.run_dir for r in runs}) == len(runs)
@@ -143,3 +145,41 @@ def test_tiny_grid_through_a_dask_cluster_skips_finished_runs(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "1 runs: 1 finished already, 0 to run" in out
     assert Path(table).exists()
+
+
+def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
+    # the reduced study on a tiny budget: two cells of two grids, then its figures
+    results, out = tmp_path / "results", tmp_path / "out"
+    args = ["experiment=study_small", f"results={results}", f"out_root={out}", "seeds=1",
+            "grids=pairs,collision", "dynamics=polar_vel", "frame=egocentric,absolute",
+            "reward.c_c=0,0.05", "n_jobs=1", *TINY]  # fmt: skip
+    assert main(["run", *args]) == 0
+    final = pd.read_csv(results / "final.csv")
+    # pairs: 2 frames; collision: 2 values, of which c_c=0.05 is the pairs' egocentric run
+    assert sorted(final["run"]) == [
+        "collision/reward.c_c=0.05/seed0",
+        "collision/reward.c_c=0/seed0",
+        "pairs/polar_vel/absolute/seed0",
+        "pairs/polar_vel/egocentric/seed0",
+    ]
+    for mode in ("mean_action", "sampled"):
+        for m in ("reward", "energy", "efficiency", "success_rate", "contacts_per_agent"):
+            assert final[f"{mode}.{m}"].notna().all()
+    trained = list(out.rglob("summary.json"))
+    assert len(trained) == 3  # the shared run was trained once
+    curves = pd.read_parquet(results / "curves.parquet")
+    assert set(curves["run"]) == set(final["run"]) and len(curves) == 4  # 1 iteration each
+    # a fresh machine: no outputs/, the committed table says the runs are done
+    shutil.rmtree(out)
+    capsys.readouterr()
+    assert main(["run", *args]) == 0
+    assert "4 finished already, 0 to run" in capsys.readouterr().out
+    assert not out.exists() or not list(out.rglob("summary.json"))
+    # figures and findings from the tables alone
+    figs = tmp_path / "figs"
+    assert main(["analyze", "study", f"results={results}", f"out={figs}"]) == 0
+    for name in ("pairs.png", "collision.png", "mean_vs_sampling.png", "curves_pairs.png",
+                 "curves_collision.png", "findings.md"):  # fmt: skip
+        assert (figs / name).stat().st_size > 0, name
+    text = (figs / "findings.md").read_text()
+    assert "| polar_vel | egocentric |" in text and "reward.c_c" in text

@@ -9,6 +9,7 @@
     crowdexp bench [what=sim|ppo|baselines|all] [quick=true]
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
+    crowdexp analyze study [results=results/study_small]    # figures from committed tables
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 
@@ -67,8 +68,12 @@ def cmd_show(args: list[str]) -> int:
 
 
 def cmd_analyze(args: list[str]) -> int:
-    if not args or args[0] != "reward-model":
-        raise ConfigError("analyze: unknown analysis; allowed values: reward-model")
+    if not args or args[0] not in ("reward-model", "study"):
+        raise ConfigError("analyze: unknown analysis; allowed values: reward-model, study")
+    if args[0] == "study":
+        from crowdexp.analysis.study_figures import study_main
+
+        return study_main(args[1:])
     from crowdexp.analysis.reward_model import main
 
     return main(args[1:])

@@ -47,7 +47,7 @@ from crowdexp.sweep import best_overrides, split_options
 KINDS = ("train", "evaluate")
 BACKENDS = ("loky", "threading", "dask")
 PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides", "grids",
-               "source", "episodes")  # fmt: skip
+               "source", "episodes", "results")  # fmt: skip
 CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
 
 
@@ -67,6 +67,7 @@ class StudyOptions:
     dry_run: bool = False  # list the runs without running them
     episodes: int = -1  # evaluate presets: episodes per action mode; -1: the preset's
     source: str = ""  # evaluate presets: trained runs to evaluate; empty: the preset's
+    results: str = ""  # train presets: the tables of finished runs; empty: the preset's (if any)
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,7 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
             for v in values:
                 check_override(f"{key}={v}")
         grid_overrides = [*base, *[str(o) for o in grid.get("overrides") or []]]
+        grid_seeds = int(grid.get("seeds", n_seeds)) if opts.seeds < 0 else n_seeds
         for values in itertools.product(*axes.values()):
             cell = list(zip(axes, values, strict=True))
             cell_overrides = [*grid_overrides, *[f"{k}={v}" for k, v in cell], *plain]
@@ -190,7 +192,7 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
             if hparams and best is None:
                 missing.add(f"{pair[0]}-{pair[1]}")
             parts = [gname, *[_dir_part(k, v) for k, v in cell]]
-            for k in range(n_seeds):
+            for k in range(grid_seeds):
                 seed = opts.seed + k
                 name = "/".join([*parts, f"seed{seed}"])
                 overrides = (*(best or []), *cell_overrides, f"seed={seed}")
@@ -204,7 +206,27 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
         first.setdefault(r.cell[0], r)
     for r in first.values():
         compose_run(list(r.overrides))  # fail fast on a bad override, before any run starts
-    return runs
+    return _share_duplicates(runs) if len(runs) <= MAX_DEDUPE else runs
+
+
+MAX_DEDUPE = 2000  # presets up to this size are checked for runs that repeat another's config
+
+
+def _share_duplicates(runs: list[RunSpec]) -> list[RunSpec]:
+    """Point every run whose composed config equals an earlier run's at that run's directory.
+
+    The grids of a preset may hold the same run twice (e.g. the default collision penalty is a
+    cell of the collision grid and of the pairs grid): it is trained once, and both cells report
+    it.
+    """
+    canonical: dict[str, str] = {}
+    out = []
+    for r in runs:
+        cfg = dataclasses.asdict(r.config())
+        cfg.pop("run_dir")
+        key = json.dumps(cfg, sort_keys=True, default=str)
+        out.append(dataclasses.replace(r, run_dir=canonical.setdefault(key, r.run_dir)))
+    return out
 
 
 def out_root(opts: StudyOptions, preset: dict) -> Path:
@@ -247,7 +269,8 @@ def train_one(spec: RunSpec) -> dict:
         OmegaConf.save(record, Path(spec.run_dir) / "overrides.yaml")
         summary = train(cfg)
         reward = summary.get("sampled", {}).get("reward")
-        return {"name": spec.name, "status": "done", "seconds": time.time() - t0, "reward": reward}
+        return {"name": spec.name, "status": "done", "seconds": time.time() - t0, "reward": reward,
+                "run_dir": spec.run_dir}  # fmt: skip
     except Exception as e:  # noqa: BLE001 - one failed run does not stop the grid
         return {"name": spec.name, "status": "failed", "error": f"{type(e).__name__}: {e}"}
 
@@ -296,8 +319,9 @@ def joblib_backend(opts: StudyOptions):
         yield -1
 
 
-def run_tasks(label: str, tasks: list, total: int, opts: StudyOptions) -> list[dict]:
-    """Run ``delayed`` tasks in parallel, printing runs done / total and an ETA."""
+def run_tasks(label: str, tasks: list, total: int, opts: StudyOptions, on_done=None) -> list[dict]:
+    """Run ``delayed`` tasks in parallel, printing runs done / total and an ETA; `on_done` is
+    called (in this process) with the status of each task that finished well."""
     from joblib import Parallel
 
     skipped, results, t0 = total - len(tasks), [], time.time()
@@ -309,6 +333,8 @@ def run_tasks(label: str, tasks: list, total: int, opts: StudyOptions) -> list[d
         parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
         for res in parallel(tasks):
             results.append(res)
+            if on_done is not None and res["status"] == "done":
+                on_done(res)
             failed = sum(r["status"] != "done" for r in results)
             left = len(tasks) - len(results)
             eta = (time.time() - t0) / len(results) * left
@@ -367,24 +393,46 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
 
     runs = expand(opts, preset, ["progress=false", *run_overrides])
     root = out_root(opts, preset) / opts.experiment
+    tables = _results_tables(opts, preset)
     if opts.dry_run or not runs:
         for r in runs:
             print(r.name, " ".join(r.overrides))
         print(f"[{opts.experiment}] {len(runs)} runs under {root}")
         return 0
-    done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists()]
+    recorded = tables.recorded() if tables else set()
+    done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists() or r.name in recorded]
     stale = sum(_trained_otherwise(r) for r in done)
     if stale:
         print(f"note: {stale} finished runs were trained with other overrides; they are kept "
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
-    todo = [r for r in runs if r not in done]
-    results = run_tasks(opts.experiment, [delayed(train_one)(r) for r in todo], len(runs), opts)
+    if tables:
+        tables.record([r for r in done if r.name not in recorded])
+    todo = list({r.run_dir: r for r in runs if r not in done}.values())  # duplicates train once
+    todo.sort(key=lambda r: int(dict(r.cell)["seed"]))  # every cell's first seed first
+    on_done = None
+    if tables:
+        by_dir: dict[str, list[RunSpec]] = {}
+        for r in runs:
+            by_dir.setdefault(r.run_dir, []).append(r)
+        on_done = lambda res: tables.record(by_dir[res["run_dir"]])  # noqa: E731
+    tasks = [delayed(train_one)(r) for r in todo]
+    results = run_tasks(opts.experiment, tasks, len(todo) + len(done), opts, on_done)
     n = index_runs(root / "runs.csv", runs)
     failed = [r for r in results if r["status"] != "done"]
     print(f"[{opts.experiment}] {n}/{len(runs)} runs finished; index {root / 'runs.csv'}")
     for r in failed:
         print(f"failed: {r['name']}: {r['error']}")
     return 1 if failed else 0
+
+
+def _results_tables(opts: StudyOptions, preset: dict):
+    """The committed tables of a preset with ``results:`` (or ``results=``), else None."""
+    path = opts.results or str(preset.get("results") or "")
+    if not path:
+        return None
+    from crowdexp.analysis.study_tables import StudyTables
+
+    return StudyTables(Path(path))
 
 
 def _trained_otherwise(spec: RunSpec) -> bool:

@@ -61,6 +61,8 @@ class PPOConfig:
     norm_adv: bool = True
     # clip the value loss around the old values like the surrogate
     clip_vloss: bool = False
+    # decay the learning rate linearly from `lr` towards 0 over the iterations (CleanRL)
+    anneal_lr: bool = False
 
     def validate(self) -> None:
         """Raise ConfigError on an out-of-range value."""
@@ -89,6 +91,11 @@ def make_optimizer(model: nn.Module, lr: float) -> torch.optim.Adam:
     """Adam (eps 1e-5, CleanRL), the fused single-kernel implementation where torch has one."""
     device = next(model.parameters()).device.type
     return torch.optim.Adam(model.parameters(), lr=lr, eps=1e-5, fused=device in ("cpu", "cuda"))
+
+
+def learning_rate(cfg: PPOConfig, iteration: int) -> float:
+    """Learning rate of `iteration` (0-based): ``lr``, or ``lr * (1 - it / iterations)``."""
+    return cfg.lr * (1.0 - iteration / cfg.iterations) if cfg.anneal_lr else cfg.lr
 
 
 def entropy_coef(cfg: PPOConfig, iteration: int) -> float:

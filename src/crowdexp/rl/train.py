@@ -23,7 +23,13 @@ import torch
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.jsonio import dumps
 from crowdexp.rl.networks import ActorCritic
-from crowdexp.rl.ppo import collect_rollout, entropy_coef, make_optimizer, ppo_update
+from crowdexp.rl.ppo import (
+    collect_rollout,
+    entropy_coef,
+    learning_rate,
+    make_optimizer,
+    ppo_update,
+)
 from crowdexp.runtime import configure
 from crowdexp.sim.record import record_episode
 
@@ -181,6 +187,8 @@ def train(cfg: RunConfig) -> dict:
         episode = episode_metrics(env)
         t1 = time.perf_counter()
         # update
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(cfg.ppo, it)
         gen = torch.Generator(device=env.device).manual_seed(iteration_seed(cfg.seed, it))
         stats = ppo_update(model, optimizer, rollout, cfg.ppo, entropy_coef(cfg.ppo, it), gen)
         t2 = time.perf_counter()
@@ -190,6 +198,7 @@ def train(cfg: RunConfig) -> dict:
         row["charts/samples_per_s"] = samples / (t2 - t0)
         row["charts/rollout_s"], row["charts/update_s"] = t1 - t0, t2 - t1
         row["charts/entropy_coef"] = entropy_coef(cfg.ppo, it)
+        row["charts/learning_rate"] = learning_rate(cfg.ppo, it)
         log.append(row)
         for k, v in row.items():
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):

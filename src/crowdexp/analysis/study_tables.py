@@ -1,0 +1,95 @@
+"""The committed tables of a study preset: one row per finished run, and its training curves.
+
+``<results>/final.csv`` has one row per run of the preset (its grid, design choices and seed, and
+the final evaluation on unseen seeds with both action modes: ``mean_action.*`` and ``sampled.*``).
+``<results>/curves.parquet`` holds the per-iteration training curves of those runs. Both are
+small enough to commit; figures and findings are drawn from them alone
+(:mod:`crowdexp.analysis.study_figures`), and a preset skips every run already in ``final.csv``,
+so nothing finished is trained twice, even on a fresh machine without ``outputs/``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pandas as pd
+
+MODES = ("mean_action", "sampled")
+METRICS = ("reward", "energy", "efficiency", "success_rate", "contacts_per_agent", "time_to_goal",
+           "energy_lower_bound", "mean_speed")  # fmt: skip
+CHOICES = ("scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e", "seed")
+CURVE_COLUMNS = ("iteration", "reward", "energy", "efficiency", "success_rate",
+                 "contacts_per_agent")  # fmt: skip
+
+
+def final_row(spec, summary: dict) -> dict:
+    """The final-table row of one run (`spec`: a :class:`crowdexp.study.RunSpec`)."""
+    cell = dict(spec.cell)
+    row = {"run": spec.name, "grid": cell["grid"]}
+    row.update({k: summary["choices"].get(k) for k in CHOICES})
+    row["iterations"] = summary.get("iterations")
+    row["train_time_s"] = round(float(summary.get("train_time_s") or 0.0), 1)
+    for mode in MODES:
+        values = summary.get(mode) or {}
+        for m in METRICS:
+            v = values.get(m)
+            row[f"{mode}.{m}"] = float("nan") if v is None else float(v)
+    return row
+
+
+def curves_of(spec) -> pd.DataFrame:
+    """The training curves of one run (``metrics.csv``), the compact columns only."""
+    df = pd.read_csv(Path(spec.run_dir) / "metrics.csv", usecols=list(CURVE_COLUMNS))
+    df = df.astype({c: "float32" for c in CURVE_COLUMNS if c != "iteration"})
+    df.insert(0, "run", spec.name)
+    return df
+
+
+class StudyTables:
+    """``final.csv`` and ``curves.parquet`` under `root`; rows are added, never rewritten."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self.final_path = self.root / "final.csv"
+        self.curves_path = self.root / "curves.parquet"
+
+    def final(self) -> pd.DataFrame:
+        return pd.read_csv(self.final_path) if self.final_path.exists() else pd.DataFrame()
+
+    def curves(self) -> pd.DataFrame:
+        if not self.curves_path.exists():
+            return pd.DataFrame(columns=["run", *CURVE_COLUMNS])
+        return pd.read_parquet(self.curves_path)
+
+    def recorded(self) -> set[str]:
+        """Names of the runs already in ``final.csv``."""
+        final = self.final()
+        return set(final["run"]) if "run" in final else set()
+
+    def record(self, specs: list) -> int:
+        """Add the finished runs among `specs` (those with a ``summary.json``); returns how many."""
+        known = self.recorded()
+        rows, curves = [], []
+        for spec in specs:
+            summary_path = Path(spec.run_dir) / "summary.json"
+            if spec.name in known or not summary_path.exists():
+                continue
+            rows.append(final_row(spec, json.loads(summary_path.read_text())))
+            curves.append(curves_of(spec))
+        if not rows:
+            return 0
+        self.root.mkdir(parents=True, exist_ok=True)
+        final = pd.concat([self.final(), pd.DataFrame(rows)], ignore_index=True)
+        _atomic(self.final_path, lambda p: final.to_csv(p, index=False, float_format="%.6g"))
+        old = self.curves()
+        all_curves = pd.concat([c for c in (old, *curves) if len(c)], ignore_index=True)
+        _atomic(self.curves_path, lambda p: all_curves.to_parquet(p, index=False))
+        return len(rows)
+
+
+def _atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
