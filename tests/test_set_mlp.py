@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from unittest import mock
+
 import pytest
 import torch
 
 from crowdexp.config import RunConfig, build_env
+from crowdexp.rl import networks
 from crowdexp.rl.networks import ActorCritic, ModelConfig, mlp
 from crowdexp.rl.ppo import collect_rollout, ppo_losses
 from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum
@@ -86,7 +89,9 @@ def test_fast_path_same_losses_and_gradients_as_plain(perception, pooling):
         grads = torch.autograd.grad(loss, list(model.parameters()))
         return torch.stack([pg, v_loss]), grads
 
-    loss_fast, g_fast = losses_and_grads(True)
+    with mock.patch.object(networks, "masked_set_sum", wraps=networks.masked_set_sum) as kernel:
+        loss_fast, g_fast = losses_and_grads(True)
+    assert kernel.call_count == (0 if perception == "rays" else 2)  # actor and critic trunks
     loss_plain, g_plain = losses_and_grads(False)
     torch.testing.assert_close(loss_fast, loss_plain, rtol=1e-5, atol=1e-6)
     for a, b in zip(g_fast, g_plain, strict=True):

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 from torch.distributions import Normal
 
 from crowdexp.errors import ConfigError, check_choice
-from crowdexp.rl.set_mlp import masked_set_sum
+from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum
 
 ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU}
 POOLINGS = ("sum", "mean")
@@ -182,11 +182,16 @@ class ActorCritic(nn.Module):
         self.fast_kernel = True
 
     def _features(self, trunk: Trunk, obs: dict[str, Tensor]) -> Tensor:
-        """`trunk`'s features, its neighbour sum through the set kernel on the CPU."""
+        """`trunk`'s features, its neighbour sum through the set kernel on the CPU.
+
+        The kernel pays off from one chunk of slot rows on (``CHUNK_ROWS``: the PPO minibatches);
+        the rollout's per-step batches of a few dozen agents take the plain path.
+        """
         x = obs.get("neighbours")
         masked_sum = None
         if self.fast_kernel and x is not None and x.device.type == "cpu":
-            masked_sum = masked_set_sum(x, obs["neighbour_mask"], trunk.neighbours.psi)
+            if x[..., 0].numel() >= CHUNK_ROWS:
+                masked_sum = masked_set_sum(x, obs["neighbour_mask"], trunk.neighbours.psi)
         return trunk(obs, masked_sum)
 
     def value(self, obs: dict[str, Tensor]) -> Tensor:
