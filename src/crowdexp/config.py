@@ -23,10 +23,10 @@ GROUPS = ("scenario", "perception", "frame", "dynamics", "reward", "model", "ppo
 
 # which ScenarioConfig fields each scenario kind takes
 SCENARIO_PARAMS = {
-    "circle": ("n_agents", "radius", "noise", "pillars"),
-    "corridor": ("n_agents", "formation"),
-    "crossway": ("n_agents", "formation"),
-    "random": ("n_agents", "half_size", "pillars"),
+    "circle": ("n_agents", "radius", "noise", "pillars", "world_half"),
+    "corridor": ("n_agents", "formation", "world_half"),
+    "crossway": ("n_agents", "formation", "world_half"),
+    "random": ("n_agents", "half_size", "pillars", "world_half"),
 }
 
 
@@ -42,6 +42,7 @@ class ScenarioConfig:
     pillars: int = 0  # circle, random: number of random pillars
     formation: str = "grid"  # corridor, crossway: grid | random start formation
     half_size: float = 4.0  # random: starts and goals uniform in [-S, S]^2 [m]
+    world_half: float = 10.0  # the world is [-world_half, world_half]^2, walled [m]
 
 
 @dataclass

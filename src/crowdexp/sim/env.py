@@ -74,7 +74,9 @@ class CrowdEnv:
         self.reward_cfg = reward or RewardConfig()
         self.device = torch.device(device)
         self.boxes = scenario.boxes()
-        self.segments = world_segments(self.boxes).to(self.device)  # [S, 4]
+        self.walls = scenario.walls()  # free wall segments [W, 4]
+        self.world_half = scenario.world_half  # the world is [-world_half, world_half]^2
+        self.segments = world_segments(self.boxes, self.world_half, self.walls).to(self.device)
         self.max_contact_rounds = max_contact_rounds
         self.generator = torch.Generator().manual_seed(seed)
         self.observer = Observer(observation or ObservationConfig(), self)

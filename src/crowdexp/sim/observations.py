@@ -2,7 +2,9 @@
 
 An observation is a dict of per-agent tensors with fixed keys:
 
-- ``self`` ``[B, N, 8]``: proprioception in the chosen frame, every entry of order 1;
+- ``self`` ``[B, N, 8]``: proprioception in the chosen frame, every entry of order 1
+  (positions divided by the world's half size, offsets by ``POS_SCALE`` = 10 m, so that what
+  an agent sees around it means the same in every world size);
 - ``neighbours`` ``[B, N, K, 4]`` and ``neighbour_mask`` ``[B, N, K]`` (perception ``agents``,
   ``hybrid``): the K nearest live agents (and pillars) within the sight radius, nearest first;
 - ``rays`` ``[B, N, stack * R * 2]`` (perception ``rays``, ``hybrid``): per ray (hit flag,
@@ -22,7 +24,7 @@ from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
 
 FRAMES = ("absolute", "relative", "egocentric")
 PERCEPTIONS = ("agents", "rays", "hybrid")
-POS_SCALE = ARENA_HALF  # positions and offsets are divided by this
+POS_SCALE = ARENA_HALF  # offsets (goal, neighbours) are divided by this, in every world
 VEL_SCALE = V_MAX  # velocities are divided by this
 
 
@@ -64,28 +66,36 @@ def _facing(heading: torch.Tensor) -> torch.Tensor:
     return torch.complex(heading.cos(), -heading.sin())
 
 
-def proprioception(frame: str, pos, heading, vel, goal) -> torch.Tensor:
-    """``[B, N, 8]``: position, (cos, sin) heading, goal (absolute) or goal offset, velocity."""
+def proprioception(
+    frame: str, pos, heading, vel, goal, world_half: float = ARENA_HALF
+) -> torch.Tensor:
+    """``[B, N, 8]``: position, (cos, sin) heading, goal (absolute) or goal offset, velocity.
+
+    Absolute positions (own, goal) are divided by ``world_half``, offsets by ``POS_SCALE``.
+    """
     angle = torch.stack([heading.cos(), heading.sin()], -1)
+    here = pos / world_half
     if frame == "absolute":
-        parts = [pos / POS_SCALE, goal / POS_SCALE, angle, vel / VEL_SCALE]
+        parts = [here, goal / world_half, angle, vel / VEL_SCALE]
     elif frame == "relative":
-        parts = [pos / POS_SCALE, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
+        parts = [here, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
     else:  # R_phi (g - p), R_phi v as complex products with exp(-i phi)
         rot = torch.complex(angle[..., 0], -angle[..., 1])
         offset = (_cplx(goal) - _cplx(pos)) * (rot * (1 / POS_SCALE))
         v = _cplx(vel) * (rot * (1 / VEL_SCALE))
-        parts = [pos / POS_SCALE, angle, torch.view_as_real(offset), torch.view_as_real(v)]
+        parts = [here, angle, torch.view_as_real(offset), torch.view_as_real(v)]
     return torch.cat(parts, -1)
 
 
 def nearest_neighbours(
-    frame: str, pos, heading, vel, live, pillars, k: int, sight_radius: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+    frame: str, pos, heading, vel, live, pillars, k: int, sight_radius: float,
+    world_half: float = ARENA_HALF,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The K nearest other live agents and pillars within ``sight_radius``, nearest first.
 
     pos, vel ``[B, N, 2]``, heading ``[B, N]``, live ``[B, N]``, pillars ``[B, P, 2]``.
     Returns features ``[B, N, K, 4]`` (position and velocity in the frame) and mask ``[B, N, K]``.
+    Absolute positions are divided by ``world_half``, offsets by ``POS_SCALE``.
 
     Offsets are complex ``[B, N, M]`` (M = N + P); the K nearest come from a top-k of the squared
     distance, with +inf for done agents and for oneself.
@@ -110,6 +120,7 @@ def nearest_neighbours(
     others_vel = torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1)  # [B, M]
     v = others_vel.view(-1).index_select(0, flat).view(b, n, kk)
     scale = mask.to(dt)
+    pos_scale = world_half if frame == "absolute" else POS_SCALE
     if frame == "absolute":
         rel = rel + me[:, :, None]
     elif frame == "egocentric":
@@ -117,7 +128,7 @@ def nearest_neighbours(
         rel, v = rel * rot, v * rot
     feat = torch.cat(
         [
-            torch.view_as_real(rel * (scale * (1 / POS_SCALE))),
+            torch.view_as_real(rel * (scale * (1 / pos_scale))),
             torch.view_as_real(v * (scale * (1 / VEL_SCALE))),
         ],
         -1,
@@ -176,12 +187,14 @@ class Observer:
 
     def observe(self, s) -> dict[str, torch.Tensor]:
         cfg = self.cfg
-        obs = {"self": proprioception(cfg.frame, s.pos, s.heading, s.vel, s.goal)}
+        obs = {
+            "self": proprioception(cfg.frame, s.pos, s.heading, s.vel, s.goal, self.env.world_half)
+        }
         if self.uses_agents:
             pillars = s.pillars if cfg.perception == "agents" else s.pillars[:, :0]
             obs["neighbours"], obs["neighbour_mask"] = nearest_neighbours(
                 cfg.frame, s.pos, s.heading, s.vel, ~s.done, pillars,
-                cfg.k_neighbours, cfg.sight_radius,
+                cfg.k_neighbours, cfg.sight_radius, self.env.world_half,
             )  # fmt: skip
         if self.uses_rays:
             now = self._rays(s)

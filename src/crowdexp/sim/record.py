@@ -13,7 +13,7 @@ def record_episode(env, policy, seed: int = 0, env_index: int = 0) -> dict[str, 
     Stops at ``max_steps`` or once every agent of ``env_index`` is done. Returns: pos
     ``[T+1, N, 2]``, heading and done ``[T+1, N]``, reward ``[T, N]``, goal and goal_half ``[N, 2]``
     (goal_half as the simulator holds it: the region's half size plus the agent radius), boxes
-    ``[M, 4]``, pillars ``[P, 2]``.
+    ``[M, 4]``, walls ``[W, 4]``, pillars ``[P, 2]``, world_half (0-dim).
     """
     obs = env.reset(seed)
     s, e = env.state, env_index
@@ -32,5 +32,7 @@ def record_episode(env, policy, seed: int = 0, env_index: int = 0) -> dict[str, 
         "goal": s.goal[e].cpu().numpy(),
         "goal_half": s.goal_half[e].cpu().numpy(),
         "boxes": env.boxes.cpu().numpy(),
+        "walls": env.walls.cpu().numpy(),
+        "world_half": np.asarray(env.world_half),
         "pillars": s.pillars[e].cpu().numpy(),
     }

@@ -77,17 +77,32 @@ def _check_count(n_agents: int) -> None:
         raise ConfigError(f"scenario.n_agents={n_agents!r} must be a positive integer")
 
 
+def _check_world(world_half: float) -> float:
+    if not isinstance(world_half, int | float) or not 1.0 <= world_half <= 1000.0:
+        raise ConfigError(f"scenario.world_half={world_half!r} must lie in [1, 1000] m")
+    return float(world_half)
+
+
 class Scenario:
-    """Base class. Subclasses set ``name`` and implement :meth:`sample`."""
+    """Base class. Subclasses set ``name`` and implement :meth:`sample`.
+
+    ``world_half``: the world is the square [-world_half, world_half]^2 closed by walls
+    (default 10 m: the 20 m x 20 m arena of SPEC section 1).
+    """
 
     name = "base"
 
-    def __init__(self, n_agents: int):
+    def __init__(self, n_agents: int, world_half: float = ARENA_HALF):
         _check_count(n_agents)
         self.n_agents = n_agents
+        self.world_half = _check_world(world_half)
 
     def boxes(self) -> torch.Tensor:
         """Solid axis-aligned blocks ``[M, 4]`` as (xmin, ymin, xmax, ymax)."""
+        return torch.zeros(0, 4)
+
+    def walls(self) -> torch.Tensor:
+        """Free wall segments ``[W, 4]`` (x1, y1, x2, y2) besides the arena and the blocks."""
         return torch.zeros(0, 4)
 
     def sample(self, batch: int, g: torch.Generator) -> Layout:  # pragma: no cover - abstract
@@ -107,12 +122,17 @@ class Circle(Scenario):
 
     name = "circle"
 
-    def __init__(self, n_agents: int, radius: float = 6.0, noise: float = 0.5, pillars: int = 0):
-        super().__init__(n_agents)
+    def __init__(
+        self, n_agents: int, radius: float = 6.0, noise: float = 0.5, pillars: int = 0,
+        world_half: float = ARENA_HALF,
+    ):  # fmt: skip
+        super().__init__(n_agents, world_half)
         if radius <= 0:
             raise ConfigError(f"scenario.radius={radius} must be positive")
-        if radius + noise + RADIUS > ARENA_HALF:
-            raise ConfigError(f"scenario.radius={radius} does not fit in the 20 m arena")
+        if radius + noise + RADIUS > self.world_half:
+            raise ConfigError(
+                f"scenario.radius={radius} does not fit in the {2 * self.world_half:g} m world"
+            )
         spacing = 2 * radius * math.sin(math.pi / n_agents) if n_agents > 1 else math.inf
         if spacing < MIN_GAP:
             n_max = int(math.pi / math.asin(min(1.0, MIN_GAP / (2 * radius))))
@@ -143,8 +163,8 @@ class _TwoGroups(Scenario):
     formations = ("grid", "random")
     side = 3.0  # start square side [m]
 
-    def __init__(self, n_agents: int, formation: str = "grid"):
-        super().__init__(n_agents)
+    def __init__(self, n_agents: int, formation: str = "grid", world_half: float = ARENA_HALF):
+        super().__init__(n_agents, world_half)
         check_choice("scenario.formation", formation, self.formations)
         self.formation = formation
         self.group_sizes = ((n_agents + 1) // 2, n_agents // 2)
@@ -193,16 +213,18 @@ class _TwoGroups(Scenario):
 
 
 class Corridor(_TwoGroups):
-    """A 4 m wide corridor along x; two groups walk towards each other's end."""
+    """A 4 m wide corridor along x spanning the world; two groups walk towards each other's end
+    (starts centred 2.5 m from the ends, goal boxes at the ends)."""
 
     name = "corridor"
 
     def boxes(self) -> torch.Tensor:
-        h = ARENA_HALF
+        h = self.world_half
         return torch.tensor([[-h, 2.0, h, h], [-h, -h, h, -2.0]])
 
     def groups(self):
-        return ((-7.5, 0.0), 0.0, (10.0, 0.0)), ((7.5, 0.0), math.pi, (-10.0, 0.0))
+        h = self.world_half
+        return ((2.5 - h, 0.0), 0.0, (h, 0.0)), ((h - 2.5, 0.0), math.pi, (-h, 0.0))
 
 
 class Crossway(_TwoGroups):
@@ -211,13 +233,14 @@ class Crossway(_TwoGroups):
     name = "crossway"
 
     def boxes(self) -> torch.Tensor:
+        h = self.world_half
         return torch.tensor(
-            [[2.0, 2.0, 10.0, 10.0], [-10.0, 2.0, -2.0, 10.0], [-10.0, -10.0, -2.0, -2.0],
-             [2.0, -10.0, 10.0, -2.0]]
-        )  # fmt: skip
+            [[2.0, 2.0, h, h], [-h, 2.0, -2.0, h], [-h, -h, -2.0, -2.0], [2.0, -h, h, -2.0]]
+        )
 
     def groups(self):
-        return ((-7.5, 0.0), 0.0, (10.0, 0.0)), ((0.0, -7.5), math.pi / 2, (0.0, 10.0))
+        h = self.world_half
+        return ((2.5 - h, 0.0), 0.0, (h, 0.0)), ((0.0, 2.5 - h), math.pi / 2, (0.0, h))
 
 
 class RandomScenario(Scenario):
@@ -226,11 +249,14 @@ class RandomScenario(Scenario):
     name = "random"
     min_sep = 0.5
 
-    def __init__(self, n_agents: int, half_size: float = 4.0, pillars: int = 0):
-        super().__init__(n_agents)
-        if not 0 < half_size <= ARENA_HALF - RADIUS:
+    def __init__(
+        self, n_agents: int, half_size: float = 4.0, pillars: int = 0,
+        world_half: float = ARENA_HALF,
+    ):  # fmt: skip
+        super().__init__(n_agents, world_half)
+        if not 0 < half_size <= self.world_half - RADIUS:
             raise ConfigError(
-                f"scenario.half_size={half_size} must lie in (0, {ARENA_HALF - RADIUS}]"
+                f"scenario.half_size={half_size} must lie in (0, {self.world_half - RADIUS}]"
             )
         if pillars < 0:
             raise ConfigError(f"scenario.pillars={pillars} must be >= 0")
@@ -259,14 +285,19 @@ class RandomScenario(Scenario):
 class FixedLayout(Scenario):
     """A hand-placed layout, the same in every environment (for hand-worked tests and demos).
 
-    start, goal: ``[N, 2]``; heading ``[N]``; pillars ``[P, 2]``; boxes ``[M, 4]``.
+    start, goal: ``[N, 2]``; heading ``[N]``; pillars ``[P, 2]``; boxes ``[M, 4]``; walls
+    ``[W, 4]`` free segments; goal_half: half size of every goal region, a number or per axis.
     """
 
     name = "fixed"
 
-    def __init__(self, start, goal, heading=None, pillars=(), boxes=(), goal_half=POINT_GOAL_HALF):
+    def __init__(
+        self, start, goal, heading=None, pillars=(), boxes=(), goal_half=POINT_GOAL_HALF,
+        world_half: float = ARENA_HALF, walls=(),
+    ):  # fmt: skip
         self.start = torch.as_tensor(start, dtype=torch.float32).reshape(-1, 2)
-        super().__init__(self.start.shape[0])
+        super().__init__(self.start.shape[0], world_half)
+        self._walls = torch.as_tensor(walls, dtype=torch.float32).reshape(-1, 4)
         self.goal = torch.as_tensor(goal, dtype=torch.float32).reshape(-1, 2)
         self.heading = torch.zeros(self.n_agents) if heading is None else torch.as_tensor(heading)
         self.pillars = torch.as_tensor(pillars, dtype=torch.float32).reshape(-1, 2)
@@ -276,11 +307,14 @@ class FixedLayout(Scenario):
     def boxes(self) -> torch.Tensor:
         return self._boxes
 
+    def walls(self) -> torch.Tensor:
+        return self._walls
+
     def sample(self, batch: int, g: torch.Generator) -> Layout:
         def rep(x):
             return x.float().expand(batch, *x.shape).clone()
 
-        half = torch.full((self.n_agents, 2), self.goal_half)
+        half = torch.as_tensor(self.goal_half, dtype=torch.float32).expand(self.n_agents, 2)
         return Layout(
             rep(self.start), rep(self.heading), rep(self.goal), rep(half), rep(self.pillars)
         )

@@ -16,7 +16,7 @@ DT = 1.0 / 12.0  # seconds per decision
 SUBSTEPS = 10  # physics substeps per decision
 H = DT / SUBSTEPS  # seconds per substep
 RADIUS = 0.2  # agent (and pillar) radius [m]
-ARENA_HALF = 10.0  # inner faces of the arena walls at x, y = +-10 [m]
+ARENA_HALF = 10.0  # default world: inner faces of the arena walls at x, y = +-10 [m]
 T_MAX = 200  # decisions per episode
 V_MAX = 2.0  # maximum speed of every dynamics model [m/s]
 A_MAX = 5.0  # maximum acceleration of the acceleration models [m/s^2]
@@ -48,8 +48,11 @@ def arena_segments(half: float = ARENA_HALF) -> torch.Tensor:
     return box_segments(torch.tensor([[-half, -half, half, half]]))
 
 
-def world_segments(boxes: torch.Tensor, half: float = ARENA_HALF) -> torch.Tensor:
-    """Arena walls plus the edges of solid blocks that do not lie on an arena wall.
+def world_segments(
+    boxes: torch.Tensor, half: float = ARENA_HALF, walls: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Arena walls (inner faces at x, y = +-half) plus the edges of solid blocks that do not lie
+    on an arena wall, plus free wall segments (``walls [W, 4]``, e.g. a rotated corridor).
 
     Keeps the outlines closed where they matter (consecutive edges share a vertex) and never
     stacks two collinear walls, so a contact pushes once. boxes ``[M, 4]`` -> ``[S, 4]``.
@@ -57,4 +60,7 @@ def world_segments(boxes: torch.Tensor, half: float = ARENA_HALF) -> torch.Tenso
     edges = box_segments(boxes)
     x1, y1, x2, y2 = edges.unbind(-1)
     on_wall = ((x1 == x2) & (x1.abs() >= half)) | ((y1 == y2) & (y1.abs() >= half))
-    return torch.cat([arena_segments(half), edges[~on_wall]], 0)
+    parts = [arena_segments(half), edges[~on_wall]]
+    if walls is not None and walls.shape[0]:
+        parts.append(walls.to(edges.dtype).reshape(-1, 4))
+    return torch.cat(parts, 0)

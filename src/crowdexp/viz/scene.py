@@ -50,13 +50,17 @@ def _new_figure(size=(6.0, 6.0)) -> Figure:
 
 
 # ------------------------------------------------------------------------ scene parts
-def draw_static(ax: Axes, boxes, pillars, arena_half: float = ARENA_HALF) -> None:
-    """Arena walls, solid blocks (filled grey) and pillars; sets limits, aspect and labels."""
+def draw_static(ax: Axes, boxes, pillars, arena_half: float = ARENA_HALF, walls=None) -> None:
+    """Arena walls, solid blocks (filled grey), free wall segments ``[W, 4]`` and pillars; sets
+    limits, aspect and labels."""
     boxes, pillars = _np(boxes).reshape(-1, 4), _np(pillars).reshape(-1, 2)
     blocks = [Rectangle((x0, y0), x1 - x0, y1 - y0) for x0, y0, x1, y1 in boxes]
     ax.add_collection(PatchCollection(blocks, facecolor=BLOCK, edgecolor="0.45", lw=0.8))
-    h = arena_half
+    h = float(arena_half)
     ax.add_patch(Rectangle((-h, -h), 2 * h, 2 * h, fill=False, edgecolor=WALL, lw=2.5))
+    if walls is not None and len(walls):
+        segs = _np(walls).reshape(-1, 2, 2)
+        ax.add_collection(LineCollection(segs, colors=WALL, lw=2.0))
     discs = [Circle(p, RADIUS) for p in pillars]
     ax.add_collection(PatchCollection(discs, facecolor=PILLAR, edgecolor="black", lw=0.5))
     m = h + 0.6
@@ -123,9 +127,9 @@ def draw_scene(
 
 def _scene_of(ax: Axes, env, env_index: int = 0) -> None:
     s, b = env.state, env_index
-    draw_scene(
-        ax, env.boxes, s.pillars[b], s.pos[b], s.heading[b], s.goal[b], s.goal_half[b], s.done[b]
-    )
+    draw_static(ax, env.boxes, s.pillars[b], env.world_half, env.walls)
+    draw_goals(ax, s.goal[b], s.goal_half[b], arena_half=env.world_half)
+    draw_agents(ax, s.pos[b], s.heading[b], s.done[b])
 
 
 # ------------------------------------------------------------------------- perception
@@ -218,7 +222,7 @@ def show_state(env, path, env_index: int = 0, agent: int | None = None) -> Path:
         _scene_of(ax, env, env_index)
         draw_perception(ax, env, agent, env_index)
     r = _zoom_radius(env)
-    edge = ARENA_HALF + 0.6  # keep the window inside the drawn arena
+    edge = env.world_half + 0.6  # keep the window inside the drawn arena
     x, y = (min(max(c, r - edge), edge - r) for c in _np(env.state.pos[env_index, agent]))
     zoom.set_xlim(x - r, x + r)
     zoom.set_ylim(y - r, y + r)
@@ -231,7 +235,7 @@ def _zoom_radius(env) -> float:
     """Half width of the zoom window: the ray range (``rays``) or 5 m, plus a margin."""
     obs = env.observer
     reach = obs.ray_params[2] if obs.cfg.perception == "rays" else 5.0
-    return min(reach, ARENA_HALF) + 0.8
+    return min(reach, env.world_half) + 0.8
 
 
 def render_rgb(env, env_index: int = 0) -> np.ndarray:
@@ -253,13 +257,16 @@ def _save(fig: Figure, path, dpi: int) -> Path:
 
 
 # ----------------------------------------------------------------------- trajectories
-def draw_trajectories(ax: Axes, positions, done, boxes, pillars, goal, goal_half) -> None:
+def draw_trajectories(
+    ax: Axes, positions, done, boxes, pillars, goal, goal_half,
+    arena_half: float = ARENA_HALF, walls=None,
+) -> None:  # fmt: skip
     """Paths ``positions [T, N, 2]`` coloured by agent (small dot at the start, disc at the end,
     faded where the agent arrived), over the static scene and goal regions."""
     positions, done = _np(positions), _np(done).astype(bool)
     colours = agent_colours(positions.shape[1])
-    draw_static(ax, boxes, pillars)
-    draw_goals(ax, goal, goal_half, colours)
+    draw_static(ax, boxes, pillars, arena_half, walls)
+    draw_goals(ax, goal, goal_half, colours, arena_half)
     ax.add_collection(
         LineCollection(positions.transpose(1, 0, 2), colors=colours, lw=1.2, alpha=0.9, zorder=2)
     )
@@ -277,7 +284,7 @@ def save_trajectory_png(traj: dict, path) -> Path:
     ax = fig.add_subplot()
     draw_trajectories(
         ax, traj["pos"], traj["done"], traj["boxes"], traj["pillars"], traj["goal"],
-        traj["goal_half"],
+        traj["goal_half"], float(traj.get("world_half", ARENA_HALF)), traj.get("walls"),
     )  # fmt: skip
     t, n = traj["pos"].shape[0] - 1, traj["pos"].shape[1]
     ax.set_title(f"{n} agents, {t} steps, {traj['done'][-1].mean():.0%} arrived", fontsize=10)
@@ -294,8 +301,9 @@ def save_trajectory_gif(traj: dict, path, fps: int = 12, stride: int = 2) -> Pat
     fig = _new_figure((5.0, 5.0))
     ax = fig.add_subplot()
     colours = agent_colours(pos.shape[1])
-    draw_static(ax, traj["boxes"], traj["pillars"])
-    draw_goals(ax, traj["goal"], traj["goal_half"], colours)
+    half = float(traj.get("world_half", ARENA_HALF))
+    draw_static(ax, traj["boxes"], traj["pillars"], half, traj.get("walls"))
+    draw_goals(ax, traj["goal"], traj["goal_half"], colours, half)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     writer = PillowWriter(fps=fps)
