@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sim import spatial
 from crowdexp.sim.rays import cast_rays, ray_features
 from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
 
@@ -98,24 +99,28 @@ def nearest_neighbours(
     Absolute positions are divided by ``world_half``, offsets by ``POS_SCALE``.
 
     Offsets are complex ``[B, N, M]`` (M = N + P); the K nearest come from a top-k of the squared
-    distance, with +inf for done agents and for oneself.
+    distance, with +inf for done agents and for oneself. From ``spatial.KNN_GRID_MIN`` agents on,
+    cell lists find the same K nearest without the ``[B, N, M]`` tensor.
     """
     b, n = live.shape
     dt = pos.dtype
     me = _cplx(pos)  # [B, N]
     others = torch.cat([me, _cplx(pillars.to(dt))], 1)  # [B, M]
     m = others.shape[1]
-    offset = others[:, None] - me[:, :, None]  # [B, N, M]
-    hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
-    hidden[:, :n].masked_fill_(~live, math.inf)  # done agents are not perceived
-    d2 = torch.addcmul(hidden[:, None], offset.real, offset.real).addcmul_(
-        offset.imag, offset.imag
-    )  # [B, N, M]
-    d2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # not oneself
     kk = min(k, m)
-    d2k, idx = d2.topk(kk, dim=-1, largest=False, sorted=True)  # [B, N, kk]
+    if n >= spatial.KNN_GRID_MIN:  # cell lists: the same K nearest (see crowdexp.sim.spatial)
+        d2k, idx = _grid_nearest(pos, live, pillars.to(dt), kk, sight_radius)
+    else:
+        offset = others[:, None] - me[:, :, None]  # [B, N, M]
+        hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
+        hidden[:, :n].masked_fill_(~live, math.inf)  # done agents are not perceived
+        d2 = torch.addcmul(hidden[:, None], offset.real, offset.real).addcmul_(
+            offset.imag, offset.imag
+        )  # [B, N, M]
+        d2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # not oneself
+        d2k, idx = d2.topk(kk, dim=-1, largest=False, sorted=True)  # [B, N, kk]
     mask = d2k <= sight_radius**2
-    rel = offset.gather(2, idx)
+    rel = others.gather(1, idx.view(b, -1)).view(b, n, kk) - me[:, :, None]  # [B, N, kk]
     flat = (idx + torch.arange(b, device=pos.device)[:, None, None] * m).view(-1)
     others_vel = torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1)  # [B, M]
     v = others_vel.view(-1).index_select(0, flat).view(b, n, kk)
@@ -137,6 +142,24 @@ def nearest_neighbours(
         feat = torch.cat([feat, feat.new_zeros(b, n, k - kk, 4)], 2)
         mask = torch.cat([mask, mask.new_zeros(b, n, k - kk)], 2)
     return feat, mask
+
+
+def _grid_nearest(pos, live, pillars, k: int, sight_radius: float):
+    """:func:`crowdexp.sim.spatial.knn` over live agents and pillars: squared distances and
+    indices into ``cat([agents, pillars])`` ``[B, N, k]``, as the dense top-k gives them."""
+    b, n, _ = pos.shape
+    points = torch.cat([pos.masked_fill(~live[..., None], math.nan), pillars], 1)  # [B, M, 2]
+    seen = points.reshape(-1, 2)
+    seen = seen[seen[:, 0].isfinite()]
+    count = max(seen.shape[0], 1)
+    if seen.shape[0] > 1:
+        span = (seen.amax(0) - seen.amin(0)).clamp_min(1.0).tolist()
+        density = count / (b * span[0] * span[1])
+    else:
+        density = 1e-3
+    cell = spatial.knn_cell(k, density, sight_radius)
+    own = torch.arange(n, device=pos.device)
+    return spatial.knn(points, pos, own, k, sight_radius, cell)
 
 
 class Observer:

@@ -10,8 +10,9 @@ agent touching k bodies registers k.
 Moving at most 2 m/s * 1/120 s = 1.7 cm per substep, far less than r, no disc can tunnel.
 
 Speed: once per decision, :func:`find_candidates` lists the (agent, agent) and (agent, static)
-pairs close enough to touch within the decision; the 10 substeps then only visit those lists
-(flat indices into ``[B * N]``), so a substep costs O(contacts), not O(N^2).
+pairs close enough to touch within the decision (all ``[B, N, N]`` distances for small crowds,
+cell lists from ``spatial.PAIRS_GRID_MIN`` agents on: the same list); the 10 substeps then only
+visit those lists (flat indices into ``[B * N]``), so a substep costs O(contacts), not O(N^2).
 A substep is dominated by per-op dispatch (a few us per torch op), so :class:`ContactSolver`
 keeps positions as one flat complex vector ``[B * N]`` (x + iy: one gather and one scatter per
 list, no ``[E, 2]`` reductions), folds constants into 0-dim tensors and the lists once per
@@ -26,6 +27,8 @@ import math
 from dataclasses import dataclass
 
 import torch
+
+from crowdexp.sim import spatial
 
 EPS = 1e-12  # sqrt(0) takes a slow path on CPU: keep squared distances away from 0
 _DEAD = 1e20  # distance penalty that takes a constraint with a done agent out of the world
@@ -99,18 +102,11 @@ def find_candidates(
     # done agents sit at NaN: every distance test with them fails
     pr = pos.masked_fill(~live[..., None], math.nan).contiguous()  # [B, N, 2]
     p = torch.view_as_complex(pr)  # [B, N]
-    # agent pairs, upper triangle (inf on and below the diagonal)
-    if n <= 32:
-        d2 = _sq(p[:, :, None] - p[:, None]).add(_lower_inf(n, dt, dev))  # [B, N, N]
-    else:  # |a|^2 + |b|^2 - 2 a.b as one batched matmul of [x, y, |p|^2, 1] and
-        # [-2x, -2y, 1, |p|^2]: exact enough for a test with a 0.5 m margin
-        sq = _sq(p)[..., None]
-        one = torch.ones_like(sq)
-        lhs, rhs = torch.cat([pr, sq, one], -1), torch.cat([pr * -2.0, one, sq], -1)  # [B, N, 4]
-        d2 = torch.baddbmm(_lower_inf(n, dt, dev), lhs, rhs.transpose(1, 2))  # [B, N, N]
-    flat = (d2 < (2 * radius + reach) ** 2).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
-    row = flat // n  # b * N + i
-    pair_j = row - row % n + flat % n
+    # agent pairs: dense for small crowds, cell lists for large ones (the same list)
+    if n >= spatial.PAIRS_GRID_MIN:
+        row, pair_j = spatial.close_pairs(pr, 2 * radius + reach)
+    else:
+        row, pair_j = _dense_pairs(pr, 2 * radius + reach)
     # wall segments (contact at r): agents inside the grown bounding box
     tab = _segment_table(segments, dev, dt)
     if tab is not None:
@@ -122,7 +118,7 @@ def find_candidates(
         seg_a, seg_u = tab.a.index_select(0, sk), tab.u.index_select(0, sk)  # complex [Ws]
         seg_inv = tab.inv.index_select(0, sk)
     else:
-        srow = flat.new_zeros(0)
+        srow = row.new_zeros(0)
         seg_a = seg_u = p.new_zeros(0)
         seg_inv = pos.new_zeros(0)
     w_s = srow.shape[0]
@@ -152,6 +148,26 @@ def find_candidates(
         static_dist=torch.cat([pos.new_full((w_s,), radius), pos.new_full((w_p,), 2 * radius)]),
         n_segments=w_s,
     )
+
+
+def _dense_pairs(pr: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs i < j closer than ``cutoff`` from all ``[B, N, N]`` distances (NaN = done), as flat
+    indices ``[E]`` ordered by (i, j)."""
+    b, n, _ = pr.shape
+    dev, dt = pr.device, pr.dtype
+    p = torch.view_as_complex(pr)  # [B, N]
+    # upper triangle (inf on and below the diagonal)
+    if n <= 32:
+        d2 = _sq(p[:, :, None] - p[:, None]).add(_lower_inf(n, dt, dev))  # [B, N, N]
+    else:  # |a|^2 + |b|^2 - 2 a.b as one batched matmul of [x, y, |p|^2, 1] and
+        # [-2x, -2y, 1, |p|^2]: exact enough for a test with a 0.5 m margin
+        sq = _sq(p)[..., None]
+        one = torch.ones_like(sq)
+        lhs, rhs = torch.cat([pr, sq, one], -1), torch.cat([pr * -2.0, one, sq], -1)  # [B, N, 4]
+        d2 = torch.baddbmm(_lower_inf(n, dt, dev), lhs, rhs.transpose(1, 2))  # [B, N, N]
+    flat = (d2 < cutoff**2).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
+    row = flat // n  # b * N + i
+    return row, row - row % n + flat % n
 
 
 @dataclass

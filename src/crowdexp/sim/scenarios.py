@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sim import spatial
 from crowdexp.sim.world import ARENA_HALF, POINT_GOAL_HALF, RADIUS
 
 MIN_GAP = 2 * RADIUS + 0.05  # minimum centre distance between two start positions [m]
@@ -47,10 +48,14 @@ def _too_close(
     earlier ones and the sampling converges like sequential placement.
     pts ``[B, n, 2]``, fixed ``[B, m, 2]`` -> ``[B, n]`` bool.
     """
-    n = pts.shape[1]
-    d = torch.cdist(pts, pts)  # [B, n, n]
-    earlier = torch.ones(n, n, dtype=torch.bool).tril(-1)  # j < i
-    bad = ((d < min_dist) & earlier).any(-1)
+    b, n, _ = pts.shape
+    if n >= spatial.PAIRS_GRID_MIN:  # cell lists: the same pairs without [B, n, n]
+        _, later = spatial.close_pairs(pts, min_dist)
+        bad = torch.zeros(b * n, dtype=torch.bool).index_fill_(0, later, True).view(b, n)
+    else:
+        d = torch.cdist(pts, pts)  # [B, n, n]
+        earlier = torch.ones(n, n, dtype=torch.bool).tril(-1)  # j < i
+        bad = ((d < min_dist) & earlier).any(-1)
     if fixed is not None and fixed.shape[1] > 0:
         bad |= (torch.cdist(pts, fixed) < min_dist).any(-1)
     return bad

@@ -1,0 +1,115 @@
+"""Cell lists give the same K nearest neighbours and contact pairs as the dense searches."""
+
+import pytest
+import torch
+
+from crowdexp.sim import spatial
+from crowdexp.sim.env import CrowdEnv
+from crowdexp.sim.observations import nearest_neighbours
+from crowdexp.sim.physics import _dense_pairs, find_candidates
+from crowdexp.sim.scenarios import _too_close, make_scenario
+from crowdexp.sim.world import RADIUS
+
+OVERLAP_TOL = 2e-3  # [m] as tests/test_physics.py
+
+
+def _crowd(b, n, half, seed=0, pillars=5):
+    g = torch.Generator().manual_seed(seed)
+    pos = (torch.rand(b, n, 2, generator=g) * 2 - 1) * half
+    live = torch.rand(b, n, generator=g) > 0.15
+    vel = torch.randn(b, n, 2, generator=g)
+    heading = torch.rand(b, n, generator=g) * 6.3 - 3.15
+    pil = (torch.rand(b, pillars, 2, generator=g) * 2 - 1) * half
+    return pos, heading, vel, live, pil
+
+
+@pytest.fixture
+def dense(monkeypatch):
+    """Force the dense paths (thresholds out of reach)."""
+
+    def use(flag: bool):
+        big = 10**9 if flag else 1
+        monkeypatch.setattr(spatial, "KNN_GRID_MIN", big)
+        monkeypatch.setattr(spatial, "PAIRS_GRID_MIN", big)
+
+    return use
+
+
+@pytest.mark.parametrize("frame", ["absolute", "relative", "egocentric"])
+@pytest.mark.parametrize(
+    "b, n, half", [(2, 600, 15.0), (1, 300, 40.0), (3, 50, 5.0)]
+)  # dense crowd, sparse crowd (many queries fall back to wider blocks), tiny crowds
+def test_knn_matches_dense(dense, frame, b, n, half):
+    pos, heading, vel, live, pil = _crowd(b, n, half)
+    out = {}
+    for flag in (True, False):
+        dense(flag)
+        out[flag] = nearest_neighbours(frame, pos, heading, vel, live, pil, 10, 10.0, 20.0)
+    (f1, m1), (f2, m2) = out[True], out[False]
+    assert torch.equal(m1, m2)
+    assert torch.allclose(f1, f2, atol=1e-6)
+
+
+def test_knn_with_few_points_and_short_sight(dense):
+    # 3 live agents, K = 10: the empty slots stay masked; sight 1 m is shorter than a cell
+    pos, heading, vel, live, pil = _crowd(1, 400, 8.0, pillars=0)
+    live[:] = False
+    live[0, :3] = True
+    for sight in (1.0, 10.0):
+        res = []
+        for flag in (True, False):
+            dense(flag)
+            res.append(nearest_neighbours("relative", pos, heading, vel, live, pil, 10, sight))
+        assert torch.equal(res[0][1], res[1][1])
+        assert torch.allclose(res[0][0], res[1][0], atol=1e-6)
+
+
+@pytest.mark.parametrize("b, n, half", [(2, 700, 12.0), (1, 2000, 20.0)])
+def test_close_pairs_match_dense(b, n, half):
+    pos, _, _, live, _ = _crowd(b, n, half)
+    pr = pos.masked_fill(~live[..., None], float("nan"))
+    i1, j1 = _dense_pairs(pr.double(), 0.9)  # float64: no matmul round-off at the cut
+    i2, j2 = spatial.close_pairs(pr.double(), 0.9)
+    assert torch.equal(i1, i2) and torch.equal(j1, j2)
+    assert (i2 < j2).all() and (i2 // n == j2 // n).all()  # i < j, same environment
+
+
+def test_candidates_match_dense(dense):
+    pos, _, _, live, pil = _crowd(2, 600, 14.0)
+    seg = torch.tensor([[-14.0, -14.0, 14.0, -14.0], [0.0, -3.0, 0.0, 3.0]])
+    got = {}
+    for flag in (True, False):
+        dense(flag)
+        got[flag] = find_candidates(pos.double(), live, seg, pil, RADIUS, 0.5)
+    for name in ("pair_i", "pair_j", "static_i", "static_a"):
+        assert torch.equal(getattr(got[True], name), getattr(got[False], name)), name
+
+
+def test_rejection_sampling_flags_the_same_points():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(2, 800, 2, generator=g) * 12
+    cells = _too_close(pts, 0.5)
+    d = torch.cdist(pts, pts)
+    dense = ((d < 0.5) & torch.ones(800, 800, dtype=torch.bool).tril(-1)).any(-1)
+    assert torch.equal(cells, dense)
+
+
+def test_large_crowd_steps_like_the_dense_path(dense):
+    # a dense random crowd of 600 (cells in both searches): 6 decisions of random actions give
+    # the same state as the dense searches, with no overlaps
+    sc = make_scenario("random", n_agents=600, half_size=11.0, world_half=12.0)
+    states = {}
+    for flag in (True, False):
+        dense(flag)
+        env = CrowdEnv(sc, "cart_vel", num_envs=1)
+        obs = env.reset(3)
+        g = torch.Generator().manual_seed(1)
+        for _ in range(6):
+            obs, *_ = env.step(torch.randn(1, 600, 2, generator=g) * 3)
+        states[flag] = (env.state.pos.clone(), obs["neighbours"].clone())
+    (p1, o1), (p2, o2) = states[True], states[False]
+    assert torch.allclose(p1, p2, atol=1e-5)
+    assert torch.allclose(o1, o2, atol=1e-5)
+    d = torch.cdist(p2[0], p2[0]) + torch.eye(600) * 9
+    assert d.min() >= 2 * RADIUS - OVERLAP_TOL
+    assert (p2.abs() <= 12 - RADIUS + OVERLAP_TOL).all()
