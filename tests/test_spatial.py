@@ -113,3 +113,17 @@ def test_large_crowd_steps_like_the_dense_path(dense):
     d = torch.cdist(p2[0], p2[0]) + torch.eye(600) * 9
     assert d.min() >= 2 * RADIUS - OVERLAP_TOL
     assert (p2.abs() <= 12 - RADIUS + OVERLAP_TOL).all()
+
+
+@pytest.mark.parametrize("name", ["crowd1000", "crowd10000"])
+def test_crowd_presets_build_and_step(name):
+    from crowdexp.bench import scenario_by_name
+
+    sc = scenario_by_name(name)
+    env = CrowdEnv(sc, "polar_vel", num_envs=1)
+    env.reset(0)
+    for _ in range(2):
+        obs, *_ = env.step(torch.randn(1, sc.n_agents, 2))
+    assert obs["neighbour_mask"].all()  # 10 neighbours within 10 m for everyone
+    d, _ = spatial.knn(env.state.pos, env.state.pos, torch.arange(sc.n_agents), 1, 10.0, 2.0)
+    assert d.min().sqrt() >= 2 * RADIUS - OVERLAP_TOL  # no overlaps anywhere

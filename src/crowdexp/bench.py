@@ -2,7 +2,8 @@
 
 Simulator: agent-decisions per second (one decision = 10 physics substeps) with random actions,
 per scenario, batch size B and perception model (``physics`` = physics and rewards only, no
-observation). Each cell: warm-up, then the median of several timed blocks, both per second of
+observation); scenarios are presets or ``conf/scenario`` names (``scenarios=crowd1000
+batches=1``). Each cell: warm-up, then the median of several timed blocks, both per second of
 wall time and per second of this process's CPU time (``time.process_time``): on a shared
 machine the CPU rate is the one to compare (it ignores time the process spent waiting for a
 core), with ``threads=1``. ``quick=true`` runs a small table (B in 1, 64; fewer blocks).
@@ -42,6 +43,7 @@ DEFAULTS = {
     "quick": "false",
 }
 QUICK = {"batches": "1,64", "blocks": "3", "steps": "5"}
+RAYS_MAX_AGENTS = 2000  # ray perception has no cell lists yet: [B, N, N] disc tests
 
 
 def parse(args: list[str]) -> dict[str, str]:
@@ -62,7 +64,7 @@ def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, de
     """Median agent-decisions per wall second and per CPU second of ``env.step`` with random
     actions."""
     obs_cfg = ObservationConfig(perception="agents" if perception == "physics" else perception)
-    env = CrowdEnv(make_scenario(scenario), dynamics, batch, observation=obs_cfg, device=device)
+    env = CrowdEnv(scenario_by_name(scenario), dynamics, batch, observation=obs_cfg, device=device)
     if perception == "physics":
         env.observer.observe = lambda s: {}  # physics and rewards only
     env.reset(0)
@@ -86,6 +88,19 @@ def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, de
     return statistics.median(wall), statistics.median(cpu)
 
 
+def scenario_by_name(name: str):
+    """A scenario preset by name: the built-in presets, else a ``conf/scenario/<name>.yaml``."""
+    try:
+        return make_scenario(name)
+    except ConfigError:
+        from crowdexp.compose import compose_run, group_options
+        from crowdexp.config import build_scenario
+
+        if name not in group_options("scenario"):
+            raise
+        return build_scenario(compose_run([f"scenario={name}"]).scenario)
+
+
 def _sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize()
@@ -94,7 +109,12 @@ def _sync(device: str) -> None:
 def bench_sim(opts: dict[str, str]) -> list[dict]:
     rows = []
     for scenario in opts["scenarios"].split(","):
+        n_agents = scenario_by_name(scenario).n_agents
         for perception in opts["perceptions"].split(","):
+            if perception in ("rays", "hybrid") and n_agents > RAYS_MAX_AGENTS:
+                why = f"rays test all [B, N, N] discs; not run above {RAYS_MAX_AGENTS:,} agents"
+                print(f"{scenario:11s} {perception:8s} skipped: {why}")
+                continue
             for b in (int(x) for x in opts["batches"].split(",")):
                 rate, cpu_rate = sim_throughput(
                     scenario, b, perception, opts["dynamics"], opts["device"],

@@ -4,8 +4,8 @@ The dense searches compare every agent with every other, ``[B, N, N]``: fastest 
 but quadratic (10,000 agents would need 10^8 distances per decision). Here points are sorted by
 the cell of a square grid they fall in; the points near a query are the runs of the sorted
 order that belong to the ``(2w + 1)^2`` cells around the query's cell (one run per row of
-cells, found with ``searchsorted``). Everything stays batched: ``B`` environments are one grid with empty padding
-cells between them (and around each), so no cell ever neighbours a cell of another environment.
+cells, found with ``searchsorted``). Everything stays batched: ``B`` environments are one grid
+with empty padding cells around each, so no cell ever neighbours a cell of another environment.
 
 Shapes: ``B`` environments, ``M`` points per environment (NaN = absent), ``Q`` queries per
 environment; flat indices are ``b * M + i`` (points) and ``b * Q + i`` (queries).
