@@ -9,6 +9,7 @@
     crowdexp bench [what=sim|ppo|baselines|all] [quick=true]
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
+    crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 
@@ -23,7 +24,10 @@ import sys
 
 from crowdexp.errors import ConfigError
 
-COMMANDS = ("train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render")
+COMMANDS = (
+    "train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render",
+    "validate",
+)  # fmt: skip
 
 
 def cmd_train(args: list[str]) -> int:
@@ -83,6 +87,12 @@ def cmd_render(args: list[str]) -> int:
     from crowdexp.analysis.figures import render_main
 
     return render_main(args)
+
+
+def cmd_validate(args: list[str]) -> int:
+    from crowdexp.analysis.validation import validate_main
+
+    return validate_main(args)
 
 
 def cmd_sweep(args: list[str]) -> int:

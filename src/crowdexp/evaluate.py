@@ -26,12 +26,17 @@ def _options(args: list[str]) -> tuple[dict[str, str], list[str]]:
     return own, rest
 
 
-def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
+def load_run_config(run_dir: Path) -> RunConfig:
+    """The resolved config of a trained run directory (ConfigError if it is not one)."""
     if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoint.pt").exists():
         raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
-    cfg: RunConfig = OmegaConf.to_object(
+    return OmegaConf.to_object(
         OmegaConf.merge(OmegaConf.structured(RunConfig), OmegaConf.load(run_dir / "config.yaml"))
     )
+
+
+def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
+    cfg = load_run_config(run_dir)
     env = build_env(cfg)
     model = load_model(run_dir, cfg, env)
     out = {

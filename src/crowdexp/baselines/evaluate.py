@@ -7,6 +7,8 @@ policy (energy, success, contacts, time to goal, efficiency ratio).
 
 from __future__ import annotations
 
+import torch
+
 from crowdexp.baselines import (
     orca_velocity,
     preferred_velocity,
@@ -27,14 +29,15 @@ ORCA_SAFETY = 0.01
 ORCA_WALL_HORIZON = 0.5
 
 
-def baseline_policy(name: str, env):
-    """``obs -> action [B, N, 2]`` of a baseline; ``env`` must use the ``cart_vel`` dynamics."""
+def baseline_policy(name: str, env, speed: float | torch.Tensor = COMFORT_SPEED):
+    """``obs -> action [B, N, 2]`` of a baseline walking at ``speed`` [m/s] when free (a number,
+    or per agent ``[B, N, 1]``); ``env`` must use the ``cart_vel`` dynamics."""
     if env.dynamics.name != "cart_vel":
         raise ConfigError(f"policy={name} drives cart_vel dynamics, not {env.dynamics.name}")
 
     def orca(obs):
         s = env.state
-        pref = preferred_velocity(s.pos, s.goal, COMFORT_SPEED)
+        pref = preferred_velocity(s.pos, s.goal, speed)
         v = orca_velocity(
             s.pos, s.vel, pref, ~s.done, env.segments, s.pillars, RADIUS + ORCA_SAFETY, V_MAX,
             time_horizon_obst=ORCA_WALL_HORIZON, pillar_radius=RADIUS,
@@ -44,7 +47,7 @@ def baseline_policy(name: str, env):
     def social_force(obs):
         s = env.state
         v = social_force_velocity(
-            s.pos, s.vel, s.goal, ~s.done, env.segments, s.pillars, RADIUS, COMFORT_SPEED
+            s.pos, s.vel, s.goal, ~s.done, env.segments, s.pillars, RADIUS, speed
         )
         return velocity_to_cart_vel_action(v)
 

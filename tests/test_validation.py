@@ -1,0 +1,148 @@
+"""Pedestrian-science validation: Weidmann, PedPy measures, RiMEA 1, Juelich, bottleneck, CLI."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from crowdexp.analysis.pedestrian import (
+    bottleneck_flow,
+    crossing_time,
+    density_speed,
+    weidmann_speed,
+)
+from crowdexp.analysis.validation import bottleneck, bottleneck_fit, fd_rmse, juelich, rimea1
+from crowdexp.cli import main
+from crowdexp.sim.env import CrowdEnv
+from crowdexp.sim.validation_scenarios import Bottleneck, FlowCorridor, walker_corridor
+from crowdexp.sim.world import DT, RADIUS
+
+TINY = ["ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=12",
+        "eval_episodes=1", "scenario=circle6", "ppo.num_envs=1", "progress=false"]  # fmt: skip
+
+
+def test_weidmann_hand_worked():
+    # rho = 1: 1/1 - 1/5.4 = 0.814815; * 1.913 = 1.558741; exp(-1.558741) = 0.210402;
+    # 1.34 * (1 - 0.210402) = 1.058061
+    assert weidmann_speed(1.0) == pytest.approx(1.058061, abs=1e-5)
+    # rho = 4: 0.25 - 0.185185 = 0.064815; * 1.913 = 0.123991; exp(-.) = 0.883388 -> 0.156260
+    assert weidmann_speed(4.0) == pytest.approx(0.156260, abs=1e-5)
+    assert weidmann_speed(5.4) == 0.0 and weidmann_speed(6.0) == 0.0
+
+
+@pytest.mark.parametrize("rho", [0.5, 1.0, 2.0, 4.0])
+def test_flow_corridor_is_filled_at_the_set_density(rho):
+    sc = FlowCorridor(rho)
+    lay = sc.sample(1, torch.Generator().manual_seed(0))
+    start = lay.start[0]
+    gaps = torch.cdist(start, start) + torch.eye(sc.n_agents) * 9
+    assert gaps.min() >= 2 * RADIUS  # nobody overlaps
+    assert (start[:, 1].abs() <= sc.width / 2 - RADIUS).all()  # inside the corridor
+    traj = {"pos": start[None].numpy(), "done": np.zeros((1, sc.n_agents), bool)}
+    dens, _, frames = density_speed(traj, [(-2, -1.5), (2, -1.5), (2, 1.5), (-2, 1.5)], (0, 0))
+    assert frames == 1 and dens == pytest.approx(rho, rel=0.1)  # PedPy classic density
+
+
+def test_density_and_speed_of_a_hand_made_walk():
+    # 6 agents in the 4 m x 3 m area (0.5 /m^2), all walking +x at 1 m/s
+    t = np.arange(49) * DT
+    x0 = np.array([-1.5, -1.0, -0.5, 0.0, 0.5, 1.0]) - 2.0
+    pos = np.stack([np.stack([x0 + tt, np.linspace(-1, 1, 6)], -1) for tt in t])  # [T, 6, 2]
+    traj = {"pos": pos, "done": np.zeros(pos.shape[:2], bool)}
+    area = [(-2, -1.5), (2, -1.5), (2, 1.5), (-2, 1.5)]
+    dens, speed, _ = density_speed(traj, area, (2.0, 2.5))  # everyone is inside then
+    assert dens == pytest.approx(0.5) and speed == pytest.approx(1.0, abs=1e-6)
+
+
+def test_crossing_time_and_flow_by_hand():
+    # walking at 1 m/s along 45 degrees: 10 m take 10 s
+    axis = np.array([1.0, 1.0]) / math.sqrt(2)
+    t = np.arange(200) * DT
+    traj = {"pos": (t[:, None] * axis)[:, None, :]}
+    assert crossing_time(traj, [0, 0], axis, 10.0) == pytest.approx(10.0, abs=1e-6)
+    assert crossing_time(traj, [0, 0], axis, 100.0) == math.inf
+    # 20 agents crossing x = 0 one every 0.5 s: flow 2 / s
+    n, steps = 20, 300
+    x = np.arange(steps)[:, None] * DT - 0.5 * np.arange(n)[None] - 0.5  # [T, N]
+    pos = np.stack([x, np.zeros_like(x)], -1)
+    flow = bottleneck_flow({"pos": pos, "done": np.zeros((steps, n), bool)}, [(0, -1), (0, 1)])
+    assert flow["crossed"] == n and flow["flow"] == pytest.approx(2.0, rel=0.03)
+
+
+def test_rotated_walker_corridor_geometry():
+    sc, start, axis = walker_corridor(10.0, 2.0, 45.0)
+    env = CrowdEnv(sc, "cart_vel")
+    env.reset(0)
+    walls = sc.walls()
+    assert walls.shape == (4, 4) and env.segments.shape[0] == 8  # arena + 4 free walls
+    assert torch.allclose(axis, torch.tensor([1.0, 1.0]) / math.sqrt(2))
+    assert torch.allclose(env.state.pos[0, 0], start)
+
+
+def test_rimea1_and_juelich_pass_for_orca():
+    r = rimea1(["orca"])
+    assert r["passed"].all() and r["travel_time_s"].iloc[0] == pytest.approx(30.0, abs=0.5)
+    j = juelich(["orca"])
+    assert j["passed"].all() and list(j["angle_deg"]) == [0.0, 45.0]
+
+
+def test_bottleneck_flow_grows_with_width():
+    table = bottleneck(["social_force"], [0.8, 2.0], n_agents=30)
+    flow = table["flow"].to_numpy()
+    assert flow[1] > 1.5 * flow[0]
+    fit = bottleneck_fit(table)["social_force"]
+    assert fit["slope"] > 0 and fit["r2"] == pytest.approx(1.0)  # two points: a line
+
+
+def test_bottleneck_scenario_geometry():
+    sc = Bottleneck(50, width=1.0)
+    lay = sc.sample(2, torch.Generator().manual_seed(1))
+    assert (lay.start[..., 0] <= -1.0).all() and (lay.start[..., 1].abs() <= 4.5).all()
+    expected = torch.tensor([[0, 0.5, 0.4, 10], [0, -10, 0.4, -0.5]])
+    assert torch.allclose(sc.boxes(), expected)
+
+
+def test_fd_rmse_by_hand():
+    table = pd.DataFrame(
+        {"policy": ["a", "a"], "speed": [1.0, 0.5], "weidmann_speed": [1.0, 0.1]}
+    )  # errors 0 and 0.4: RMSE sqrt(0.16 / 2) = 0.28284
+    assert fd_rmse(table)["a"] == pytest.approx(0.282843, abs=1e-6)
+
+
+def test_validate_commands(tmp_path, capsys):
+    out = tmp_path / "v"
+    assert main(["validate", "fd", "policy=orca", "densities=1", f"out={out}"]) == 0
+    text = capsys.readouterr().out
+    assert "fd RMSE to Weidmann: orca:" in text
+    table = pd.read_csv(out / "fd.csv")
+    assert list(table["policy"]) == ["orca"] and (out / "fd.png").stat().st_size > 0
+    assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.1)
+
+
+def test_validate_a_trained_run(tmp_path, capsys):
+    assert main(["train", f"out_root={tmp_path}", "dynamics=cart_vel", *TINY]) == 0
+    run = next(tmp_path.glob("*/*/seed0"))
+    capsys.readouterr()
+    assert main(["validate", "juelich", f"policy={run}", f"out={tmp_path / 'v'}"]) == 0
+    assert "juelich: ppo:seed0:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["nope"], ["check", "allowed values", "fd", "bottleneck"]),
+        (["fd", "density=1"], ["unknown option", "densities"]),
+        (["fd", "densities=1,x"], ["densities", "numbers"]),
+        (["fd", "densities=6"], ["densities", "5.4"]),
+        (["rimea1", "policy=nowhere"], ["policy", "orca", "run directory"]),
+        (["bottleneck", "n_agents=1"], ["n_agents", ">= 2"]),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(args, words, capsys):
+    assert main(["validate", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and len(err.splitlines()) == 1
+    for w in words:
+        assert w in err, (w, err)
