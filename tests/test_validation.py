@@ -1,5 +1,6 @@
 """Pedestrian-science validation: Weidmann, PedPy measures, RiMEA 1, Juelich, bottleneck, CLI."""
 
+import json
 import math
 
 import numpy as np
@@ -127,6 +128,13 @@ def test_validate_a_trained_run(tmp_path, capsys):
     capsys.readouterr()
     assert main(["validate", "juelich", f"policy={run}", f"out={tmp_path / 'v'}"]) == 0
     assert "juelich: ppo:seed0:" in capsys.readouterr().out
+    # the same policy evaluated in larger crowds than it was trained in (6 agents)
+    for extra, n in ((["scenario=circle12"], 12), (["scenario.n_agents=9"], 9)):
+        assert main(["evaluate", str(run), "episodes=1", *extra]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["choices"]["n_agents"] == n and out["choices"]["trained_in"] == "circle6"
+        assert 0 <= out["mean_action"]["success_rate"] <= 1
+    assert main(["evaluate", str(run), "ppo.lr=1"]) == 2
 
 
 @pytest.mark.parametrize(

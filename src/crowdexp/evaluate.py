@@ -1,4 +1,9 @@
-"""``crowdexp evaluate``: re-evaluate a trained run, or a classical baseline, as JSON."""
+"""``crowdexp evaluate``: re-evaluate a trained run, or a classical baseline, as JSON.
+
+A trained run can be evaluated in another scenario than it was trained in (the Deep Sets
+policy does not depend on N): ``crowdexp evaluate RUN_DIR scenario=circle30`` or
+``scenario.n_agents=20``; the run's perception, frame, dynamics and reward are kept.
+"""
 
 from __future__ import annotations
 
@@ -35,13 +40,40 @@ def load_run_config(run_dir: Path) -> RunConfig:
     )
 
 
-def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
+def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
+    """The run's config with its scenario (and max_steps) replaced as the overrides say."""
+    from dataclasses import replace
+
+    from crowdexp.compose import compose_run, group_options
+
+    bad = [o for o in overrides if not o.lstrip("+").startswith(("scenario", "max_steps"))]
+    if bad:
+        raise ConfigError(
+            f"evaluate RUN_DIR: {bad[0]!r} cannot change; allowed keys: scenario, "
+            "scenario.*, max_steps"
+        )
+    named = any(o.lstrip("+").startswith("scenario=") for o in overrides)
+    base = []
+    if not named and cfg.scenario.name in group_options("scenario"):
+        base = [f"scenario={cfg.scenario.name}"]  # dotted keys change the run's own scenario
+    other = compose_run([*base, *overrides])
+    steps = other.max_steps if any(o.startswith("max_steps") for o in overrides) else None
+    ppo = replace(cfg.ppo, num_envs=other.ppo.num_envs) if named else cfg.ppo  # preset's envs
+    return replace(cfg, scenario=other.scenario, max_steps=steps or cfg.max_steps, ppo=ppo)
+
+
+def evaluate_run(
+    run_dir: Path, episodes: int, trajectory: bool, overrides: list[str] | None = None
+) -> dict:
     cfg = load_run_config(run_dir)
+    trained_in = cfg.scenario.name
+    if overrides:
+        cfg = _other_scenario(cfg, overrides)
     env = build_env(cfg)
     model = load_model(run_dir, cfg, env)
     out = {
         "run_dir": str(run_dir),
-        "choices": flat_choices(cfg),
+        "choices": {**flat_choices(cfg), "trained_in": trained_in},
         "sampled": evaluate_policy(env, model_policy(model, "sampled"), episodes),
         "mean_action": evaluate_policy(env, model_policy(model, "mean"), episodes),
     }
@@ -65,6 +97,7 @@ def evaluate_main(args: list[str]) -> dict:
             )
         return evaluate_baseline(own["policy"], rest, episodes)
     dirs = [a for a in rest if "=" not in a]
-    if len(dirs) != 1 or len(rest) != 1:
+    if len(dirs) != 1:
         raise ConfigError("evaluate takes one run directory, or policy=orca|social_force")
-    return evaluate_run(Path(dirs[0]), episodes, trajectory)
+    overrides = [a for a in rest if "=" in a]
+    return evaluate_run(Path(dirs[0]), episodes, trajectory, overrides)
