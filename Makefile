@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines cuda-check figures reward-model clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -37,6 +37,13 @@ bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench
 
 bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
 	$(BIN)/crowdexp bench what=baselines
+
+bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu.csv
+	$(BIN)/crowdexp bench scenarios=crowd1000,crowd10000 batches=1 perceptions=physics,agents out=results/bench/crowds
+
+validate: ## pedestrian-science checks of the baselines and the demo policy -> results/validation/
+	$(BIN)/crowdexp validate all policy=orca,social_force,outputs/demo/circle6 out=results/validation
+	$(BIN)/crowdexp validate fd policy=orca,social_force speed_sd=0.26 out=results/validation/speed_sd
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests
