@@ -117,7 +117,7 @@ def test_large_crowd_steps_like_the_dense_path(dense):
 
 @pytest.mark.parametrize("name", ["crowd1000", "crowd10000"])
 def test_crowd_presets_build_and_step(name):
-    from crowdexp.bench import scenario_by_name
+    from crowdexp.compose import scenario_by_name
 
     sc = scenario_by_name(name)
     env = CrowdEnv(sc, "polar_vel", num_envs=1)
@@ -127,3 +127,18 @@ def test_crowd_presets_build_and_step(name):
     assert obs["neighbour_mask"].all()  # 10 neighbours within 10 m for everyone
     d, _ = spatial.knn(env.state.pos, env.state.pos, torch.arange(sc.n_agents), 1, 10.0, 2.0)
     assert d.min().sqrt() >= 2 * RADIUS - OVERLAP_TOL  # no overlaps anywhere
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
+def test_cell_lists_on_cuda(dense):
+    pos, heading, vel, live, pil = (t.cuda() for t in _crowd(2, 800, 14.0))
+    out = {}
+    for flag in (True, False):
+        dense(flag)
+        out[flag] = nearest_neighbours("egocentric", pos, heading, vel, live, pil, 10, 10.0)
+    assert torch.equal(out[True][1], out[False][1])
+    assert torch.allclose(out[True][0], out[False][0], atol=1e-5)
+    pr = pos.double().masked_fill(~live[..., None], float("nan"))
+    i1, j1 = _dense_pairs(pr, 0.9)
+    i2, j2 = spatial.close_pairs(pr, 0.9)
+    assert torch.equal(i1, i2) and torch.equal(j1, j2)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from crowdexp.compose import scenario_by_name
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import ObservationConfig
@@ -86,19 +87,6 @@ def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, de
         wall.append(batch * env.num_agents * steps / (t1 - t0))
         cpu.append(batch * env.num_agents * steps / max(c1 - c0, 1e-9))
     return statistics.median(wall), statistics.median(cpu)
-
-
-def scenario_by_name(name: str):
-    """A scenario preset by name: the built-in presets, else a ``conf/scenario/<name>.yaml``."""
-    try:
-        return make_scenario(name)
-    except ConfigError:
-        from crowdexp.compose import compose_run, group_options
-        from crowdexp.config import build_scenario
-
-        if name not in group_options("scenario"):
-            raise
-        return build_scenario(compose_run([f"scenario={name}"]).scenario)
 
 
 def _sync(device: str) -> None:

@@ -101,6 +101,19 @@ def compose_run(overrides: list[str]) -> RunConfig:
     return to_run_config(compose(overrides))
 
 
+def scenario_by_name(name: str):
+    """A scenario preset by name: the built-in presets, else ``conf/scenario/<name>.yaml``."""
+    from crowdexp.config import build_scenario
+    from crowdexp.sim.scenarios import make_scenario
+
+    try:
+        return make_scenario(name)
+    except ConfigError:
+        if name not in group_options("scenario"):
+            raise
+        return build_scenario(compose_run([f"scenario={name}"]).scenario)
+
+
 def _first_line(e: Exception) -> str:
     text = str(e).strip().splitlines()
     return " ".join(line.strip() for line in text[:2] if line.strip()) or type(e).__name__

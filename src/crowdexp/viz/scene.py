@@ -374,9 +374,9 @@ def show_main(args: list[str]) -> int:
     """``crowdexp show scenario=crossway50 [dynamics=polar_vel] [perception=agents]
     [frame=egocentric] [agent=3] [seed=0] [out=results/figures/scene_<scenario>.png]``:
     reset one environment and write a PNG of it (with ``agent``: that agent's perception)."""
+    from crowdexp.compose import scenario_by_name
     from crowdexp.sim.env import CrowdEnv
     from crowdexp.sim.observations import ObservationConfig
-    from crowdexp.sim.scenarios import make_scenario
 
     opts = _parse_show(args)
     name = opts.get("scenario", "crossway50")
@@ -385,7 +385,7 @@ def show_main(args: list[str]) -> int:
         frame=opts.get("frame", "egocentric"), perception=opts.get("perception", "agents")
     )
     env = CrowdEnv(
-        make_scenario(name), opts.get("dynamics", "polar_vel"), observation=observation,
+        scenario_by_name(name), opts.get("dynamics", "polar_vel"), observation=observation,
         seed=seed,
     )  # fmt: skip
     if agent is not None and not 0 <= agent < env.num_agents:
