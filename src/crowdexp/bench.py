@@ -2,7 +2,8 @@
 
 Simulator: agent-decisions per second (one decision = 10 physics substeps) with random actions,
 per scenario, batch size B and perception model (``physics`` = physics and rewards only, no
-observation). Each cell: warm-up, then the median of several timed blocks, both per second of
+observation); scenarios are presets or ``conf/scenario`` names (``scenarios=crowd1000
+batches=1``). Each cell: warm-up, then the median of several timed blocks, both per second of
 wall time and per second of this process's CPU time (``time.process_time``): on a shared
 machine the CPU rate is the one to compare (it ignores time the process spent waiting for a
 core), with ``threads=1``. ``quick=true`` runs a small table (B in 1, 64; fewer blocks).
@@ -40,6 +41,7 @@ DEFAULTS = {
     "quick": "false",
 }
 QUICK = {"batches": "1,64", "blocks": "3", "steps": "5"}
+RAYS_MAX_AGENTS = 2000  # ray perception has no cell lists yet: [B, N, N] disc tests
 
 
 def parse(args: list[str]) -> dict[str, str]:
@@ -92,7 +94,12 @@ def _sync(device: str) -> None:
 def bench_sim(opts: dict[str, str]) -> list[dict]:
     rows = []
     for scenario in opts["scenarios"].split(","):
+        n_agents = make_scenario(scenario).n_agents
         for perception in opts["perceptions"].split(","):
+            if perception in ("rays", "hybrid") and n_agents > RAYS_MAX_AGENTS:
+                why = f"rays test all [B, N, N] discs; not run above {RAYS_MAX_AGENTS:,} agents"
+                print(f"{scenario:11s} {perception:8s} skipped: {why}")
+                continue
             for b in (int(x) for x in opts["batches"].split(",")):
                 rate, cpu_rate = sim_throughput(
                     scenario, b, perception, opts["dynamics"], opts["device"],

@@ -10,6 +10,7 @@
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
     crowdexp analyze study [results=results/study_small]    # figures from committed tables
+    crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 
@@ -25,7 +26,10 @@ from crowdexp.errors import ConfigError
 from crowdexp.jsonio import dumps
 from crowdexp.runtime import configure
 
-COMMANDS = ("train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render")
+COMMANDS = (
+    "train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render",
+    "validate",
+)  # fmt: skip
 
 
 def cmd_train(args: list[str]) -> int:
@@ -89,6 +93,12 @@ def cmd_render(args: list[str]) -> int:
     from crowdexp.analysis.figures import render_main
 
     return render_main(args)
+
+
+def cmd_validate(args: list[str]) -> int:
+    from crowdexp.analysis.validation import validate_main
+
+    return validate_main(args)
 
 
 def cmd_sweep(args: list[str]) -> int:

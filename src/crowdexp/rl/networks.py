@@ -188,10 +188,10 @@ class ActorCritic(nn.Module):
         the rollout's per-step batches of a few dozen agents take the plain path.
         """
         x = obs.get("neighbours")
+        use_kernel = self.fast_kernel and x is not None and x.device.type == "cpu"
         masked_sum = None
-        if self.fast_kernel and x is not None and x.device.type == "cpu":
-            if x[..., 0].numel() >= CHUNK_ROWS:
-                masked_sum = masked_set_sum(x, obs["neighbour_mask"], trunk.neighbours.psi)
+        if use_kernel and x[..., 0].numel() >= CHUNK_ROWS:
+            masked_sum = masked_set_sum(x, obs["neighbour_mask"], trunk.neighbours.psi)
         return trunk(obs, masked_sum)
 
     def value(self, obs: dict[str, Tensor]) -> Tensor:
