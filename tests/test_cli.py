@@ -149,3 +149,13 @@ def test_library_use_without_hydra(tmp_path):
     cfg.ppo.iterations, cfg.ppo.epochs, cfg.ppo.num_envs = 1, 1, 1
     summary = train(cfg)
     assert summary["choices"]["dynamics"] == "polar_vel"
+
+
+def test_every_command_runs_torch_with_one_thread_like_train(capsys):
+    # `crowdexp evaluate` used to run with all cores' threads (~4x slower on a shared 2-core box)
+    import torch
+
+    torch.set_num_threads(2)
+    args = ["evaluate", "policy=orca", "scenario=circle6", "max_steps=3", "episodes=1"]
+    assert main(args) == 0
+    assert torch.get_num_threads() == 1

@@ -1,6 +1,8 @@
 """Training throughput (``crowdexp bench what=ppo``): the PPO update against this CPU's matmuls.
 
-Measured in one process, so that the ratios hold on a noisy machine:
+Measured in one process, so that the ratios hold on a noisy machine, in CPU seconds of this
+(single-threaded) process (``time.process_time``: time spent waiting for a core is not counted;
+the update's wall time is reported too):
 
 - the update at the reference settings (circle12, 20 epochs, minibatch 2048, KL stop off so every
   epoch runs), as ms per 2048 samples, for the ``plain`` path (``nn.Module`` layers, the
@@ -37,16 +39,16 @@ def model_macs_per_sample(model: ActorCritic, k_slots: int) -> int:
 
 
 def matmul_gflops(rows: int, width: int, dtype: torch.dtype, repeats: int = 50) -> float:
-    """Median GFLOP/s of ``[rows, width] @ [width, width]`` in `dtype`."""
+    """Median GFLOP/s (per CPU second) of ``[rows, width] @ [width, width]`` in `dtype`."""
     a = torch.randn(rows, width).to(dtype)
     b = torch.randn(width, width).to(dtype)
     for _ in range(5):
         a @ b
     times = []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         a @ b
-        times.append(time.perf_counter() - t0)
+        times.append(time.process_time() - t0)
     return 2 * rows * width * width / statistics.median(times) / 1e9
 
 
@@ -64,16 +66,17 @@ def bench_ppo(device: str = "cpu", iterations: int = 3) -> list[dict]:
             optimizer = make_optimizer(model, cfg.ppo.lr)
         else:
             optimizer = torch.optim.Adam(model.parameters(), lr=cfg.ppo.lr, eps=1e-5)
-        rollout_s, update_s, samples = [], [], []
+        rollout_s, update_s, update_wall_s, samples = [], [], [], []
         for it in range(iterations + 1):
-            t0 = time.perf_counter()
+            c0 = time.process_time()
             rollout, _ = collect_rollout(env, model, seed=it)
-            t1 = time.perf_counter()
+            c1, t1 = time.process_time(), time.perf_counter()
             ppo_update(model, optimizer, rollout, full, cfg.ppo.ent_coef)
-            t2 = time.perf_counter()
+            c2, t2 = time.process_time(), time.perf_counter()
             if it > 0:  # the first iteration warms up
-                rollout_s.append(t1 - t0)
-                update_s.append(t2 - t1)
+                rollout_s.append(c1 - c0)
+                update_s.append(c2 - c1)
+                update_wall_s.append(t2 - t1)
                 samples.append(int(rollout.live.sum()))
         n = statistics.median(samples)
         upd = statistics.median(update_s)
@@ -87,6 +90,7 @@ def bench_ppo(device: str = "cpu", iterations: int = 3) -> list[dict]:
             "effective_gflops": round(flop_per_mb / ms_per_mb / 1e6, 1),
             "rollout_s_per_iteration": round(statistics.median(rollout_s), 3),
             "update_s_per_iteration": round(upd, 3),
+            "update_wall_s_per_iteration": round(statistics.median(update_wall_s), 3),
         })  # fmt: skip
     rows_mm = 20 * 1024  # a 2048-sample minibatch times K = 10 slots
     fp32 = matmul_gflops(rows_mm, 64, torch.float32)
