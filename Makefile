@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study study-figures clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -54,9 +54,16 @@ cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training thr
 reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
 	$(BIN)/crowdexp analyze reward-model
 
-figures: ## every figure that the existing runs allow -> results/figures/
+figures: ## every figure that the existing runs allow -> results/figures/, and the study's
 	$(BIN)/crowdexp analyze reward-model
 	$(BIN)/crowdexp figures
+	$(MAKE) study-figures
+
+study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/study_small/
+	$(BIN)/crowdexp run experiment=study_small n_jobs=2
+
+study-figures: ## the reduced study's figures and findings from its committed tables alone
+	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
 
 clean: ## remove caches (keeps outputs/)
 	rm -rf .pytest_cache .ruff_cache .hypothesis
