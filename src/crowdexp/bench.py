@@ -1,4 +1,5 @@
-"""``crowdexp bench``: simulator and training throughput, written to ``results/bench/``.
+"""``crowdexp bench``: simulator and training throughput, written to ``outputs/bench/``
+(``make bench`` passes ``out=results/bench``).
 
 Simulator: agent-decisions per second (one decision = 10 physics substeps) with random actions,
 per scenario, batch size B and perception model (``physics`` = physics and rewards only, no
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import platform
+import re
 import statistics
 import time
 from pathlib import Path
@@ -36,7 +38,7 @@ DEFAULTS = {
     "blocks": "5",
     "steps": "10",
     "iterations": "3",
-    "out": "results/bench",
+    "out": "outputs/bench",
     "quick": "false",
 }
 QUICK = {"batches": "1,64", "blocks": "3", "steps": "5"}
@@ -52,7 +54,52 @@ def parse(args: list[str]) -> dict[str, str]:
     if given.get("quick", "false") not in ("true", "false"):
         raise ConfigError(f"bench: quick={given['quick']!r}; allowed values: true, false")
     quick = QUICK if given.get("quick") == "true" else {}
-    return {**DEFAULTS, **quick, **given}
+    opts = {**DEFAULTS, **quick, **given}
+    check_options(opts)
+    return opts
+
+
+PERCEPTIONS = ("physics", "agents", "rays", "hybrid")
+WHATS = ("sim", "ppo", "baselines", "all")
+
+
+def check_options(opts: dict[str, str]) -> None:
+    """Every option's type, range and choices, and the memory of the largest cell (ConfigError)."""
+    from crowdexp.errors import check_choice
+    from crowdexp.sim.dynamics import DYNAMICS
+    from crowdexp.sim.scenarios import preset_names
+    from crowdexp.validation import check_writable_dir, memory_limit, parse_int, sim_bytes
+
+    check_choice("bench: what", opts["what"], WHATS)
+    check_choice("bench: dynamics", opts["dynamics"], DYNAMICS)
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", opts["device"]):
+        raise ConfigError(f"bench: device={opts['device']!r}; allowed values: cpu, cuda, cuda:K")
+    if opts["device"] != "cpu" and not torch.cuda.is_available():
+        raise ConfigError(f"bench: device={opts['device']!r} but no CUDA device is available")
+    parse_int("threads", opts["threads"], ge=1, le=1024)
+    parse_int("blocks", opts["blocks"], ge=1, le=10_000)
+    parse_int("steps", opts["steps"], ge=1, le=200)
+    parse_int("iterations", opts["iterations"], ge=1, le=10_000)
+    for s in _items("scenarios", opts["scenarios"]):
+        check_choice("bench: scenarios item", s, preset_names())
+    for p in _items("perceptions", opts["perceptions"]):
+        check_choice("bench: perceptions item", p, PERCEPTIONS)
+    batches = [parse_int("batches item", b, ge=1) for b in _items("batches", opts["batches"])]
+    need = max(sim_bytes(max(batches), make_scenario(s).n_agents, k=10, rays=84)
+               for s in _items("scenarios", opts["scenarios"]))  # fmt: skip
+    if need > memory_limit(opts["device"]):
+        raise ConfigError(
+            f"bench: batches={opts['batches']} needs about {need / 1e9:.1f} GB; allowed: at most "
+            f"{memory_limit(opts['device']) / 1e9:.1f} GB (90 % of {opts['device']} memory)"
+        )
+    check_writable_dir("out", opts["out"])
+
+
+def _items(key: str, text: str) -> list[str]:
+    items = [x.strip() for x in text.split(",")]
+    if not text.strip() or any(not x for x in items):
+        raise ConfigError(f"bench: {key}={text!r}; allowed: a comma-separated list, e.g. 1,64")
+    return items
 
 
 def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, device: str,

@@ -12,15 +12,17 @@
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 
-Bad input exits with status 2 and one line naming the key and the allowed values.
+Bad input exits with status 2 and one line naming the key, the value and what is allowed; a
+training run that diverges (non-finite loss or parameters) exits with status 1 and one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, TrainingDiverged
 from crowdexp.jsonio import dumps
 from crowdexp.runtime import configure
 
@@ -120,11 +122,25 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"command {command!r} is not available in this version")
         return handler(rest)
     except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
+    except TrainingDiverged as e:
+        print(f"error: {_one_line(e)}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("interrupted: finished work is kept; rerun with resume=true", file=sys.stderr)
         return 130
+    except Exception as e:  # safety net: one line, never a traceback (unless asked for)
+        if os.environ.get("CROWDEXP_TRACEBACK"):
+            raise
+        print(f"error: unexpected {type(e).__name__}: {_one_line(e)} (a bug; "
+              "CROWDEXP_TRACEBACK=1 shows the traceback)", file=sys.stderr)  # fmt: skip
+        return 1
+
+
+def _one_line(e: BaseException) -> str:
+    text = " ".join(s.strip() for s in str(e).splitlines() if s.strip())
+    return text or type(e).__name__
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 from crowdexp.config import GROUPS, RunConfig
 from crowdexp.errors import ConfigError
 from crowdexp.paths import conf_dir
+from crowdexp.validation import check_value
 
 SCHEMA = "run_schema"
 
@@ -55,6 +56,10 @@ def check_override(override: str) -> str:
         node = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.type
         if isinstance(node, str) or not dataclasses.is_dataclass(node):
             node = None if i < len(parts) - 1 else node
+        if i == len(parts) - 1 and not dataclasses.is_dataclass(node):
+            check_value(bare, value, f.type)  # type, finiteness and range, before Hydra
+            if value.strip().lower() in (".inf", "+.inf", "-.inf"):  # YAML spelling of inf
+                override = f"{key}={value.strip().lower().replace('.inf', 'inf')}"
     return f"{key.lstrip('+')}={value}" if key.startswith("+") else override
 
 

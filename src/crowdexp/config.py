@@ -7,6 +7,7 @@ bridge: it composes ``conf/`` with overrides and returns a validated :class:`Run
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 from crowdexp.errors import ConfigError, check_choice
@@ -100,6 +101,9 @@ class RunConfig:
 
     def validate(self) -> None:
         """Raise ConfigError on a bad name or value anywhere in the tree."""
+        from crowdexp.validation import check_memory, check_run
+
+        check_run(self)  # every number: type, finiteness, range; names; memory estimate
         check_choice("scenario.kind", self.scenario.kind, SCENARIOS)
         check_choice("perception.kind", self.perception.kind, PERCEPTIONS)
         check_choice("frame.name", self.frame.name, FRAMES)
@@ -107,19 +111,17 @@ class RunConfig:
         self.model.validate()
         self.ppo.validate()
         RewardConfig(**vars(self.reward))  # re-runs its checks
-        for key in ("seeds", "threads", "max_steps", "checkpoint_every", "log_every"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"{key}={getattr(self, key)} must be >= 1")
-        if self.eval_episodes < 0:
-            raise ConfigError(f"eval_episodes={self.eval_episodes} must be >= 0")
-        if not (self.device == "cpu" or self.device.startswith("cuda")):
-            raise ConfigError(f"device={self.device!r} is not known; allowed values: cpu, cuda")
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(
+                f"device={self.device!r} is not known; allowed values: cpu, cuda, cuda:K"
+            )
         if self.device.startswith("cuda"):
             import torch
 
             if not torch.cuda.is_available():
                 raise ConfigError(f"device={self.device!r} but no CUDA device is available")
         build_scenario(self.scenario)  # rejects layouts that cannot fit
+        check_memory(self)  # sizes that cannot fit in memory, before allocating anything
 
     def label(self) -> str:
         """``<scenario>/<perception>-<frame>-<dynamics>``."""

@@ -10,3 +10,15 @@ def check_choice(key: str, value: str, allowed) -> None:
     allowed = sorted(allowed)
     if value not in allowed:
         raise ConfigError(f"{key}={value!r} is not known; allowed values: {', '.join(allowed)}")
+
+
+class TrainingDiverged(RuntimeError):
+    """Training produced a non-finite loss or parameter; the last good checkpoint is kept.
+
+    Not bad input as such (the config passed its checks), so the CLI prints it as one line with
+    exit code 1, the code of a failed run, rather than 2.
+    """
+
+
+class RunLocked(ConfigError):
+    """Another live process is writing the run directory (exit code 2, like bad input)."""

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-from omegaconf import OmegaConf
-
-from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.config import build_env, flat_choices
 from crowdexp.errors import ConfigError
+from crowdexp.lock import RunLock
 from crowdexp.rl.train import evaluate_policy, load_model, model_policy, record_trajectory
+from crowdexp.rundir import load_run_config, save_npz
+from crowdexp.validation import parse_bool, parse_int
 
 BASELINES = ("orca", "social_force")
 
@@ -27,11 +27,9 @@ def _options(args: list[str]) -> tuple[dict[str, str], list[str]]:
 
 
 def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
-    if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoint.pt").exists():
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
-    cfg: RunConfig = OmegaConf.to_object(
-        OmegaConf.merge(OmegaConf.structured(RunConfig), OmegaConf.load(run_dir / "config.yaml"))
-    )
+    cfg = load_run_config(run_dir)
     env = build_env(cfg)
     model = load_model(run_dir, cfg, env)
     out = {
@@ -42,15 +40,16 @@ def evaluate_run(run_dir: Path, episodes: int, trajectory: bool) -> dict:
     }
     if trajectory:
         path = run_dir / "trajectory.npz"
-        np.savez_compressed(path, **record_trajectory(env, model_policy(model, "mean")))
+        with RunLock(run_dir, "recording a trajectory into"):
+            save_npz(path, record_trajectory(env, model_policy(model, "mean")))
         out["trajectory"] = str(path)
     return out
 
 
 def evaluate_main(args: list[str]) -> dict:
     own, rest = _options(args)
-    episodes = int(own.get("episodes", 4))
-    trajectory = own.get("trajectory", "false").lower() in ("1", "true", "yes")
+    episodes = parse_int("episodes", own.get("episodes", "4"), ge=1, le=1_000_000)
+    trajectory = parse_bool("trajectory", own.get("trajectory", "false"))
     if "policy" in own:
         from crowdexp.baselines.evaluate import evaluate_baseline
 
@@ -61,5 +60,10 @@ def evaluate_main(args: list[str]) -> dict:
         return evaluate_baseline(own["policy"], rest, episodes)
     dirs = [a for a in rest if "=" not in a]
     if len(dirs) != 1 or len(rest) != 1:
-        raise ConfigError("evaluate takes one run directory, or policy=orca|social_force")
+        extra = [a for a in rest if "=" in a]
+        what = f"unknown option {extra[0]!r}; " if extra else ""
+        raise ConfigError(
+            f"evaluate: {what}allowed: one run directory with episodes=N trajectory=true|false, "
+            "or policy=orca|social_force with run overrides"
+        )
     return evaluate_run(Path(dirs[0]), episodes, trajectory)

@@ -43,6 +43,7 @@ from pathlib import Path
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.jsonio import dumps
 from crowdexp.sweep import best_overrides, split_options
+from crowdexp.validation import SEED_MAX, Int
 
 KINDS = ("train", "evaluate")
 BACKENDS = ("loky", "threading", "dask")
@@ -67,6 +68,14 @@ class StudyOptions:
     dry_run: bool = False  # list the runs without running them
     episodes: int = -1  # evaluate presets: episodes per action mode; -1: the preset's
     source: str = ""  # evaluate presets: trained runs to evaluate; empty: the preset's
+
+
+OPTION_RULES = {
+    "seeds": Int(ge=1, le=10_000, also=(-1,)),
+    "seed": Int(ge=0, le=SEED_MAX),
+    "n_jobs": Int(ge=1, le=4096, also=(-1,)),
+    "episodes": Int(ge=1, le=1_000_000, also=(-1,)),
+}
 
 
 @dataclass(frozen=True)
@@ -451,11 +460,14 @@ def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> 
 
 def run_main(args: list[str]) -> int:
     """``crowdexp run experiment=<preset> [grids=...] [seeds=N] [backend=dask ...] [overrides]``."""
+    from crowdexp.validation import check_writable_dir
+
     opts, _, rest = split_options(args, StudyOptions)
     preset = load_preset(opts.experiment)
     check_choice("backend", opts.backend, BACKENDS)
-    if opts.seeds == 0 or opts.seeds < -1:
-        raise ConfigError(f"seeds={opts.seeds} must be >= 1")
+    for key, rule in OPTION_RULES.items():
+        rule.check(key, getattr(opts, key))
+    check_writable_dir("out_root", out_root(opts, preset))
     if preset.get("kind", "train") == "evaluate":
         return run_evaluate(opts, preset, rest)
     return run_train(opts, preset, rest)

@@ -52,6 +52,9 @@ from pathlib import Path
 from typing import Any
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.lock import PID_NS as _PID_NS
+from crowdexp.lock import process_start
+from crowdexp.validation import SEED_MAX, Float, Int, check_name, check_writable_dir
 
 BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
 WINDOW = 0.05  # objective: mean episode reward over this fraction of the last iterations
@@ -68,16 +71,7 @@ FORBIDDEN = {
 }
 RUNTIME_KEYS = ("device", "threads", "progress", "log_every", "checkpoint_every", "n_jobs")
 HOST = socket.gethostname()
-
-
-def _pid_namespace() -> str:
-    try:  # containers sharing a host name may still have their own process ids
-        return os.readlink("/proc/self/ns/pid")
-    except OSError:
-        return ""
-
-
-PID_NS = _pid_namespace()
+PID_NS = _PID_NS
 
 # ---------------------------------------------------------------------------------- search space
 # the SPEC 9.1 space: name -> (config key it sets, kind, low | choices, high, log)
@@ -282,7 +276,10 @@ def _convert(key: str, value: str, type_name) -> Any:
         if type_name == "float":
             return float(value)
     except ValueError:
-        raise ConfigError(f"{key}={value!r} is not a valid {type_name}") from None
+        allowed = {"bool": "true, false", "int": "an integer", "float": "a number"}[type_name]
+        raise ConfigError(
+            f"{key}={value!r} is not a valid {type_name}; allowed: {allowed}"
+        ) from None
     return value
 
 
@@ -345,13 +342,17 @@ def open_storage(storage: str, sweep_dir: Path):
     """The Optuna storage: a journal file (default ``<dir>/journal.log``) or an RDB URL."""
     import optuna
     from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
+
+    from crowdexp.journal import RepairingJournalFileBackend
 
     if "://" not in storage:
         path = Path(storage) if storage else sweep_dir / "journal.log"
+        if path.is_dir():
+            raise ConfigError(f"storage={str(path)!r} is a directory; allowed: a journal file path")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            return JournalStorage(JournalFileBackend(str(path)))
+            # a torn last record (a worker killed mid-write) is set aside, never fatal
+            return JournalStorage(RepairingJournalFileBackend(str(path)))
         except (OSError, ValueError) as e:
             raise ConfigError(f"cannot open journal storage {path}: {_first_line(e)}") from None
     storage = storage_url(storage)
@@ -380,25 +381,6 @@ def study_name(name: str, pair: tuple[str, str]) -> str:
 
 
 # -------------------------------------------------------------------------------------- liveness
-def process_start(pid: int) -> str | None:
-    """Start time of process ``pid`` (``/proc``; "" where there is none), None if it is gone."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        return stat.rsplit(")", 1)[1].split()[19]  # field 22: starttime in clock ticks
-    except FileNotFoundError:
-        if Path("/proc/self/stat").exists():
-            return None
-    except (OSError, IndexError):
-        pass
-    try:
-        os.kill(pid, 0)
-        return ""
-    except ProcessLookupError:
-        return None
-    except OSError:
-        return ""
-
-
 def death_reason(trial, now: float, stale_after: float) -> str | None:
     """Why a RUNNING trial's worker is dead, or None while it may be alive."""
     a = trial.user_attrs
@@ -725,10 +707,22 @@ def best_overrides(sweep_dir: Path, dynamics: str, frame: str) -> list[str] | No
 
 
 # ----------------------------------------------------------------------------------------- entry
+OPTION_RULES = {
+    "trials": Int(ge=0, le=1_000_000),
+    "sampler_seed": Int(ge=0, le=SEED_MAX),
+    "n_workers": Int(ge=1, le=1024),
+    "worker": Int(ge=0, le=1_000_000, also=(-1,)),
+    "heartbeat": Float(gt=0, le=86_400),
+    "stale_after": Float(gt=0),
+}
+
+
 def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
     opts, space_args, rest = split_options(args, SweepOptions, extra_prefix="space")
-    if opts.trials < 0 or opts.n_workers < 1 or opts.heartbeat <= 0 or opts.stale_after <= 0:
-        raise ConfigError("trials >= 0, n_workers >= 1, heartbeat > 0, stale_after > 0 required")
+    for key, rule in OPTION_RULES.items():
+        rule.check(key, getattr(opts, key))
+    check_name("name", opts.name)
+    check_writable_dir("dir", opts.sweep_dir())
     if opts.stale_after <= 2 * opts.heartbeat:
         raise ConfigError(f"stale_after={opts.stale_after:g} must exceed 2 x heartbeat")
     parse_pairs(opts.pairs)

@@ -1,6 +1,6 @@
 """Figures of the study (SPEC section 9) from whatever run directories exist.
 
-``crowdexp figures [roots=outputs] [out=results/figures] [tables=results/tables]`` aggregates
+``crowdexp figures [roots=outputs] [out=outputs/figures] [tables=outputs/tables]`` aggregates
 every run under ``roots`` (:mod:`crowdexp.analysis.aggregate`), writes the tables and then each
 figure that the runs allow; a figure without data is skipped with one line naming what is
 missing. ``crowdexp render RUN_DIR`` draws one run's evaluation episode (PNG and GIF).
@@ -383,16 +383,24 @@ def _options(args: list[str], keys: tuple[str, ...]) -> tuple[dict[str, str], li
 
 
 def figures_main(args: list[str]) -> int:
-    """``crowdexp figures [roots=outputs[,more]] [out=results/figures] [tables=results/tables]``:
-    write the tables and every figure; one line per figure (its files, or why it is skipped)."""
+    """``crowdexp figures [roots=outputs[,more]] [out=outputs/figures] [tables=outputs/tables]``:
+    write the tables and every figure; one line per figure (its files, or why it is skipped).
+    ``make figures`` passes ``out=results/figures tables=results/tables``."""
+    from crowdexp.validation import check_writable_dir
+
     opts, positional = _options(args, ("roots", "out", "tables"))
     if positional:
         raise ConfigError(f"figures takes key=value arguments only, got {positional[0]!r}")
     roots = [r for r in opts.get("roots", "outputs").split(",") if r]
+    for root in roots:
+        if not Path(root).is_dir():
+            raise ConfigError(f"roots: {root!r} is not a directory; allowed: existing directories")
+    out = check_writable_dir("out", opts.get("out", "outputs/figures"))
+    tables_dir = check_writable_dir("tables", opts.get("tables", "outputs/tables"))
     df = collect(roots)
-    tables = write_tables(df, opts.get("tables", "results/tables"))
+    tables = write_tables(df, tables_dir)
     print(f"tables: {', '.join(map(str, tables))} ({len(df)} rows)")
-    for name, result in make_figures(roots, opts.get("out", "results/figures"), df).items():
+    for name, result in make_figures(roots, out, df).items():
         text = f"skipped: {result}" if isinstance(result, str) else ", ".join(map(str, result))
         print(f"{name}: {text}")
     return 0
@@ -401,8 +409,9 @@ def figures_main(args: list[str]) -> int:
 # ------------------------------------------------------------------------------- per run
 def load_trajectory(run_dir: str | Path) -> dict[str, np.ndarray]:
     """A run's ``trajectory.npz`` (written by :func:`crowdexp.sim.record.record_episode`)."""
-    with np.load(Path(run_dir) / "trajectory.npz") as data:
-        return {k: data[k] for k in data.files}
+    from crowdexp.rundir import load_npz
+
+    return load_npz(Path(run_dir) / "trajectory.npz")
 
 
 def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,
@@ -427,27 +436,24 @@ def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,
     ]
 
 
-def _int_option(opts: dict[str, str], key: str, default: int, low: int = 1) -> int:
-    try:
-        value = int(opts.get(key, default))
-    except ValueError:
-        raise ConfigError(f"{key}={opts[key]!r} must be an integer") from None
-    if value < low:
-        raise ConfigError(f"{key}={value} must be >= {low}")
-    return value
-
-
 def render_main(args: list[str]) -> int:
     """``crowdexp render RUN_DIR [RUN_DIR ...] [episodes=1] [rebuild=false] [fps=12]
     [stride=2]``: trajectory.png and trajectory.gif of each run's evaluation episode."""
+    from crowdexp.lock import RunLock
+    from crowdexp.validation import parse_bool, parse_int
+
     opts, dirs = _options(args, ("episodes", "rebuild", "fps", "stride"))
     if not dirs:
         raise ConfigError("render takes at least one run directory")
-    rebuild = opts.get("rebuild", "false").lower() in ("1", "true", "yes")
+    rebuild = parse_bool("rebuild", opts.get("rebuild", "false"))
+    episodes = parse_int("episodes", opts.get("episodes", "1"), ge=1, le=10_000)
+    fps = parse_int("fps", opts.get("fps", "12"), ge=1, le=100)
+    stride = parse_int("stride", opts.get("stride", "2"), ge=1, le=10_000)
     for run_dir in dirs:
-        paths = render_run(
-            run_dir, _int_option(opts, "episodes", 1), rebuild,
-            _int_option(opts, "fps", 12), _int_option(opts, "stride", 2),
-        )  # fmt: skip
+        if not Path(run_dir).is_dir():
+            raise ConfigError(f"{run_dir} is not a run directory (no such directory)")
+    for run_dir in dirs:
+        with RunLock(run_dir, "rendering"):
+            paths = render_run(run_dir, episodes, rebuild, fps, stride)
         print(", ".join(map(str, paths)))
     return 0

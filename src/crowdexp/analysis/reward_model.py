@@ -85,7 +85,7 @@ class RewardModelParams:
     gamma_tol: float = 1e-6  # bisection tolerance of energy_reward_gamma_switch
     d_gamma_min: float = 0.9  # lower end of the v*-versus-gamma curve of (d)
     d_gamma_step: float = 0.0005  # gamma step (or finer) of that curve
-    out_dir: str = "results/figures"  # where figures, CSV data and reward_model.json are written
+    out_dir: str = "outputs/figures"  # figures, CSV data, reward_model.json (make: results/)
 
 
 HEADLINE_KEYS = (
@@ -99,6 +99,7 @@ HEADLINE_KEYS = (
     "energy_goal_progress_reward_opt_v",  # (d) variant with goal and progress terms, at gamma
 )
 ENERGY_TERMS = ("T+1", "T")
+GRID_MAX = 1e5  # points of any one grid (speeds, c_e, c_v, gamma) or steps T_max
 
 
 def _grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -462,9 +463,23 @@ def validate(p: RewardModelParams) -> None:
         ("d_gamma_step", p.d_gamma_step > 0, "> 0"),
     ]
     check_choice("energy_terms", p.energy_terms, ENERGY_TERMS)
+    for f in fields(p):  # NaN and inf first: every comparison below is False for NaN
+        values = getattr(p, f.name)
+        for x in values if isinstance(values, list) else [values]:
+            if isinstance(x, float) and not math.isfinite(x):
+                raise ConfigError(f"{f.name}={values!r} is not finite; allowed: finite numbers")
+    if not p.gammas or not p.ce_values:
+        raise ConfigError("gammas and ce_values must be non-empty lists; allowed: e.g. [0.9,1.0]")
     for key, ok, rule in checks:
         if not ok:
             raise ConfigError(f"{key}={getattr(p, key)!r} is invalid: must be {rule}")
+    sizes = {"v_step": (p.v_max - p.v_min) / p.v_step, "ce_step": (p.ce_max - p.ce_min) / p.ce_step,
+             "cv_step": p.cv_max / p.cv_step, "d_gamma_step": (1 - p.d_gamma_min) / p.d_gamma_step,
+             "T_max": p.T_max}  # fmt: skip
+    for key, n in sizes.items():
+        if n > GRID_MAX:
+            raise ConfigError(f"{key}={getattr(p, key)!r} makes a grid of {n:.3g} points; "
+                              f"allowed: at most {GRID_MAX:g} (a coarser step)")  # fmt: skip
     v = speed_grid(p)
     if np.count_nonzero((v > p.window_min) & (v < p.window_max)) < 2:
         raise ConfigError("window_min/window_max: the window holds fewer than 2 grid speeds")
@@ -506,6 +521,9 @@ def main(args: list[str]) -> int:
             f"unknown flag {sorted(unknown)[0]!r}; allowed flags: --json, --no-figures"
         )
     p = parse_params([a for a in args if not a.startswith("--")])
+    from crowdexp.validation import check_writable_dir
+
+    check_writable_dir("out_dir", p.out_dir)
     head = headline(p)
     data = figure_data(p)
     csvs = write_data(p, data)

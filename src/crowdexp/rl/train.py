@@ -10,7 +10,6 @@ so a resumed run continues exactly as if it had never stopped.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import time
@@ -21,9 +20,12 @@ import numpy as np
 import torch
 
 from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.errors import ConfigError, TrainingDiverged
 from crowdexp.jsonio import dumps
+from crowdexp.lock import RunLock
 from crowdexp.rl.networks import ActorCritic
 from crowdexp.rl.ppo import collect_rollout, entropy_coef, make_optimizer, ppo_update
+from crowdexp.rundir import check_run_dir, load_checkpoint, load_state, read_summary, save_npz
 from crowdexp.runtime import configure
 from crowdexp.sim.record import record_episode
 
@@ -135,24 +137,48 @@ def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: floa
 
 def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
     model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
-    ckpt = torch.load(run_dir / "checkpoint.pt", map_location=env.device, weights_only=True)
-    model.load_state_dict(ckpt["model"])
+    path = run_dir / "checkpoint.pt"
+    load_state(model, load_checkpoint(path, env.device)["model"], path)
     return model
+
+
+def _non_finite(stats: dict, model) -> str | None:
+    """What is non-finite after an update (losses or parameters), or None; one host sync."""
+    losses = [k for k, v in stats.items() if k.startswith("losses/") and not math.isfinite(v)]
+    if losses:
+        return f"loss ({', '.join(losses)})"
+    finite = torch.stack([p.detach().isfinite().all() for p in model.parameters()]).all()
+    return None if bool(finite) else "parameters"
 
 
 # ------------------------------------------------------------------------------------- training
 def train(cfg: RunConfig) -> dict:
-    """Train one seeded run; returns its summary (also written to ``summary.json``)."""
+    """Train one seeded run; returns its summary (also written to ``summary.json``).
+
+    Checked before anything is written (config, run directory, a resumed run's saved config);
+    the run directory is locked while this process writes it (:class:`crowdexp.lock.RunLock`).
+    Training stops with :class:`TrainingDiverged` at the first non-finite loss or parameter; the
+    checkpoint on disk stays the last good one.
+    """
+    cfg.validate()
+    run_dir = run_directory(cfg)
+    check_run_dir(cfg, run_dir)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"cannot create the run directory {run_dir}: {e.strerror}") from None
+    with RunLock(run_dir, "training"):
+        return _train(cfg, run_dir)
+
+
+def _train(cfg: RunConfig, run_dir: Path) -> dict:
     from omegaconf import OmegaConf
     from torch.utils.tensorboard import SummaryWriter
 
-    cfg.validate()
     configure(cfg.threads)
-    run_dir = run_directory(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
     summary_path = run_dir / "summary.json"
     if cfg.resume and summary_path.exists():
-        return json.loads(summary_path.read_text())  # finished already
+        return read_summary(summary_path)  # finished already
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
 
     torch.manual_seed(cfg.seed)
@@ -162,14 +188,15 @@ def train(cfg: RunConfig) -> dict:
     start, elapsed = 0, 0.0
     ckpt_path = run_dir / "checkpoint.pt"
     if cfg.resume and ckpt_path.exists():
-        ckpt = torch.load(ckpt_path, map_location=env.device, weights_only=True)
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
+        ckpt = load_checkpoint(ckpt_path, env.device)
+        load_state(model, ckpt["model"], ckpt_path)
+        load_state(optimizer, ckpt["optimizer"], ckpt_path)
         start, elapsed = ckpt["iteration"], ckpt["elapsed"]
     elif not cfg.resume:
         for stale in ("metrics.csv", "checkpoint.pt"):
             (run_dir / stale).unlink(missing_ok=True)
     log = MetricsLog(run_dir / "metrics.csv", start)
+    saved = start  # iteration of the checkpoint on disk
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
 
     iterations = cfg.ppo.iterations
@@ -183,6 +210,14 @@ def train(cfg: RunConfig) -> dict:
         # update
         gen = torch.Generator(device=env.device).manual_seed(iteration_seed(cfg.seed, it))
         stats = ppo_update(model, optimizer, rollout, cfg.ppo, entropy_coef(cfg.ppo, it), gen)
+        bad = _non_finite(stats, model)  # stop before logging or checkpointing a broken update
+        if bad:
+            writer.close()
+            kept = f"{ckpt_path} keeps iteration {saved}" if saved else "no checkpoint yet"
+            raise TrainingDiverged(
+                f"{cfg.label()} seed {cfg.seed}: non-finite {bad} at iteration {it + 1}; "
+                f"training stopped ({kept}; try a smaller ppo.lr or ppo.max_grad_norm)"
+            )
         t2 = time.perf_counter()
         samples = int(rollout.live.sum())
         elapsed += t2 - t0
@@ -196,6 +231,7 @@ def train(cfg: RunConfig) -> dict:
                 writer.add_scalar(k if "/" in k else f"episode/{k}", v, it)
         if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
             _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed)
+            saved = it + 1
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
             eta = (time.perf_counter() - t_run) / done_its * (iterations - it - 1)
@@ -223,8 +259,7 @@ def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
         "mean_action": evaluate_policy(env, model_policy(model, "mean"), cfg.eval_episodes),
         "config": asdict(cfg),
     }
-    traj = record_trajectory(env, model_policy(model, "mean"))
-    np.savez_compressed(run_dir / "trajectory.npz", **traj)
+    save_npz(run_dir / "trajectory.npz", record_trajectory(env, model_policy(model, "mean")))
     tmp = run_dir / "summary.tmp"
     tmp.write_text(dumps(summary, indent=2, default=str))
     os.replace(tmp, run_dir / "summary.json")

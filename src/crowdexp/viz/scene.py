@@ -364,15 +364,22 @@ def _int(opts: dict[str, str], key: str, default: int | None) -> int | None:
 
 def show_main(args: list[str]) -> int:
     """``crowdexp show scenario=crossway50 [dynamics=polar_vel] [perception=agents]
-    [frame=egocentric] [agent=3] [seed=0] [out=results/figures/scene_<scenario>.png]``:
+    [frame=egocentric] [agent=3] [seed=0] [out=outputs/figures/scene_<scenario>.png]``:
     reset one environment and write a PNG of it (with ``agent``: that agent's perception)."""
     from crowdexp.sim.env import CrowdEnv
     from crowdexp.sim.observations import ObservationConfig
     from crowdexp.sim.scenarios import make_scenario
+    from crowdexp.validation import SEED_MAX, check_writable_dir
 
     opts = _parse_show(args)
     name = opts.get("scenario", "crossway50")
     seed, agent = _int(opts, "seed", 0), _int(opts, "agent", None)
+    if not 0 <= seed <= SEED_MAX:
+        raise ConfigError(f"seed={seed} is out of range; allowed: an integer in [0, {SEED_MAX}]")
+    out = opts.get("out", f"outputs/figures/scene_{name}.png")
+    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise ConfigError(f"out={out!r} is not a figure file; allowed: a .png, .pdf or .svg path")
+    check_writable_dir("out", Path(out).parent)
     observation = ObservationConfig(
         frame=opts.get("frame", "egocentric"), perception=opts.get("perception", "agents")
     )
@@ -383,6 +390,5 @@ def show_main(args: list[str]) -> int:
     if agent is not None and not 0 <= agent < env.num_agents:
         raise ConfigError(f"agent={agent} must lie in [0, {env.num_agents - 1}]")
     env.reset(seed)
-    out = opts.get("out", f"results/figures/scene_{name}.png")
     print(show_state(env, out, agent=agent))
     return 0

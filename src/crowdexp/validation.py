@@ -1,0 +1,381 @@
+"""Declarative checks of user input: the type, finiteness and range of every number of a run,
+names that become paths, writable output roots, and the memory a run would need.
+
+One rule per config key (:data:`RULES`, keyed like the override: ``ppo.lr``), checked twice:
+on the override text before Hydra composes (:func:`check_value`, so ``ppo.lr=abc`` names the key
+and the range) and on the composed :class:`~crowdexp.config.RunConfig` (:func:`check_run`, which
+also catches values that come from YAML files or from Python). Every message reads
+``<key>=<value> ...; allowed: ...`` and becomes one ``error:`` line with exit code 2.
+
+The rules live here rather than in each dataclass so that the planned registry of per-choice
+config classes can take them along unchanged (a test checks that every numeric field of the run
+config has a rule).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from crowdexp.errors import ConfigError
+
+
+# ------------------------------------------------------------------------------------- rules
+@dataclass(frozen=True)
+class Rule:
+    """A number's type and range: ``kind`` int | float, bounds ``ge``/``gt``/``le``/``lt``.
+
+    Floats must be finite unless ``inf_ok`` (NaN never passes); ``also`` lists extra allowed
+    values outside the range (``n_jobs=-1``).
+    """
+
+    kind: str
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    inf_ok: bool = False
+    also: tuple = ()
+
+    def allowed(self) -> str:
+        what = "an integer" if self.kind == "int" else "a finite number"
+        if self.inf_ok:
+            what = "a number (inf allowed)"
+        low = self.ge if self.ge is not None else self.gt
+        high = self.le if self.le is not None else self.lt
+        if low is not None and high is not None:
+            left, right = "[("[self.ge is None], "])"[self.le is None]
+            text = f"{what} in {left}{_g(low)}, {_g(high)}{right}"
+        elif low is not None:
+            text = f"{what} {'>=' if self.ge is not None else '>'} {_g(low)}"
+        elif high is not None:
+            text = f"{what} {'<=' if self.le is not None else '<'} {_g(high)}"
+        else:
+            text = what
+        if self.also:
+            text += " or " + ", ".join(_g(a) for a in self.also)
+        return text
+
+    def ok(self, x: float) -> bool:
+        if x in self.also:
+            return True
+        if isinstance(x, float) and (math.isnan(x) or (math.isinf(x) and not self.inf_ok)):
+            return False
+        return not (
+            (self.ge is not None and x < self.ge)
+            or (self.gt is not None and x <= self.gt)
+            or (self.le is not None and x > self.le)
+            or (self.lt is not None and x >= self.lt)
+        )
+
+    def check(self, key: str, value: Any) -> None:
+        """Raise ConfigError unless ``value`` (a parsed number) has this type and range."""
+        if self.kind == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ConfigError(f"{key}={value!r} is not an integer; allowed: {self.allowed()}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}={value!r} is not a number; allowed: {self.allowed()}")
+        if not self.ok(value):
+            raise ConfigError(f"{key}={value!r} is out of range; allowed: {self.allowed()}")
+
+
+def _g(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def Int(**kw) -> Rule:  # noqa: N802 - reads like a type in the table below
+    return Rule("int", **kw)
+
+
+def Float(**kw) -> Rule:  # noqa: N802
+    return Rule("float", **kw)
+
+
+SEED_MAX = 2**31 - 1
+RULES: dict[str, Rule] = {
+    # run
+    "seed": Int(ge=0, le=SEED_MAX),
+    "seeds": Int(ge=1, le=10_000),
+    "n_jobs": Int(ge=1, le=4096, also=(-1,)),
+    "threads": Int(ge=1, le=1024),
+    "max_steps": Int(ge=1, le=1_000_000),
+    "checkpoint_every": Int(ge=1),
+    "eval_episodes": Int(ge=0, le=1_000_000),
+    "log_every": Int(ge=1),
+    # scenario (upper sizes: see estimate_bytes and check_scenario_fits)
+    "scenario.n_agents": Int(ge=1),
+    "scenario.radius": Float(gt=0),
+    "scenario.noise": Float(ge=0),
+    "scenario.pillars": Int(ge=0),
+    "scenario.half_size": Float(gt=0),
+    # perception
+    "perception.k_neighbours": Int(ge=1),
+    "perception.sight_radius": Float(gt=0),
+    "perception.n_rays": Int(ge=1),
+    "perception.ray_half_angle": Float(gt=0, le=180),
+    "perception.ray_max_dist": Float(gt=0),
+    "perception.ray_stack": Int(ge=1),
+    "perception.hybrid_n_rays": Int(ge=1),
+    "perception.hybrid_half_angle": Float(gt=0, le=180),
+    "perception.hybrid_max_dist": Float(gt=0),
+    "perception.hybrid_stack": Int(ge=1),
+    # reward (SPEC section 6); |v - v_0|^c_e stays finite for c_e <= 10
+    "reward.c_g": Float(ge=0),
+    "reward.c_p": Float(ge=0),
+    "reward.c_v": Float(ge=0),
+    "reward.c_e": Float(gt=0, le=10),
+    "reward.c_c": Float(ge=0),
+    "reward.c_t": Float(ge=0),
+    "reward.v_0": Float(ge=0),
+    "reward.e_s": Float(ge=0),
+    "reward.e_w": Float(ge=0),
+    # model
+    "model.log_std_init": Float(ge=-20, le=5),
+    # ppo
+    "ppo.lr": Float(gt=0, le=1),
+    "ppo.gamma": Float(gt=0, le=1),
+    "ppo.gae_lambda": Float(ge=0, le=1),
+    "ppo.clip_coef": Float(gt=0),
+    "ppo.target_kl": Float(gt=0, inf_ok=True),  # .inf disables the early stop
+    "ppo.ent_coef": Float(ge=0),
+    "ppo.ent_decay": Float(gt=0, le=1),
+    "ppo.ent_decay_every": Int(ge=1),
+    "ppo.vf_coef": Float(ge=0),
+    "ppo.max_grad_norm": Float(gt=0, inf_ok=True),  # inf: no clipping
+    "ppo.epochs": Int(ge=1, le=10_000),
+    "ppo.minibatch_size": Int(ge=1),
+    "ppo.iterations": Int(ge=1),
+    "ppo.num_envs": Int(ge=1),
+}
+LAYER_KEYS = ("proprio_layers", "neighbour_layers", "common_layers", "ray_layers")
+MAX_WIDTH = 65_536
+BOOL_TEXT = {"true": True, "false": False, "yes": True, "no": False, "1": True, "0": False}
+NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")
+
+
+# ------------------------------------------------------------------------------- parsing
+def parse_bool(key: str, text: str) -> bool:
+    """``true``/``false`` (also yes/no, 1/0, any case); ConfigError on anything else."""
+    value = BOOL_TEXT.get(str(text).strip().lower())
+    if value is None:
+        raise ConfigError(f"{key}={text!r} is not a boolean; allowed: true, false")
+    return value
+
+
+def parse_number(key: str, text: str, rule: Rule):
+    """The number ``text`` stands for, checked against ``rule`` (ConfigError naming both)."""
+    s = str(text).strip()
+    try:
+        if rule.kind == "int":
+            value = int(s)
+        else:
+            value = float(s.lstrip("+").replace(".inf", "inf").replace(".nan", "nan"))
+    except ValueError:
+        what = "an integer" if rule.kind == "int" else "a number"
+        raise ConfigError(f"{key}={text!r} is not {what}; allowed: {rule.allowed()}") from None
+    rule.check(key, value)
+    return value
+
+
+def parse_int(key: str, text: str, **bounds) -> int:
+    """An integer option of a command (``episodes=4``), with ``ge``/``le`` bounds."""
+    return parse_number(key, text, Int(**bounds))
+
+
+def check_value(key: str, text: str, field_type: Any) -> None:
+    """Check the text of override ``key=text`` for a schema field of ``field_type``."""
+    if text.strip().lower() in ("null", "none", "~"):
+        if key == "run_dir":
+            return
+        raise ConfigError(f"{key}={text!r}: a value is required here")
+    rule = RULES.get(key)
+    if rule is not None:
+        parse_number(key, text, rule)
+    elif field_type in (bool, "bool"):
+        parse_bool(key, text)
+    elif key.startswith("model.") and key.split(".", 1)[1] in LAYER_KEYS:
+        check_layers(key, text)
+    elif key == "scenario.name":
+        check_name(key, text)
+
+
+def check_layers(key: str, value: Any) -> list[int]:
+    """A list of hidden widths, ``[64,64]`` (text or list); ConfigError naming the rule."""
+    allowed = f"a non-empty list of integer widths in [1, {MAX_WIDTH}], e.g. [64,64]"
+    items = value
+    if isinstance(value, str):
+        s = value.strip()
+        if not (s.startswith("[") and s.endswith("]")):
+            raise ConfigError(f"{key}={value!r} is not a list; allowed: {allowed}")
+        items = [x.strip() for x in s[1:-1].split(",") if x.strip()]
+    try:
+        widths = [int(w) for w in items]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{key}={value!r} is invalid; allowed: {allowed}") from None
+    if not widths or any(not 1 <= w <= MAX_WIDTH for w in widths):
+        raise ConfigError(f"{key}={value!r} is out of range; allowed: {allowed}")
+    return widths
+
+
+def check_name(key: str, value: str) -> str:
+    """A name that becomes one path component: letters, digits, ``_ . + -``, no ``..``."""
+    if not NAME_RE.fullmatch(str(value)) or ".." in str(value) or len(str(value)) > 100:
+        raise ConfigError(
+            f"{key}={value!r} is not a valid name; allowed: letters, digits and _ . + - "
+            "(one path component, no '..', at most 100 characters)"
+        )
+    return str(value)
+
+
+# ---------------------------------------------------------------------------------- paths
+def check_writable_dir(key: str, path: str | Path) -> Path:
+    """Raise ConfigError unless ``path`` is, or can be created as, a writable directory.
+
+    Nothing is created: the nearest existing ancestor must be a writable directory.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{key}={str(path)!r} is not a directory; allowed: a directory path")
+    probe = p
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(
+            f"{key}={str(path)!r}: {probe} is a file, not a directory; allowed: a directory path"
+        )
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ConfigError(f"{key}={str(path)!r}: {probe} is not writable; allowed: a writable path")
+    return p
+
+
+def inside(root: Path, path: Path) -> bool:
+    """Whether ``path`` lies inside ``root`` (both resolved, no symlink escape)."""
+    try:
+        path.resolve().relative_to(root.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+# ---------------------------------------------------------------------------- run config
+def check_run(cfg) -> None:
+    """Every numeric field of a RunConfig against :data:`RULES`, the names, pillar room."""
+    for key, value in _leaves(cfg):
+        rule = RULES.get(key)
+        if rule is not None:
+            rule.check(key, value)
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{key}={value!r} is not finite; allowed: a finite number")
+    for name in LAYER_KEYS:
+        check_layers(f"model.{name}", list(getattr(cfg.model, name)))
+    check_name("scenario.name", cfg.scenario.name)
+    check_scenario_fits(cfg)
+
+
+def _leaves(node, prefix: str = ""):
+    for f in dataclasses.fields(node):
+        value = getattr(node, f.name)
+        key = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from _leaves(value, key + ".")
+        else:
+            yield key, value
+
+
+def check_scenario_fits(cfg) -> None:
+    """Pillars of a circle scenario must fit in its [-R/2, R/2]^2 square (random packing)."""
+    from crowdexp.sim.scenarios import MIN_GAP
+
+    s = cfg.scenario
+    if s.kind == "circle" and s.pillars > 0:
+        capacity = int(0.3 * s.radius**2 / (math.pi * (MIN_GAP / 2) ** 2))
+        if s.pillars > capacity:
+            raise ConfigError(
+                f"scenario.pillars={s.pillars} does not fit in the [-{s.radius / 2:g}, "
+                f"{s.radius / 2:g}]^2 square of a circle of radius {s.radius:g} m; allowed: "
+                f"0..{capacity}"
+            )
+
+
+# --------------------------------------------------------------------------------- memory
+GB = 1e9
+
+
+def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
+              segments: int = 40) -> float:  # fmt: skip
+    """Rough peak bytes of one simulator step and reset (float32 with temporaries).
+
+    Pairwise agent-agent/pillar terms ``[B, N, N + P]`` (about 16 live temporaries), rays
+    ``[B, N, R, S + P + N]`` (about 8), layout sampling ``[B, N + P, N + P]`` (about 4).
+    """
+    n, p = agents, pillars
+    pair = batch * n * (n + p + k) * 4 * 16
+    ray = batch * n * rays * (segments + p + n) * 4 * 8
+    layout = batch * (n + p) ** 2 * 4 * 4
+    return float(pair + ray + layout)
+
+
+def estimate_bytes(cfg) -> dict[str, float]:
+    """Rough peak bytes of a training run, per part: ``sim``, ``rollout``, ``update``."""
+    s, p, m, ppo = cfg.scenario, cfg.perception, cfg.model, cfg.ppo
+    pillars = s.pillars if s.kind in ("circle", "random") else 0
+    k = p.k_neighbours if p.kind in ("agents", "hybrid") else 0
+    rays = {"rays": p.n_rays * p.ray_stack, "hybrid": p.hybrid_n_rays * p.hybrid_stack}
+    r = rays.get(p.kind, 0)
+    obs = 8 + 5 * k + r  # floats per agent and step: self, neighbours (+ mask), rays
+    samples = cfg.max_steps * ppo.num_envs * s.n_agents
+    width = max(max(getattr(m, name)) for name in LAYER_KEYS)
+    depth = sum(len(getattr(m, name)) for name in LAYER_KEYS)
+    minibatch = min(ppo.minibatch_size, samples)
+    return {
+        "sim": sim_bytes(ppo.num_envs, s.n_agents, pillars, k, r),
+        "rollout": samples * (obs + 16) * 4.0 * 2,  # the buffer and its flattened live copy
+        # activations, kept for backward: [minibatch, K + 1, width] per layer
+        "update": minibatch * (k + 1) * width * depth * 4.0 * 3,
+    }
+
+
+_KEYS_OF_PART = {
+    "sim": "ppo.num_envs={num_envs}, scenario.n_agents={n}, scenario.pillars={pillars}",
+    "rollout": "max_steps={max_steps}, ppo.num_envs={num_envs}, scenario.n_agents={n}, "
+    "perception.k_neighbours={k}",
+    "update": "ppo.minibatch_size={mb}, perception.k_neighbours={k}, model widths up to {w}",
+}
+
+
+def memory_limit(device: str = "cpu") -> float:
+    """Bytes a run may plan to use: 90 % of the device's (or this machine's) memory."""
+    if device.startswith("cuda"):
+        import torch
+
+        if torch.cuda.is_available():
+            return 0.9 * torch.cuda.get_device_properties(torch.device(device)).total_memory
+    try:
+        return 0.9 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 64 * GB
+
+
+def check_memory(cfg) -> None:
+    """Refuse, before allocating anything, a run whose estimate exceeds the memory limit."""
+    parts = estimate_bytes(cfg)
+    total, limit = sum(parts.values()), memory_limit(cfg.device)
+    if total <= limit:
+        return
+    worst = max(parts, key=parts.get)
+    s, p, ppo = cfg.scenario, cfg.perception, cfg.ppo
+    keys = _KEYS_OF_PART[worst].format(
+        num_envs=ppo.num_envs, n=s.n_agents, pillars=s.pillars, max_steps=cfg.max_steps,
+        k=p.k_neighbours, mb=ppo.minibatch_size,
+        w=max(max(getattr(cfg.model, name)) for name in LAYER_KEYS),
+    )  # fmt: skip
+    raise ConfigError(
+        f"{keys}: the run would need about {total / GB:.1f} GB ({worst} {parts[worst] / GB:.1f} "
+        f"GB); allowed: at most {limit / GB:.1f} GB (90 % of {cfg.device} memory)"
+    )
