@@ -30,13 +30,13 @@ format: ## ruff format and autofix
 	$(BIN)/ruff check --fix src tests
 
 bench: ## simulator throughput table -> results/bench/sim_cpu.csv
-	$(BIN)/crowdexp bench what=sim
+	$(BIN)/crowdexp bench what=sim out=results/bench
 
 bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench/ppo_cpu.csv
-	$(BIN)/crowdexp bench what=ppo
+	$(BIN)/crowdexp bench what=ppo out=results/bench
 
 bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
-	$(BIN)/crowdexp bench what=baselines
+	$(BIN)/crowdexp bench what=baselines out=results/bench
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests
@@ -45,11 +45,11 @@ cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training thr
 	$(BIN)/crowdexp train device=cuda scenario=circle6 ppo.iterations=3 out_root=outputs/cuda-check
 
 reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
-	$(BIN)/crowdexp analyze reward-model
+	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
 
 figures: ## every figure that the existing runs allow -> results/figures/
-	$(BIN)/crowdexp analyze reward-model
-	$(BIN)/crowdexp figures
+	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
+	$(BIN)/crowdexp figures out=results/figures tables=results/tables
 
 clean: ## remove caches (keeps outputs/)
 	rm -rf .pytest_cache .ruff_cache .hypothesis

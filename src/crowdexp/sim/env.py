@@ -67,6 +67,7 @@ class CrowdEnv:
         device: str | torch.device = "cpu",
         seed: int = 0,
         max_contact_rounds: int = 20,
+        check_actions: bool = True,
     ):
         self.scenario = scenario
         self.dynamics = make_dynamics(dynamics) if isinstance(dynamics, str) else dynamics
@@ -76,6 +77,7 @@ class CrowdEnv:
         self.boxes = scenario.boxes()
         self.segments = world_segments(self.boxes).to(self.device)  # [S, 4]
         self.max_contact_rounds = max_contact_rounds
+        self.check_actions = check_actions  # reject non-finite actions in step (one host sync)
         self.generator = torch.Generator().manual_seed(seed)
         self.observer = Observer(observation or ObservationConfig(), self)
         self.observation_shapes = self.observer.shapes
@@ -114,6 +116,7 @@ class CrowdEnv:
         at this step or before) and info: ``terms`` (unweighted reward terms ``[B, N]``),
         ``t`` and ``episode_over``.
         """
+        self._check_action(action)
         s, cfg = self.state, self.reward_cfg
         live0 = ~s.done
         dist0 = (s.goal - s.pos).norm(dim=-1)
@@ -139,6 +142,29 @@ class CrowdEnv:
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
         return obs, reward, done, info
+
+    def _check_action(self, action) -> None:
+        """ValueError on a step before reset, an action that is not a ``[B, N, 2]`` float
+        tensor, or (``check_actions``) one with NaN or inf, which would spread through the state
+        into the neighbours' observations."""
+        if self.state is None:
+            raise ValueError("CrowdEnv.step before reset(): call env.reset(seed) first")
+        want = (self.num_envs, self.num_agents, 2)
+        if not isinstance(action, torch.Tensor) or tuple(action.shape) != want:
+            got = tuple(action.shape) if isinstance(action, torch.Tensor) else type(action).__name__
+            raise ValueError(f"CrowdEnv.step: action has shape {got}; expected [B, N, 2] = {want}")
+        if not action.is_floating_point():
+            raise ValueError(f"CrowdEnv.step: action dtype {action.dtype}; expected a float tensor")
+        # one reduction and one host sync: the sum is finite unless a value is NaN or inf (or
+        # finite values overflow it, which the exact test below then clears)
+        if self.check_actions and not math.isfinite(action.sum().item()):
+            if bool(torch.isfinite(action).all()):
+                return
+            bad = (~torch.isfinite(action)).any(-1).nonzero()[0].tolist()
+            raise ValueError(
+                f"CrowdEnv.step: non-finite action (NaN or inf), first at env {bad[0]}, agent "
+                f"{bad[1]}; CrowdEnv(check_actions=False) skips this check"
+            )
 
     # ---------------------------------------------------------------- metrics
     def energy_lower_bound(self) -> torch.Tensor:
