@@ -75,7 +75,9 @@ def check_options(opts: dict[str, str]) -> None:
     if not re.fullmatch(r"cpu|cuda(:\d+)?", opts["device"]):
         raise ConfigError(f"bench: device={opts['device']!r}; allowed values: cpu, cuda, cuda:K")
     if opts["device"] != "cpu" and not torch.cuda.is_available():
-        raise ConfigError(f"bench: device={opts['device']!r} but no CUDA device is available")
+        raise ConfigError(
+            f"bench: device={opts['device']!r} but no CUDA device is available; allowed: cpu"
+        )
     parse_int("threads", opts["threads"], ge=1, le=1024)
     parse_int("blocks", opts["blocks"], ge=1, le=10_000)
     parse_int("steps", opts["steps"], ge=1, le=200)

@@ -40,7 +40,14 @@ def cmd_train(args: list[str]) -> int:
         try:
             seed_list = [int(x) for x in lists[-1].split("=", 1)[1].split(",")]
         except ValueError:
-            raise ConfigError(f"{lists[-1]!r}: seeds must be integers, e.g. seed=0,1,2") from None
+            raise ConfigError(
+                f"{lists[-1]!r}: seeds must be integers; allowed: e.g. seed=0,1,2"
+            ) from None
+        if len(set(seed_list)) != len(seed_list):
+            raise ConfigError(
+                f"{lists[-1]!r} repeats a seed (two runs would share one directory); allowed: "
+                "distinct seeds"
+            )
         args = [a for a in args if a not in lists] + [f"seed={seed_list[0]}"]
     cfg = compose_run(args)
     summaries = train_seeds(cfg, seed_list)

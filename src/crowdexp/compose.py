@@ -45,7 +45,10 @@ def check_override(override: str) -> str:
     parts = bare.split(".")
     for i, part in enumerate(parts):
         if not dataclasses.is_dataclass(node):
-            raise ConfigError(f"{'.'.join(parts[:i])} has no sub-keys (in {bare!r})")
+            raise ConfigError(
+                f"{bare}={value}: {'.'.join(parts[:i])} has no sub-keys; allowed: "
+                f"{'.'.join(parts[:i])}=<value>"
+            )
         fields = {f.name: f for f in dataclasses.fields(node)}
         if part not in fields:
             where = ".".join(parts[:i]) or "the run config"

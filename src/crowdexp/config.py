@@ -119,7 +119,9 @@ class RunConfig:
             import torch
 
             if not torch.cuda.is_available():
-                raise ConfigError(f"device={self.device!r} but no CUDA device is available")
+                raise ConfigError(
+                    f"device={self.device!r} but no CUDA device is available; allowed: cpu"
+                )
         build_scenario(self.scenario)  # rejects layouts that cannot fit
         check_memory(self)  # sizes that cannot fit in memory, before allocating anything
 

@@ -235,7 +235,10 @@ def _hparams_dir(opts: StudyOptions, preset: dict) -> Path | None:
         return None
     if not (path / "best").is_dir():
         if opts.hparams:
-            raise ConfigError(f"hparams={opts.hparams}: no best/ in that sweep directory")
+            raise ConfigError(
+                f"hparams={opts.hparams}: no best/ in that sweep directory; allowed: a sweep "
+                "directory with best/*.yaml, or reference"
+            )
         print(f"note: no sweep results in {path}: reference hyperparameters", flush=True)
         return None
     return path.resolve()

@@ -66,8 +66,8 @@ FORBIDDEN = {
     "frame": "pairs=",
     "run_dir": "dir=",
     "out_root": "dir=",
-    "resume": "(a trial always starts fresh)",
-    "seeds": "(one seed per trial)",
+    "resume": "nothing (a trial always starts fresh)",
+    "seeds": "nothing (one seed per trial)",
 }
 RUNTIME_KEYS = ("device", "threads", "progress", "log_every", "checkpoint_every", "n_jobs")
 HOST = socket.gethostname()
@@ -162,7 +162,8 @@ def _number(name: str, text: str, kind: str) -> float | int:
     try:
         return int(text) if kind == "int" else float(text)
     except ValueError:
-        raise ConfigError(f"space.{name}={text!r}: expected {kind} number(s)") from None
+        what = "an integer" if kind == "int" else "a number"
+        raise ConfigError(f"space.{name}={text!r} is not {what}; allowed: {what}") from None
 
 
 def build_space(space_args: dict[str, str], run_overrides: list[str]) -> tuple[Space, list[str]]:
@@ -213,7 +214,9 @@ def build_space(space_args: dict[str, str], run_overrides: list[str]) -> tuple[S
                 dist = IntDistribution if kind == "int" else FloatDistribution
                 space.searched[name] = dist(lo, hi, log=log)
         except ValueError as e:
-            raise ConfigError(f"space.{name}={text}: {e}") from None
+            raise ConfigError(
+                f"space.{name}={text}: {e}; allowed: [low,high], a choice list or one value"
+            ) from None
     rest = []
     for o in run_overrides:
         key = o.split("=", 1)[0].lstrip("+")
@@ -253,7 +256,10 @@ def split_options(args: list[str], cls, extra_prefix: str | None = None):
     opts, prefixed, rest = {}, {}, []
     for a in args:
         if "=" not in a:
-            raise ConfigError(f"argument {a!r} is not of the form key=value")
+            raise ConfigError(
+                f"argument {a!r} is not of the form key=value; allowed keys: {', '.join(names)} "
+                "and run overrides"
+            )
         key, value = a.split("=", 1)
         if key in names:
             opts[key] = _convert(key, value, names[key].type)
@@ -295,7 +301,8 @@ def parse_pairs(text: str) -> list[tuple[str, str]]:
     for item in text.split(","):
         if item.count(":") != 1:
             raise ConfigError(
-                f"pairs item {item!r} must be dynamics:frame (e.g. polar_vel:egocentric)"
+                f"pairs item {item!r} is not dynamics:frame; allowed: e.g. polar_vel:egocentric, "
+                "cart_vel:*, or all"
             )
         d, f = item.split(":")
         if d != "*":
@@ -313,7 +320,9 @@ def check_run_overrides(overrides: list[str]) -> list[str]:
     for o in overrides:
         key = o.split("=", 1)[0].lstrip("+~")
         if key.split(".")[0] in FORBIDDEN:
-            raise ConfigError(f"sweep sets {key} itself; use {FORBIDDEN[key.split('.')[0]]}")
+            raise ConfigError(
+                f"{o}: the sweep sets {key} itself; allowed: {FORBIDDEN[key.split('.')[0]]}"
+            )
         out.append(check_override(o))
     return out
 
@@ -724,7 +733,10 @@ def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
     check_name("name", opts.name)
     check_writable_dir("dir", opts.sweep_dir())
     if opts.stale_after <= 2 * opts.heartbeat:
-        raise ConfigError(f"stale_after={opts.stale_after:g} must exceed 2 x heartbeat")
+        raise ConfigError(
+            f"stale_after={opts.stale_after:g} is too short; allowed: more than 2 x heartbeat "
+            f"(> {2 * opts.heartbeat:g} s)"
+        )
     parse_pairs(opts.pairs)
     space, rest = build_space(space_args, check_run_overrides(rest))
     return opts, space, rest

@@ -191,7 +191,8 @@ def check_value(key: str, text: str, field_type: Any) -> None:
     if text.strip().lower() in ("null", "none", "~"):
         if key == "run_dir":
             return
-        raise ConfigError(f"{key}={text!r}: a value is required here")
+        allowed = rule.allowed() if (rule := RULES.get(key)) else "a value"
+        raise ConfigError(f"{key}={text!r}: a value is required here; allowed: {allowed}")
     rule = RULES.get(key)
     if rule is not None:
         parse_number(key, text, rule)
@@ -291,8 +292,14 @@ def _leaves(node, prefix: str = ""):
 def check_scenario_fits(cfg) -> None:
     """Pillars of a circle scenario must fit in its [-R/2, R/2]^2 square (random packing)."""
     from crowdexp.sim.scenarios import MIN_GAP
+    from crowdexp.sim.world import ARENA_HALF, RADIUS
 
     s = cfg.scenario
+    if s.kind == "circle" and s.radius + s.noise + RADIUS > ARENA_HALF:
+        raise ConfigError(
+            f"scenario.radius={s.radius:g} with scenario.noise={s.noise:g} does not fit in the "
+            f"arena; allowed: radius + noise <= {ARENA_HALF - RADIUS:g} m"
+        )
     if s.kind == "circle" and s.pillars > 0:
         capacity = int(0.3 * s.radius**2 / (math.pi * (MIN_GAP / 2) ** 2))
         if s.pillars > capacity:

@@ -392,7 +392,7 @@ def figures_main(args: list[str]) -> int:
     if positional:
         raise ConfigError(f"figures takes key=value arguments only, got {positional[0]!r}")
     roots = [r for r in opts.get("roots", "outputs").split(",") if r]
-    for root in roots:
+    for root in roots if "roots" in opts else ():
         if not Path(root).is_dir():
             raise ConfigError(f"roots: {root!r} is not a directory; allowed: existing directories")
     out = check_writable_dir("out", opts.get("out", "outputs/figures"))

@@ -472,7 +472,7 @@ def validate(p: RewardModelParams) -> None:
         raise ConfigError("gammas and ce_values must be non-empty lists; allowed: e.g. [0.9,1.0]")
     for key, ok, rule in checks:
         if not ok:
-            raise ConfigError(f"{key}={getattr(p, key)!r} is invalid: must be {rule}")
+            raise ConfigError(f"{key}={getattr(p, key)!r} is out of range; allowed: {rule}")
     sizes = {"v_step": (p.v_max - p.v_min) / p.v_step, "ce_step": (p.ce_max - p.ce_min) / p.ce_step,
              "cv_step": p.cv_max / p.cv_step, "d_gamma_step": (1 - p.d_gamma_min) / p.d_gamma_step,
              "T_max": p.T_max}  # fmt: skip
@@ -482,7 +482,10 @@ def validate(p: RewardModelParams) -> None:
                               f"allowed: at most {GRID_MAX:g} (a coarser step)")  # fmt: skip
     v = speed_grid(p)
     if np.count_nonzero((v > p.window_min) & (v < p.window_max)) < 2:
-        raise ConfigError("window_min/window_max: the window holds fewer than 2 grid speeds")
+        raise ConfigError(
+            f"window_min={p.window_min:g}, window_max={p.window_max:g}: the window holds fewer "
+            "than 2 grid speeds; allowed: a window wider than v_step inside [v_min, v_max]"
+        )
 
 
 def parse_params(overrides: list[str]) -> RewardModelParams:

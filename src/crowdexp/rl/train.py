@@ -179,7 +179,6 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     summary_path = run_dir / "summary.json"
     if cfg.resume and summary_path.exists():
         return read_summary(summary_path)  # finished already
-    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
 
     torch.manual_seed(cfg.seed)
     env = build_env(cfg)
@@ -195,6 +194,7 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     elif not cfg.resume:
         for stale in ("metrics.csv", "checkpoint.pt"):
             (run_dir / stale).unlink(missing_ok=True)
+    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")  # once the checkpoint fits
     log = MetricsLog(run_dir / "metrics.csv", start)
     saved = start  # iteration of the checkpoint on disk
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)

@@ -346,7 +346,9 @@ def _parse_show(args: list[str]) -> dict[str, str]:
     for arg in args:
         key, sep, value = arg.partition("=")
         if not sep:
-            raise ConfigError(f"argument {arg!r} is not key=value; keys: {', '.join(SHOW_KEYS)}")
+            raise ConfigError(
+                f"argument {arg!r} is not key=value; allowed keys: {', '.join(SHOW_KEYS)}"
+            )
         if key not in SHOW_KEYS:
             raise ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(SHOW_KEYS)}")
         opts[key] = value
@@ -359,7 +361,7 @@ def _int(opts: dict[str, str], key: str, default: int | None) -> int | None:
     try:
         return int(opts[key])
     except ValueError:
-        raise ConfigError(f"{key}={opts[key]!r} must be an integer") from None
+        raise ConfigError(f"{key}={opts[key]!r} is not an integer; allowed: an integer") from None
 
 
 def show_main(args: list[str]) -> int:
@@ -388,7 +390,9 @@ def show_main(args: list[str]) -> int:
         seed=seed,
     )  # fmt: skip
     if agent is not None and not 0 <= agent < env.num_agents:
-        raise ConfigError(f"agent={agent} must lie in [0, {env.num_agents - 1}]")
+        raise ConfigError(
+            f"agent={agent} is out of range; allowed: an integer in [0, {env.num_agents - 1}]"
+        )
     env.reset(seed)
     print(show_state(env, out, agent=agent))
     return 0
