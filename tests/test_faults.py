@@ -1,0 +1,241 @@
+"""Faults: kill -9 of training and of a preset, then resume (bit-identical); two writers on one
+run directory; stale locks; a torn Optuna journal; a diverging update; bad actions."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from crowdexp.cli import main
+from crowdexp.errors import RunLocked
+from crowdexp.lock import HOST, PID_NS, RunLock, process_start
+
+TINY = ["ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=20", "eval_episodes=1",
+        "scenario=circle6", "ppo.num_envs=1", "progress=false", "checkpoint_every=1"]  # fmt: skip
+TIMING = ("time", "charts/samples_per_s", "charts/rollout_s", "charts/update_s")
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen(
+        [sys.executable, "-m", "crowdexp.cli", *args], cwd=cwd, env=env, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+
+
+def _rows(run: Path) -> list[dict]:
+    with (run / "metrics.csv").open() as f:
+        return [{k: v for k, v in r.items() if k not in TIMING} for r in csv.DictReader(f)]
+
+
+def _wait(predicate, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    t0 = time.time()
+    while not predicate():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout, "timed out"
+        time.sleep(0.05)
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    os.killpg(proc.pid, signal.SIGKILL)  # kill -9 of the process and any workers it started
+    proc.wait()
+
+
+def _same_weights(a: Path, b: Path) -> bool:
+    wa = torch.load(a / "checkpoint.pt", weights_only=True)["model"]
+    wb = torch.load(b / "checkpoint.pt", weights_only=True)["model"]
+    return wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+# ------------------------------------------------------------------- kill -9 and two writers
+def test_kill_9_of_training_then_resume_is_bit_identical_and_the_lock_guards(tmp_path, capsys):
+    iters = ["ppo.iterations=40"]
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    assert main(["train", *TINY, *iters, f"run_dir={ref}"]) == 0
+    proc = _cli("train", *TINY, *iters, f"run_dir={run}", cwd=tmp_path)
+    _wait(lambda: (run / "checkpoint.pt").exists() and len(_rows(run)) >= 3, proc)
+    # a second writer while the first is alive: one line naming the holder's pid, exit 2
+    capsys.readouterr()
+    assert main(["train", *TINY, *iters, f"run_dir={run}", "resume=true"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and f"pid {proc.pid}" in err
+    with pytest.raises(RunLocked):
+        RunLock(run).acquire()
+    _kill(proc)
+    assert (run / ".lock").exists() and not (run / "summary.json").exists()
+    # the killed writer's lock is stale: taken over; the run resumes to the same result
+    assert main(["train", *TINY, *iters, f"run_dir={run}", "resume=true"]) == 0
+    assert "stale lock" in capsys.readouterr().err
+    assert not (run / ".lock").exists()
+    assert _rows(run) == _rows(ref)  # no iteration lost or repeated, one header
+    assert _same_weights(run, ref)
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_preset_then_rerun_finishes_bit_identical(tmp_path):
+    args = ["run", "experiment=exponent", "grids=circle30", "reward.c_e=1.0,2.0", "seeds=1",
+            "n_jobs=1", *[a for a in TINY if a != "progress=false"],
+            "ppo.iterations=30"]  # fmt: skip
+    assert main([*args, f"out_root={tmp_path / 'ref'}"]) == 0
+    out = tmp_path / "killed"
+    proc = _cli(*args, f"out_root={out}", cwd=tmp_path)
+    _wait(lambda: len(list(out.rglob("summary.json"))) == 1 and any(
+        len(_rows(m.parent)) >= 3 for m in out.rglob("metrics.csv")
+        if not (m.parent / "summary.json").exists()), proc)  # fmt: skip
+    _kill(proc)
+    assert main([*args, f"out_root={out}"]) == 0
+    runs = sorted(p.parent.relative_to(out) for p in out.rglob("summary.json"))
+    assert len(runs) == 2
+    for r in runs:
+        assert _rows(out / r) == _rows(tmp_path / "ref" / r)
+        assert _same_weights(out / r, tmp_path / "ref" / r)
+
+
+def test_stale_and_foreign_locks(tmp_path, capsys):
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    holder = {"host": HOST, "pidns": PID_NS, "pid": dead.pid, "start": "1", "since": 0}
+    (tmp_path / ".lock").write_text(json.dumps(holder))
+    with RunLock(tmp_path):  # the pid is gone: stale, taken over
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+        with RunLock(tmp_path):  # nested use in one process keeps it
+            pass
+        assert (tmp_path / ".lock").exists()
+    assert not (tmp_path / ".lock").exists() and "stale lock" in capsys.readouterr().err
+    # pid 1 is alive, a reused pid (other start time) is not
+    live = {"host": HOST, "pidns": PID_NS, "pid": 1, "start": process_start(1), "since": 0}
+    (tmp_path / ".lock").write_text(json.dumps(live))
+    with pytest.raises(RunLocked, match="pid 1 "):
+        RunLock(tmp_path).acquire()
+    (tmp_path / ".lock").write_text(json.dumps({**live, "start": "-5"}))
+    RunLock(tmp_path).acquire().release()
+    (tmp_path / ".lock").write_text(json.dumps({**live, "host": "elsewhere"}))
+    with pytest.raises(RunLocked, match="elsewhere"):  # never taken over from another host
+        RunLock(tmp_path).acquire()
+
+
+# ---------------------------------------------------------------------------- torn journal
+def _journal_with_trials(sweep_dir: Path, n: int) -> Path:
+    import optuna
+    from optuna.distributions import FloatDistribution
+
+    from crowdexp.sweep import open_storage, study_name
+
+    storage = open_storage("", sweep_dir)
+    study = optuna.create_study(
+        study_name=study_name("default", ("polar_vel", "egocentric")), storage=storage,
+        direction="maximize",
+    )  # fmt: skip
+    lr = {"lr": FloatDistribution(1e-5, 1e-2, log=True)}
+    for k in range(n):
+        study.add_trial(optuna.trial.create_trial(
+            params={"lr": 1e-4 * (k + 1)}, distributions=lr,
+            value=float(k), user_attrs={"hparams": [f"ppo.lr={1e-4 * (k + 1)!r}"]},
+        ))  # fmt: skip
+    return sweep_dir / "journal.log"
+
+
+def test_a_torn_journal_record_is_set_aside_and_the_sweep_goes_on(tmp_path, capsys):
+    sweep_dir = tmp_path / "sweep"
+    journal = _journal_with_trials(sweep_dir, 3)
+    complete = journal.read_bytes()
+    last = complete.splitlines()[-1]
+    with journal.open("ab") as f:  # a worker killed mid-write
+        f.write(last[: len(last) // 2])
+    pairs = ["pairs=polar_vel:egocentric", f"dir={sweep_dir}"]
+    assert main(["sweep", *pairs, "export_only=true"]) == 0
+    err = capsys.readouterr().err
+    assert "set aside" in err and ".torn-" in err
+    side = list(sweep_dir.glob("journal.log.torn-*"))
+    assert len(side) == 1 and side[0].read_bytes().strip() == last[: len(last) // 2]
+    assert journal.read_bytes() == complete
+    with (sweep_dir / "top5.csv").open() as f:
+        assert [int(r["trial"]) for r in csv.DictReader(f)] == [2, 1, 0]
+    # a further trial trains and completes next to the three
+    tiny = [a for a in TINY if a != "scenario=circle6" and a != "progress=false"]
+    assert main(["sweep", *pairs, "trials=4", "ppo.iterations=2", *tiny]) == 0
+    with (sweep_dir / "top5.csv").open() as f:
+        assert sorted(int(r["trial"]) for r in csv.DictReader(f)) == [0, 1, 2, 3]
+
+
+def test_a_record_glued_onto_a_torn_one_is_kept(tmp_path, capsys):
+    """A writer that appended onto a dead sibling's half record: its record is salvaged."""
+    from crowdexp.journal import RepairingJournalFileBackend
+
+    path = tmp_path / "journal.log"
+    backend = RepairingJournalFileBackend(str(path))
+    backend.append_logs([{"op_code": 0, "n": 1}])
+    with path.open("ab") as f:
+        f.write(b'{"op_code": 5, "tor')  # killed mid-write
+    backend.append_logs([{"op_code": 0, "n": 2}])  # a live worker: repairs, then appends
+    assert [r["n"] for r in backend.read_logs(0)] == [1, 2]
+    with path.open("ab") as f:  # a writer without the repair glued its record on a torn one
+        f.write(b'{"op_code": 5, "tor{"op_code":0,"n":3}\n')
+    again = RepairingJournalFileBackend(str(path))
+    assert [r["n"] for r in again.read_logs(0)] == [1, 2, 3]
+    assert capsys.readouterr().err.count("set aside") == 2
+
+
+# ---------------------------------------------------------------- divergence, bad actions
+def test_training_stops_at_the_first_non_finite_update(tmp_path, monkeypatch, capsys):
+    import crowdexp.rl.train as train_module
+
+    real = train_module.ppo_update
+    calls = []
+
+    def poisoned(model, *args, **kwargs):
+        stats = real(model, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 3:  # the third update blows up
+            with torch.no_grad():
+                next(model.parameters()).fill_(math.nan)
+        return stats
+
+    monkeypatch.setattr(train_module, "ppo_update", poisoned)
+    run = tmp_path / "run"
+    args = ["train", *TINY, "ppo.iterations=6", "checkpoint_every=2", f"run_dir={run}"]
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+    assert "non-finite parameters at iteration 3" in err and "keeps iteration 2" in err
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert ckpt["iteration"] == 2
+    assert all(torch.isfinite(v).all() for v in ckpt["model"].values())
+    assert len(_rows(run)) == 2 and not (run / "summary.json").exists()
+    assert not (run / ".lock").exists()
+
+
+def test_step_rejects_bad_actions():
+    from crowdexp.sim.env import CrowdEnv
+    from crowdexp.sim.scenarios import make_scenario
+
+    env = CrowdEnv(make_scenario("circle6"), num_envs=2)
+    with pytest.raises(ValueError, match="before reset"):
+        env.step(torch.zeros(2, 6, 2))
+    env.reset(0)
+    for bad in (torch.zeros(2, 6), torch.zeros(1, 6, 2), torch.zeros(2, 6, 3), [[0.0, 0.0]]):
+        with pytest.raises(ValueError, match="shape"):
+            env.step(bad)
+    with pytest.raises(ValueError, match="dtype"):
+        env.step(torch.zeros(2, 6, 2, dtype=torch.long))
+    for value in (math.nan, math.inf, -math.inf):
+        action = torch.zeros(2, 6, 2)
+        action[1, 4, 0] = value
+        with pytest.raises(ValueError, match="env 1, agent 4"):
+            env.step(action)
+    big = torch.full((2, 6, 2), 3e38)  # finite values whose sum overflows: still accepted
+    env.step(big)
+    assert torch.isfinite(env.state.pos).all()
+    env.check_actions = False  # the switch for speed: the caller's responsibility
+    env.step(torch.full((2, 6, 2), math.nan))
