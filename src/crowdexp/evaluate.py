@@ -9,12 +9,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-from omegaconf import OmegaConf
-
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.errors import ConfigError
+from crowdexp.lock import RunLock
 from crowdexp.rl.train import evaluate_policy, load_model, model_policy, record_trajectory
+from crowdexp.rundir import load_run_config, save_npz
+from crowdexp.validation import parse_bool, parse_int
 
 BASELINES = ("orca", "social_force")
 
@@ -29,15 +29,6 @@ def _options(args: list[str]) -> tuple[dict[str, str], list[str]]:
         else:
             rest.append(a)
     return own, rest
-
-
-def load_run_config(run_dir: Path) -> RunConfig:
-    """The resolved config of a trained run directory (ConfigError if it is not one)."""
-    if not (run_dir / "config.yaml").exists() or not (run_dir / "checkpoint.pt").exists():
-        raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
-    return OmegaConf.to_object(
-        OmegaConf.merge(OmegaConf.structured(RunConfig), OmegaConf.load(run_dir / "config.yaml"))
-    )
 
 
 def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
@@ -65,6 +56,8 @@ def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
 def evaluate_run(
     run_dir: Path, episodes: int, trajectory: bool, overrides: list[str] | None = None
 ) -> dict:
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
+        raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
     cfg = load_run_config(run_dir)
     trained_in = cfg.scenario.name
     if overrides:
@@ -79,15 +72,16 @@ def evaluate_run(
     }
     if trajectory:
         path = run_dir / "trajectory.npz"
-        np.savez_compressed(path, **record_trajectory(env, model_policy(model, "mean")))
+        with RunLock(run_dir, "recording a trajectory into"):
+            save_npz(path, record_trajectory(env, model_policy(model, "mean")))
         out["trajectory"] = str(path)
     return out
 
 
 def evaluate_main(args: list[str]) -> dict:
     own, rest = _options(args)
-    episodes = int(own.get("episodes", 4))
-    trajectory = own.get("trajectory", "false").lower() in ("1", "true", "yes")
+    episodes = parse_int("episodes", own.get("episodes", "4"), ge=1, le=1_000_000)
+    trajectory = parse_bool("trajectory", own.get("trajectory", "false"))
     if "policy" in own:
         from crowdexp.baselines.evaluate import evaluate_baseline
 
@@ -98,6 +92,9 @@ def evaluate_main(args: list[str]) -> dict:
         return evaluate_baseline(own["policy"], rest, episodes)
     dirs = [a for a in rest if "=" not in a]
     if len(dirs) != 1:
-        raise ConfigError("evaluate takes one run directory, or policy=orca|social_force")
+        raise ConfigError(
+            "evaluate: allowed: one run directory with episodes=N trajectory=true|false "
+            "[scenario=... max_steps=...], or policy=orca|social_force with run overrides"
+        )
     overrides = [a for a in rest if "=" in a]
     return evaluate_run(Path(dirs[0]), episodes, trajectory, overrides)

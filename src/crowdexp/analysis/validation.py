@@ -62,7 +62,7 @@ def policy_label(spec: str) -> str:
 def check_policy(spec: str) -> str:
     if spec in BASELINES:
         return spec
-    from crowdexp.evaluate import load_run_config
+    from crowdexp.rundir import load_run_config
 
     try:
         load_run_config(Path(spec))
@@ -91,8 +91,8 @@ def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
         policy = baseline_policy(spec, env, speed)
     else:
         from crowdexp.config import observation_config
-        from crowdexp.evaluate import load_run_config
         from crowdexp.rl.train import load_model, model_policy
+        from crowdexp.rundir import load_run_config
 
         cfg = load_run_config(Path(spec))
         env = CrowdEnv(

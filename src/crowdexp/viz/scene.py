@@ -354,7 +354,9 @@ def _parse_show(args: list[str]) -> dict[str, str]:
     for arg in args:
         key, sep, value = arg.partition("=")
         if not sep:
-            raise ConfigError(f"argument {arg!r} is not key=value; keys: {', '.join(SHOW_KEYS)}")
+            raise ConfigError(
+                f"argument {arg!r} is not key=value; allowed keys: {', '.join(SHOW_KEYS)}"
+            )
         if key not in SHOW_KEYS:
             raise ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(SHOW_KEYS)}")
         opts[key] = value
@@ -367,20 +369,27 @@ def _int(opts: dict[str, str], key: str, default: int | None) -> int | None:
     try:
         return int(opts[key])
     except ValueError:
-        raise ConfigError(f"{key}={opts[key]!r} must be an integer") from None
+        raise ConfigError(f"{key}={opts[key]!r} is not an integer; allowed: an integer") from None
 
 
 def show_main(args: list[str]) -> int:
     """``crowdexp show scenario=crossway50 [dynamics=polar_vel] [perception=agents]
-    [frame=egocentric] [agent=3] [seed=0] [out=results/figures/scene_<scenario>.png]``:
+    [frame=egocentric] [agent=3] [seed=0] [out=outputs/figures/scene_<scenario>.png]``:
     reset one environment and write a PNG of it (with ``agent``: that agent's perception)."""
     from crowdexp.sim.env import CrowdEnv
     from crowdexp.sim.observations import ObservationConfig
     from crowdexp.sim.scenarios import make_scenario
+    from crowdexp.validation import SEED_MAX, check_writable_dir
 
     opts = _parse_show(args)
     name = opts.get("scenario", "crossway50")
     seed, agent = _int(opts, "seed", 0), _int(opts, "agent", None)
+    if not 0 <= seed <= SEED_MAX:
+        raise ConfigError(f"seed={seed} is out of range; allowed: an integer in [0, {SEED_MAX}]")
+    out = opts.get("out", f"outputs/figures/scene_{name}.png")
+    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise ConfigError(f"out={out!r} is not a figure file; allowed: a .png, .pdf or .svg path")
+    check_writable_dir("out", Path(out).parent)
     observation = ObservationConfig(
         frame=opts.get("frame", "egocentric"), perception=opts.get("perception", "agents")
     )
@@ -389,8 +398,9 @@ def show_main(args: list[str]) -> int:
         seed=seed,
     )  # fmt: skip
     if agent is not None and not 0 <= agent < env.num_agents:
-        raise ConfigError(f"agent={agent} must lie in [0, {env.num_agents - 1}]")
+        raise ConfigError(
+            f"agent={agent} is out of range; allowed: an integer in [0, {env.num_agents - 1}]"
+        )
     env.reset(seed)
-    out = opts.get("out", f"results/figures/scene_{name}.png")
     print(show_state(env, out, agent=agent))
     return 0
