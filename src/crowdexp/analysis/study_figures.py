@@ -48,6 +48,8 @@ def findings_table(final: pd.DataFrame, by: list[str], metrics: list[str], mode:
     """Markdown table: one row per value of `by`, ``mean ± se`` of each metric, and ``n``."""
     head = [*by, *(METRIC_LABELS.get(m, m) for m in metrics), "n"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    ranks = {key: {v: i for i, v in enumerate(_order_of(final, key))} for key in by}
+    final = final.sort_values(by, key=lambda col: col.map(ranks[col.name]), kind="stable")
     for keys, group in final.groupby(by, sort=False):
         keys = keys if isinstance(keys, tuple) else (keys,)
         cells = [str(k) for k in keys] + [_mean_se(group[f"{mode}.{m}"]) for m in metrics]
@@ -95,7 +97,7 @@ def _curves(curves: pd.DataFrame, final: pd.DataFrame, grid: str, hue: str, out:
     facet = "scenario" if grid == "perception" else None
     facets = _order_of(df, facet) if facet else [None]
     with _style():
-        fig = _figure((9.5, 3.2 * len(facets)))
+        fig = _figure((11.0, 3.2 * len(facets)))
         axes = fig.subplots(len(facets), 2, squeeze=False)
         for row, value in zip(axes, facets, strict=True):
             part = df if value is None else df[df[facet] == value]
@@ -104,9 +106,12 @@ def _curves(curves: pd.DataFrame, final: pd.DataFrame, grid: str, hue: str, out:
                              hue_order=_order_of(df, hue), palette="tab20" if grid == "pairs"
                              else "deep", legend=ax is axes[0][0])  # fmt: skip
                 ax.set_ylabel(METRIC_LABELS[metric] + (f" ({value})" if value else ""))
-        if axes[0][0].get_legend() is not None:
-            sns.move_legend(axes[0][0], "upper left", bbox_to_anchor=(2.25, 1.0), title=hue,
-                            fontsize="small", frameon=False)  # fmt: skip
+        legend = axes[0][0].get_legend()
+        if legend is not None:  # one legend for the figure, on its right
+            handles, labels = axes[0][0].get_legend_handles_labels()
+            legend.remove()
+            fig.legend(handles, labels, loc="outside right upper", title=hue, fontsize="small",
+                       frameon=False)  # fmt: skip
         fig.suptitle(f"{grid}: training curves (sampled actions), mean ± s.e. over seeds")
         return _save(fig, out, f"curves_{grid}", pdf=False)
 
