@@ -135,5 +135,8 @@ def test_invariants_under_random_actions(name, params, dynamics, seed, bias):
         assert torch.equal(pos[done_before], pos_before[done_before])  # done agents never move
 
 
+LARGE_CROWDS = {"crowd1000", "crowd10000"}  # stepped and checked in tests/test_spatial.py
+
+
 def test_every_preset_is_covered():
-    assert {c[0] for c in SCENARIO_CASES} >= set(preset_names())
+    assert {c[0] for c in SCENARIO_CASES} >= set(preset_names()) - LARGE_CROWDS

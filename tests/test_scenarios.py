@@ -9,7 +9,7 @@ import torch
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import SCENARIOS, make_scenario, preset_names
-from crowdexp.sim.world import ARENA_HALF, RADIUS
+from crowdexp.sim.world import RADIUS
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 
@@ -25,7 +25,7 @@ def test_presets_build_without_overlap(name):
     for pts in (lay.start, lay.goal) if point_goals else (lay.start,):
         d = torch.cdist(pts, pts) + torch.eye(pts.shape[1]) * 1e3
         assert d.min() >= 2 * RADIUS  # no two agents (or goals) overlap
-    assert (lay.start.abs() <= ARENA_HALF - RADIUS).all()
+    assert (lay.start.abs() <= make_scenario(name).world_half - RADIUS).all()
     if lay.pillars.shape[1]:
         assert torch.cdist(lay.start, lay.pillars).min() >= 2 * RADIUS
     assert lay.start.shape == (4, make_scenario(name).n_agents, 2)
