@@ -27,6 +27,7 @@ from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
 
 PRIMARY = "mean_action"  # the action mode of the headline numbers
+HEADLINE = ["efficiency", "success_rate", "contacts_per_agent", "energy"]  # findings columns
 METRIC_LABELS = {
     "efficiency": "energy / straight-line bound",
     "success_rate": "success rate",
@@ -151,7 +152,7 @@ def study_figures(results: Path, out: Path) -> list[Path]:
         written += _bars(pairs, "dynamics", "frame", "pairs", out, "circle12: (dynamics, frame)")
         written += _curves(curves, final, "pairs", "pair", out)
         sections.append(("Which (dynamics, frame) pair? (circle12, agent perception)",
-                         findings_table(pairs, ["dynamics", "frame"], _HEAD)))  # fmt: skip
+                         findings_table(pairs, ["dynamics", "frame"], HEADLINE)))  # fmt: skip
     if "perception" in grids:
         perc = final[final["grid"] == "perception"]
         for scenario in _order_of(perc, "scenario"):
@@ -160,14 +161,14 @@ def study_figures(results: Path, out: Path) -> list[Path]:
                              f"{scenario}: perception model (egocentric polar_vel)")  # fmt: skip
         written += _curves(curves, final, "perception", "perception", out)
         sections.append(("Which perception model? (egocentric, polar_vel)",
-                         findings_table(perc, ["scenario", "perception"], _HEAD)))  # fmt: skip
+                         findings_table(perc, ["scenario", "perception"], HEADLINE)))  # fmt: skip
     for grid, key in (("collision", "reward.c_c"), ("exponent", "reward.c_e")):
         if grid in grids:
             part = final[final["grid"] == grid]
             written += _bars(part, key, None, grid, out, f"circle12: {key}")
             written += _curves(curves, final, grid, key, out)
             sections.append((f"{key} (circle12, egocentric polar_vel, agents)",
-                             findings_table(part, [key], _HEAD)))  # fmt: skip
+                             findings_table(part, [key], HEADLINE)))  # fmt: skip
     written += _mean_vs_sampling(final, out)
     both = [findings_table(final, ["grid"], ["efficiency", "success_rate"], mode)
             for mode in ("mean_action", "sampled")]  # fmt: skip
@@ -178,9 +179,6 @@ def study_figures(results: Path, out: Path) -> list[Path]:
         text += [f"## {title}", "", table, ""]
     (out / "findings.md").write_text("\n".join(text))
     return [*written, out / "findings.md"]
-
-
-_HEAD = ["efficiency", "success_rate", "contacts_per_agent", "energy"]
 
 
 def study_main(args: list[str]) -> int:
