@@ -1,4 +1,6 @@
 # Root config: the schema (crowdexp.config.RunConfig) types every key; groups hold values only.
+# scenario, perception, frame, dynamics and reward options are the registered classes
+# (crowdexp.registry) plus the YAML presets of conf/<group>/.
 defaults:
   - run_schema
   - _self_
@@ -9,3 +11,17 @@ defaults:
   - dynamics: polar_vel
   - reward: default
   - model: deepsets
+  - override hydra/help: crowdexp_train
+  - override hydra/launcher: joblib
+
+hydra:
+  job:
+    name: train
+    chdir: false
+  run:
+    dir: ${crowdexp.run_dir:}  # crowdexp.config.run_directory: <out_root>/<label>/seed<k>-<fingerprint>
+  sweep:
+    dir: ${out_root}
+    subdir: ${crowdexp.run_subdir:}
+  launcher:
+    n_jobs: ${n_jobs}

@@ -7,7 +7,7 @@ import pytest
 from crowdexp.baselines.evaluate import baseline_policy, evaluate_baseline
 from crowdexp.cli import main
 from crowdexp.config import DynamicsConfig, RunConfig, build_env
-from crowdexp.rl.train import evaluate_policy
+from crowdexp.train import evaluate_policy
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import FixedLayout
 

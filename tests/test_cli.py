@@ -12,7 +12,7 @@ import torch
 from crowdexp.cli import main
 from crowdexp.compose import compose_run
 from crowdexp.config import GROUPS, RunConfig
-from crowdexp.rl.train import train
+from crowdexp.train import train
 from crowdexp.sim.dynamics import DYNAMICS
 from crowdexp.sim.observations import FRAMES, PERCEPTIONS
 

@@ -189,7 +189,7 @@ def test_a_record_glued_onto_a_torn_one_is_kept(tmp_path, capsys):
 
 # ---------------------------------------------------------------- divergence, bad actions
 def test_training_stops_at_the_first_non_finite_update(tmp_path, monkeypatch, capsys):
-    import crowdexp.rl.train as train_module
+    import crowdexp.train as train_module
 
     real = train_module.ppo_update
     calls = []

@@ -25,7 +25,7 @@ from crowdexp.analysis.aggregate import (
 from crowdexp.analysis.figures import make_figures, sweep_table
 from crowdexp.cli import main as cli_main
 from crowdexp.config import RunConfig, ScenarioConfig, flat_choices
-from crowdexp.rl.train import METRICS
+from crowdexp.train import METRICS
 
 ITERATIONS = 10
 SCENARIOS = {"circle12": 12, "crossway50": 50}
@@ -40,7 +40,7 @@ SWEEP_TRIALS = 12  # two (dynamics, frame) pairs, alternating
 
 def write_run(run_dir: Path, scenario="circle12", perception="agents", frame="egocentric",
               dynamics="polar_vel", seed=0, c_e=1.0, c_c=0.05, lr=8.75e-5) -> Path:  # fmt: skip
-    """A run directory as crowdexp.rl.train writes it, with made-up metrics: reward rises
+    """A run directory as crowdexp.train writes it, with made-up metrics: reward rises
     linearly from -5 to -5 + 9 * slope, so its final value (last 5% = last iteration) is known."""
     cfg = RunConfig(scenario=ScenarioConfig(name=scenario, n_agents=SCENARIOS.get(scenario, 12)))
     cfg.perception.kind, cfg.frame.name, cfg.dynamics.name = perception, frame, dynamics

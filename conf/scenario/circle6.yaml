@@ -1,8 +1,10 @@
 # @package _global_
 # a small circle for quick learning checks
+defaults:
+  - circle@scenario
+  - _self_
 scenario:
   name: circle6
-  kind: circle
   n_agents: 6
   radius: 3.0
 ppo:

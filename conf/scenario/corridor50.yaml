@@ -1,8 +1,9 @@
 # @package _global_
+# SPEC 2: two groups of 25 walk towards each other in a 4 m wide corridor
+defaults:
+  - corridor@scenario
+  - _self_
 scenario:
   name: corridor50
-  kind: corridor
-  n_agents: 50
-  formation: grid
 ppo:
   num_envs: 1

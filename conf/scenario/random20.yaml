@@ -1,9 +1,9 @@
 # @package _global_
+# SPEC 2: 20 agents with random starts and goals among 18 pillars (the random kind's defaults)
+defaults:
+  - random@scenario
+  - _self_
 scenario:
   name: random20
-  kind: random
-  n_agents: 20
-  half_size: 4.0
-  pillars: 18
 ppo:
   num_envs: 2

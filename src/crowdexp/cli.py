@@ -1,6 +1,6 @@
 """crowdexp: train and compare RL crowds. Hydra-style key=value overrides follow each command.
 
-    crowdexp train [dynamics=polar_vel] [scenario=crossway50] [ppo.lr=3e-4] [seeds=8 n_jobs=4]
+    crowdexp train [dynamics=polar_vel] [scenario=crossway50] [ppo.lr=3e-4] [-m seed=0,1,2]
     crowdexp evaluate RUN_DIR [episodes=8] [trajectory=true]   # or: evaluate policy=orca ...
     crowdexp sweep [pairs=polar_vel:egocentric] [trials=150] [storage=postgresql://...]
     crowdexp run experiment=all_scenarios|exponent|collision|mean_vs_sampling [seeds=2]
@@ -35,30 +35,9 @@ COMMANDS = (
 
 
 def cmd_train(args: list[str]) -> int:
-    from crowdexp.compose import compose_run
-    from crowdexp.rl.train import train_seeds
+    from crowdexp.app import train_main
 
-    # `seed=0,3,7` (Hydra's list form) trains those seeds, like seeds=N does for N in a row
-    lists = [a for a in args if a.startswith("seed=") and "," in a]
-    seed_list = None
-    if lists:
-        try:
-            seed_list = [int(x) for x in lists[-1].split("=", 1)[1].split(",")]
-        except ValueError:
-            raise ConfigError(
-                f"{lists[-1]!r}: seeds must be integers; allowed: e.g. seed=0,1,2"
-            ) from None
-        if len(set(seed_list)) != len(seed_list):
-            raise ConfigError(
-                f"{lists[-1]!r} repeats a seed (two runs would share one directory); allowed: "
-                "distinct seeds"
-            )
-        args = [a for a in args if a not in lists] + [f"seed={seed_list[0]}"]
-    cfg = compose_run(args)
-    summaries = train_seeds(cfg, seed_list)
-    for s in summaries:
-        print(dumps({"run_dir": s["run_dir"], "sampled": s["sampled"]}, default=str))
-    return 0
+    return train_main(args)
 
 
 def cmd_evaluate(args: list[str]) -> int:

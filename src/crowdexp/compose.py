@@ -1,104 +1,366 @@
-"""The Hydra edge: compose ``conf/`` with command-line overrides into a typed RunConfig.
+"""The one parser: Hydra's compose API and override grammar for every command.
+
+- Runs: :func:`compose_run` composes ``conf/`` (plus any ``config_dirs``) with overrides into a
+  validated :class:`~crowdexp.config.RunConfig`. The registry's options are Hydra config-group
+  options (``scenario=circle``, ``perception=rays``), stored in Hydra's ConfigStore by
+  :func:`store`; YAML presets in ``conf/`` name their kind and what differs from its defaults.
+- Commands: :func:`parse_options` reads a command's options (a dataclass) with the same grammar
+  (``key=value``, lists ``[a,b]``, ``+key=``, ``~key``) and the same one-line errors;
+  :func:`options_help` prints them for ``--help``.
 
 Overrides are checked before Hydra sees them, so that a typo gives one line naming the key and
-the allowed values instead of a composition traceback. Both ``dynamics=polar_vel`` and
-``+dynamics=polar_vel`` select a group option.
+the allowed keys or values instead of a composition traceback.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import re
+from typing import Any, TypeVar
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
 
-from crowdexp.config import GROUPS, RunConfig
+from crowdexp.config import CHOICE_GROUPS, GROUPS, RunConfig, run_config_from_dict
 from crowdexp.errors import ConfigError
 from crowdexp.paths import conf_dir
+from crowdexp.registry import options
 from crowdexp.validation import check_value
 
 SCHEMA = "run_schema"
+T = TypeVar("T")
 
 
-def group_options(group: str) -> list[str]:
-    """Option names of a config group (the YAML files in ``conf/<group>/``)."""
-    return sorted(p.stem for p in (conf_dir() / group).glob("*.yaml"))
+# ---------------------------------------------------------------------------------- store
+def store() -> None:
+    """Put the run schema and every registered option into Hydra's ConfigStore (idempotent;
+    call again after registering an option)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    schema = OmegaConf.structured(RunConfig)
+    for group in CHOICE_GROUPS:
+        schema[group] = MISSING  # typed by the option the defaults list picks
+    cs.store(name=SCHEMA, node=schema)
+    for group in CHOICE_GROUPS:
+        for name, opt in options(group).items():
+            cs.store(group=group, name=name, node=opt.default())
+    store_hydra_help()
 
 
-def _field_names(node) -> list[str]:
-    return [f.name for f in dataclasses.fields(node)]
+def help_template() -> str:
+    """``crowdexp train --help``: groups with their options, the main keys, the config."""
+    comments = field_comments(RunConfig)
+    keys = [f"  {k:<17} {v}" for k, v in comments.items() if k not in GROUPS]
+    text = "\n".join(
+        [
+            "crowdexp train: train shared-parameter PPO crowds (Hydra application).",
+            "",
+            "  crowdexp train [group=option ...] [key=value ...]",
+            "  crowdexp train -m seed=0,1,2 dynamics=polar_vel,cart_vel   # jobs via joblib",
+            "  crowdexp train --cfg job scenario=crossway50                # print, do not run",
+            "  crowdexp train --config-dir my_conf scenario=mine           # your own presets",
+            "",
+            "== Configuration groups ==",
+            "Compose your configuration from those groups (group=option)",
+            "",
+            "$APP_CONFIG_GROUPS",
+            "",
+            "== Main keys (key=value; any key of the config below: ppo.lr=3e-4) ==",
+            *keys,
+            "",
+            "== Config ==",
+            "$CONFIG",
+            "Hydra's own flags: crowdexp train --hydra-help",
+        ]
+    )
+    return text.replace("${", "\\${")
 
 
-def check_override(override: str) -> str:
-    """Validate one ``key=value`` override against conf/ and the schema; return it normalised."""
-    if "=" not in override:
-        raise ConfigError(f"override {override!r} is not of the form key=value")
-    key, value = override.split("=", 1)
-    bare = key.lstrip("+~")
-    if bare in GROUPS or bare in ("experiment",):
-        options = group_options(bare)
-        if value not in options:
-            raise ConfigError(
-                f"{bare}={value!r} is not known; allowed values: {', '.join(options)}"
-            )
-        return f"{'+' if bare == 'experiment' else ''}{bare}={value}"
-    node: object = RunConfig
-    parts = bare.split(".")
-    for i, part in enumerate(parts):
-        if not dataclasses.is_dataclass(node):
-            raise ConfigError(
-                f"{bare}={value}: {'.'.join(parts[:i])} has no sub-keys; allowed: "
-                f"{'.'.join(parts[:i])}=<value>"
-            )
-        fields = {f.name: f for f in dataclasses.fields(node)}
-        if part not in fields:
-            where = ".".join(parts[:i]) or "the run config"
-            raise ConfigError(
-                f"unknown key {bare!r}; allowed keys of {where}: {', '.join(_field_names(node))}"
-            )
-        f = fields[part]
-        node = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.type
-        if isinstance(node, str) or not dataclasses.is_dataclass(node):
-            node = None if i < len(parts) - 1 else node
-        if i == len(parts) - 1 and not dataclasses.is_dataclass(node):
-            check_value(bare, value, f.type)  # type, finiteness and range, before Hydra
-            if value.strip().lower() in (".inf", "+.inf", "-.inf"):  # YAML spelling of inf
-                override = f"{key}={value.strip().lower().replace('.inf', 'inf')}"
-    return f"{key.lstrip('+')}={value}" if key.startswith("+") else override
+def store_hydra_help() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    node = {"app_name": "crowdexp train", "header": "", "footer": "", "template": help_template()}
+    ConfigStore.instance().store(group="hydra/help", name="crowdexp_train", node=node)
 
 
-def compose(overrides: list[str], config_name: str = "config") -> DictConfig:
-    """Compose the Hydra config with checked overrides (no working-directory change)."""
+def group_options(group: str, config_dirs: tuple[str, ...] = ()) -> list[str]:
+    """Option names of a config group: registered options and YAML files of ``conf/<group>/``
+    (and of each extra config directory)."""
+    from pathlib import Path
+
+    names = set(options(group)) if group in CHOICE_GROUPS else set()
+    for root in (conf_dir(), *map(Path, config_dirs)):
+        names |= {p.stem for p in (root / group).glob("*.yaml")}
+    return sorted(names)
+
+
+# ------------------------------------------------------------------------ checking overrides
+def _parse(overrides: list[str]):
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    out = []
+    for o in overrides:
+        if "=" not in o and not o.startswith("~"):
+            raise ConfigError(f"override {o!r} is not of the form key=value")
+        try:
+            out.append(parser.parse_override(o))
+        except HydraException as e:
+            raise ConfigError(f"override {o!r}: {_first_line(e)}") from None
+    return out
+
+
+def _node_fields(node) -> dict[str, Any] | None:
+    """``{field: annotated type}`` of a typed config node, or None for untyped ones."""
+    cls = OmegaConf.get_type(node) if isinstance(node, DictConfig) else None
+    if cls is None or not dataclasses.is_dataclass(cls):
+        return None
+    hints = _hints(cls)
+    return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(cls)}
+
+
+def _hints(cls) -> dict:
+    import typing
+
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:  # noqa: BLE001 - forward references we cannot resolve: no type checks
+        return {}
+
+
+def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = ()) -> None:
+    """Every value override's key exists in ``typed`` (the composed config its groups chose)
+    and its text has the field's type and range; one-line ConfigError otherwise."""
+    from hydra.core.override_parser.types import OverrideType
+
+    for o in overrides:
+        key = o.key_or_group
+        if key in groups or key.split(".")[0] in ("hydra", "experiment") or o.package:
+            continue
+        if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and key not in _keys(typed):
+            continue  # adding a key is the user's explicit wish; Hydra checks the schema
+        node: Any = typed
+        parts = key.split(".")
+        for i, part in enumerate(parts):
+            where = ".".join(parts[:i])
+            if not isinstance(node, DictConfig):
+                raise ConfigError(f"{key}: {where} has no sub-keys; allowed: {where}=<value>")
+            if part not in node:
+                kind = node.get("kind") if "kind" in node else None
+                of = f"{where} ({where}={kind})" if kind else (where or "the config")
+                raise ConfigError(
+                    f"unknown key {key!r}; allowed keys of {of}: {', '.join(map(str, node))}"
+                )
+            fields = _node_fields(node) or {}
+            if i == len(parts) - 1 and o.type != OverrideType.DEL and not o.is_sweep_override():
+                value = node._get_node(part)
+                if not isinstance(value, DictConfig):
+                    text = o.get_value_element_as_str()
+                    check_value(key, text, fields.get(part, Any))
+            node = node._get_node(part) if isinstance(node, DictConfig) else None
+
+
+def _keys(cfg: DictConfig, prefix: str = "") -> set[str]:
+    out = set()
+    for k in cfg:
+        v = cfg._get_node(k)
+        out.add(f"{prefix}{k}")
+        if isinstance(v, DictConfig):
+            out |= _keys(v, f"{prefix}{k}.")
+    return out
+
+
+def check_groups(overrides, config_dirs: tuple[str, ...] = ()) -> None:
+    """Every group override names a known option of a known group."""
+    for o in overrides:
+        bare = o.key_or_group
+        if bare in GROUPS or bare == "experiment":
+            if o.is_sweep_override():
+                values = [str(v) for v in o.sweep_string_iterator()]
+            else:
+                values = [o.get_value_element_as_str()]
+            known = group_options(bare, config_dirs)
+            for v in values:
+                if v not in known:
+                    raise ConfigError(
+                        f"{bare}={v!r} is not known; allowed values: {', '.join(known)}"
+                    )
+
+
+# ----------------------------------------------------------------------------- composing
+def _normalise(overrides: list[str]) -> list[str]:
+    """``+dynamics=polar_vel`` (README spelling) selects the group option like
+    ``dynamics=polar_vel``; ``experiment=x`` adds the preset like ``+experiment=x``; YAML's
+    ``.inf`` spelling of infinity is accepted."""
+    out = []
+    for o in overrides:
+        key, _, value = o.partition("=")
+        bare = key.lstrip("+~")
+        if bare in GROUPS and key.startswith("+") and not key.startswith("++"):
+            o = f"{bare}={value}"
+        elif bare == "experiment" and not key.startswith(("+", "~")):
+            o = f"+experiment={value}"
+        elif value.strip().lower() in (".inf", "+.inf", "-.inf"):
+            o = f"{key}={value.strip().lower().replace('.inf', 'inf')}"
+        out.append(o)
+    return out
+
+
+def compose(
+    overrides: list[str], config_dirs: tuple[str, ...] = (), config_name: str = "config"
+) -> DictConfig:
+    """The Hydra config of ``conf/`` (and ``config_dirs``, searched first) with checked
+    overrides; one-line ConfigError on any bad key, value or option."""
+    overrides = _normalise(list(overrides))
+    parsed = _parse(overrides)
+    check_groups(parsed, config_dirs)
+    values = [o for o, p in zip(overrides, parsed, strict=True) if p.key_or_group not in GROUPS]
+    choices = [o for o in overrides if o not in values]
+    base = _compose(choices, config_dirs, config_name)  # what the chosen groups hold
+    check_keys([p for p in parsed if p.key_or_group not in GROUPS], base, GROUPS)
+    return _compose(overrides, config_dirs, config_name)
+
+
+def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: str) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
-    from hydra.core.config_store import ConfigStore
+    from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    ConfigStore.instance().store(name=SCHEMA, node=RunConfig)
-    checked = [check_override(o) for o in overrides]
+    store()
+    search = [f"hydra.searchpath=[{','.join('file://' + _abs(d) for d in config_dirs)}]"]
+    GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-            return hydra_compose(config_name=config_name, overrides=checked)
+            return hydra_compose(
+                config_name=config_name, overrides=(search if config_dirs else []) + overrides
+            )
     except (HydraException, OmegaConfBaseException) as e:
         raise ConfigError(_first_line(e)) from None
 
 
+def _abs(path: str) -> str:
+    from pathlib import Path
+
+    p = Path(path).expanduser().resolve()
+    if not p.is_dir():
+        raise ConfigError(f"--config-dir {path!r} is not a directory")
+    return str(p)
+
+
 def to_run_config(cfg: DictConfig) -> RunConfig:
-    """The typed, validated RunConfig of a composed config (``experiment`` keys dropped)."""
+    """The typed, validated RunConfig of a composed config (``experiment`` and ``hydra``
+    keys dropped)."""
     from omegaconf.errors import OmegaConfBaseException
 
     try:
         plain = OmegaConf.to_container(cfg, resolve=True)
-        plain.pop("experiment", None)
-        run = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
     except OmegaConfBaseException as e:
         raise ConfigError(_first_line(e)) from None
+    plain.pop("experiment", None)
+    plain.pop("hydra", None)
+    run = run_config_from_dict(plain)
     run.validate()
     return run
 
 
-def compose_run(overrides: list[str]) -> RunConfig:
-    return to_run_config(compose(overrides))
+def compose_run(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> RunConfig:
+    """``crowdexp train``'s config for these overrides, as a validated RunConfig."""
+    return to_run_config(compose(overrides, config_dirs))
+
+
+# ------------------------------------------------------------------------ command options
+def parse_options(schema: type[T], args: list[str], command: str,
+                  positional: tuple[str, ...] = ()) -> T:  # fmt: skip
+    """A command's options: ``schema`` (a dataclass) with ``args`` in Hydra's override grammar.
+
+    Leading arguments without ``=`` fill the ``positional`` fields in order (``evaluate RUN_DIR``
+    is ``evaluate run_dir=RUN_DIR``). Returns a ``schema`` instance; its ``validate()`` runs if
+    it has one. Errors are one-line :class:`ConfigError` naming the key and what is allowed.
+    """
+    from hydra.core.config_store import ConfigStore
+
+    args = list(args)
+    named = []
+    for name in positional:
+        if args and "=" not in args[0] and not args[0].startswith(("-", "~", "+")):
+            named.append(f"{name}={_quote(args.pop(0))}")
+    extra = [a for a in args if "=" not in a and not a.startswith("~")]
+    if extra:
+        allowed = ", ".join(f.name for f in dataclasses.fields(schema))
+        raise ConfigError(
+            f"{command}: argument {extra[0]!r} is not of the form key=value; allowed keys: "
+            f"{allowed}"
+        )
+    overrides = named + args
+    parsed = _parse(overrides)
+    name = f"crowdexp_{command.replace(' ', '_')}_options"
+    ConfigStore.instance().store(name=name, node=schema)
+    base = _compose([], (), name)
+    check_keys(parsed, base)
+    cfg = _compose(overrides, (), name)
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        opts = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"{command}: {_first_line(e)}") from None
+    if hasattr(opts, "validate"):
+        opts.validate()
+    return opts
+
+
+def _quote(text: str) -> str:
+    """A positional value as a Hydra string (paths may hold characters of the grammar)."""
+    if re.fullmatch(r"[\w./:@-]+", text):
+        return text
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+def field_comments(cls) -> dict[str, str]:
+    """``{field: its trailing # comment}`` from a dataclass's source (for ``--help``)."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):
+            continue
+        for m in re.finditer(r"^\s+(\w+)\s*:[^#\n]*#\s*(.+)$", source, re.M):
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def options_help(schema: type, command: str, doc: str = "",
+                 positional: tuple[str, ...] = ()) -> str:  # fmt: skip
+    """The ``--help`` text of a command: usage, ``doc``, then each option with its default."""
+    comments = field_comments(schema)
+    usage = " ".join([f"crowdexp {command}", *(p.upper() for p in positional), "[key=value ...]"])
+    lines = [f"usage: {usage}", ""]
+    if doc:
+        lines += [inspect.cleandoc(doc), ""]
+    lines.append("options (Hydra override grammar: key=value, lists [a,b]):")
+    for f in dataclasses.fields(schema):
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = "???"
+        lines.append(f"  {f.name}={_show(default):<22} {comments.get(f.name, '')}".rstrip())
+    return "\n".join(lines)
+
+
+def _show(value) -> str:
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(map(str, value)) + "]"
+    return "null" if value is None else str(value)
 
 
 def _first_line(e: Exception) -> str:

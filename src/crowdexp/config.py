@@ -1,86 +1,44 @@
-"""Typed run configuration: one dataclass per Hydra group, plus builders of the simulator.
+"""Typed run configuration, assembled from the registries (:mod:`crowdexp.registry`).
 
-Hydra lives at the command-line edge (:mod:`crowdexp.cli`); everything here is plain Python, so
-``RunConfig(...)`` can be built by hand in a notebook or a test. :func:`compose_run` is the one
-bridge: it composes ``conf/`` with overrides and returns a validated :class:`RunConfig`.
+A run picks one option of each choice group (scenario, perception, frame, dynamics, reward);
+each option's config dataclass lives beside its class in ``sim/``, so this module holds no
+per-choice fields of its own. ``RunConfig(...)`` can be built by hand in a notebook or a test::
+
+    RunConfig(scenario=preset("crossway50"), perception=RaysConfig(n_rays=9),
+              dynamics=DynamicsConfig("cart_vel"), ppo=PPOConfig(iterations=50))
+
+Hydra lives at the command-line edge (:mod:`crowdexp.compose`), which composes ``conf/`` with
+overrides into the same dataclass.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
-from crowdexp.errors import ConfigError, check_choice
+from crowdexp.errors import ConfigError
+from crowdexp.registry import build, config_of
 from crowdexp.rl.networks import ModelConfig
 from crowdexp.rl.ppo import PPOConfig
-from crowdexp.sim.dynamics import DYNAMICS
-from crowdexp.sim.observations import FRAMES, PERCEPTIONS, ObservationConfig
+from crowdexp.sim.dynamics import DynamicsConfig
+from crowdexp.sim.observations import AgentsConfig, FrameConfig, PerceptionConfig
 from crowdexp.sim.reward import RewardConfig
-from crowdexp.sim.scenarios import SCENARIOS, Scenario, make_scenario
+from crowdexp.sim.scenarios import CircleConfig, Scenario, ScenarioConfig
 
-GROUPS = ("scenario", "perception", "frame", "dynamics", "reward", "model", "ppo")
-
-# which ScenarioConfig fields each scenario kind takes
-SCENARIO_PARAMS = {
-    "circle": ("n_agents", "radius", "noise", "pillars", "world_half"),
-    "corridor": ("n_agents", "formation", "world_half"),
-    "crossway": ("n_agents", "formation", "world_half"),
-    "random": ("n_agents", "half_size", "pillars", "world_half"),
-}
-
-
-@dataclass
-class ScenarioConfig:
-    """Where agents start and go (SPEC section 2); only the fields of `kind` are used."""
-
-    name: str = "circle12"  # label of the preset, used in run names
-    kind: str = "circle"  # circle | corridor | crossway | random
-    n_agents: int = 12  # N
-    radius: float = 6.0  # circle: radius of the start circle [m]
-    noise: float = 0.5  # circle: uniform start/goal noise per axis [m]
-    pillars: int = 0  # circle, random: number of random pillars
-    formation: str = "grid"  # corridor, crossway: grid | random start formation
-    half_size: float = 4.0  # random: starts and goals uniform in [-S, S]^2 [m]
-    world_half: float = 10.0  # the world is [-world_half, world_half]^2, walled [m]
-
-
-@dataclass
-class PerceptionConfig:
-    """Perception model (SPEC section 5) and its ray and neighbour settings."""
-
-    kind: str = "agents"  # agents | rays | hybrid
-    k_neighbours: int = 10  # K nearest agents/pillars perceived
-    sight_radius: float = 10.0  # [m]
-    n_rays: int = 21  # rays of the `rays` model
-    ray_half_angle: float = 90.0  # [deg]
-    ray_max_dist: float = 4.0  # [m]
-    ray_stack: int = 4  # decisions of rays stacked
-    hybrid_n_rays: int = 21  # wall/pillar rays of the `hybrid` model
-    hybrid_half_angle: float = 80.0  # [deg]
-    hybrid_max_dist: float = 16.0  # [m]
-    hybrid_stack: int = 1  # decisions stacked for hybrid rays
-
-
-@dataclass
-class FrameConfig:
-    """Reference frame of every observation part."""
-
-    name: str = "egocentric"  # absolute | relative | egocentric
-
-
-@dataclass
-class DynamicsConfig:
-    """Action model (SPEC section 3)."""
-
-    name: str = "polar_vel"  # cart_vel | cart_acc | polar_vel | polar_acc
+CHOICE_GROUPS = ("scenario", "perception", "frame", "dynamics", "reward")  # registry groups
+GROUPS = (*CHOICE_GROUPS, "model", "ppo")
 
 
 @dataclass
 class RunConfig:
-    """Everything one training run needs."""
+    """Everything one training run needs. The defaults are ``crowdexp train`` with no overrides
+    (circle12, agent perception, egocentric polar_vel, the SPEC reward and PPO)."""
 
-    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
-    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    scenario: ScenarioConfig = field(default_factory=lambda: CircleConfig(name="circle12"))
+    perception: PerceptionConfig = field(default_factory=AgentsConfig)
     frame: FrameConfig = field(default_factory=FrameConfig)
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -94,7 +52,8 @@ class RunConfig:
     max_steps: int = 200  # decisions per episode (T_max)
     out_root: str = "outputs/runs"  # run directories go under this
     run_dir: str | None = None  # explicit run directory (single seed); default: derived
-    resume: bool = False  # continue from the last checkpoint in the run directory
+    resume: bool = False  # continue the run in the run directory (a larger ppo.iterations extends it)
+    overwrite: bool = False  # retrain where a run of this config already lives
     checkpoint_every: int = 25  # iterations between checkpoints
     eval_episodes: int = 4  # evaluation episodes per action mode at the end
     log_every: int = 10  # iterations between progress lines
@@ -102,16 +61,21 @@ class RunConfig:
 
     def validate(self) -> None:
         """Raise ConfigError on a bad name or value anywhere in the tree."""
+        from crowdexp.registry import option
         from crowdexp.validation import check_memory, check_run
 
+        for group in CHOICE_GROUPS:
+            node = getattr(self, group)
+            opt = option(group, node.kind)
+            if not isinstance(node, opt.config):
+                raise ConfigError(
+                    f"{group}.kind={node.kind!r} needs a {opt.config.__name__} config, got "
+                    f"{type(node).__name__}"
+                )
         check_run(self)  # every number: type, finiteness, range; names; memory estimate
-        check_choice("scenario.kind", self.scenario.kind, SCENARIOS)
-        check_choice("perception.kind", self.perception.kind, PERCEPTIONS)
-        check_choice("frame.name", self.frame.name, FRAMES)
-        check_choice("dynamics.name", self.dynamics.name, DYNAMICS)
         self.model.validate()
         self.ppo.validate()
-        RewardConfig(**vars(self.reward))  # re-runs its checks
+        RewardConfig.__post_init__(self.reward)  # re-runs its checks
         if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
             raise ConfigError(
                 f"device={self.device!r} is not known; allowed values: cpu, cuda, cuda:K"
@@ -128,18 +92,96 @@ class RunConfig:
 
     def label(self) -> str:
         """``<scenario>/<perception>-<frame>-<dynamics>``."""
-        choice = f"{self.perception.kind}-{self.frame.name}-{self.dynamics.name}"
-        return f"{self.scenario.name}/{choice}"
+        choice = f"{self.perception.kind}-{self.frame.kind}-{self.dynamics.kind}"
+        return f"{self.scenario.label()}/{choice}"
+
+
+# keys that say how a run runs, not what it trains: they change neither its result nor its
+# directory, and a resumed run may change them (ppo.iterations: a larger value extends it)
+RUNTIME_KEYS = ("resume", "overwrite", "progress", "log_every", "threads", "n_jobs", "device",
+                "run_dir", "out_root", "checkpoint_every", "eval_episodes", "seeds")  # fmt: skip
+EXTENDABLE_KEYS = ("ppo.iterations",)
+
+
+def flat(cfg: RunConfig) -> dict:
+    """The config as flat ``{"ppo.lr": 8.75e-05, ...}``."""
+
+    def walk(tree, prefix=""):
+        for k, v in tree.items():
+            if isinstance(v, dict):
+                yield from walk(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+
+    return dict(walk(asdict(cfg)))
+
+
+def fingerprint(cfg: RunConfig) -> str:
+    """8 hex digits naming what a run trains: every key but the seed, :data:`RUNTIME_KEYS` and
+    :data:`EXTENDABLE_KEYS`. Two configs with the same fingerprint and seed train the same run."""
+    skip = {"seed", *RUNTIME_KEYS, *EXTENDABLE_KEYS}
+    kept = {k: v for k, v in flat(cfg).items() if k not in skip}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def run_directory(cfg: RunConfig) -> Path:
+    """Where a run lives: ``run_dir`` if set, else
+    ``<out_root>/<scenario>/<perception>-<frame>-<dynamics>/seed<k>-<fingerprint>``, so a run of
+    another config never lands in the directory of this one."""
+    if cfg.run_dir:
+        return Path(cfg.run_dir)
+    return Path(cfg.out_root) / cfg.label() / f"seed{cfg.seed}-{fingerprint(cfg)}"
+
+
+def run_config_from_dict(plain: dict) -> RunConfig:
+    """A RunConfig from plain nested values (a saved ``config.yaml``, a composed config): each
+    choice group's ``kind`` picks its registered config class. Unknown keys are errors."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    plain = dict(plain)
+    typed = {}
+    for group in CHOICE_GROUPS:
+        node = plain.pop(group, None)
+        if node is None:
+            continue
+        if not isinstance(node, dict) or "kind" not in node:
+            raise ConfigError(f"{group}: needs a `kind` (one of the registered {group} options)")
+        typed[group] = _typed(group, node)
+    try:
+        rest = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
+    except OmegaConfBaseException as e:
+        raise ConfigError(_first_line(e)) from None
+    for group, value in typed.items():
+        setattr(rest, group, value)
+    return rest
+
+
+def _typed(group: str, node: dict):
+    from omegaconf import OmegaConf
+    from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+
+    default = config_of(group, node["kind"])
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(default), node)
+        return OmegaConf.to_object(merged)
+    except ConfigKeyError as e:
+        key = getattr(e, "key", None) or _first_line(e)
+        allowed = ", ".join(f for f in asdict(default) if f != "kind")
+        raise ConfigError(
+            f"unknown key {group}.{key} for {group} kind {node['kind']!r}; allowed keys: {allowed}"
+        ) from None
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"{group}: {_first_line(e)}") from None
+
+
+def _first_line(e: Exception) -> str:
+    text = [line.strip() for line in str(e).strip().splitlines() if line.strip()]
+    return " ".join(text[:2]) or type(e).__name__
 
 
 def build_scenario(cfg: ScenarioConfig) -> Scenario:
-    check_choice("scenario.kind", cfg.kind, SCENARIOS)
-    return make_scenario(cfg.kind, **{k: getattr(cfg, k) for k in SCENARIO_PARAMS[cfg.kind]})
-
-
-def observation_config(cfg: RunConfig) -> ObservationConfig:
-    p = vars(cfg.perception).copy()
-    return ObservationConfig(frame=cfg.frame.name, perception=p.pop("kind"), **p)
+    return build("scenario", cfg)
 
 
 def build_env(cfg: RunConfig, num_envs: int | None = None):
@@ -148,10 +190,11 @@ def build_env(cfg: RunConfig, num_envs: int | None = None):
 
     return CrowdEnv(
         build_scenario(cfg.scenario),
-        cfg.dynamics.name,
+        cfg.dynamics.kind,
         num_envs=num_envs or cfg.ppo.num_envs,
         reward=cfg.reward,
-        observation=observation_config(cfg),
+        perception=cfg.perception,
+        frame=cfg.frame.kind,
         max_steps=cfg.max_steps,
         device=cfg.device,
         seed=cfg.seed,
@@ -161,12 +204,12 @@ def build_env(cfg: RunConfig, num_envs: int | None = None):
 def flat_choices(cfg: RunConfig) -> dict:
     """The design choices of a run as flat columns (for tables and figures)."""
     out = {
-        "scenario": cfg.scenario.name,
+        "scenario": cfg.scenario.label(),
         "perception": cfg.perception.kind,
-        "frame": cfg.frame.name,
-        "dynamics": cfg.dynamics.name,
+        "frame": cfg.frame.kind,
+        "dynamics": cfg.dynamics.kind,
         "seed": cfg.seed,
         "n_agents": cfg.scenario.n_agents,
     }
-    out.update({f"reward.{k}": v for k, v in vars(cfg.reward).items()})
+    out.update({f"reward.{k}": v for k, v in vars(cfg.reward).items() if k != "kind"})
     return out

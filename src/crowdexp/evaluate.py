@@ -12,7 +12,7 @@ from pathlib import Path
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.errors import ConfigError
 from crowdexp.lock import RunLock
-from crowdexp.rl.train import evaluate_policy, load_model, model_policy, record_trajectory
+from crowdexp.train import evaluate_policy, load_model, model_policy, record_trajectory
 from crowdexp.rundir import load_run_config, save_npz
 from crowdexp.validation import parse_bool, parse_int
 

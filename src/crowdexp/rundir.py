@@ -1,7 +1,7 @@
 """Reading and checking the files of a run directory, with one-line errors naming the file.
 
 A run directory holds ``config.yaml``, ``checkpoint.pt``, ``metrics.csv``, ``summary.json`` and
-``trajectory.npz`` (see :mod:`crowdexp.rl.train`). Files written here go through a temporary
+``trajectory.npz`` (see :mod:`crowdexp.train`). Files written here go through a temporary
 file and ``os.replace``, so a kill never leaves half a file; files read here that are damaged
 (truncated, empty, garbage) or that do not fit each other give a
 :class:`~crowdexp.errors.ConfigError` that names the file and what is wrong.
@@ -18,10 +18,6 @@ import torch
 
 from crowdexp.errors import ConfigError
 
-# the keys a resumed run may change: how it runs, not what it trains
-RESUME_FREE = ("resume", "progress", "log_every", "threads", "n_jobs", "device", "run_dir",
-               "out_root", "checkpoint_every", "eval_episodes", "seeds",
-               "ppo.iterations")  # fmt: skip
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "elapsed")
 TRAJECTORY_KEYS = ("pos", "done")
 
@@ -33,7 +29,7 @@ def first_line(e: BaseException) -> str:
 
 # ------------------------------------------------------------------------------- checkpoint
 def load_checkpoint(path: Path, device) -> dict:
-    """A checkpoint of :func:`crowdexp.rl.train._save_checkpoint`; ConfigError if it is not."""
+    """A checkpoint of :func:`crowdexp.train._save_checkpoint`; ConfigError if it is not."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 - truncated, empty, not a torch file
@@ -81,24 +77,20 @@ def _read_yaml(path: Path) -> dict:
 def load_run_config(run_dir: Path):
     """The RunConfig saved in ``run_dir/config.yaml``: complete (no key may fall back to a
     default), typed and validated; ConfigError naming the file otherwise."""
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    from crowdexp.config import RunConfig
+    from crowdexp.config import flat, run_config_from_dict
 
     path = run_dir / "config.yaml"
     plain = _read_yaml(path)
-    expected = _flat(OmegaConf.to_container(OmegaConf.structured(RunConfig)))
-    missing = sorted(set(expected) - set(_flat(plain)))
+    try:
+        cfg = run_config_from_dict(plain)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+    missing = sorted(set(flat(cfg)) - set(_flat(plain)))
     if missing:
         more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
         raise ConfigError(
             f"{path} is incomplete: no {', '.join(missing[:3])}{more} (truncated?); retrain the run"
         )
-    try:
-        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
-    except OmegaConfBaseException as e:
-        raise ConfigError(f"{path}: {first_line(e)}") from None
     try:
         cfg.validate()
     except ConfigError as e:
@@ -106,27 +98,62 @@ def load_run_config(run_dir: Path):
     return cfg
 
 
+def saved_iterations(run_dir: Path) -> int:
+    """Iterations trained in ``run_dir`` so far (from its checkpoint; 0 without one)."""
+    path = run_dir / "checkpoint.pt"
+    return int(load_checkpoint(path, "cpu")["iteration"]) if path.is_file() else 0
+
+
+def holds_results(run_dir: Path) -> bool:
+    """Whether a run directory holds anything a retrain would lose."""
+    return any((run_dir / f).exists() for f in ("checkpoint.pt", "metrics.csv", "summary.json"))
+
+
 def check_run_dir(cfg, run_dir: Path) -> None:
-    """Before anything is written: the run directory can be created, and a resumed run's saved
-    config matches this one (except :data:`RESUME_FREE` keys)."""
+    """Before anything is written: the run directory can be created, and the run that lives
+    there (if any) is this one.
+
+    - A directory holding a run of another config is never reused: ConfigError naming the
+      differing keys (only how it runs, :data:`crowdexp.config.RUNTIME_KEYS`, may differ).
+    - ``resume=true`` continues the run; a larger ``ppo.iterations`` extends it, a smaller one
+      than it has trained is refused.
+    - ``resume=false`` where a run of this config has results is refused unless
+      ``overwrite=true`` (retrain from scratch).
+    """
     from omegaconf import OmegaConf
 
+    from crowdexp.config import EXTENDABLE_KEYS, RUNTIME_KEYS
     from crowdexp.validation import check_writable_dir
 
     check_writable_dir("run_dir" if cfg.run_dir else "out_root", run_dir)
     saved = run_dir / "config.yaml"
-    if not (cfg.resume and saved.is_file()):
+    if not saved.is_file() or not holds_results(run_dir):
         return
     old = _flat(_read_yaml(saved))
     new = _flat(OmegaConf.to_container(OmegaConf.structured(cfg)))
     keys = sorted(set(old) | set(new))
-    diff = [k for k in keys if k not in RESUME_FREE and old.get(k) != new.get(k)]
+    free = {*RUNTIME_KEYS, *EXTENDABLE_KEYS}
+    diff = [k for k in keys if k not in free and old.get(k) != new.get(k)]
     if diff:
         shown = ", ".join(f"{k}={new.get(k)!r} (saved: {old.get(k)!r})" for k in diff[:3])
         more = f" and {len(diff) - 3} more keys" if len(diff) > 3 else ""
         raise ConfigError(
-            f"resume=true: {shown}{more} differ from {saved}; allowed: the saved values "
-            "(or resume=false to retrain, or another run_dir)"
+            f"{run_dir} holds a run of another config: {shown}{more}; allowed: the saved "
+            "values, or another directory (hydra.run.dir=... or run_dir=...)"
+        )
+    if not cfg.resume:
+        if cfg.overwrite:
+            return
+        raise ConfigError(
+            f"{run_dir} already holds this run ({saved_iterations(run_dir)} iterations trained); "
+            "allowed: resume=true to continue or extend it (a larger ppo.iterations), "
+            "overwrite=true to retrain it, or another directory"
+        )
+    done = saved_iterations(run_dir)
+    if cfg.ppo.iterations < done:
+        raise ConfigError(
+            f"resume=true: ppo.iterations={cfg.ppo.iterations} is fewer than the "
+            f"{done} iterations {run_dir} has trained; allowed: ppo.iterations >= {done}"
         )
 
 

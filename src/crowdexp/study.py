@@ -271,7 +271,7 @@ def train_one(spec: RunSpec) -> dict:
     """Train one run (resuming a partial one); a short status, never an exception."""
     from omegaconf import OmegaConf
 
-    from crowdexp.rl.train import train
+    from crowdexp.train import train
 
     t0 = time.time()
     try:

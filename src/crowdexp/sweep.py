@@ -558,7 +558,7 @@ class Worker:
         from optuna.trial import TrialState
 
         from crowdexp.compose import compose, to_run_config
-        from crowdexp.rl.train import train
+        from crowdexp.train import train
 
         t0 = time.time()
         run_dir = self.opts.sweep_dir() / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"

@@ -117,13 +117,9 @@ RULES: dict[str, Rule] = {
     "perception.k_neighbours": Int(ge=1),
     "perception.sight_radius": Float(gt=0),
     "perception.n_rays": Int(ge=1),
-    "perception.ray_half_angle": Float(gt=0, le=180),
-    "perception.ray_max_dist": Float(gt=0),
-    "perception.ray_stack": Int(ge=1),
-    "perception.hybrid_n_rays": Int(ge=1),
-    "perception.hybrid_half_angle": Float(gt=0, le=180),
-    "perception.hybrid_max_dist": Float(gt=0),
-    "perception.hybrid_stack": Int(ge=1),
+    "perception.half_angle": Float(gt=0, le=180),
+    "perception.max_dist": Float(gt=0),
+    "perception.stack": Int(ge=1),
     # reward (SPEC section 6); |v - v_0|^c_e stays finite for c_e <= 10
     "reward.c_g": Float(ge=0),
     "reward.c_p": Float(ge=0),
@@ -276,7 +272,7 @@ def check_run(cfg) -> None:
             raise ConfigError(f"{key}={value!r} is not finite; allowed: a finite number")
     for name in LAYER_KEYS:
         check_layers(f"model.{name}", list(getattr(cfg.model, name)))
-    check_name("scenario.name", cfg.scenario.name)
+    check_name("scenario.name", cfg.scenario.label())
     check_scenario_fits(cfg)
 
 
@@ -333,10 +329,9 @@ def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int =
 def estimate_bytes(cfg) -> dict[str, float]:
     """Rough peak bytes of a training run, per part: ``sim``, ``rollout``, ``update``."""
     s, p, m, ppo = cfg.scenario, cfg.perception, cfg.model, cfg.ppo
-    pillars = s.pillars if s.kind in ("circle", "random") else 0
-    k = p.k_neighbours if p.kind in ("agents", "hybrid") else 0
-    rays = {"rays": p.n_rays * p.ray_stack, "hybrid": p.hybrid_n_rays * p.hybrid_stack}
-    r = rays.get(p.kind, 0)
+    pillars = getattr(s, "pillars", 0)
+    k = getattr(p, "k_neighbours", 0)
+    r = getattr(p, "n_rays", 0) * getattr(p, "stack", 1)
     obs = 8 + 5 * k + r  # floats per agent and step: self, neighbours (+ mask), rays
     samples = cfg.max_steps * ppo.num_envs * s.n_agents
     width = max(max(getattr(m, name)) for name in LAYER_KEYS)

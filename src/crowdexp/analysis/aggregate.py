@@ -1,7 +1,7 @@
 """Every run directory (training and sweep) as one tidy table: one row per (run, iteration).
 
 A run directory is any folder holding ``metrics.csv`` and ``config.yaml`` (see
-:mod:`crowdexp.rl.train`); a sweep trial is a run directory named ``trial_<n>``, in its sweep
+:mod:`crowdexp.train`); a sweep trial is a run directory named ``trial_<n>``, in its sweep
 folder or in a ``<dynamics>-<frame>`` folder of it (the layout of :mod:`crowdexp.sweep`).
 Columns of :func:`collect`:
 
@@ -30,7 +30,7 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from crowdexp.rl.train import METRICS
+from crowdexp.train import METRICS
 from crowdexp.sim.dynamics import DYNAMICS
 from crowdexp.sim.observations import FRAMES
 from crowdexp.sim.reward import RewardConfig

@@ -91,7 +91,7 @@ def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
         policy = baseline_policy(spec, env, speed)
     else:
         from crowdexp.config import observation_config
-        from crowdexp.rl.train import load_model, model_policy
+        from crowdexp.train import load_model, model_policy
         from crowdexp.rundir import load_run_config
 
         cfg = load_run_config(Path(spec))

@@ -12,9 +12,11 @@ not depend on collisions (headings, unit vectors, scaled commands) computed once
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
-from crowdexp.errors import check_choice
+from crowdexp.registry import option, options, register
 from crowdexp.sim.world import A_MAX, DAMPING, TURN_PER_SUBSTEP, V_MAX, H
 
 
@@ -27,6 +29,15 @@ def radial_tanh(a: torch.Tensor) -> torch.Tensor:
 def unit(heading: torch.Tensor) -> torch.Tensor:
     """Forward vector (cos phi, sin phi). ``[...] -> [..., 2]``."""
     return torch.stack([heading.cos(), heading.sin()], -1)
+
+
+@dataclass
+class DynamicsConfig:
+    """An action model has no parameters of its own (SPEC section 3 fixes v_max, a_max, the
+    turn rate and the damping); its config only names it. A new model with parameters declares
+    its own config dataclass with a ``kind`` field."""
+
+    kind: str = "polar_vel"  # cart_vel | cart_acc | polar_vel | polar_acc
 
 
 class Dynamics:
@@ -133,6 +144,7 @@ class _PolarVelPlan(Plan):
         return self.heading, self.speed
 
 
+@register("dynamics", "cart_vel", DynamicsConfig)
 class CartVel(Dynamics):
     """Holonomic velocity: v = v_max * radial_tanh(a); the agent faces v."""
 
@@ -148,6 +160,7 @@ class CartVel(Dynamics):
         return _ConstantPlan(cmd, heading, speed)
 
 
+@register("dynamics", "cart_acc", DynamicsConfig)
 class CartAcc(Dynamics):
     """Holonomic acceleration with linear damping: v += (a_max u - lambda v) h."""
 
@@ -180,6 +193,7 @@ class _CartAccPlan(Plan):
         return self.heading, self.speed
 
 
+@register("dynamics", "polar_vel", DynamicsConfig)
 class PolarVel(Dynamics):
     """Nonholonomic: turn tanh(a0) degrees per substep, speed v_max * max(tanh(a1), 0)."""
 
@@ -198,6 +212,7 @@ class PolarVel(Dynamics):
         return _PolarVelPlan(cmd, heading, speed, substeps)
 
 
+@register("dynamics", "polar_acc", DynamicsConfig)
 class PolarAcc(Dynamics):
     """Polar acceleration: turn as polar_vel; s <- max(0, s + (a_max tanh(a1) - lambda s) h)."""
 
@@ -243,9 +258,11 @@ class _PolarAccPlan(Plan):
         return self.heading, speed.reshape(self.shape)
 
 
-DYNAMICS: dict[str, type[Dynamics]] = {d.name: d for d in (CartVel, CartAcc, PolarVel, PolarAcc)}
+def dynamics_names() -> list[str]:
+    """The registered action models."""
+    return sorted(options("dynamics"))
 
 
 def make_dynamics(name: str) -> Dynamics:
-    check_choice("dynamics", name, DYNAMICS)
-    return DYNAMICS[name]()
+    """The action model registered as ``name`` (``polar_vel`` ...)."""
+    return option("dynamics", name).target()

@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
-from crowdexp.sim.observations import ObservationConfig, Observer
+from crowdexp.sim.observations import Observer, Perception, make_perception
 from crowdexp.sim.physics import EPS, ContactSolver, _sq, find_candidates
-from crowdexp.sim.reward import TERMS, RewardConfig, reward_terms
+from crowdexp.sim.reward import Outcome, RewardConfig, make_reward
 from crowdexp.sim.scenarios import Scenario
 from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segments
 
@@ -48,8 +48,11 @@ class CrowdEnv:
         scenario: where agents start and where they go.
         dynamics: action model name (``cart_vel``, ``cart_acc``, ``polar_vel``, ``polar_acc``).
         num_envs: B, independent environments stepped together.
-        reward: reward coefficients.
-        observation: frame and perception model (SPEC section 5).
+        reward: the reward: its config (default: the SPEC reward) or a reward object.
+        perception: perception model (SPEC section 5): a name (``agents``, ``rays``,
+            ``hybrid``; default parameters), its config (``RaysConfig(n_rays=9)``) or a built
+            :class:`~crowdexp.sim.observations.Perception`.
+        frame: reference frame of the observations (``absolute``, ``relative``, ``egocentric``).
         max_steps: decisions per episode (T_max).
         device: torch device for every tensor.
         seed: seed of the layout generator (``reset(seed)`` reseeds it).
@@ -62,7 +65,8 @@ class CrowdEnv:
         dynamics: str | Dynamics = "polar_vel",
         num_envs: int = 1,
         reward: RewardConfig | None = None,
-        observation: ObservationConfig | None = None,
+        perception: str | object | Perception | None = "agents",
+        frame: str = "egocentric",
         max_steps: int = T_MAX,
         device: str | torch.device = "cpu",
         seed: int = 0,
@@ -72,7 +76,8 @@ class CrowdEnv:
         self.scenario = scenario
         self.dynamics = make_dynamics(dynamics) if isinstance(dynamics, str) else dynamics
         self.num_envs, self.num_agents, self.max_steps = num_envs, scenario.n_agents, max_steps
-        self.reward_cfg = reward or RewardConfig()
+        self.reward = make_reward(reward)
+        self.reward_cfg = getattr(self.reward, "cfg", None)
         self.device = torch.device(device)
         self.boxes = scenario.boxes()
         self.walls = scenario.walls()  # free wall segments [W, 4]
@@ -81,7 +86,7 @@ class CrowdEnv:
         self.max_contact_rounds = max_contact_rounds
         self.check_actions = check_actions  # reject non-finite actions in step (one host sync)
         self.generator = torch.Generator().manual_seed(seed)
-        self.observer = Observer(observation or ObservationConfig(), self)
+        self.observer = Observer(frame, make_perception(perception), self)
         self.observation_shapes = self.observer.shapes
         self.state: State | None = None
 
@@ -105,7 +110,8 @@ class CrowdEnv:
             done=torch.zeros_like(zeros, dtype=torch.bool),
         )
         self._totals = {
-            k: zeros.clone() for k in (*TERMS, "reward", "path", "walked", "time_to_goal")
+            k: zeros.clone()
+            for k in (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
         }
         self.observer.reset(self.state)
         return self.observer.observe(self.state)
@@ -119,13 +125,13 @@ class CrowdEnv:
         ``t`` and ``episode_over``.
         """
         self._check_action(action)
-        s, cfg = self.state, self.reward_cfg
+        s, rw = self.state, self.reward
         live0 = ~s.done
         dist0 = (s.goal - s.pos).norm(dim=-1)
         out = advance(
             self.dynamics, self.dynamics.command(action), s.pos, s.vel, s.heading, s.speed,
             s.done, s.goal, s.goal_half, s.pillars, self.segments,
-            s.t * SUBSTEPS * H, cfg.e_s, cfg.e_w, self.max_contact_rounds,
+            s.t * SUBSTEPS * H, rw.e_s, rw.e_w, self.max_contact_rounds,
         )  # fmt: skip
         pos, vel, heading, speed, done, contacts, energy, path, walked, arrival_time = out
         s.pos, s.vel, s.heading, s.speed = pos, vel, _wrap(heading), speed
@@ -133,7 +139,7 @@ class CrowdEnv:
         s.done, s.t = done, s.t + 1
         progress = dist0 - (s.goal - pos).norm(dim=-1)
         mean_speed = path / walked.clamp_min(H)  # speed after physics, over the decision
-        reward, terms = reward_terms(arrived, progress, mean_speed, contacts, energy, live0, cfg)
+        reward, terms = rw(Outcome(arrived, progress, mean_speed, contacts, energy, live0, s))
         reward = reward * live0
         for name, value in terms.items():
             self._totals[name] += value
@@ -174,9 +180,9 @@ class CrowdEnv:
 
         distance (start to the enlarged goal region) * 2 sqrt(e_s e_w) (SPEC section 7).
         """
-        s, cfg = self.state, self.reward_cfg
+        s, rw = self.state, self.reward
         gap = ((s.start - s.goal).abs() - s.goal_half).clamp_min(0).norm(dim=-1)
-        return gap * 2 * math.sqrt(cfg.e_s * cfg.e_w)
+        return gap * 2 * math.sqrt(rw.e_s * rw.e_w)
 
     def metrics(self) -> dict[str, torch.Tensor]:
         """Episode metrics so far, one value per environment ``[B]`` (mean over agents)."""
@@ -197,7 +203,7 @@ class CrowdEnv:
                 n_done > 0, tot["time_to_goal"].sum(-1) / n_done.clamp_min(1), torch.nan
             ),
         }
-        for name in TERMS:
+        for name in self.reward.term_names:
             out[f"total_{name}"] = tot[name].mean(-1)
         return out
 

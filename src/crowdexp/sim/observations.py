@@ -19,42 +19,129 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.registry import build, option, options, register
 from crowdexp.sim import spatial
 from crowdexp.sim.rays import cast_rays, ray_features
 from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
 
 FRAMES = ("absolute", "relative", "egocentric")
-PERCEPTIONS = ("agents", "rays", "hybrid")
 POS_SCALE = ARENA_HALF  # offsets (goal, neighbours) are divided by this, in every world
 VEL_SCALE = V_MAX  # velocities are divided by this
 
 
+# ------------------------------------------------------------------------------ frames
 @dataclass
-class ObservationConfig:
-    """Frame and perception model; the ray and neighbour settings of each model."""
+class FrameConfig:
+    """Reference frame of every observation part; a frame has no parameters."""
 
-    frame: str = "egocentric"  # absolute | relative | egocentric
-    perception: str = "agents"  # agents | rays | hybrid
-    k_neighbours: int = 10  # K nearest agents/pillars perceived (agents, hybrid)
+    kind: str = "egocentric"  # absolute | relative | egocentric
+
+
+for _frame in FRAMES:  # a frame is built as its name, which the functions below take
+    register("frame", _frame, FrameConfig)(_frame)
+
+
+# ---------------------------------------------------------------------- perception models
+class Perception:
+    """What an agent perceives besides itself (SPEC section 5). Subclasses set which parts
+    they use; the :class:`Observer` computes the parts."""
+
+    uses_agents = False  # the K nearest agents (neighbours, neighbour_mask)
+    uses_rays = False  # ray features (rays)
+    pillars_as_neighbours = False  # pillars are among the K nearest
+    rays_hit_agents = False  # rays stop at agents (else only at walls and pillars)
+    k_neighbours: int = 0
+    sight_radius: float = 0.0
+    n_rays: int = 0
+    half_angle: float = 0.0
+    max_dist: float = 1.0
+    stack: int = 1
+
+    @classmethod
+    def from_config(cls, cfg) -> Perception:
+        p = cls()
+        p.cfg = cfg
+        for key, value in vars(cfg).items():
+            if key == "kind":
+                continue
+            if isinstance(value, (int, float)) and not value > 0:
+                raise ConfigError(f"perception.{key}={value} must be > 0")
+            setattr(p, key, value)
+        return p
+
+
+@dataclass
+class PerceptionConfig:
+    """Base of every perception model's config: only its name (each model adds its fields)."""
+
+    kind: str = "agents"  # the registered perception model (agents | rays | hybrid)
+
+
+@dataclass
+class AgentsConfig(PerceptionConfig):
+    """Agent perception: the K nearest agents and pillars within the sight radius."""
+
+    kind: str = "agents"
+    k_neighbours: int = 10  # K nearest agents/pillars perceived
     sight_radius: float = 10.0  # neighbours farther than this are not perceived [m]
-    n_rays: int = 21  # rays of the `rays` model
-    ray_half_angle: float = 90.0  # rays spread over +- this around the heading [deg]
-    ray_max_dist: float = 4.0  # ray length [m]
-    ray_stack: int = 4  # decisions of rays stacked so that motion can be perceived
-    hybrid_n_rays: int = 21  # wall/pillar rays of the `hybrid` model
-    hybrid_half_angle: float = 80.0  # [deg]
-    hybrid_max_dist: float = 16.0  # [m]
-    hybrid_stack: int = 1  # walls and pillars do not move: one decision is enough
 
-    def __post_init__(self):
-        check_choice("frame", self.frame, FRAMES)
-        check_choice("perception", self.perception, PERCEPTIONS)
-        for key in ("k_neighbours", "n_rays", "ray_stack", "hybrid_n_rays", "hybrid_stack"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"perception.{key}={getattr(self, key)} must be >= 1")
-        for key in ("sight_radius", "ray_max_dist", "hybrid_max_dist"):
-            if getattr(self, key) <= 0:
-                raise ConfigError(f"perception.{key}={getattr(self, key)} must be > 0")
+
+@register("perception", "agents", AgentsConfig)
+class AgentsPerception(Perception):
+    uses_agents = True
+    pillars_as_neighbours = True
+
+
+@dataclass
+class RaysConfig(PerceptionConfig):
+    """Ray perception: rays hitting walls, pillars and agents, the last decisions stacked."""
+
+    kind: str = "rays"
+    n_rays: int = 21  # rays
+    half_angle: float = 90.0  # rays spread over +- this around the heading [deg]
+    max_dist: float = 4.0  # ray length [m]
+    stack: int = 4  # decisions of rays stacked so that motion can be perceived
+
+
+@register("perception", "rays", RaysConfig)
+class RaysPerception(Perception):
+    uses_rays = True
+    rays_hit_agents = True
+
+
+@dataclass
+class HybridConfig(PerceptionConfig):
+    """Hybrid perception: the K nearest agents, plus rays that see only walls and pillars."""
+
+    kind: str = "hybrid"
+    k_neighbours: int = 10  # K nearest agents perceived (pillars only through the rays)
+    sight_radius: float = 10.0  # [m]
+    n_rays: int = 21  # wall/pillar rays
+    half_angle: float = 80.0  # [deg]
+    max_dist: float = 16.0  # [m]
+    stack: int = 1  # walls and pillars do not move: one decision is enough
+
+
+@register("perception", "hybrid", HybridConfig)
+class HybridPerception(Perception):
+    uses_agents = True
+    uses_rays = True
+
+
+def perception_names() -> list[str]:
+    """The registered perception models."""
+    return sorted(options("perception"))
+
+
+def make_perception(perception: str | object | Perception | None = None) -> Perception:
+    """A perception model from its name (default parameters), its config, or itself."""
+    if perception is None:
+        perception = "agents"
+    if isinstance(perception, Perception):
+        return perception
+    if isinstance(perception, str):
+        perception = option("perception", perception).default()
+    return build("perception", perception)
 
 
 def _cplx(v: torch.Tensor) -> torch.Tensor:
@@ -163,38 +250,35 @@ def _grid_nearest(pos, live, pillars, k: int, sight_radius: float):
 
 
 class Observer:
-    """Builds observations for one :class:`~crowdexp.sim.env.CrowdEnv`; keeps the ray history."""
+    """Builds observations for one :class:`~crowdexp.sim.env.CrowdEnv` in reference frame
+    ``frame`` with a :class:`Perception` model; keeps the ray history."""
 
-    def __init__(self, cfg: ObservationConfig, env):
-        self.cfg, self.env = cfg, env
-        self.uses_agents = cfg.perception in ("agents", "hybrid")
-        self.uses_rays = cfg.perception in ("rays", "hybrid")
-        if cfg.perception == "rays":
-            self.ray_params = (cfg.n_rays, cfg.ray_half_angle, cfg.ray_max_dist, cfg.ray_stack)
-        else:
-            self.ray_params = (
-                cfg.hybrid_n_rays, cfg.hybrid_half_angle, cfg.hybrid_max_dist, cfg.hybrid_stack
-            )  # fmt: skip
+    def __init__(self, frame: str, perception: Perception, env):
+        check_choice("frame", frame, options("frame"))
+        self.frame, self.perception, self.env = frame, perception, env
+        self.cfg = perception  # its parameters (k_neighbours, sight_radius, n_rays, ...)
+        self.uses_agents, self.uses_rays = perception.uses_agents, perception.uses_rays
+        p = perception
+        self.ray_params = (p.n_rays, p.half_angle, p.max_dist, p.stack)
         self.shapes: dict[str, tuple[int, ...]] = {"self": (8,)}
         if self.uses_agents:
-            self.shapes["neighbours"] = (cfg.k_neighbours, 4)
-            self.shapes["neighbour_mask"] = (cfg.k_neighbours,)
+            self.shapes["neighbours"] = (p.k_neighbours, 4)
+            self.shapes["neighbour_mask"] = (p.k_neighbours,)
         if self.uses_rays:
-            n_rays, _, _, stack = self.ray_params
-            self.shapes["rays"] = (stack * n_rays * 2,)
+            self.shapes["rays"] = (p.stack * p.n_rays * 2,)
         self.history: torch.Tensor | None = None  # [B, N, stack, R * 2]
 
     def _rays(self, s) -> torch.Tensor:
         """Ray features of this decision ``[B, N, R * 2]``."""
         n_rays, half_angle, max_dist, _ = self.ray_params
         live = ~s.done
-        if self.cfg.perception == "rays":  # agents and pillars, never oneself or done agents
+        if self.perception.rays_hit_agents:  # agents and pillars, never oneself or done agents
             centres = torch.cat([s.pos, s.pillars], 1)
             n = live.shape[1]
             seen = torch.cat([live, torch.ones_like(s.pillars[..., 0], dtype=torch.bool)], 1)
             valid = seen[:, None].expand(-1, n, -1).clone()
             valid[:, torch.arange(n), torch.arange(n)] = False
-        else:  # hybrid: walls and pillars only
+        else:  # walls and pillars only
             centres = s.pillars
             valid = torch.ones(
                 *live.shape, s.pillars.shape[1], dtype=torch.bool, device=live.device
@@ -209,15 +293,13 @@ class Observer:
         self.history = None
 
     def observe(self, s) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        obs = {
-            "self": proprioception(cfg.frame, s.pos, s.heading, s.vel, s.goal, self.env.world_half)
-        }
+        p, frame = self.perception, self.frame
+        obs = {"self": proprioception(frame, s.pos, s.heading, s.vel, s.goal, self.env.world_half)}
         if self.uses_agents:
-            pillars = s.pillars if cfg.perception == "agents" else s.pillars[:, :0]
+            pillars = s.pillars if p.pillars_as_neighbours else s.pillars[:, :0]
             obs["neighbours"], obs["neighbour_mask"] = nearest_neighbours(
-                cfg.frame, s.pos, s.heading, s.vel, ~s.done, pillars,
-                cfg.k_neighbours, cfg.sight_radius, self.env.world_half,
+                frame, s.pos, s.heading, s.vel, ~s.done, pillars,
+                p.k_neighbours, p.sight_radius, self.env.world_half,
             )  # fmt: skip
         if self.uses_rays:
             now = self._rays(s)

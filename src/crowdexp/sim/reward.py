@@ -1,5 +1,11 @@
-"""The 5-term reward (SPEC section 6). The Whittle energy E = e_s + e_w |v|^2 (SPEC section 7)
-is integrated over the substeps in :func:`crowdexp.sim.env.advance`."""
+"""The reward (SPEC section 6). The Whittle energy E = e_s + e_w |v|^2 (SPEC section 7) is
+integrated over the substeps in :func:`crowdexp.sim.env.advance`.
+
+A reward is a class with a config dataclass, registered in the ``reward`` group: it turns what
+one decision did (:class:`Outcome`) into unweighted terms and sums them with signed weights.
+:class:`SpecReward` is the 5-term reward of the SPEC (or, with ``energy=true``, the energy
+variant); a reward with one more term subclasses it (README "How to extend").
+"""
 
 from __future__ import annotations
 
@@ -8,14 +14,29 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.errors import ConfigError
+from crowdexp.registry import build, option, register
 
 TERMS = ("goal", "progress", "comfort", "collision", "urgency", "energy")
+
+
+@dataclass
+class Outcome:
+    """What one decision did, per agent ``[B, N]``; ``state`` is the env state after it."""
+
+    arrived: torch.Tensor  # 1 where the agent reached its goal during this decision
+    progress: torch.Tensor  # d_{t-1} - d_t [m]
+    speed: torch.Tensor  # speed after physics [m/s]
+    contacts: torch.Tensor  # contacts summed over the substeps
+    energy: torch.Tensor  # energy spent during the decision [J/kg]
+    live: torch.Tensor  # agents not done before the decision (no reward after arrival)
+    state: object = None  # crowdexp.sim.env.State after the decision
 
 
 @dataclass
 class RewardConfig:
     """Coefficients of the per-agent reward; every one is a config override (``reward.c_e=2``)."""
 
+    kind: str = "spec"  # the registered reward class
     c_g: float = 10.0  # goal reward, paid once on arrival
     c_p: float = 1.0  # progress: c_p * (d_{t-1} - d_t) [1/m]
     c_v: float = 0.75  # comfort-speed penalty weight
@@ -35,39 +56,62 @@ class RewardConfig:
             raise ConfigError(f"reward.c_e={self.c_e} must be > 0")
 
 
-def reward_terms(
-    arrived: torch.Tensor,
-    progress: torch.Tensor,
-    speed: torch.Tensor,
-    contacts: torch.Tensor,
-    energy: torch.Tensor,
-    live: torch.Tensor,
-    cfg: RewardConfig,
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """Weighted reward and unweighted terms for one decision. All inputs and outputs ``[B, N]``.
+@register("reward", "spec", RewardConfig)
+class SpecReward:
+    """r = c_g goal + c_p progress - c_c collision - (c_v comfort + c_t urgency | energy)."""
 
-    Args:
-        arrived: 1 where the agent reached its goal during this decision.
-        progress: d_{t-1} - d_t [m].
-        speed: speed after physics [m/s].
-        contacts: contacts summed over the substeps.
-        energy: energy spent during the decision [J/kg].
-        live: agents not done before the decision (no reward after arrival).
-    Returns:
-        reward ``[B, N]`` and the unweighted terms by name (:data:`TERMS`), zero where not live.
-    """
-    m = live.to(speed.dtype)
-    terms = {
-        "goal": arrived * m,
-        "progress": progress * m,
-        "comfort": (speed - cfg.v_0).abs().pow(cfg.c_e) * m,
-        "collision": contacts * m,
-        "urgency": m,
-        "energy": energy * m,
-    }
-    r = cfg.c_g * terms["goal"] + cfg.c_p * terms["progress"] - cfg.c_c * terms["collision"]
-    if cfg.energy:
-        r = r - terms["energy"]
-    else:
-        r = r - cfg.c_v * terms["comfort"] - cfg.c_t * terms["urgency"]
-    return r, terms
+    def __init__(self, cfg: RewardConfig):
+        self.cfg = cfg
+        self.e_s, self.e_w = cfg.e_s, cfg.e_w  # the energy metric's coefficients
+
+    @classmethod
+    def from_config(cls, cfg: RewardConfig) -> SpecReward:
+        return cls(cfg)
+
+    @property
+    def term_names(self) -> tuple[str, ...]:
+        return TERMS
+
+    def terms(self, d: Outcome) -> dict[str, torch.Tensor]:
+        """Unweighted terms ``[B, N]`` by name, zero where not live."""
+        m = d.live.to(d.speed.dtype)
+        return {
+            "goal": d.arrived * m,
+            "progress": d.progress * m,
+            "comfort": (d.speed - self.cfg.v_0).abs().pow(self.cfg.c_e) * m,
+            "collision": d.contacts * m,
+            "urgency": m,
+            "energy": d.energy * m,
+        }
+
+    def weights(self) -> dict[str, float]:
+        """Signed weight of each term in the reward (0: logged, not paid)."""
+        c = self.cfg
+        paid = {"goal": c.c_g, "progress": c.c_p, "collision": -c.c_c}
+        if c.energy:
+            return {**paid, "comfort": 0.0, "urgency": 0.0, "energy": -1.0}
+        return {**paid, "comfort": -c.c_v, "urgency": -c.c_t, "energy": 0.0}
+
+    def __call__(self, d: Outcome) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Weighted reward ``[B, N]`` and the unweighted terms."""
+        terms = self.terms(d)
+        reward = torch.zeros_like(d.speed)
+        for name, w in self.weights().items():
+            if w != 0.0:
+                reward = reward + w * terms[name]
+        return reward, terms
+
+
+def make_reward(cfg=None):
+    """The reward of a config (default: the SPEC reward), or a reward object as it is."""
+    if cfg is None:
+        cfg = RewardConfig()
+    if hasattr(cfg, "terms") and hasattr(cfg, "weights"):
+        return cfg
+    option("reward", cfg.kind)
+    return build("reward", cfg)
+
+
+def reward_terms(arrived, progress, speed, contacts, energy, live, cfg: RewardConfig):
+    """The SPEC reward of one decision: (reward ``[B, N]``, unweighted terms by name)."""
+    return make_reward(cfg)(Outcome(arrived, progress, speed, contacts, energy, live))

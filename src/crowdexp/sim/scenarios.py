@@ -1,10 +1,12 @@
 """Scenarios (SPEC section 2): start positions, headings, goals and pillars for a batch.
 
 A scenario is a small class: static blocks (``boxes``) and a seeded ``sample`` that returns a
-:class:`Layout` for ``B`` environments. Names map to classes in :data:`SCENARIOS`; the experiment
-presets (``circle12`` ...) are the Hydra files ``conf/scenario/<name>.yaml``, the one list that
-both the command line (``scenario=<name>``) and :func:`make_scenario` read (with omegaconf only:
-no Hydra in the simulator).
+:class:`Layout` for ``B`` environments. Each kind has one config dataclass beside it and is
+registered under its name (:func:`crowdexp.registry.register`), which makes it the option
+``scenario=<kind>``. The experiment presets (``circle12`` ...) are the Hydra files
+``conf/scenario/<name>.yaml``, each naming its kind and the values that differ from the kind's
+defaults; they are the one list that both the command line (``scenario=<name>``) and
+:func:`make_scenario` read (with omegaconf only: no Hydra in the simulator).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from omegaconf import OmegaConf
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.paths import conf_dir
+from crowdexp.registry import config_of, option, options, register
 from crowdexp.sim import spatial
 from crowdexp.sim.world import ARENA_HALF, POINT_GOAL_HALF, RADIUS
 
@@ -99,6 +102,19 @@ def _check_world(world_half: float) -> float:
     return float(world_half)
 
 
+@dataclass
+class ScenarioConfig:
+    """Fields every scenario kind has; each kind's config adds its own (``scenario.<field>``)."""
+
+    kind: str = "circle"  # the registered scenario class (circle | corridor | crossway | random)
+    name: str = ""  # label of the preset, used in run names (empty: the kind)
+    n_agents: int = 12  # N
+    world_half: float = ARENA_HALF  # the world is [-world_half, world_half]^2, walled [m]
+
+    def label(self) -> str:
+        return self.name or self.kind
+
+
 class Scenario:
     """Base class. Subclasses set ``name`` and implement :meth:`sample`.
 
@@ -133,6 +149,15 @@ def _random_pillars(g, batch, count, half, avoid: torch.Tensor | None = None) ->
     )
 
 
+@dataclass
+class CircleConfig(ScenarioConfig):
+    kind: str = "circle"
+    radius: float = 6.0  # radius of the start circle [m]
+    noise: float = 0.5  # uniform start/goal noise per axis [m]
+    pillars: int = 0  # random pillars in the [-R/2, R/2]^2 square
+
+
+@register("scenario", "circle", CircleConfig)
 class Circle(Scenario):
     """Agents on a circle of radius R walk to the antipodal point (noise +-noise m per axis)."""
 
@@ -171,6 +196,15 @@ class Circle(Scenario):
         pillars = _random_pillars(g, batch, self.n_pillars, r / 2, torch.cat([start, goal], 1))
         half = torch.full((batch, n, 2), POINT_GOAL_HALF)
         return Layout(start, _heading_to(start, goal), goal, half, pillars)
+
+
+@dataclass
+class TwoGroupsConfig(ScenarioConfig):
+    """Config of the corridor and crossway kinds (shared: they take the same parameters)."""
+
+    kind: str = "corridor"
+    n_agents: int = 50
+    formation: str = "grid"  # grid | random start formation
 
 
 class _TwoGroups(Scenario):
@@ -228,6 +262,7 @@ class _TwoGroups(Scenario):
         return Layout(start, heading, goal.clone(), half, torch.zeros(batch, 0, 2))
 
 
+@register("scenario", "corridor", TwoGroupsConfig)
 class Corridor(_TwoGroups):
     """A 4 m wide corridor along x spanning the world; two groups walk towards each other's end
     (starts centred 2.5 m from the ends, goal boxes at the ends)."""
@@ -243,6 +278,7 @@ class Corridor(_TwoGroups):
         return ((2.5 - h, 0.0), 0.0, (h, 0.0)), ((h - 2.5, 0.0), math.pi, (-h, 0.0))
 
 
+@register("scenario", "crossway", TwoGroupsConfig)
 class Crossway(_TwoGroups):
     """Two 4 m wide corridors crossing at right angles; group A walks +x, group B walks +y."""
 
@@ -259,6 +295,15 @@ class Crossway(_TwoGroups):
         return ((2.5 - h, 0.0), 0.0, (h, 0.0)), ((0.0, 2.5 - h), math.pi / 2, (0.0, h))
 
 
+@dataclass
+class RandomConfig(ScenarioConfig):
+    kind: str = "random"
+    n_agents: int = 20
+    half_size: float = 4.0  # starts and goals uniform in [-S, S]^2 [m]
+    pillars: int = 18  # random pillars in the same square
+
+
+@register("scenario", "random", RandomConfig)
 class RandomScenario(Scenario):
     """Starts and goals uniform in [-S, S]^2, 0.5 m apart from each other and from pillars.
 
@@ -348,9 +393,9 @@ class FixedLayout(Scenario):
         )
 
 
-SCENARIOS: dict[str, type[Scenario]] = {
-    c.name: c for c in (Circle, Corridor, Crossway, RandomScenario)
-}
+def scenarios() -> dict[str, type[Scenario]]:
+    """The registered scenario classes by kind."""
+    return {name: opt.target for name, opt in options("scenario").items()}
 
 
 def preset_names() -> list[str]:
@@ -358,22 +403,29 @@ def preset_names() -> list[str]:
     return sorted(p.stem for p in (conf_dir() / "scenario").glob("*.yaml"))
 
 
-def preset(name: str) -> tuple[str, dict]:
-    """(kind, parameters) of the preset ``conf/scenario/<name>.yaml`` (its ``scenario`` node)."""
-    node = OmegaConf.load(conf_dir() / "scenario" / f"{name}.yaml").get("scenario")
-    params = dict(OmegaConf.to_container(node, resolve=True))
-    params.pop("name", None)
-    return params.pop("kind"), params
+def preset(name: str) -> ScenarioConfig:
+    """The config of preset ``conf/scenario/<name>.yaml``: its kind (or the preset it extends,
+    first in its defaults list) with its ``scenario`` values over that kind's defaults."""
+    raw = OmegaConf.load(conf_dir() / "scenario" / f"{name}.yaml")
+    base = [d for d in raw.get("defaults", []) if isinstance(d, str) and d != "_self_"]
+    if len(base) != 1:
+        raise ConfigError(f"conf/scenario/{name}.yaml must name its kind first in `defaults`")
+    values = OmegaConf.to_container(raw.get("scenario", {}), resolve=True)
+    parent = preset(base[0]) if base[0] in preset_names() else option("scenario", base[0]).default()
+    return config_of("scenario", parent.kind, **{**vars(parent), **values})
 
 
 def make_scenario(kind: str, **params) -> Scenario:
-    """Build a scenario by class name (``circle``) with its parameters, or by preset name
+    """Build a scenario by kind (``circle``) with its parameters, or by preset name
     (``circle12``, any ``conf/scenario/*.yaml``; ``params`` override the preset's values)."""
-    if kind not in SCENARIOS and kind in preset_names():
-        base_kind, base = preset(kind)
-        return make_scenario(base_kind, **{**base, **params})
-    check_choice("scenario", kind, list(SCENARIOS) + preset_names())
+    from crowdexp.registry import parameters
+
+    known = scenarios()
+    if kind not in known and kind in preset_names():
+        cfg = preset(kind)
+        return make_scenario(cfg.kind, **{**parameters(cfg), **params})
+    check_choice("scenario", kind, list(known) + preset_names())
     try:
-        return SCENARIOS[kind](**params)
+        return known[kind](**params)
     except TypeError as e:
         raise ConfigError(f"scenario {kind!r}: {e}") from None

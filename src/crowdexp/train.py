@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.config import RunConfig, build_env, flat_choices, run_directory
 from crowdexp.errors import ConfigError, TrainingDiverged
 from crowdexp.jsonio import dumps
 from crowdexp.lock import RunLock
@@ -45,12 +46,6 @@ EVAL_SEED = 10**9  # evaluation episodes use seeds EVAL_SEED + k, never seen in 
 
 def iteration_seed(seed: int, iteration: int) -> int:
     return seed * 1_000_003 + iteration
-
-
-def run_directory(cfg: RunConfig) -> Path:
-    if cfg.run_dir:
-        return Path(cfg.run_dir)
-    return Path(cfg.out_root) / cfg.label() / f"seed{cfg.seed}"
 
 
 def episode_metrics(env) -> dict[str, float]:
@@ -184,7 +179,9 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     configure(cfg.threads)
     summary_path = run_dir / "summary.json"
     if cfg.resume and summary_path.exists():
-        return read_summary(summary_path)  # finished already
+        summary = read_summary(summary_path)
+        if summary.get("iterations", 0) >= cfg.ppo.iterations:
+            return summary  # finished already; a larger ppo.iterations extends the run
 
     torch.manual_seed(cfg.seed)
     env = build_env(cfg)
@@ -197,9 +194,10 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
         load_state(model, ckpt["model"], ckpt_path)
         load_state(optimizer, ckpt["optimizer"], ckpt_path)
         start, elapsed = ckpt["iteration"], ckpt["elapsed"]
-    elif not cfg.resume:
-        for stale in ("metrics.csv", "checkpoint.pt"):
+    elif not cfg.resume:  # a fresh run (check_run_dir allowed it: overwrite=true or no results)
+        for stale in ("metrics.csv", "checkpoint.pt", "summary.json", "trajectory.npz"):
             (run_dir / stale).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tb", ignore_errors=True)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")  # once the checkpoint fits
     log = MetricsLog(run_dir / "metrics.csv", start)
     saved = start  # iteration of the checkpoint on disk

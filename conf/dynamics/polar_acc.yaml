@@ -1,1 +1,0 @@
-name: polar_acc

@@ -1,0 +1,245 @@
+"""``crowdexp train`` as a Hydra application.
+
+Hydra's own command line: ``--help`` (groups, options and main keys), ``--cfg job`` (the composed
+config, nothing run), ``-m``/``--multirun`` with comma lists (jobs through Hydra's joblib
+launcher, ``n_jobs`` at a time, into ``hydra.sweep.dir``), ``hydra.run.dir=...`` (a single run's
+directory), ``--config-dir DIR`` (a user's own config groups, e.g. ``DIR/scenario/mine.yaml``).
+Each run directory keeps Hydra's ``.hydra/`` (config, overrides).
+
+Run directories (documented in the README): ``hydra.run.dir`` defaults to
+:func:`crowdexp.config.run_directory`, ``<out_root>/<scenario>/<perception>-<frame>-<dynamics>/
+seed<k>-<fingerprint>``, and a multirun job's subdirectory to the same path below
+``hydra.sweep.dir`` (default ``out_root``): runs of different configs never share a directory.
+
+Before Hydra starts, every job's config and run directory are checked with the one-line errors
+of :mod:`crowdexp.compose` (exit status 2): nothing is written for a command that would fail.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+from pathlib import Path
+
+from crowdexp.errors import ConfigError, TrainingDiverged
+
+FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p", "--config-path", "-cp", "--config-name",
+                    "-cn", "--config-dir", "-cd", "--experimental-rerun")  # fmt: skip
+MAX_CHECKED_JOBS = 256
+_EXIT = {"code": 0}
+
+
+def split_argv(argv: list[str]) -> tuple[list[str], list[str], dict]:
+    """(Hydra flags, overrides, facts) of a ``crowdexp train`` command line."""
+    flags, overrides = [], []
+    facts = {"multirun": False, "config_dirs": [], "help": False, "cfg": False}
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a.startswith("-") and not a.startswith("--") and "=" in a and len(a) > 2:
+            overrides.append(a)  # a negative-looking override such as -x=1 is still an override
+        elif a.startswith("-"):
+            name, eq, value = a.partition("=")
+            flags.append(a)
+            if name in FLAGS_WITH_VALUE and not eq:
+                if i + 1 >= len(argv):
+                    raise ConfigError(f"{name} needs a value")
+                value = argv[i + 1]
+                flags.append(value)
+                i += 1
+            if name in ("-m", "--multirun"):
+                facts["multirun"] = True
+            elif name in ("--config-dir", "-cd"):
+                facts["config_dirs"].append(value)
+            elif name in ("-h", "--help", "--hydra-help", "--info", "-i", "--shell-completion",
+                          "-sc", "--version"):  # fmt: skip
+                facts["help"] = True
+            elif name in ("--cfg", "-c"):
+                facts["cfg"] = True
+        else:
+            overrides.append(a)
+        i += 1
+    return flags, overrides, facts
+
+
+def seeds_to_sweep(overrides: list[str], facts: dict) -> list[str]:
+    """``seeds=N`` (N > 1) and ``seed=0,3,7`` become a multirun over ``seed`` (one job and one
+    directory per seed), so seeded copies go through the same launcher as any sweep."""
+    seeds = [o for o in overrides if o.startswith("seeds=")]
+    listed = [o for o in overrides if o.startswith("seed=") and "," in o]
+    n = 1
+    if seeds:
+        try:
+            n = int(seeds[-1].split("=", 1)[1])
+        except ValueError:
+            return overrides  # the schema check names the bad value
+    if n <= 1 and not listed:
+        return overrides
+    if listed:
+        values = listed[-1].split("=", 1)[1].strip("[]").split(",")
+        if len(set(values)) != len(values):
+            raise ConfigError(
+                f"{listed[-1]!r} repeats a seed (two runs would share one directory); allowed: "
+                "distinct seeds"
+            )
+        sweep = listed[-1]
+    else:
+        first = [o for o in overrides if o.startswith("seed=")]
+        start = first[-1].split("=", 1)[1] if first else "0"
+        try:
+            start_i = int(start)
+        except ValueError:
+            return overrides
+        sweep = "seed=" + ",".join(str(start_i + k) for k in range(n))
+    facts["multirun"] = True
+    rest = [o for o in overrides if not o.startswith(("seed=", "seeds="))]
+    return [*rest, sweep, "seeds=1"]
+
+
+def job_overrides(overrides: list[str]) -> list[list[str]]:
+    """Each multirun job's overrides (the cartesian product of the comma lists)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    axes = []
+    for text, o in zip(overrides, parsed, strict=True):
+        if o.is_sweep_override():
+            key = text.split("=", 1)[0]
+            axes.append([f"{key}={v}" for v in o.sweep_string_iterator()])
+        else:
+            axes.append([text])
+    return [list(job) for job in itertools.product(*axes)]
+
+
+def precheck(overrides: list[str], facts: dict) -> None:
+    """Compose and validate every job, and check its run directory, before Hydra starts."""
+    from crowdexp.compose import compose_run
+    from crowdexp.config import run_directory
+    from crowdexp.rundir import check_run_dir
+
+    dirs = tuple(facts["config_dirs"])
+    jobs = job_overrides(overrides) if facts["multirun"] else [overrides]
+    if not facts["multirun"]:
+        from crowdexp.compose import _parse
+
+        if any(o.is_sweep_override() for o in _parse(overrides)):
+            raise ConfigError(
+                "a comma list (key=a,b) needs -m/--multirun: crowdexp train -m key=a,b"
+            )
+    seen: dict[Path, list[str]] = {}
+    for job in jobs[:MAX_CHECKED_JOBS]:
+        run_overrides = [o for o in job if not o.startswith("hydra.")]
+        cfg = compose_run(run_overrides, dirs)
+        if facts["cfg"]:
+            continue
+        run_dir = _hydra_dir(job, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
+        if run_dir is None:
+            continue
+        if run_dir in seen:
+            raise ConfigError(
+                f"jobs {seen[run_dir]} and {run_overrides} would share {run_dir}; allowed: "
+                "configs that differ in what they train (or distinct seeds)"
+            )
+        seen[run_dir] = run_overrides
+        check_run_dir(cfg, run_dir)
+
+
+def _hydra_dir(job: list[str], multirun: bool, derived: Path, out_root: Path) -> Path | None:
+    values = {o.split("=", 1)[0]: o.split("=", 1)[1] for o in job if o.startswith("hydra.")}
+    if not multirun:
+        return Path(values.get("hydra.run.dir", derived))
+    if "hydra.sweep.subdir" in values:
+        return None  # a user's own subdirectory rule: Hydra resolves it per job
+    base = Path(values.get("hydra.sweep.dir", out_root))
+    try:
+        return base / derived.relative_to(out_root)
+    except ValueError:  # run_dir set: every job in the same place, refused by the check
+        return derived
+
+
+# ------------------------------------------------------------------------ Hydra plumbing
+def _register_resolvers() -> None:
+    from omegaconf import OmegaConf
+
+    def run_dir(*, _root_) -> str:
+        return str(_derived(_root_))
+
+    def run_subdir(*, _root_) -> str:
+        from crowdexp.config import run_config_from_dict
+
+        path = _derived(_root_)
+        cfg = run_config_from_dict(_plain(_root_))
+        try:
+            return str(path.relative_to(Path(cfg.out_root)))
+        except ValueError:
+            return str(path)
+
+    OmegaConf.register_new_resolver("crowdexp.run_dir", run_dir, replace=True)
+    OmegaConf.register_new_resolver("crowdexp.run_subdir", run_subdir, replace=True)
+
+
+def _plain(root) -> dict:
+    from omegaconf import OmegaConf
+
+    node = OmegaConf.masked_copy(root, [k for k in root if k not in ("hydra", "experiment")])
+    return OmegaConf.to_container(node, resolve=True)
+
+
+def _derived(root) -> Path:
+    from crowdexp.config import run_config_from_dict, run_directory
+
+    return run_directory(run_config_from_dict(_plain(root)))
+
+
+def _task(cfg) -> dict | None:
+    """One Hydra job: the run in Hydra's output directory."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from crowdexp.compose import to_run_config
+    from crowdexp.train import train
+
+    multirun = HydraConfig.get().mode.name == "MULTIRUN"
+    try:
+        run = to_run_config(cfg)
+        run.run_dir = HydraConfig.get().runtime.output_dir
+        summary = train(run)
+    except (ConfigError, TrainingDiverged) as e:
+        if multirun:
+            raise  # Hydra reports the failed job and exits with status 1
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+        _EXIT["code"] = 2 if isinstance(e, ConfigError) else 1
+        return None
+    from crowdexp.jsonio import dumps
+
+    print(dumps({"run_dir": summary["run_dir"], "sampled": summary["sampled"]}, default=str))
+    return summary
+
+
+def train_main(argv: list[str]) -> int:
+    """``crowdexp train ARGS``: check, then hand the command line to Hydra."""
+    import hydra
+
+    from crowdexp.compose import store
+    from crowdexp.paths import conf_dir
+
+    flags, overrides, facts = split_argv(argv)
+    overrides = seeds_to_sweep(overrides, facts)
+    if facts["multirun"] and not any(f in ("-m", "--multirun") for f in flags):
+        flags.append("--multirun")
+    if not facts["help"]:
+        precheck(overrides, facts)
+    store()
+    _register_resolvers()
+    _EXIT["code"] = 0
+    main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")(
+        _task
+    )
+    saved = sys.argv
+    sys.argv = ["crowdexp-train", *flags, *overrides]
+    try:
+        main()
+    except SystemExit as e:  # Hydra's own exits (--help, failed multirun jobs)
+        return int(e.code or 0) if not isinstance(e.code, str) else 1
+    finally:
+        sys.argv = saved
+    return _EXIT["code"]
