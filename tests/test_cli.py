@@ -10,11 +10,13 @@ import pytest
 import torch
 
 from crowdexp.cli import main
-from crowdexp.compose import compose_run
-from crowdexp.config import GROUPS, RunConfig
+from crowdexp.compose import compose_run, group_options
+from crowdexp.config import CHOICE_GROUPS, GROUPS, RunConfig
+from crowdexp.errors import ConfigError
+from crowdexp.registry import option, options
+from crowdexp.sim.observations import RaysConfig
+from crowdexp.sim.scenarios import CircleConfig, make_scenario
 from crowdexp.train import train
-from crowdexp.sim.dynamics import DYNAMICS
-from crowdexp.sim.observations import FRAMES, PERCEPTIONS
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 TINY = ["ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=12",
@@ -23,28 +25,39 @@ TINY = ["ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps
 
 def test_defaults_compose_to_the_reference_run():
     cfg = compose_run([])
-    assert (cfg.scenario.name, cfg.perception.kind, cfg.frame.name, cfg.dynamics.name) == (
+    assert (cfg.scenario.name, cfg.perception.kind, cfg.frame.kind, cfg.dynamics.kind) == (
         "circle12", "agents", "egocentric", "polar_vel"
     )  # fmt: skip
     assert cfg.ppo.lr == 8.75e-5 and cfg.ppo.epochs == 20 and cfg.ppo.num_envs == 2
+    assert cfg == RunConfig()  # the Python API and the command line share one set of defaults
 
 
 def test_plus_and_plain_group_overrides_agree():
     a = compose_run(["+dynamics=cart_acc", "reward.c_e=2", "ppo.lr=3e-4", "perception=rays"])
     b = compose_run(["dynamics=cart_acc", "reward.c_e=2", "ppo.lr=3e-4", "perception=rays"])
     assert a == b
-    assert a.dynamics.name == "cart_acc" and a.reward.c_e == 2.0 and a.perception.kind == "rays"
+    assert a.dynamics.kind == "cart_acc" and a.reward.c_e == 2.0 and a.perception.kind == "rays"
     c = compose_run(["scenario=crossway50"])
     assert c.scenario.n_agents == 50 and c.ppo.num_envs == 1  # the preset sets its env count
 
 
-def test_registries_and_conf_agree():
-    options = {g: sorted(p.stem for p in (CONF / g).glob("*.yaml")) for g in GROUPS}
-    assert set(options["dynamics"]) == set(DYNAMICS)
-    assert set(options["frame"]) == set(FRAMES)
-    assert set(options["perception"]) == set(PERCEPTIONS)
-    for name in options["scenario"]:
-        compose_run([f"scenario={name}"])  # every preset composes and validates
+def test_every_group_option_composes_and_the_registry_feeds_hydra():
+    for group in CHOICE_GROUPS:
+        assert set(options(group)) <= set(group_options(group))  # registered = Hydra options
+    for group in GROUPS:
+        for name in group_options(group):
+            cfg = compose_run([f"{group}={name}"])  # every option composes and validates
+            node = getattr(cfg, group)
+            if group in CHOICE_GROUPS:
+                assert isinstance(node, option(group, node.kind).config)
+
+
+def test_presets_hold_only_what_differs_from_their_kind():
+    # circle12 is the circle kind's defaults: its YAML names the kind and the preset's label
+    assert compose_run(["scenario=circle12"]).scenario == CircleConfig(name="circle12")
+    assert compose_run(["scenario=circle"]).scenario == CircleConfig()
+    assert make_scenario("circle6").radius == 3.0 == compose_run(["scenario=circle6"]).scenario.radius
+    assert compose_run(["perception=rays", "perception.n_rays=9"]).perception == RaysConfig(n_rays=9)
 
 
 @pytest.mark.parametrize(
@@ -57,8 +70,11 @@ def test_registries_and_conf_agree():
         ("ppo.lr=fast", ["ppo.lr"]),
         ("scenario.n_agents=0", ["scenario.n_agents"]),
         ("scenario.n_agents=400", ["scenario.n_agents", "fit"]),
+        ("scenario.formation=grid", ["scenario.formation", "radius", "scenario=circle"]),
+        ("perception.n_rays=3", ["perception.n_rays", "k_neighbours"]),
         ("model.activation=gelu", ["activation", "tanh"]),
         ("device=tpu", ["device", "cpu"]),
+        ("seed=1,2", ["-m"]),
         pytest.param(
             "device=cuda",
             ["device", "CUDA"],
@@ -67,6 +83,8 @@ def test_registries_and_conf_agree():
     ],
 )
 def test_bad_input_is_one_line_naming_the_key(override, words, capsys):
+    if override == "seed=1,2":
+        override = "ppo.lr=1e-3,1e-4"  # a comma list without -m
     assert main(["train", override]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
@@ -83,22 +101,28 @@ def test_bad_input_through_the_installed_entry_point():
     assert r.stderr.count("\n") == 1 and "allowed values" in r.stderr
 
 
-@pytest.mark.parametrize("dynamics", sorted(DYNAMICS))
+def _run_dirs(root: Path) -> list[Path]:
+    return sorted(p.parent for p in root.glob("**/config.yaml") if p.parent.name != ".hydra")
+
+
+@pytest.mark.parametrize("dynamics", sorted(options("dynamics")))
 def test_smoke_run_every_dynamics(tmp_path, dynamics):
     assert main(["train", f"dynamics={dynamics}", f"out_root={tmp_path}", *TINY]) == 0
-    (run,) = tmp_path.glob("*/*/seed0")
+    (run,) = _run_dirs(tmp_path)
+    assert run.name.startswith("seed0-")
     assert {"config.yaml", "metrics.csv", "summary.json", "checkpoint.pt", "trajectory.npz"} <= {
         p.name for p in run.iterdir()
     }
     assert (run / "tb").is_dir()
+    assert {"config.yaml", "overrides.yaml"} <= {p.name for p in (run / ".hydra").iterdir()}
 
 
-@pytest.mark.parametrize("perception", sorted(PERCEPTIONS))
+@pytest.mark.parametrize("perception", sorted(options("perception")))
 @pytest.mark.parametrize("frame", ["absolute", "relative"])
 def test_smoke_run_every_perception(tmp_path, perception, frame):
     args = [f"perception={perception}", f"frame={frame}", f"out_root={tmp_path}", *TINY]
     assert main(["train", *args]) == 0
-    summary = json.loads(next(tmp_path.glob("*/*/seed0/summary.json")).read_text())
+    summary = json.loads(next(tmp_path.glob("*/*/seed0-*/summary.json")).read_text())
     assert set(summary["sampled"]) >= {"reward", "energy", "success_rate", "contacts_per_agent"}
     assert set(summary["mean_action"]) == set(summary["sampled"])
 
@@ -125,19 +149,92 @@ def test_resume_continues_without_losing_or_duplicating(tmp_path):
         assert float(a["reward"]) == pytest.approx(float(b["reward"]), rel=1e-5)
 
 
+def test_a_larger_iteration_count_extends_a_finished_run(tmp_path):
+    run = [*TINY, f"run_dir={tmp_path}"]
+    train(compose_run([*run, "ppo.iterations=2"]))
+    summary = train(compose_run([*run, "ppo.iterations=3", "resume=true"]))
+    assert summary["iterations"] == 3 and [int(r["iteration"]) for r in _rows(tmp_path)] == [0, 1, 2]
+    with pytest.raises(ConfigError, match="fewer than the 3 iterations"):
+        train(compose_run([*run, "ppo.iterations=2", "resume=true"]))
+    with pytest.raises(ConfigError, match=r"another config: reward\.c_e"):
+        train(compose_run([*run, "ppo.iterations=3", "resume=true", "reward.c_e=2"]))
+
+
+def test_run_directories_are_never_silently_overwritten(tmp_path, capsys):
+    # the README's example: another config goes to another directory, the default run stays
+    assert main(["train", f"out_root={tmp_path}", *TINY]) == 0
+    (default,) = _run_dirs(tmp_path)
+    before = (default / "metrics.csv").read_text()
+    assert main(["train", f"out_root={tmp_path}", *TINY, "reward.c_e=2", "ppo.lr=3e-4"]) == 0
+    assert len(_run_dirs(tmp_path)) == 2 and (default / "metrics.csv").read_text() == before
+    # the same config again: refused, unless resume=true (returns it) or overwrite=true
+    capsys.readouterr()
+    assert main(["train", f"out_root={tmp_path}", *TINY]) == 2
+    assert "resume=true" in capsys.readouterr().err
+    assert main(["train", f"out_root={tmp_path}", *TINY, "resume=true"]) == 0
+    # an explicit directory holding another config: refused before Hydra writes anything
+    hydra_overrides = (default / ".hydra" / "overrides.yaml").read_text()
+    assert main(["train", f"hydra.run.dir={default}", *TINY, "reward.c_c=1"]) == 2
+    assert "another config" in capsys.readouterr().err
+    assert (default / ".hydra" / "overrides.yaml").read_text() == hydra_overrides
+    # the Python API follows the same rule
+    with pytest.raises(ConfigError, match="already holds this run"):
+        train(compose_run([f"out_root={tmp_path}", *TINY]))
+
+
+def test_hydra_run_dir_sets_the_run_directory(tmp_path):
+    assert main(["train", f"hydra.run.dir={tmp_path / 'mine'}", *TINY]) == 0
+    assert (tmp_path / "mine" / "summary.json").is_file()
+    assert (tmp_path / "mine" / ".hydra" / "overrides.yaml").is_file()
+
+
+def test_help_and_cfg_job_do_not_run(tmp_path, capsys):
+    assert main(["train", "--help"]) == 0
+    out = capsys.readouterr().out
+    for word in ("scenario: circle", "crossway50", "perception: agents", "polar_vel", "seed",
+                 "ppo:", "--multirun"):  # fmt: skip
+        assert word in out
+    assert main(["train", "--cfg", "job", "scenario=crossway50", f"out_root={tmp_path}"]) == 0
+    out = capsys.readouterr().out
+    assert "kind: crossway" in out and "n_agents: 50" in out
+    assert not any(tmp_path.iterdir())
+
+
+def test_multirun_launches_jobs_through_joblib(tmp_path):
+    args = ["-m", "seed=0,1", "dynamics=polar_vel,cart_vel", "n_jobs=2", *TINY]
+    assert main(["train", *args, f"hydra.sweep.dir={tmp_path}"]) == 0
+    runs = _run_dirs(tmp_path)
+    assert len(runs) == 4 and all((r / ".hydra" / "overrides.yaml").is_file() for r in runs)
+    assert {r.name.split("-")[0] for r in runs} == {"seed0", "seed1"}
+    assert {r.parent.name.rsplit("-", 1)[1] for r in runs} == {"polar_vel", "cart_vel"}
+
+
 def test_seeds_run_in_parallel_directories(tmp_path):
     assert main(["train", "seeds=2", "n_jobs=2", f"out_root={tmp_path}", *TINY]) == 0
-    assert sorted(p.name for p in tmp_path.glob("*/*/seed*")) == ["seed0", "seed1"]
+    assert sorted(p.name.split("-")[0] for p in _run_dirs(tmp_path)) == ["seed0", "seed1"]
 
 
 def test_seed_list_form(tmp_path):
     assert main(["train", "seed=3,5", f"out_root={tmp_path}", *TINY]) == 0
-    assert sorted(p.name for p in tmp_path.glob("*/*/seed*")) == ["seed3", "seed5"]
+    assert sorted(p.name.split("-")[0] for p in _run_dirs(tmp_path)) == ["seed3", "seed5"]
+
+
+def test_config_dir_adds_a_users_presets(tmp_path):
+    mine = tmp_path / "conf" / "scenario"
+    mine.mkdir(parents=True)
+    (mine / "ring8.yaml").write_text(
+        "# @package _global_\ndefaults:\n  - circle@scenario\n  - _self_\n"
+        "scenario:\n  name: ring8\n  n_agents: 8\n  radius: 4.0\n"
+    )
+    args = ["--config-dir", str(tmp_path / "conf"), "scenario=ring8", f"out_root={tmp_path}"]
+    assert main(["train", *args, *[a for a in TINY if not a.startswith("scenario")]]) == 0
+    (run,) = _run_dirs(tmp_path / "ring8")
+    assert "n_agents: 8" in (run / "config.yaml").read_text()
 
 
 def test_evaluate_a_run_directory(tmp_path, capsys):
     assert main(["train", f"out_root={tmp_path}", *TINY]) == 0
-    run = next(tmp_path.glob("*/*/seed0"))
+    run = next(tmp_path.glob("*/*/seed0-*"))
     capsys.readouterr()
     assert main(["evaluate", str(run), "episodes=1", "trajectory=true"]) == 0
     out = json.loads(capsys.readouterr().out)

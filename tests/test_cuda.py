@@ -5,7 +5,6 @@ import torch
 
 from crowdexp.compose import compose_run
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.scenarios import make_scenario
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU")
@@ -20,7 +19,7 @@ def test_cuda_step_matches_cpu(scenario, perception):
             "polar_acc",
             num_envs=4,
             device=dev,
-            observation=ObservationConfig(perception=perception),
+            perception=perception,
         )  # fmt: skip
         for dev in ("cpu", "cuda")
     }

@@ -7,7 +7,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from crowdexp.sim.dynamics import DYNAMICS, radial_tanh
+from crowdexp.sim.dynamics import dynamics_names, radial_tanh
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import FixedLayout
 
@@ -45,7 +45,7 @@ def test_lone_walk_energy_matches_whittle():
     assert m["time_to_goal"].item() == pytest.approx(8.0 / 1.33, abs=1 / 120)
 
 
-@pytest.mark.parametrize("dynamics", sorted(DYNAMICS))
+@pytest.mark.parametrize("dynamics", dynamics_names())
 def test_terminal_speed_is_reached_and_held(dynamics):
     env = lone_env(dynamics, start=(-9.0, 0.0), goal=(9.5, 9.5))
     action = torch.tensor([[[0.0, 20.0]]]) if "polar" in dynamics else torch.tensor([[[20.0, 0.0]]])

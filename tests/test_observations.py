@@ -12,8 +12,9 @@ from hypothesis import strategies as st
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import (
     FRAMES,
-    PERCEPTIONS,
-    ObservationConfig,
+    HybridConfig,
+    RaysConfig,
+    perception_names,
     nearest_neighbours,
     proprioception,
 )
@@ -163,9 +164,8 @@ def test_env_observations_ignore_a_quarter_turn_of_the_world():
     ]  # fmt: skip
     g = torch.Generator().manual_seed(0)
     actions = [torch.randn(1, 6, 2, generator=g) + torch.tensor([0.0, 1.0]) for _ in range(4)]
-    for perception in PERCEPTIONS:
-        cfg = ObservationConfig(perception=perception)
-        envs = [CrowdEnv(w, "polar_vel", observation=cfg) for w in worlds]
+    for perception in perception_names():
+        envs = [CrowdEnv(w, "polar_vel", perception=perception) for w in worlds]
         obs = [e.reset(0) for e in envs]
         for a in [None, *actions]:
             if a is not None:
@@ -234,9 +234,9 @@ def test_done_agents_are_never_perceived():
     assert (feat[0, 0, :2, 0] * 10).tolist() == pytest.approx([2.0, 3.0])
     # ... nor by rays, nor by the env: agent 1 starts on its goal and is done after decision 1
     for perception in ("agents", "rays"):
-        cfg = ObservationConfig(perception=perception, n_rays=1, ray_stack=1)
+        cfg = RaysConfig(n_rays=1, stack=1) if perception == "rays" else perception
         layout = FixedLayout([[0.0, 0.0], [1.0, 0.0]], [[9.0, 0.0], [1.0, 0.1]])
-        env = CrowdEnv(layout, "polar_vel", observation=cfg)
+        env = CrowdEnv(layout, "polar_vel", perception=cfg)
         before = env.reset(0)
         after, _, done, _ = env.step(torch.zeros(1, 2, 2))
         assert done.tolist() == [[False, True]]
@@ -251,7 +251,7 @@ def test_pillars_are_neighbours_in_agents_mode_only():
     layout = FixedLayout([[0.0, 0.0], [5.0, 0.0]], [[0.0, 5.0], [5.0, 5.0]], pillars=[[1.0, 1.0]])
     seen = {}
     for perception in ("agents", "hybrid"):
-        env = CrowdEnv(layout, observation=ObservationConfig("relative", perception))
+        env = CrowdEnv(layout, perception=perception, frame="relative")
         obs = env.reset(0)
         seen[perception] = obs["neighbours"][0, 0][obs["neighbour_mask"][0, 0]]
     # relative frame: pillar offset (1, 1) / 10, zero velocity; the other agent at (5, 0) / 10
@@ -262,12 +262,12 @@ def test_pillars_are_neighbours_in_agents_mode_only():
 
 def test_hybrid_rays_see_walls_and_pillars_but_not_agents():
     # one ray straight ahead (+x) from the origin; an agent 1 m ahead is ignored
-    cfg = ObservationConfig(perception="hybrid", hybrid_n_rays=1)
+    cfg = HybridConfig(n_rays=1)
     agents = FixedLayout([[0.0, 0.0], [1.0, 0.0]], [[0.0, 5.0], [1.0, 5.0]])
-    rays = CrowdEnv(agents, observation=cfg).reset(0)["rays"][0, 0]
+    rays = CrowdEnv(agents, perception=cfg).reset(0)["rays"][0, 0]
     assert rays.tolist() == pytest.approx([1.0, 1 - 10.0 / 16.0])  # the wall at x = 10
     pillar = FixedLayout([[0.0, 0.0], [1.0, 0.0]], [[0.0, 5.0], [1.0, 5.0]], pillars=[[3.0, 0.0]])
-    rays = CrowdEnv(pillar, observation=cfg).reset(0)["rays"][0, 0]
+    rays = CrowdEnv(pillar, perception=cfg).reset(0)["rays"][0, 0]
     assert rays.tolist() == pytest.approx([1.0, 1 - 2.8 / 16.0])  # pillar surface at 3 - 0.2
 
 
@@ -293,7 +293,7 @@ def _as_set(rows: torch.Tensor) -> set[tuple[float, ...]]:
 def test_rays_stack_the_last_four_decisions_newest_first():
     env = CrowdEnv(
         make_scenario("circle", n_agents=8, radius=2.0), "cart_vel", num_envs=2,
-        observation=ObservationConfig(perception="rays"),
+        perception="rays",
     )  # fmt: skip
     r = 21 * 2
     obs = env.reset(0)
@@ -315,20 +315,21 @@ def test_rays_stack_the_last_four_decisions_newest_first():
 
 
 def test_hybrid_stack_setting():
-    cfg = ObservationConfig(perception="hybrid", hybrid_stack=2, hybrid_n_rays=5)
-    env = CrowdEnv(make_scenario("circle12"), observation=cfg)
+    cfg = HybridConfig(stack=2, n_rays=5)
+    env = CrowdEnv(make_scenario("circle12"), perception=cfg)
     assert env.observation_shapes["rays"] == (2 * 5 * 2,)
     assert env.reset(0)["rays"].shape == (1, 12, 20)
 
 
 # -------------------------------------------------------------------- shapes on every preset
 @pytest.mark.parametrize("preset", preset_names())
-@pytest.mark.parametrize("perception", PERCEPTIONS)
+@pytest.mark.parametrize("perception", perception_names())
 def test_every_preset_and_model_gives_finite_observations(preset, perception):
     g = torch.Generator().manual_seed(0)
     for frame in FRAMES:
-        cfg = ObservationConfig(frame=frame, perception=perception)
-        env = CrowdEnv(make_scenario(preset), "cart_acc", num_envs=2, observation=cfg)
+        env = CrowdEnv(
+            make_scenario(preset), "cart_acc", num_envs=2, perception=perception, frame=frame
+        )
         n = env.num_agents
         obs = env.reset(0)
         for t in range(3):

@@ -8,7 +8,7 @@ import torch
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.scenarios import SCENARIOS, make_scenario, preset_names
+from crowdexp.sim.scenarios import make_scenario, preset_names, scenarios
 from crowdexp.sim.world import RADIUS
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -175,4 +175,4 @@ def test_random_start_goal_rule_holds_in_a_crowded_square():
 
 
 def test_registry_names():
-    assert set(SCENARIOS) == {"circle", "corridor", "crossway", "random"}
+    assert set(scenarios()) == {"circle", "corridor", "crossway", "random"}

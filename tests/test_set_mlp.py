@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from crowdexp.config import RunConfig, build_env
+from crowdexp.registry import option
 from crowdexp.rl import networks
 from crowdexp.rl.networks import ActorCritic, ModelConfig, mlp
 from crowdexp.rl.ppo import collect_rollout, ppo_losses
@@ -66,8 +67,7 @@ def test_kernel_is_permutation_invariant():
 @pytest.mark.parametrize("pooling", ["sum", "mean"])
 def test_fast_path_same_losses_and_gradients_as_plain(perception, pooling):
     # a real minibatch: one circle12 rollout of the untrained reference network
-    cfg = RunConfig()
-    cfg.perception.kind = perception
+    cfg = RunConfig(perception=option("perception", perception).default())
     cfg.ppo.num_envs = 1
     cfg.max_steps = 40
     env = build_env(cfg)

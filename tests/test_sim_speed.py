@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from crowdexp.sim.dynamics import DYNAMICS, Dynamics, _StepwisePlan, make_dynamics
+from crowdexp.sim.dynamics import Dynamics, dynamics_names, _StepwisePlan, make_dynamics
 from crowdexp.sim.env import REACH, CrowdEnv, advance
 from crowdexp.sim.physics import find_candidates, resolve_contacts, static_offsets
 from crowdexp.sim.rays import (
@@ -245,7 +245,7 @@ class _Stepwise(Dynamics):
         return _StepwisePlan(self, cmd, vel, heading, speed)
 
 
-@pytest.mark.parametrize("name", sorted(DYNAMICS))
+@pytest.mark.parametrize("name", dynamics_names())
 def test_vectorised_plans_match_stepwise_dynamics(name):
     fast, slow = make_dynamics(name), _Stepwise(make_dynamics(name))
     env = CrowdEnv(make_scenario("crossway50"), name, num_envs=2)

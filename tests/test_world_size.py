@@ -11,7 +11,6 @@ from crowdexp.compose import compose_run
 from crowdexp.config import build_env
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.record import record_episode
 from crowdexp.sim.scenarios import FixedLayout, make_scenario
 from crowdexp.sim.world import RADIUS
@@ -64,7 +63,7 @@ def test_positions_scale_with_the_world_offsets_do_not(frame):
     # one agent at (20, 0) heading +x, goal at (25, 0), in a world of half size 40:
     # position / 40 = 0.5; the goal offset (5, 0) / 10 = 0.5 in both relative frames
     sc = FixedLayout([[20.0, 0.0], [22.0, 0.0]], [[25.0, 0.0], [0.0, 0.0]], world_half=40.0)
-    env = CrowdEnv(sc, observation=ObservationConfig(frame=frame))
+    env = CrowdEnv(sc, frame=frame)
     obs = env.reset(0)
     me = obs["self"][0, 0]
     assert me[0].item() == pytest.approx(0.5)
@@ -80,7 +79,7 @@ def test_rays_see_free_walls_and_baselines_avoid_them(tmp_path):
     # a wall segment across x = 3 between the agent and its goal at (6, 0)
     wall = [[3.0, -1.0, 3.0, 1.0]]
     sc = FixedLayout([[0.0, 0.0]], [[6.0, 0.0]], walls=wall, world_half=12.0)
-    env = CrowdEnv(sc, "cart_vel", observation=ObservationConfig(perception="rays"))
+    env = CrowdEnv(sc, "cart_vel", perception="rays")
     obs = env.reset(0)
     rays = obs["rays"][0, 0].view(4, 21, 2)[0]
     # the middle ray (along +x) hits the wall at 3 m of 4: feature 1 - 3/4 = 0.25

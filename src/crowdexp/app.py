@@ -228,8 +228,11 @@ def train_main(argv: list[str]) -> int:
         flags.append("--multirun")
     if not facts["help"]:
         precheck(overrides, facts)
+    from hydra.core.global_hydra import GlobalHydra
+
     store()
     _register_resolvers()
+    GlobalHydra.instance().clear()
     _EXIT["code"] = 0
     main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")(
         _task

@@ -57,7 +57,7 @@ def help_template() -> str:
             "crowdexp train: train shared-parameter PPO crowds (Hydra application).",
             "",
             "  crowdexp train [group=option ...] [key=value ...]",
-            "  crowdexp train -m seed=0,1,2 dynamics=polar_vel,cart_vel   # jobs via joblib",
+            "  crowdexp train -m seed=0,1,2 dynamics=polar_vel,cart_vel   # -m/--multirun: joblib",
             "  crowdexp train --cfg job scenario=crossway50                # print, do not run",
             "  crowdexp train --config-dir my_conf scenario=mine           # your own presets",
             "",

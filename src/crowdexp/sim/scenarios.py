@@ -11,6 +11,7 @@ defaults; they are the one list that both the command line (``scenario=<name>``)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -19,7 +20,7 @@ from omegaconf import OmegaConf
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.paths import conf_dir
-from crowdexp.registry import config_of, option, options, register
+from crowdexp.registry import option, options, register
 from crowdexp.sim import spatial
 from crowdexp.sim.world import ARENA_HALF, POINT_GOAL_HALF, RADIUS
 
@@ -407,12 +408,19 @@ def preset(name: str) -> ScenarioConfig:
     """The config of preset ``conf/scenario/<name>.yaml``: its kind (or the preset it extends,
     first in its defaults list) with its ``scenario`` values over that kind's defaults."""
     raw = OmegaConf.load(conf_dir() / "scenario" / f"{name}.yaml")
-    base = [d for d in raw.get("defaults", []) if isinstance(d, str) and d != "_self_"]
+    base = [d.split("@")[0].removeprefix("/scenario/") for d in raw.get("defaults", [])
+            if isinstance(d, str) and d != "_self_"]  # fmt: skip
     if len(base) != 1:
         raise ConfigError(f"conf/scenario/{name}.yaml must name its kind first in `defaults`")
     values = OmegaConf.to_container(raw.get("scenario", {}), resolve=True)
-    parent = preset(base[0]) if base[0] in preset_names() else option("scenario", base[0]).default()
-    return config_of("scenario", parent.kind, **{**vars(parent), **values})
+    if base[0] in preset_names():
+        parent = preset(base[0])
+    else:
+        parent = option("scenario", base[0]).default()
+    try:
+        return dataclasses.replace(parent, **values)
+    except TypeError as e:
+        raise ConfigError(f"conf/scenario/{name}.yaml: {e}") from None
 
 
 def make_scenario(kind: str, **params) -> Scenario:
