@@ -19,6 +19,11 @@ list, no ``[E, 2]`` reductions), folds constants into 0-dim tensors and the list
 decision, and projects a pair with ``push = off * (r / dist - 1/2)``, where a distance penalty
 that is huge for constraints with a done agent takes them out of the world. Long pair lists are
 cut after the first round to the pairs near contact (exactly: see :meth:`ContactSolver.solve`).
+
+Notation. B environments of N agents; a flat agent index is ``b * N + i``. E = number of listed
+agent pairs, W = number of listed (agent, static body) pairs, Ws of them with a wall segment and
+Wp with a pillar (W = Ws + Wp). "off" is always the offset vector from the other body (the other
+agent, or the closest point of the static body) to the agent, "dist" its length.
 """
 
 from __future__ import annotations
@@ -54,9 +59,13 @@ def _norm(z: torch.Tensor) -> torch.Tensor:
 class Candidates:
     """Pairs that may touch during one decision (flat agent index = b * N + i).
 
-    pair_i, pair_j ``[E]`` (i < j, same environment); static_i ``[W]`` with the static body's
-    start point a ``[W, 2]``, direction u = b - a ``[W, 2]`` (zero for pillars), 1 / |u|^2
-    ``[W]`` (0 for pillars), end-vertex exclusion flag ``[W]`` and contact distance ``[W]``.
+    Agent pairs: pair_i, pair_j ``[E]`` flat indices of the two agents (i < j, same
+    environment). Static contacts, one row per (agent, static body): static_i ``[W]`` the flat
+    agent index; static_a ``[W, 2]`` the segment's start point a (a pillar's centre);
+    static_u ``[W, 2]`` the segment's direction u = b - a (zero for pillars); static_inv_len2
+    ``[W]`` 1 / |u|^2 (0 for pillars); static_open ``[W]`` bool, True where the segment's end
+    vertex is excluded (half-open, see :func:`static_offsets`); static_dist ``[W]`` the contact
+    distance (r for segments, 2r for pillars).
     n_segments: when known, the first ``n_segments`` statics are segments and the rest pillars.
     """
 
@@ -77,10 +86,20 @@ def static_offsets(p, a, u, inv_len2, half_open):
     Segments are half-open: a segment owns its start vertex but not its end vertex, so the shared
     corner of two consecutive edges of a closed outline pushes once, not twice; an offset whose
     closest point is the end vertex is reported as far away. Shapes broadcast: ``[..., 2]``.
+
+    Args:
+        p: agent positions ``[..., 2]``.
+        a: segment start points ``[..., 2]`` (a point body's position).
+        u: segment directions, end - start ``[..., 2]`` (zero for a point).
+        inv_len2: 1 / |u|^2 ``[...]`` (0 for a point).
+        half_open: ``[...]`` bool, True where the end vertex is excluded.
+    Returns:
+        offsets ``[..., 2]`` from the closest point to ``p`` (``_FAR`` where excluded).
     """
-    d = p - a
-    t = (d * u).sum(-1) * inv_len2
-    off = d - t.clamp(0, 1)[..., None] * u
+    from_start = p - a
+    # position of the closest point along the segment: t = (p - a).u / |u|^2, clamped to [0, 1]
+    t = (from_start * u).sum(-1) * inv_len2
+    off = from_start - t.clamp(0, 1)[..., None] * u
     return off.masked_fill((half_open & (t >= 1))[..., None], _FAR)
 
 
@@ -97,86 +116,98 @@ def find_candidates(
     pillars ``[B, P, 2]``. Statics are listed segments first, then pillars. A segment is listed
     when the agent is inside its bounding box grown by r + reach, a superset of the agents within
     reach of it (the solver applies the exact geometry and the end-vertex exclusion)."""
-    b, n, _ = pos.shape
-    dev, dt = pos.device, pos.dtype
-    # done agents sit at NaN: every distance test with them fails
-    pr = pos.masked_fill(~live[..., None], math.nan).contiguous()  # [B, N, 2]
-    p = torch.view_as_complex(pr)  # [B, N]
-    # agent pairs: dense for small crowds, cell lists for large ones (the same list)
+    _, n, _ = pos.shape
+    device, dtype = pos.device, pos.dtype
+    # Done agents sit at NaN: every distance test with them fails, so they are never listed.
+    pos_nan = pos.masked_fill(~live[..., None], math.nan).contiguous()  # [B, N, 2]
+    z = torch.view_as_complex(pos_nan)  # [B, N] complex positions x + iy
+    # Agent pairs (contact at 2r): dense for small crowds, cell lists for large ones (the same
+    # list, ordered by flat index).
     if n >= spatial.PAIRS_GRID_MIN:
-        row, pair_j = spatial.close_pairs(pr, 2 * radius + reach)
+        pair_i, pair_j = spatial.close_pairs(pos_nan, 2 * radius + reach)
     else:
-        row, pair_j = _dense_pairs(pr, 2 * radius + reach)
-    # wall segments (contact at r): agents inside the grown bounding box
-    tab = _segment_table(segments, dev, dt)
-    if tab is not None:
-        lo, hi = tab.lo - (radius + reach), tab.hi + (radius + reach)  # [S, 2]
-        box = torch.view_as_complex(torch.clamp(pr[:, :, None], lo, hi))  # [B, N, S]
-        flat = (box == p[:, :, None]).view(-1).nonzero().squeeze(1)
-        s_cnt = lo.shape[0]
-        srow, sk = flat // s_cnt, flat % s_cnt
-        seg_a, seg_u = tab.a.index_select(0, sk), tab.u.index_select(0, sk)  # complex [Ws]
-        seg_inv = tab.inv.index_select(0, sk)
+        pair_i, pair_j = _dense_pairs(pos_nan, 2 * radius + reach)
+    # Wall segments (contact at r): every agent inside a segment's bounding box grown by
+    # r + reach. An agent is inside a box when clamping it to the box leaves it where it is.
+    table = _segment_table(segments, device, dtype)
+    if table is not None:
+        box_lo, box_hi = table.lo - (radius + reach), table.hi + (radius + reach)  # [S, 2]
+        clamped = torch.view_as_complex(torch.clamp(pos_nan[:, :, None], box_lo, box_hi))
+        flat = (clamped == z[:, :, None]).view(-1).nonzero().squeeze(1)  # (b N + i) S + s
+        n_segs = box_lo.shape[0]
+        seg_agent, seg_index = flat // n_segs, flat % n_segs  # [Ws] flat agent, segment index
+        seg_start = table.start.index_select(0, seg_index)  # complex [Ws]
+        seg_dir = table.direction.index_select(0, seg_index)  # complex [Ws]
+        seg_inv_len2 = table.inv_len2.index_select(0, seg_index)  # [Ws]
     else:
-        srow = row.new_zeros(0)
-        seg_a = seg_u = p.new_zeros(0)
-        seg_inv = pos.new_zeros(0)
-    w_s = srow.shape[0]
-    # pillars: points, contact at 2r
-    p_cnt = pillars.shape[1]
-    if p_cnt:
-        pc = torch.view_as_complex(pillars.to(dt).contiguous())  # [B, P]
-        near = _sq(p[:, :, None] - pc[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
-        flat = near.view(-1).nonzero().squeeze(1)
-        prow = flat // p_cnt
-        pa = pc.view(-1).index_select(0, prow // n * p_cnt + flat % p_cnt)
-        w_p = prow.shape[0]
-        static_i, static_a = torch.cat([srow, prow]), torch.cat([seg_a, pa])
-        static_u = torch.cat([seg_u, torch.zeros_like(pa)])
-        inv = torch.cat([seg_inv, seg_inv.new_zeros(w_p)])
+        seg_agent = pair_i.new_zeros(0)
+        seg_start = seg_dir = z.new_zeros(0)
+        seg_inv_len2 = pos.new_zeros(0)
+    n_seg_rows = seg_agent.shape[0]  # Ws
+    # Pillars (points, contact at 2r): agents within 2r + reach of a pillar of their environment.
+    n_pillars = pillars.shape[1]
+    if n_pillars:
+        centres = torch.view_as_complex(pillars.to(dtype).contiguous())  # [B, P]
+        near = _sq(z[:, :, None] - centres[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
+        flat = near.view(-1).nonzero().squeeze(1)  # (b N + i) P + k
+        pillar_agent = flat // n_pillars  # [Wp] flat agent index b N + i
+        # the pillar's flat index b P + k, with b = (b N + i) // N
+        pillar_centre = centres.view(-1).index_select(
+            0, pillar_agent // n * n_pillars + flat % n_pillars
+        )  # complex [Wp]
+        n_pillar_rows = pillar_agent.shape[0]  # Wp
+        # statics: segments first, then pillars (zero direction, 1 / |u|^2 = 0)
+        static_i = torch.cat([seg_agent, pillar_agent])
+        static_a = torch.cat([seg_start, pillar_centre])
+        static_u = torch.cat([seg_dir, torch.zeros_like(pillar_centre)])
+        static_inv_len2 = torch.cat([seg_inv_len2, seg_inv_len2.new_zeros(n_pillar_rows)])
     else:
-        w_p = 0
-        static_i, static_a, static_u, inv = srow, seg_a, seg_u, seg_inv
+        n_pillar_rows = 0
+        static_i, static_a, static_u, static_inv_len2 = seg_agent, seg_start, seg_dir, seg_inv_len2
     return Candidates(
-        pair_i=row,
+        pair_i=pair_i,
         pair_j=pair_j,
         static_i=static_i,
         static_a=torch.view_as_real(static_a),
         static_u=torch.view_as_real(static_u),
-        static_inv_len2=inv,
-        static_open=torch.arange(w_s + w_p, device=dev) < w_s,
-        static_dist=torch.cat([pos.new_full((w_s,), radius), pos.new_full((w_p,), 2 * radius)]),
-        n_segments=w_s,
+        static_inv_len2=static_inv_len2,
+        static_open=torch.arange(n_seg_rows + n_pillar_rows, device=device) < n_seg_rows,
+        static_dist=torch.cat(
+            [pos.new_full((n_seg_rows,), radius), pos.new_full((n_pillar_rows,), 2 * radius)]
+        ),
+        n_segments=n_seg_rows,
     )
 
 
-def _dense_pairs(pr: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pairs i < j closer than ``cutoff`` from all ``[B, N, N]`` distances (NaN = done), as flat
-    indices ``[E]`` ordered by (i, j)."""
-    b, n, _ = pr.shape
-    dev, dt = pr.device, pr.dtype
-    p = torch.view_as_complex(pr)  # [B, N]
-    # upper triangle (inf on and below the diagonal)
+def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs i < j closer than ``cutoff`` from all ``[B, N, N]`` distances, as flat indices
+    ``[E]`` ordered by (i, j). pos_nan ``[B, N, 2]`` (NaN = done, never listed)."""
+    _, n, _ = pos_nan.shape
+    device, dtype = pos_nan.device, pos_nan.dtype
+    z = torch.view_as_complex(pos_nan)  # [B, N]
+    # squared distances of the upper triangle (inf on and below the diagonal: each pair once)
     if n <= 32:
-        d2 = _sq(p[:, :, None] - p[:, None]).add(_lower_inf(n, dt, dev))  # [B, N, N]
+        d2 = _sq(z[:, :, None] - z[:, None]).add(_lower_inf(n, dtype, device))  # [B, N, N]
     else:  # |a|^2 + |b|^2 - 2 a.b as one batched matmul of [x, y, |p|^2, 1] and
         # [-2x, -2y, 1, |p|^2]: exact enough for a test with a 0.5 m margin
-        sq = _sq(p)[..., None]
-        one = torch.ones_like(sq)
-        lhs, rhs = torch.cat([pr, sq, one], -1), torch.cat([pr * -2.0, one, sq], -1)  # [B, N, 4]
-        d2 = torch.baddbmm(_lower_inf(n, dt, dev), lhs, rhs.transpose(1, 2))  # [B, N, N]
+        sq_norm = _sq(z)[..., None]  # [B, N, 1]
+        one = torch.ones_like(sq_norm)
+        lhs = torch.cat([pos_nan, sq_norm, one], -1)  # [B, N, 4]
+        rhs = torch.cat([pos_nan * -2.0, one, sq_norm], -1)  # [B, N, 4]
+        d2 = torch.baddbmm(_lower_inf(n, dtype, device), lhs, rhs.transpose(1, 2))  # [B, N, N]
     flat = (d2 < cutoff**2).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
-    row = flat // n  # b * N + i
-    return row, row - row % n + flat % n
+    pair_i = flat // n  # b N + i
+    return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
 
 
 @dataclass
 class _SegmentTable:
-    """Per-segment constants, complex: start a, direction u, 1 / |u|^2 and the bounding box."""
+    """Per-segment constants ``[S]``, complex: start a, direction u = b - a, 1 / |u|^2 (0 for a
+    degenerate segment) and the bounding box corners lo, hi ``[S, 2]`` (real)."""
 
-    a: torch.Tensor
-    u: torch.Tensor
-    inv: torch.Tensor
+    start: torch.Tensor
+    direction: torch.Tensor
+    inv_len2: torch.Tensor
     lo: torch.Tensor
     hi: torch.Tensor
     source: torch.Tensor  # held, so that its id is not reused while cached
@@ -187,25 +218,28 @@ _SEGMENTS: dict = {}
 
 
 def _segment_table(segments: torch.Tensor, device, dtype) -> _SegmentTable | None:
-    """Constants of a segment set, cached per tensor (the walls of an env never change)."""
+    """Constants of a segment set ``[S, 4]`` (x0, y0, x1, y1), cached per tensor (the walls of
+    an env never change); None without segments."""
     if segments.shape[0] == 0:
         return None
     key = (id(segments), device, dtype)
-    tab = _SEGMENTS.get(key)
-    if tab is None or tab.source is not segments or tab.version != segments._version:
+    table = _SEGMENTS.get(key)
+    # rebuild when the cached entry is for another tensor (a reused id) or was edited in place
+    if table is None or table.source is not segments or table.version != segments._version:
         seg = segments.to(device=device, dtype=dtype)
-        a, u = seg[:, :2], seg[:, 2:] - seg[:, :2]
-        len2 = (u * u).sum(-1)
-        inv = torch.where(len2 > 0, 1 / len2.clamp_min(EPS), 0.0)
-        tab = _SegmentTable(
-            torch.view_as_complex(a.contiguous()), torch.view_as_complex(u.contiguous()), inv,
+        start, direction = seg[:, :2], seg[:, 2:] - seg[:, :2]  # [S, 2]
+        len2 = (direction * direction).sum(-1)
+        inv_len2 = torch.where(len2 > 0, 1 / len2.clamp_min(EPS), 0.0)
+        table = _SegmentTable(
+            torch.view_as_complex(start.contiguous()),
+            torch.view_as_complex(direction.contiguous()), inv_len2,
             torch.minimum(seg[:, :2], seg[:, 2:]), torch.maximum(seg[:, :2], seg[:, 2:]),
             segments, segments._version,
         )  # fmt: skip
         if len(_SEGMENTS) > 64:
             _SEGMENTS.clear()
-        _SEGMENTS[key] = tab
-    return tab
+        _SEGMENTS[key] = table
+    return table
 
 
 _LOWER: dict = {}
@@ -245,8 +279,11 @@ class ContactSolver:
     Built once per decision from the candidate lists; :meth:`solve` then runs the Jacobi rounds
     of one substep in place. Per list it keeps the gather indices and, per constraint, the
     penalty added to the distance (tiny, or huge once an agent of the constraint is done). The
-    contact flags of round 0 (the push factors ``f``, > 0 where in contact) are recorded per
+    contact flags of round 0 (the push factors, > 0 where in contact) are recorded per
     substep; :meth:`contacts` turns them into counts per agent.
+
+    Three lists, each with its flat agent indices: agent pairs (``pair_i``, ``pair_j`` ``[E]``),
+    wall segments (``seg_agent`` ``[Ws]``) and pillars (``pillar_agent`` ``[Wp]``).
 
     Args:
         cand: the candidate lists of this decision, as :func:`find_candidates` makes them:
@@ -269,37 +306,43 @@ class ContactSolver:
         tol: float = 1e-5,
         lists_alive: bool = False,
     ):
-        real = alive.dtype
+        real_dtype = alive.dtype
         self.min_rounds, self.max_rounds = min_rounds, max_rounds
-        self.pi, self.pj = cand.pair_i, cand.pair_j
-        self.e = int(self.pi.shape[0])
-        ns = cand.n_segments
-        if ns is None:  # hand-made lists: split segments (half-open) from pillars
+        # agent pairs: flat indices of both agents [E]
+        self.pair_i, self.pair_j = cand.pair_i, cand.pair_j
+        self.n_pairs = int(self.pair_i.shape[0])
+        # statics: segments first, then pillars (hand-made lists are sorted that way here)
+        n_segments = cand.n_segments
+        if n_segments is None:  # hand-made lists: split segments (half-open) from pillars
             order = torch.argsort((~cand.static_open).to(torch.int8), stable=True)
-            ns = int(cand.static_open.sum())
+            n_segments = int(cand.static_open.sum())
             cand = Candidates(
                 cand.pair_i, cand.pair_j, *(
                     t.index_select(0, order) for t in (
                         cand.static_i, cand.static_a, cand.static_u, cand.static_inv_len2,
                         cand.static_open, cand.static_dist,
                     )
-                ), n_segments=ns,
+                ), n_segments=n_segments,
             )  # fmt: skip
-        self.ns, self.np = ns, int(cand.static_i.shape[0]) - ns
-        si, a = cand.static_i, cand.static_a.to(real)
-        self.si, self.pli = si[:ns], si[ns:]
+        self.n_segments = n_segments
+        self.n_pillars = int(cand.static_i.shape[0]) - n_segments
+        static_agent, static_start = cand.static_i, cand.static_a.to(real_dtype)
+        self.seg_agent = static_agent[:n_segments]  # [Ws] flat agent index
+        self.pillar_agent = static_agent[n_segments:]  # [Wp] flat agent index
         cplx = torch.view_as_complex
-        self.sa = cplx(a[:ns].contiguous())
-        self.su = cplx(cand.static_u[:ns].to(real).contiguous())
+        self.seg_start = cplx(static_start[:n_segments].contiguous())  # a, complex [Ws]
+        self.seg_dir = cplx(cand.static_u[:n_segments].to(real_dtype).contiguous())  # u [Ws]
         # t = Re((x - a) conj(u)) / |u|^2: keep -conj(u) / |u|^2 to get -t in one product
-        self.snuc = -self.su.conj().resolve_conj() * cand.static_inv_len2[:ns].to(real)
-        self.pa = cplx(a[ns:].contiguous())
+        seg_inv_len2 = cand.static_inv_len2[:n_segments].to(real_dtype)
+        self.seg_neg_t_factor = -self.seg_dir.conj().resolve_conj() * seg_inv_len2  # [Ws]
+        self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
         r = radius
-        self.pen0 = _const(_TINY, alive)
+        # distance penalty of a constraint whose agents are all alive (see set_alive)
+        self.tiny_pen = _const(_TINY, alive)
         # pairs: the push of each agent is off (2r - dist) / (2 dist) = off (r / dist - 1/2),
-        # where dist < 2r - tol, i.e. r / dist > p_hit
-        self.r, self.p_hit = _const(r, alive), r / (2 * r - tol)
-        self.p_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
+        # where dist < 2r - tol, i.e. r / dist > pair_hit
+        self.radius_t, self.pair_hit = _const(r, alive), r / (2 * r - tol)
+        self.pair_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
         # limits of what the rounds read back: r / dist of a pair overlapping by `settle`;
         # a static correction f = md / dist - 1 moves by md f / (1 + f), `settle` at
         # f = settle / (md - settle); the squared move a cut pair list allows
@@ -310,23 +353,29 @@ class ContactSolver:
             "moved": (ACTIVE_GAP / 2) ** 2,
         }
         self.half = _const(0.5, alive)
-        # segments (contact at r): push = off (r / dist - 1), where r / dist > s_hit
-        self.s_hit = r / (r - tol)
-        # pillars (contact at 2r): push = off (2r / dist - 1), where 2r / dist > l_hit
-        self.d, self.l_hit = _const(2 * r, alive), 2 * r / (2 * r - tol)
+        # segments (contact at r): push = off (r / dist - 1), where r / dist > seg_hit
+        self.seg_hit = r / (r - tol)
+        # pillars (contact at 2r): push = off (2r / dist - 1), where 2r / dist > pillar_hit
+        self.diameter_t, self.pillar_hit = _const(2 * r, alive), 2 * r / (2 * r - tol)
         self.one = _const(1.0, alive)
+        # round-0 push factors per substep, for contacts(): (pairs, segments, pillars)
         self.hits: tuple[list, list, list] = ([], [], [])
         self.set_alive(alive, changed=not lists_alive and bool((alive <= 0).any()))
 
     def set_alive(self, alive: torch.Tensor, changed: bool = True) -> None:
         """Agents that take part ``[B * N]`` (> 0); others leave every constraint."""
         if not changed:  # everyone in the lists is alive (the lists only hold live agents)
-            self.p_pen = self.s_pen = self.l_pen = self.pen0
+            self.pair_pen = self.seg_pen = self.pillar_pen = self.tiny_pen
             return
-        dead = (alive <= 0).to(alive.dtype) * _DEAD  # [B * N]
-        self.p_pen = dead.index_select(0, self.pi) + dead.index_select(0, self.pj) + self.pen0
-        self.s_pen = dead.index_select(0, self.si) + self.pen0
-        self.l_pen = dead.index_select(0, self.pli) + self.pen0
+        # a constraint with a done agent gets a huge distance: r / dist ~ 0, never a push
+        dead_pen = (alive <= 0).to(alive.dtype) * _DEAD  # [B * N]
+        self.pair_pen = (
+            dead_pen.index_select(0, self.pair_i)
+            + dead_pen.index_select(0, self.pair_j)
+            + self.tiny_pen
+        )  # [E]
+        self.seg_pen = dead_pen.index_select(0, self.seg_agent) + self.tiny_pen  # [Ws]
+        self.pillar_pen = dead_pen.index_select(0, self.pillar_agent) + self.tiny_pen  # [Wp]
 
     def _statics(self, x: torch.Tensor, record: bool, keep_top: bool) -> None:
         """One static round: segments and pillars, both from the same ``x``, then applied.
@@ -334,35 +383,41 @@ class ContactSolver:
         keep_top: keep ``static_top``, the largest correction factor of each kind (0-dim).
         """
         pushes, tops = [], []
-        if self.ns:
-            d = x.index_select(0, self.si) - self.sa  # [Ws]
+        if self.n_segments:
+            # offset from the closest point of the segment to the agent, then r / dist
+            from_start = x.index_select(0, self.seg_agent) - self.seg_start  # [Ws]
             # -clamp(t, 0, 1), or -FAR where the closest point is the (excluded) end vertex
-            nt = torch.threshold((d * self.snuc).real, -1.0, -_FAR).clamp_max_(0.0)
-            off = d + nt * self.su
-            rs = torch.div(self.r, _norm(off).add_(self.s_pen))  # r / dist
-            f = torch.threshold(rs, self.s_hit, 1.0).sub_(self.one)
-            pushes.append((self.si, off * f))
+            neg_t = torch.threshold(
+                (from_start * self.seg_neg_t_factor).real, -1.0, -_FAR
+            ).clamp_max_(0.0)
+            off = from_start + neg_t * self.seg_dir
+            r_over_dist = torch.div(self.radius_t, _norm(off).add_(self.seg_pen))  # r / dist
+            # push factor r / dist - 1 where in contact, 0 elsewhere
+            factor = torch.threshold(r_over_dist, self.seg_hit, 1.0).sub_(self.one)
+            pushes.append((self.seg_agent, off * factor))
             if keep_top:
-                tops.append(("segments", f.max()))
+                tops.append(("segments", factor.max()))
             if record:
-                self.hits[1].append(f)
-        if self.np:
-            off = x.index_select(0, self.pli) - self.pa  # [Wp]
-            rs = torch.div(self.d, _norm(off).add_(self.l_pen))  # 2r / dist
-            f = torch.threshold(rs, self.l_hit, 1.0).sub_(self.one)
-            pushes.append((self.pli, off * f))
+                self.hits[1].append(factor)
+        if self.n_pillars:
+            off = x.index_select(0, self.pillar_agent) - self.pillar_centre  # [Wp]
+            two_r_over_dist = torch.div(self.diameter_t, _norm(off).add_(self.pillar_pen))
+            # push factor 2r / dist - 1 where in contact, 0 elsewhere
+            factor = torch.threshold(two_r_over_dist, self.pillar_hit, 1.0).sub_(self.one)
+            pushes.append((self.pillar_agent, off * factor))
             if keep_top:
-                tops.append(("pillars", f.max()))
+                tops.append(("pillars", factor.max()))
             if record:
-                self.hits[2].append(f)
-        for idx, push in pushes:
-            x.index_add_(0, idx, push)
+                self.hits[2].append(factor)
+        # apply both kinds only now: segments and pillars see the same positions (Jacobi)
+        for agent, push in pushes:
+            x.index_add_(0, agent, push)
         self.static_top = dict(tops)
 
-    def _pair_eval(self, x, pi, pj, pen):
+    def _pair_eval(self, x, pair_i, pair_j, pair_pen):
         """Offsets ``[E]`` (j -> i) and r / dist ``[E]`` (tiny where an agent is done)."""
-        off = x.index_select(0, pi) - x.index_select(0, pj)
-        return off, torch.div(self.r, _norm(off).add_(pen))
+        off = x.index_select(0, pair_i) - x.index_select(0, pair_j)
+        return off, torch.div(self.radius_t, _norm(off).add_(pair_pen))
 
     def solve(self, x: torch.Tensor) -> None:
         """Project ``x [B * N]`` (complex, in place) for one substep; records round-0 contacts.
@@ -375,60 +430,74 @@ class ContactSolver:
         others cannot touch while no agent has moved more than half that since round 0, which is
         checked each round (else the full list comes back), so the result is the same.
         """
-        statics = self.ns + self.np
-        pi, pj, pen, e = self.pi, self.pj, self.p_pen, self.e
-        x0 = None  # positions at round 0 while a cut pair list is in use
+        n_statics = self.n_segments + self.n_pillars
+        # the pair list in use: the full one, or after round 0 possibly the cut one
+        pair_i, pair_j, pair_pen, n_pairs = self.pair_i, self.pair_j, self.pair_pen, self.n_pairs
+        x_round0 = None  # positions at round 0 while a cut pair list is in use
         self.static_top = {}
         for it in range(self.max_rounds):
-            check = it >= self.min_rounds
-            idle = it == 0 and not statics  # pairs only: no contact -> nothing to do
-            if e:
-                off, rs = self._pair_eval(x, pi, pj, pen)
-            elif not statics:
+            may_stop = it >= self.min_rounds
+            idle = it == 0 and not n_statics  # pairs only: no contact -> nothing to do
+            # 1. pair offsets and r / dist from the current positions
+            if n_pairs:
+                off, r_over_dist = self._pair_eval(x, pair_i, pair_j, pair_pen)
+            elif not n_statics:
                 break
-            if check or idle or x0 is not None:
-                # read back in one sync; each value has its limit in self.limits
+            # 2. stopping tests (and the check of a cut list), read back in one sync; each
+            # value has its limit in self.limits
+            if may_stop or idle or x_round0 is not None:
                 reads = {}
-                if e:
-                    reads["pairs"] = rs.max()
-                if check and statics:
+                if n_pairs:
+                    reads["pairs"] = r_over_dist.max()
+                if may_stop and n_statics:
                     reads.update(self.static_top)
-                if x0 is not None:
-                    reads["moved"] = _sq(x - x0).max()
+                if x_round0 is not None:
+                    reads["moved"] = _sq(x - x_round0).max()
                 got = _read(reads)
                 if got.get("moved", 0.0) > self.limits["moved"]:  # back to the full list
-                    pi, pj, pen, e, x0 = self.pi, self.pj, self.p_pen, self.e, None
-                    off, rs = self._pair_eval(x, pi, pj, pen)
-                    got["pairs"] = rs.max().item()
-                if idle and got.get("pairs", 0.0) <= self.p_hit:
+                    pair_i, pair_j, pair_pen = self.pair_i, self.pair_j, self.pair_pen
+                    n_pairs, x_round0 = self.n_pairs, None
+                    off, r_over_dist = self._pair_eval(x, pair_i, pair_j, pair_pen)
+                    got["pairs"] = r_over_dist.max().item()
+                if idle and got.get("pairs", 0.0) <= self.pair_hit:
                     break  # no contact and nothing else to do: the rounds change nothing
-                if check and all(got[k] < self.limits[k] for k in got if k != "moved"):
+                if may_stop and all(got[k] < self.limits[k] for k in got if k != "moved"):
                     break  # settled: no overlap and no static correction beyond `settle`
-            if e:
-                f = torch.threshold(rs, self.p_hit, 0.5).sub_(self.half)  # [E], 0 if apart
+            # 3. pairs: each agent of an overlapping pair moves by half the overlap
+            if n_pairs:
+                # push factor r / dist - 1/2 where in contact, 0 if apart [E]
+                factor = torch.threshold(r_over_dist, self.pair_hit, 0.5).sub_(self.half)
                 if it == 0:
-                    self.hits[0].append(f)
-                    if e >= ACTIVE_MIN_PAIRS:  # cut the list to the pairs near contact
-                        keep = (rs > self.p_near).nonzero().squeeze(1)
-                        pi, pj = pi.index_select(0, keep), pj.index_select(0, keep)
-                        pen = pen.index_select(0, keep) if pen.dim() else pen
-                        off, f = off.index_select(0, keep), f.index_select(0, keep)
-                        e, x0 = keep.shape[0], x.clone()
-                if e:
-                    push = off * f
-                    x.index_add_(0, pi, push)
-                    x.index_add_(0, pj, push.neg_())
-            if statics:
+                    self.hits[0].append(factor)  # the substep's contacts
+                    if n_pairs >= ACTIVE_MIN_PAIRS:  # cut the list to the pairs near contact
+                        keep = (r_over_dist > self.pair_near).nonzero().squeeze(1)
+                        pair_i = pair_i.index_select(0, keep)
+                        pair_j = pair_j.index_select(0, keep)
+                        pair_pen = pair_pen.index_select(0, keep) if pair_pen.dim() else pair_pen
+                        off, factor = off.index_select(0, keep), factor.index_select(0, keep)
+                        n_pairs, x_round0 = keep.shape[0], x.clone()
+                if n_pairs:
+                    push = off * factor
+                    x.index_add_(0, pair_i, push)
+                    x.index_add_(0, pair_j, push.neg_())
+            # 4. statics after the pairs, so that no agent ends the round inside a wall
+            if n_statics:
                 self._statics(x, it == 0, it + 1 >= self.min_rounds)
 
     def contacts(self, n: int) -> torch.Tensor:
-        """Contacts per agent ``[n]`` summed over the recorded substeps (float counts)."""
-        fp, fs, fl = self.hits
+        """Contacts per agent ``[n]`` (n = B * N) summed over the recorded substeps (float
+        counts): a pair counts for both its agents."""
+        pair_flags, seg_flags, pillar_flags = self.hits
         out = self.one.new_zeros(n)
-        for idx, flags in ((self.pi, fp), (self.pj, fp), (self.si, fs), (self.pli, fl)):
-            if flags and idx.shape[0]:
+        for agent, flags in (
+            (self.pair_i, pair_flags),
+            (self.pair_j, pair_flags),
+            (self.seg_agent, seg_flags),
+            (self.pillar_agent, pillar_flags),
+        ):
+            if flags and agent.shape[0]:
                 count = (torch.stack(flags) > 0).sum(0) if len(flags) > 1 else flags[0] > 0
-                out.index_add_(0, idx, count.to(out.dtype))
+                out.index_add_(0, agent, count.to(out.dtype))
         return out
 
 
