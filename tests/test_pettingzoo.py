@@ -1,4 +1,4 @@
-"""Tests for crowdexp.sim.pettingzoo_env (PettingZoo parallel API over one CrowdEnv)."""
+"""Tests for crowdexp.pettingzoo.env (PettingZoo parallel API over one CrowdEnv)."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ from pettingzoo import AECEnv
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from crowdexp.errors import ConfigError
-from crowdexp.sim import crowd_v0
+from crowdexp.pettingzoo import crowd_v0
+from crowdexp.pettingzoo.env import ACTION_BOUND, CrowdParallelEnv
 from crowdexp.sim.dynamics import make_dynamics
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import PERCEPTIONS, ObservationConfig
-from crowdexp.sim.pettingzoo_env import ACTION_BOUND, CrowdParallelEnv
 from crowdexp.sim.scenarios import FixedLayout, make_scenario
 from crowdexp.sim.world import V_MAX
 

@@ -1,11 +1,11 @@
 """Versioned PettingZoo entry point of the crowd simulator (PettingZoo's naming convention).
 
-    from crowdexp.sim import crowd_v0
+    from crowdexp.pettingzoo import crowd_v0
 
     par = crowd_v0.parallel_env(scenario="circle12", dynamics="polar_vel", max_steps=200)
     aec = crowd_v0.env(scenario="circle12")  # the AEC form, through PettingZoo's conversion
 
-Keyword arguments are those of :class:`crowdexp.sim.pettingzoo_env.CrowdParallelEnv`
+Keyword arguments are those of :class:`crowdexp.pettingzoo.env.CrowdParallelEnv`
 (``scenario`` a preset name or a Scenario, ``dynamics``, ``observation``, ``reward``,
 ``max_steps``, ``seed``, ``render_mode``). The version suffix changes when the observations,
 actions, rewards or episode rules change in a way that makes old results incomparable.
@@ -16,7 +16,7 @@ from __future__ import annotations
 from pettingzoo import AECEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
-from crowdexp.sim.pettingzoo_env import CrowdParallelEnv
+from crowdexp.pettingzoo.env import CrowdParallelEnv
 
 raw_env = CrowdParallelEnv  # the unwrapped class
 

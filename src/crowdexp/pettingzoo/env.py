@@ -15,7 +15,8 @@ Clipping to the box therefore changes nothing material. The env itself does not 
 outside the box is accepted and squashed as SPEC 3 says, exactly like the batched
 :class:`CrowdEnv` that training uses.
 
-:mod:`crowdexp.sim.crowd_v0` is the versioned PettingZoo entry point (``parallel_env``, ``env``).
+:mod:`crowdexp.pettingzoo.crowd_v0` is the versioned PettingZoo entry point (``parallel_env``,
+``env``).
 """
 
 from __future__ import annotations
