@@ -1,0 +1,145 @@
+"""Layering of the package, checked on the source with ``ast`` (every import, including the
+lazy ones inside functions, and ``importlib.import_module("...")`` with a literal name).
+
+- The simulator (``crowdexp/sim/``) imports neither the pictures nor the configuration layer:
+  it is a library of tensors that the CLI, training and the adapters (``crowdexp.pettingzoo``)
+  build on.
+- The learning code (``crowdexp/rl/``) does not import the configuration layer either, except
+  the modules in ``RL_CONFIG_EXEMPT`` (``rl/train.py`` is due to move out of ``rl/``; drop it
+  from the set then).
+
+``KNOWN_VIOLATIONS`` lists the imports that break a rule today and are still to be fixed; each
+must still be there (so that a fixed one leaves the list), and nothing else may break a rule.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import crowdexp
+
+PACKAGE = Path(crowdexp.__file__).resolve().parent  # src/crowdexp
+CONFIG_LAYER = ("crowdexp.config", "crowdexp.compose", "crowdexp.cli", "hydra")
+SIM_FORBIDDEN = ("crowdexp.viz", *CONFIG_LAYER)
+RL_FORBIDDEN = CONFIG_LAYER
+RL_CONFIG_EXEMPT = frozenset({"crowdexp.rl.train"})  # modules of rl/ allowed the config layer
+# (module, imported module) pairs that break a rule today, to be fixed
+KNOWN_VIOLATIONS = frozenset(
+    {("crowdexp.rl.throughput", "crowdexp.config")}  # builds its PPO bench from a RunConfig
+)
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def imported_names(source: str, module: str, is_package: bool = False) -> set[str]:
+    """Every module name that ``source`` (the module ``module``) may import, at any depth of
+    the tree: ``import a.b`` gives a.b; ``from a import b`` gives a and a.b (b may be a
+    submodule); relative imports are resolved against ``module``."""
+    package = module if is_package else module.rpartition(".")[0]
+    names = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")
+                parent = parent[: len(parent) - (node.level - 1)]
+                base = ".".join([*parent, base] if base else parent)
+            names.add(base)
+            names.update(f"{base}.{alias.name}" for alias in node.names)
+        elif (
+            isinstance(node, ast.Call)
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+            and (
+                (isinstance(node.func, ast.Attribute) and node.func.attr == "import_module")
+                or (
+                    isinstance(node.func, ast.Name)
+                    and node.func.id in ("import_module", "__import__")
+                )
+            )
+        ):
+            names.add(node.args[0].value)
+    return names
+
+
+def _hits(names: set[str], forbidden: tuple[str, ...]) -> list[str]:
+    """The names in (or under) a forbidden module, shortest only (``from a import b`` is one
+    import of a, not also one of a.b)."""
+
+    def under(name: str, prefix: str) -> bool:
+        return name == prefix or name.startswith(prefix + ".")
+
+    hits = {n for n in names if any(under(n, f) for f in forbidden)}
+    return sorted(n for n in hits if not any(h != n and under(n, h) for h in hits))
+
+
+def violations(subpackage: str, forbidden: tuple[str, ...], exempt=frozenset()) -> set:
+    """(module, imported name) for every forbidden import of a module under ``subpackage``."""
+    out = set()
+    for path in sorted((PACKAGE / subpackage).rglob("*.py")):
+        module = module_name(path)
+        if module in exempt:
+            continue
+        names = imported_names(path.read_text(), module, path.name == "__init__.py")
+        out.update((module, name) for name in _hits(names, forbidden))
+    return out
+
+
+def all_violations() -> set:
+    return violations("sim", SIM_FORBIDDEN) | violations("rl", RL_FORBIDDEN, RL_CONFIG_EXEMPT)
+
+
+def test_the_walk_sees_lazy_relative_and_dynamic_imports():
+    source = """
+import os
+from crowdexp import viz
+def render():
+    from crowdexp.viz.scene import render_rgb
+    from ..config import RunConfig
+    import hydra.core
+class A:
+    def m(self):
+        importlib.import_module("crowdexp.compose")
+"""
+    names = imported_names(source, "crowdexp.sim.thing")
+    assert {"os", "crowdexp.viz", "crowdexp.viz.scene", "crowdexp.config", "hydra.core"} <= names
+    assert "crowdexp.compose" in names
+    assert _hits(names, SIM_FORBIDDEN) == [
+        "crowdexp.compose",
+        "crowdexp.config",
+        "crowdexp.viz",
+        "hydra.core",
+    ]
+    assert _hits({"crowdexp.vizier", "hydration"}, SIM_FORBIDDEN) == []  # whole names only
+
+
+def test_the_simulator_imports_no_pictures_and_no_configuration():
+    assert list((PACKAGE / "sim").rglob("*.py")), "no simulator sources found"
+    assert sorted(violations("sim", SIM_FORBIDDEN) - KNOWN_VIOLATIONS) == []
+
+
+def test_the_learning_code_imports_no_configuration():
+    assert list((PACKAGE / "rl").rglob("*.py")), "no learning sources found"
+    assert sorted(violations("rl", RL_FORBIDDEN, RL_CONFIG_EXEMPT) - KNOWN_VIOLATIONS) == []
+
+
+@pytest.mark.parametrize("pair", sorted(KNOWN_VIOLATIONS))
+def test_every_known_violation_is_still_there(pair):
+    # a fixed one must leave KNOWN_VIOLATIONS, so that it cannot come back unnoticed
+    assert pair in all_violations(), f"{pair[0]} no longer imports {pair[1]}: drop it"
+
+
+@pytest.mark.parametrize("module", sorted(RL_CONFIG_EXEMPT))
+def test_every_exemption_still_exists(module):
+    # a module that moved away must leave the exemption set, so that the rule covers rl/ whole
+    path = PACKAGE.parent.joinpath(*module.split(".")).with_suffix(".py")
+    assert path.is_file(), f"{module} is gone: drop it from RL_CONFIG_EXEMPT"
