@@ -5,8 +5,8 @@ lazy ones inside functions, and ``importlib.import_module("...")`` with a litera
   it is a library of tensors that the CLI, training and the adapters (``crowdexp.pettingzoo``)
   build on.
 - The learning code (``crowdexp/rl/``) does not import the configuration layer either, except
-  the modules in ``RL_CONFIG_EXEMPT`` (``rl/train.py`` is due to move out of ``rl/``; drop it
-  from the set then).
+  the modules in ``RL_CONFIG_EXEMPT`` (none: run management, ``crowdexp/train.py``, lives
+  above both).
 
 ``KNOWN_VIOLATIONS`` lists the imports that break a rule today and are still to be fixed; each
 must still be there (so that a fixed one leaves the list), and nothing else may break a rule.
@@ -25,7 +25,7 @@ PACKAGE = Path(crowdexp.__file__).resolve().parent  # src/crowdexp
 CONFIG_LAYER = ("crowdexp.config", "crowdexp.compose", "crowdexp.cli", "hydra")
 SIM_FORBIDDEN = ("crowdexp.viz", *CONFIG_LAYER)
 RL_FORBIDDEN = CONFIG_LAYER
-RL_CONFIG_EXEMPT = frozenset({"crowdexp.rl.train"})  # modules of rl/ allowed the config layer
+RL_CONFIG_EXEMPT: frozenset[str] = frozenset()  # modules of rl/ allowed the config layer
 # (module, imported module) pairs that break a rule today, to be fixed
 KNOWN_VIOLATIONS = frozenset(
     {("crowdexp.rl.throughput", "crowdexp.config")}  # builds its PPO bench from a RunConfig

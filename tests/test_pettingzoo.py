@@ -16,7 +16,7 @@ from crowdexp.pettingzoo import crowd_v0
 from crowdexp.pettingzoo.env import ACTION_BOUND, CrowdParallelEnv
 from crowdexp.sim.dynamics import make_dynamics
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import PERCEPTIONS, ObservationConfig
+from crowdexp.sim.observations import perception_names
 from crowdexp.sim.scenarios import FixedLayout, make_scenario
 from crowdexp.sim.world import V_MAX
 
@@ -26,7 +26,7 @@ MAX_STEPS = 12
 def _small(perception: str = "agents", **kw) -> CrowdParallelEnv:
     return CrowdParallelEnv(
         make_scenario("circle", n_agents=4, radius=4.0),
-        observation=ObservationConfig(perception=perception),
+        perception=perception,
         max_steps=MAX_STEPS,
         **kw,
     )
@@ -43,12 +43,11 @@ def _arrival_layout() -> FixedLayout:
 
 
 @pytest.mark.parametrize("layout", ["circle", "arrival"])
-@pytest.mark.parametrize("perception", PERCEPTIONS)
+@pytest.mark.parametrize("perception", perception_names())
 def test_parallel_api(perception, layout):
     env = _small(perception)
     if layout == "arrival":
-        cfg = ObservationConfig(perception=perception)
-        env = CrowdParallelEnv(_arrival_layout(), observation=cfg, max_steps=MAX_STEPS)
+        env = CrowdParallelEnv(_arrival_layout(), perception=perception, max_steps=MAX_STEPS)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the API test reports soft failures as warnings
         parallel_api_test(env, num_cycles=50)
@@ -58,7 +57,7 @@ def test_seeded_runs_repeat():
     parallel_seed_test(lambda: _small("hybrid"))
 
 
-@pytest.mark.parametrize("perception", PERCEPTIONS)
+@pytest.mark.parametrize("perception", perception_names())
 def test_observations_lie_in_their_spaces(perception):
     env = _small(perception, dynamics="cart_acc")
     obs, _ = env.reset(seed=3)
@@ -73,9 +72,9 @@ def test_observations_lie_in_their_spaces(perception):
 
 def test_rewards_match_batched_env():
     scenario = make_scenario("circle", n_agents=6, radius=3.0)
-    cfg = ObservationConfig(perception="rays")
-    par = CrowdParallelEnv(scenario, "cart_vel", observation=cfg, max_steps=40, seed=5)
-    ref = CrowdEnv(scenario, "cart_vel", num_envs=1, observation=cfg, max_steps=40, seed=5)
+    cfg = "rays"
+    par = CrowdParallelEnv(scenario, "cart_vel", perception=cfg, max_steps=40, seed=5)
+    ref = CrowdEnv(scenario, "cart_vel", num_envs=1, perception=cfg, max_steps=40, seed=5)
     obs, _ = par.reset(seed=11)
     ref_obs = ref.reset(11)
     g = torch.Generator().manual_seed(0)

@@ -30,7 +30,6 @@ from pettingzoo import ParallelEnv
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.reward import RewardConfig
 from crowdexp.sim.scenarios import Scenario, make_scenario
 from crowdexp.sim.world import T_MAX
@@ -56,7 +55,8 @@ class CrowdParallelEnv(ParallelEnv):
         scenario: where agents start and where they go: a :class:`Scenario`, or a preset or
             scenario name for :func:`make_scenario` (``"circle12"``, any ``conf/scenario`` name).
         dynamics: action model name (``cart_vel``, ``cart_acc``, ``polar_vel``, ``polar_acc``).
-        observation: frame and perception model (default egocentric ``agents``).
+        perception: perception model: a name (``agents``, ``rays``, ``hybrid``) or its config.
+        frame: reference frame of the observations (default ``egocentric``).
         reward: reward coefficients (default SPEC section 6).
         max_steps: decisions per episode; remaining agents are truncated after it.
         seed: seed of the layout generator; ``reset(seed=...)`` reseeds it.
@@ -78,7 +78,8 @@ class CrowdParallelEnv(ParallelEnv):
         self,
         scenario: Scenario | str = "circle12",
         dynamics: str = "polar_vel",
-        observation: ObservationConfig | None = None,
+        perception: str | object = "agents",
+        frame: str = "egocentric",
         reward: RewardConfig | None = None,
         max_steps: int = T_MAX,
         seed: int = 0,
@@ -89,7 +90,7 @@ class CrowdParallelEnv(ParallelEnv):
         if isinstance(scenario, str):
             scenario = make_scenario(scenario)
         self.env = CrowdEnv(
-            scenario, dynamics, num_envs=1, reward=reward, observation=observation,
+            scenario, dynamics, num_envs=1, reward=reward, perception=perception, frame=frame,
             max_steps=max_steps, seed=seed,
         )  # fmt: skip
         self.render_mode = render_mode
