@@ -577,10 +577,18 @@ def test_the_table_covers_every_command():
 
 
 def test_every_number_of_the_run_config_has_a_rule():
-    """Adding a numeric config field needs a rule in crowdexp.validation.RULES."""
-    from crowdexp.config import RunConfig
+    """Adding a numeric config field (of the run or of any registered option) needs a rule in
+    crowdexp.validation.RULES."""
+    from crowdexp.config import CHOICE_GROUPS, RunConfig
+    from crowdexp.registry import options
     from crowdexp.validation import RULES, _leaves
 
-    numeric = [k for k, v in _leaves(RunConfig()) if isinstance(v, (int, float))
-               and not isinstance(v, bool)]  # fmt: skip
-    assert sorted(set(numeric) - set(RULES)) == []
+    def numeric(node, prefix=""):
+        return {k for k, v in _leaves(node, prefix) if isinstance(v, (int, float))
+                and not isinstance(v, bool)}  # fmt: skip
+
+    keys = numeric(RunConfig())
+    for group in CHOICE_GROUPS:
+        for opt in options(group).values():
+            keys |= numeric(opt.default(), f"{group}.")
+    assert sorted(keys - set(RULES)) == []

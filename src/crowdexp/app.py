@@ -115,7 +115,7 @@ def precheck(overrides: list[str], facts: dict) -> None:
     """Compose and validate every job, and check its run directory, before Hydra starts."""
     from crowdexp.compose import compose_run
     from crowdexp.config import run_directory
-    from crowdexp.rundir import check_run_dir
+    from crowdexp.train import check_start
 
     dirs = tuple(facts["config_dirs"])
     jobs = job_overrides(overrides) if facts["multirun"] else [overrides]
@@ -141,7 +141,7 @@ def precheck(overrides: list[str], facts: dict) -> None:
                 "configs that differ in what they train (or distinct seeds)"
             )
         seen[run_dir] = run_overrides
-        check_run_dir(cfg, run_dir)
+        check_start(cfg, run_dir)
 
 
 def _hydra_dir(job: list[str], multirun: bool, derived: Path, out_root: Path) -> Path | None:

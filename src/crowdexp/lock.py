@@ -111,6 +111,16 @@ class RunLock:
             return self
         raise RunLocked(f"{self.path.parent}: could not take its lock {self.path}; retry")
 
+    def check(self) -> None:
+        """RunLocked if another live process holds the lock now (nothing is written)."""
+        holder = self._read() if self.path.exists() else None
+        if holder is not None and not self._mine(holder) and holder_alive(holder):
+            raise RunLocked(
+                f"{self.path.parent} is locked: pid {holder.get('pid')} on {holder.get('host')} "
+                f"is {holder.get('what', 'writing')} it; wait for it to finish, or stop it; "
+                f"lock file {self.path}"
+            )
+
     @staticmethod
     def _mine(holder: dict) -> bool:
         return (holder.get("host"), holder.get("pidns", ""), holder.get("pid")) == (

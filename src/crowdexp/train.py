@@ -163,13 +163,26 @@ def train(cfg: RunConfig) -> dict:
     """
     cfg.validate()
     run_dir = run_directory(cfg)
+    check_start(cfg, run_dir)
+    with RunLock(run_dir, "training"):
+        return _train(cfg, run_dir)
+
+
+def check_start(cfg: RunConfig, run_dir: Path) -> None:
+    """Everything that can refuse a run before it writes: the directory rules of
+    :func:`crowdexp.rundir.check_run_dir`, a live lock, the files a resumed run reads; then the
+    directory is created. ConfigError (one line) otherwise."""
+    RunLock(run_dir).check()
     check_run_dir(cfg, run_dir)
+    if cfg.resume:
+        if (run_dir / "summary.json").exists():
+            read_summary(run_dir / "summary.json")
+        if (run_dir / "checkpoint.pt").exists():
+            load_checkpoint(run_dir / "checkpoint.pt", "cpu")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ConfigError(f"cannot create the run directory {run_dir}: {e.strerror}") from None
-    with RunLock(run_dir, "training"):
-        return _train(cfg, run_dir)
 
 
 def _train(cfg: RunConfig, run_dir: Path) -> dict:

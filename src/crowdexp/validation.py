@@ -375,8 +375,8 @@ def check_memory(cfg) -> None:
     worst = max(parts, key=parts.get)
     s, p, ppo = cfg.scenario, cfg.perception, cfg.ppo
     keys = _KEYS_OF_PART[worst].format(
-        num_envs=ppo.num_envs, n=s.n_agents, pillars=s.pillars, max_steps=cfg.max_steps,
-        k=p.k_neighbours, mb=ppo.minibatch_size,
+        num_envs=ppo.num_envs, n=s.n_agents, pillars=getattr(s, "pillars", 0),
+        max_steps=cfg.max_steps, k=getattr(p, "k_neighbours", 0), mb=ppo.minibatch_size,
         w=max(max(getattr(cfg.model, name)) for name in LAYER_KEYS),
     )  # fmt: skip
     raise ConfigError(
