@@ -190,7 +190,7 @@ def build_env(cfg: RunConfig, num_envs: int | None = None):
 
     return CrowdEnv(
         build_scenario(cfg.scenario),
-        cfg.dynamics.kind,
+        cfg.dynamics,
         num_envs=num_envs or cfg.ppo.num_envs,
         reward=cfg.reward,
         perception=cfg.perception,

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from crowdexp.registry import option, options, register
+from crowdexp.registry import build, option, options, register
 from crowdexp.sim.world import A_MAX, DAMPING, TURN_PER_SUBSTEP, V_MAX, H
 
 
@@ -263,6 +263,9 @@ def dynamics_names() -> list[str]:
     return sorted(options("dynamics"))
 
 
-def make_dynamics(name: str) -> Dynamics:
-    """The action model registered as ``name`` (``polar_vel`` ...)."""
-    return option("dynamics", name).target()
+def make_dynamics(dynamics: str | DynamicsConfig) -> Dynamics:
+    """The action model registered as ``dynamics`` (a name such as ``polar_vel``, or a config
+    whose ``kind`` names it and whose other fields are the model's parameters)."""
+    if isinstance(dynamics, str):
+        dynamics = option("dynamics", dynamics).default()
+    return build("dynamics", dynamics)

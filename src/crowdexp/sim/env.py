@@ -46,7 +46,8 @@ class CrowdEnv:
 
     Args:
         scenario: where agents start and where they go.
-        dynamics: action model name (``cart_vel``, ``cart_acc``, ``polar_vel``, ``polar_acc``).
+        dynamics: action model: a name (``cart_vel``, ``cart_acc``, ``polar_vel``,
+            ``polar_acc``), its config, or a built :class:`Dynamics`.
         num_envs: B, independent environments stepped together.
         reward: the reward: its config (default: the SPEC reward) or a reward object.
         perception: perception model (SPEC section 5): a name (``agents``, ``rays``,
@@ -74,7 +75,7 @@ class CrowdEnv:
         check_actions: bool = True,
     ):
         self.scenario = scenario
-        self.dynamics = make_dynamics(dynamics) if isinstance(dynamics, str) else dynamics
+        self.dynamics = dynamics if isinstance(dynamics, Dynamics) else make_dynamics(dynamics)
         self.num_envs, self.num_agents, self.max_steps = num_envs, scenario.n_agents, max_steps
         self.reward = make_reward(reward)
         self.reward_cfg = getattr(self.reward, "cfg", None)

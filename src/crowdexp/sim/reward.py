@@ -60,6 +60,8 @@ class RewardConfig:
 class SpecReward:
     """r = c_g goal + c_p progress - c_c collision - (c_v comfort + c_t urgency | energy)."""
 
+    term_names: tuple[str, ...] = TERMS  # every term is logged as total_<name>
+
     def __init__(self, cfg: RewardConfig):
         self.cfg = cfg
         self.e_s, self.e_w = cfg.e_s, cfg.e_w  # the energy metric's coefficients
@@ -67,10 +69,6 @@ class SpecReward:
     @classmethod
     def from_config(cls, cfg: RewardConfig) -> SpecReward:
         return cls(cfg)
-
-    @property
-    def term_names(self) -> tuple[str, ...]:
-        return TERMS
 
     def terms(self, d: Outcome) -> dict[str, torch.Tensor]:
         """Unweighted terms ``[B, N]`` by name, zero where not live."""
