@@ -216,10 +216,10 @@ def compose(
     overrides = _normalise(list(overrides))
     parsed = _parse(overrides)
     check_groups(parsed, config_dirs)
-    values = [o for o, p in zip(overrides, parsed, strict=True) if p.key_or_group not in GROUPS]
-    choices = [o for o in overrides if o not in values]
+    chosen = (*GROUPS, "experiment")
+    choices = [o for o, p in zip(overrides, parsed, strict=True) if p.key_or_group in chosen]
     base = _compose(choices, config_dirs, config_name)  # what the chosen groups hold
-    check_keys([p for p in parsed if p.key_or_group not in GROUPS], base, GROUPS)
+    check_keys([p for p in parsed if p.key_or_group not in chosen], base, GROUPS)
     return _compose(overrides, config_dirs, config_name)
 
 

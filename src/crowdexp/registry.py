@@ -109,6 +109,8 @@ def build(group: str, cfg, **context):
         raise ConfigError(
             f"{group}.kind={cfg.kind!r} needs a {opt.config.__name__}, got {type(cfg).__name__}"
         )
+    if isinstance(opt.target, str):  # a choice without parameters, built as its name (frames)
+        return opt.target
     if hasattr(opt.target, "from_config"):
         return opt.target.from_config(cfg, **context)
     try:
