@@ -1,0 +1,80 @@
+"""``crowdexp sweep``: the hyperparameter search of SPEC section 9.1, driving Optuna directly.
+
+One Optuna study per (dynamics, frame) pair, named ``<name>/<dynamics>-<frame>``, each capped at
+``trials`` trials (150 by default); every trial trains one run on circle12_r4 with agent
+perception and the default reward, and is scored by its mean training episode reward over the
+last 5% of iterations. Any number of workers, on one host or many, run the same sweep against
+one storage; at the end the best trials are exported from the storage alone.
+
+The code, by concern:
+
+- :mod:`~crowdexp.sweep.space`: the search space, ``conf/sweep/<space>.yaml`` (default
+  ``spec``), and the ``space.<name>=`` options and pinning run overrides that change it;
+- :mod:`~crowdexp.sweep.storage`: storage URLs and the journal file, the studies, liveness
+  (heartbeat, dead-trial detection) and which trials take a slot of the cap;
+- :mod:`~crowdexp.sweep.worker`: the worker (the cap with racing workers, one trial, the
+  objective) and its process;
+- :mod:`~crowdexp.sweep.export`: ``top5.csv`` and ``best/<dynamics>-<frame>.yaml``;
+- :mod:`~crowdexp.sweep.main`: :class:`SweepOptions`, the command line and :func:`sweep_main`.
+"""
+
+from __future__ import annotations
+
+from crowdexp.sweep.export import TOP, best_overrides, export
+from crowdexp.sweep.main import (
+    OPTION_RULES,
+    SweepOptions,
+    check_run_overrides,
+    parse,
+    parse_pairs,
+    split_options,
+    sweep_main,
+)
+from crowdexp.sweep.space import (
+    DEFAULT,
+    FORBIDDEN,
+    Param,
+    Space,
+    build_space,
+    layers,
+    load_space,
+)
+from crowdexp.sweep.storage import (
+    HOST,
+    NO_SLOT,
+    PID_NS,
+    Heartbeat,
+    death_reason,
+    every_pair,
+    fail_dead_trials,
+    open_storage,
+    process_start,
+    storage_label,
+    storage_url,
+    study_name,
+    takes_slot,
+)
+from crowdexp.sweep.worker import (
+    BASE_OVERRIDES,
+    RUNTIME_KEYS,
+    WINDOW,
+    Worker,
+    objective_from_metrics,
+    trial_overrides,
+)
+
+__all__ = [
+    "BASE_OVERRIDES", "DEFAULT", "FORBIDDEN", "HOST", "NO_SLOT", "OPTION_RULES", "PID_NS",
+    "RUNTIME_KEYS", "SPACE", "TOP", "WINDOW", "Heartbeat", "Param", "Space", "SweepOptions",
+    "Worker", "best_overrides", "build_space", "check_run_overrides", "death_reason",
+    "every_pair", "export", "fail_dead_trials", "layers", "load_space", "objective_from_metrics",
+    "open_storage", "parse", "parse_pairs", "process_start", "split_options", "storage_label",
+    "storage_url", "study_name", "sweep_main", "takes_slot", "trial_overrides",
+]  # fmt: skip
+
+
+def __getattr__(name: str):
+    """``SPACE``: the entries of the default space file (name -> Param), read when first used."""
+    if name == "SPACE":
+        return load_space(DEFAULT)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

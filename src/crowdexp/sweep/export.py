@@ -1,0 +1,78 @@
+"""The results of a sweep, exported from its storage alone (so any host can export).
+
+``<dir>/top5.csv``: the best 5 COMPLETE trials of every study (reward, its standard error,
+energy, success, evaluation, parameters, overrides, run directory), pairs in the registry's
+order. ``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters as Hydra
+overrides, read by the study presets (``crowdexp run``) through :func:`best_overrides`.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from crowdexp.sweep.storage import every_pair, study_name
+
+if TYPE_CHECKING:
+    from crowdexp.sweep.main import SweepOptions
+
+TOP = 5  # rows per pair in top5.csv
+
+
+def export(storage, opts: SweepOptions) -> tuple[Path, list[Path]]:
+    """Write ``top5.csv`` and ``best/<dynamics>-<frame>.yaml`` for every study of the sweep."""
+    import optuna
+    from omegaconf import OmegaConf
+    from optuna.trial import TrialState
+
+    sweep_dir = opts.sweep_dir()
+    names = set(optuna.get_all_study_names(storage))
+    rows, best_files = [], []
+    for pair in every_pair():
+        name = study_name(opts.name, pair)
+        if name not in names:
+            continue
+        study = optuna.load_study(study_name=name, storage=storage)
+        done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        done = sorted(done, key=lambda t: (-t.value, t.number))
+        for rank, t in enumerate(done[:TOP], 1):
+            a = t.user_attrs
+            row = {"pair": f"{pair[0]}-{pair[1]}", "dynamics": pair[0], "frame": pair[1],
+                   "rank": rank, "trial": t.number, "reward": t.value}  # fmt: skip
+            for k in ("reward_se", "energy", "energy_se", "success_rate", "eval_reward",
+                      "eval_energy", "train_time_s"):  # fmt: skip
+                row[k] = a.get(k)
+            row.update({f"param.{k}": v for k, v in sorted(t.params.items())})
+            row["hparams"] = " ".join(a.get("hparams", []))
+            row["run_dir"] = a.get("run_dir")
+            rows.append(row)
+        if done:
+            best = done[0]
+            path = sweep_dir / "best" / f"{pair[0]}-{pair[1]}.yaml"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            record = {"study": name, "trial": best.number, "reward": best.value,
+                      "energy": best.user_attrs.get("energy"), "params": dict(best.params),
+                      "overrides": list(best.user_attrs.get("hparams", []))}  # fmt: skip
+            OmegaConf.save(OmegaConf.create(record), path)
+            best_files.append(path)
+    table = sweep_dir / "top5.csv"
+    table.parent.mkdir(parents=True, exist_ok=True)
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    with table.open("w", newline="") as f:
+        w = csv.DictWriter(f, columns or ["pair", "rank", "trial", "reward"])
+        w.writeheader()
+        w.writerows(rows)
+    return table, best_files
+
+
+def best_overrides(sweep_dir: Path, dynamics: str, frame: str) -> list[str] | None:
+    """The best hyperparameters of a pair as Hydra overrides, or None without a result."""
+    from omegaconf import OmegaConf
+
+    path = Path(sweep_dir) / "best" / f"{dynamics}-{frame}.yaml"
+    if not path.exists():
+        return None
+    return [str(o) for o in OmegaConf.load(path).get("overrides", [])]

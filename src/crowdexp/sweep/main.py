@@ -1,0 +1,313 @@
+"""``crowdexp sweep``: its options, how a command line is read, and the entry point.
+
+A command line holds three kinds of ``key=value`` arguments, all in Hydra's override grammar:
+
+- sweep options, the fields of :class:`SweepOptions`, parsed by :func:`crowdexp.compose.
+  parse_options` (``pairs=[polar_vel:egocentric,cart_vel:*]`` or today's comma string
+  ``pairs=polar_vel:egocentric,cart_vel:*``; ``storage=``, ``dir=`` and ``space=`` are taken
+  literally, so URLs and paths need no quoting);
+- ``space.<name>...`` options of the search space (:mod:`crowdexp.sweep.space`);
+- everything else: run overrides passed through to every trial (``ppo.epochs=1``,
+  ``scenario=circle6``), checked by composing one trial's config before anything is written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import multiprocessing
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sweep.export import export
+from crowdexp.sweep.space import FORBIDDEN, Space, build_space, space_path
+from crowdexp.sweep.storage import every_pair, open_storage, storage_label
+from crowdexp.sweep.worker import Worker, _worker_process, trial_overrides
+from crowdexp.validation import SEED_MAX, Float, Int, check_name, check_writable_dir
+
+HELP = """\
+Hyperparameter search of SPEC section 9.1: one Optuna study per (dynamics, frame) pair, each
+trial one training run on circle12_r4 (agent perception, default reward); objective: the mean
+episode reward over the last 5% of training iterations.
+
+  crowdexp sweep pairs=polar_vel:egocentric,cart_vel:absolute trials=3 ppo.iterations=3
+  crowdexp sweep storage=postgresql://user@dbhost/crowdexp n_workers=8 worker=0
+
+Search space: conf/sweep/<space>.yaml (space=spec is SPEC 9.1), or space=my_space.yaml;
+change it here with space.<name>=[low,high] (range), space.<name>=[a,b] (choices),
+space.<name>=<value> (fixed), space.<name>.<field>=<value>, ~space.<name> (not searched),
+'+space.<name>={key:ppo.vf_coef,kind:float,low:0.1,high:1.0}' (quoted: a shell
+expands {a,b}).
+Every other key=value is a run override of every trial (ppo.epochs=1 pins a searched key).
+At the end: <dir>/top5.csv and <dir>/best/<dynamics>-<frame>.yaml."""
+
+LITERAL = ("storage", "dir", "space")  # string options taken as typed (URLs, paths)
+
+
+@dataclass
+class SweepOptions:
+    """Options of ``crowdexp sweep``; every other ``key=value`` is a run override."""
+
+    pairs: list[str] = field(default_factory=lambda: ["all"])  # [dynamics:frame,...] or all
+    space: str = "spec"  # search space: conf/sweep/<space>.yaml, or a YAML file path
+    trials: int = 150  # trial cap per study
+    storage: str = ""  # Optuna storage URL or journal file path; empty: <dir>/journal.log
+    dir: str = ""  # sweep directory; empty: outputs/sweeps/<name>
+    name: str = "default"  # sweep name; studies are <name>/<dynamics>-<frame>
+    sampler_seed: int = 0  # TPE seed, mixed with the worker and the study's trial count
+    n_workers: int = 1  # worker processes started here, each running trials until the caps
+    worker: int = -1  # index of the first worker here (seed, first pair); -1: host and pid
+    heartbeat: float = 60.0  # seconds between heartbeats of a running trial
+    stale_after: float = 600.0  # a RUNNING trial without a heartbeat this long has died
+    export_only: bool = False  # only export top5.csv and best/ from the storage
+
+    def sweep_dir(self) -> Path:
+        return Path(self.dir or f"outputs/sweeps/{self.name}").resolve()
+
+    def pair_list(self) -> list[tuple[str, str]]:
+        return parse_pairs(self.pairs)
+
+    def validate(self) -> None:
+        """One-line ConfigError on a bad option (called by ``parse_options``)."""
+        for key, rule in OPTION_RULES.items():
+            rule.check(key, getattr(self, key))
+        check_name("name", self.name)
+        check_writable_dir("dir", self.sweep_dir())
+        if self.stale_after <= 2 * self.heartbeat:
+            raise ConfigError(
+                f"stale_after={self.stale_after:g} is too short; allowed: more than 2 x "
+                f"heartbeat (> {2 * self.heartbeat:g} s)"
+            )
+        self.pair_list()
+        space_path(self.space)
+
+
+OPTION_RULES = {
+    "trials": Int(ge=0, le=1_000_000),
+    "sampler_seed": Int(ge=0, le=SEED_MAX),
+    "n_workers": Int(ge=1, le=1024),
+    "worker": Int(ge=0, le=1_000_000, also=(-1,)),
+    "heartbeat": Float(gt=0, le=86_400),
+    "stale_after": Float(gt=0),
+}
+
+
+# ----------------------------------------------------------------------------------------- pairs
+def parse_pairs(items: list[str] | str) -> list[tuple[str, str]]:
+    """``["polar_vel:egocentric", "cart_vel:*"]`` (or the comma string) -> [(dynamics, frame),
+    ...] in a fixed order; empty or ``all``: every pair."""
+    from crowdexp.registry import options
+
+    every = every_pair()
+    if isinstance(items, str):
+        items = [items]
+    items = [s.strip() for item in items for s in str(item).split(",") if s.strip()]
+    if items in ([], ["all"]):
+        return every
+    chosen = []
+    for item in items:
+        if item.count(":") != 1:
+            raise ConfigError(
+                f"pairs item {item!r} is not dynamics:frame; allowed: e.g. polar_vel:egocentric, "
+                "cart_vel:*, or all"
+            )
+        d, f = item.split(":")
+        if d != "*":
+            check_choice("pairs dynamics", d, options("dynamics"))
+        if f != "*":
+            check_choice("pairs frame", f, options("frame"))
+        chosen += [p for p in every if fnmatch.fnmatch(p[0], d) and fnmatch.fnmatch(p[1], f)]
+    return [p for p in every if p in chosen]
+
+
+# --------------------------------------------------------------------------------------- parsing
+def _quote(text: str) -> str:
+    """``text`` as one quoted Hydra string, taken literally."""
+    text = re.sub(r"(\\+)(?='|$)", lambda m: m.group(1) * 2, text)
+    return "'" + text.replace("'", "\\'") + "'"
+
+
+def _unquote(text: str) -> str:
+    if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
+        return text[1:-1]
+    return text
+
+
+def _option_arg(arg: str, key: str) -> str:
+    """One option argument as ``parse_options`` reads it: literal paths and URLs quoted, a
+    comma string of pairs as a list."""
+    if "=" not in arg:
+        return arg  # ~key
+    head, text = arg.split("=", 1)
+    if key in LITERAL and text and _unquote(text) == text:
+        return f"{head}={_quote(text)}"
+    if key == "pairs" and not text.strip().startswith("["):
+        items = [s.strip() for s in _unquote(text.strip()).split(",") if s.strip()]
+        return f"{head}=[{','.join(_quote(s) for s in items)}]"
+    return arg
+
+
+def _check_numbers(option_args: list[str]) -> None:
+    """Numeric options checked on their text, so that ``trials=abc`` names the key and range."""
+    from crowdexp.validation import parse_number
+
+    for a in option_args:
+        key, _, text = a.partition("=")
+        if key in OPTION_RULES:  # ~key and +key are left to the parser
+            parse_number(key, _unquote(text.strip()), OPTION_RULES[key])
+
+
+def check_run_overrides(overrides: list[str]) -> list[str]:
+    """Run overrides the sweep passes on: none of the keys it sets itself, Hydra's grammar."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key.split(".")[0] in FORBIDDEN:
+            raise ConfigError(
+                f"{o}: the sweep sets {key} itself; allowed: {FORBIDDEN[key.split('.')[0]]}"
+            )
+        try:
+            parser.parse_override(o)
+        except HydraException as e:
+            first = " ".join(str(e).split())[:200]
+            raise ConfigError(f"override {o!r}: {first}; allowed: Hydra's key=value") from None
+    return list(overrides)
+
+
+def check_trial(opts: SweepOptions, space: Space, overrides: list[str]) -> None:
+    """Compose and validate one trial's config (first pair, a corner of the space), so that a
+    bad run override or space entry fails here, in one line, before anything is written."""
+    import optuna
+
+    from crowdexp.compose import compose, to_run_config
+
+    pair = opts.pair_list()[0]
+    probe = space.hparams(space.suggest(optuna.trial.FixedTrial(space.corner())))
+    try:
+        to_run_config(compose(trial_overrides(pair, overrides, probe)))
+    except ConfigError as e:
+        # the run overrides alone (and the pinned keys): their own error, else the space's
+        to_run_config(compose(trial_overrides(pair, overrides, list(space.pinned))))
+        raise ConfigError(f"search space (space={space.source}): {e}") from None
+
+
+def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
+    """A sweep command line -> (options, search space, run overrides), all checked."""
+    from crowdexp.compose import parse_options
+
+    names = [f.name for f in dataclasses.fields(SweepOptions)]
+    option_args, space_args, run_args = [], [], []
+    for a in args:
+        if "=" not in a and not a.startswith("~"):
+            raise ConfigError(
+                f"argument {a!r} is not of the form key=value; allowed keys: {', '.join(names)}, "
+                "space.<name> and run overrides"
+            )
+        key = a.split("=", 1)[0].lstrip("+~")
+        if key in names:
+            option_args.append(_option_arg(a, key))
+        elif key.startswith("space."):
+            space_args.append(a)
+        else:
+            run_args.append(a)
+    _check_numbers(option_args)
+    opts = parse_options(SweepOptions, option_args, "sweep")
+    space, rest = build_space(space_args, check_run_overrides(run_args), opts.space)
+    check_trial(opts, space, rest)
+    return opts, space, rest
+
+
+def split_options(args: list[str], cls, extra_prefix: str | None = None):
+    """``key=value`` args -> (options of dataclass ``cls``, ``{prefix.key: value}``, the rest).
+
+    The plain splitter that ``crowdexp run`` (:mod:`crowdexp.study`) still uses; the sweep
+    itself reads its options with :func:`crowdexp.compose.parse_options`.
+    """
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    opts, prefixed, rest = {}, {}, []
+    for a in args:
+        if "=" not in a:
+            raise ConfigError(
+                f"argument {a!r} is not of the form key=value; allowed keys: {', '.join(names)} "
+                "and run overrides"
+            )
+        key, value = a.split("=", 1)
+        if key in names:
+            opts[key] = _convert(key, value, names[key].type)
+        elif extra_prefix and key.startswith(extra_prefix + "."):
+            prefixed[key[len(extra_prefix) + 1 :]] = value
+        else:
+            rest.append(a)
+    return cls(**opts), prefixed, rest
+
+
+def _convert(key: str, value: str, type_name) -> Any:
+    type_name = str(type_name)
+    try:
+        if type_name == "bool":
+            if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError
+            return value.lower() in ("true", "1", "yes")
+        if type_name == "int":
+            return int(value)
+        if type_name == "float":
+            return float(value)
+    except ValueError:
+        allowed = {"bool": "true, false", "int": "an integer", "float": "a number"}[type_name]
+        raise ConfigError(
+            f"{key}={value!r} is not a valid {type_name}; allowed: {allowed}"
+        ) from None
+    return value
+
+
+# ----------------------------------------------------------------------------------------- entry
+def sweep_main(args: list[str]) -> int:
+    """``crowdexp sweep [pairs=...] [trials=N] [storage=URL] [space=NAME] [overrides...]``;
+    ``--help`` prints the options."""
+    import optuna
+
+    if "-h" in args or "--help" in args:
+        from crowdexp.compose import options_help
+
+        print(options_help(SweepOptions, "sweep", HELP))
+        return 0
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+    opts, space, overrides = parse(args)  # composes one trial: nothing is written on bad input
+    storage = open_storage(opts.storage, opts.sweep_dir())  # fails fast, one line
+    pairs = opts.pair_list()
+    if not opts.export_only and opts.trials > 0:
+        worker = Worker(opts, space, overrides)
+        for pair in pairs:  # fail fast on a study started with other overrides or space
+            worker.open_study(storage, pair)
+        print(f"sweep {opts.name}: {len(pairs)} studies x {opts.trials} trials, storage "
+              f"{storage_label(opts.storage) or opts.sweep_dir() / 'journal.log'}, "
+              f"{opts.n_workers} worker(s) here", flush=True)  # fmt: skip
+        if opts.n_workers == 1:
+            worker.run()
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            procs = [ctx.Process(target=_worker_process, args=(opts, space, overrides, k))
+                     for k in range(opts.n_workers)]  # fmt: skip
+            for p in procs:
+                p.start()
+            try:
+                for p in procs:
+                    p.join()
+            except KeyboardInterrupt:
+                for p in procs:
+                    p.join()
+                raise
+            bad = [p.exitcode for p in procs if p.exitcode != 0]
+            if bad:
+                print(f"error: {len(bad)} worker(s) failed (exit codes {bad})", flush=True)
+                return 1
+    table, best = export(storage, opts)
+    print(f"top trials: {table}; best hyperparameters: {len(best)} file(s) in {table.parent}/best")
+    return 0

@@ -1,0 +1,280 @@
+"""A sweep worker: trains trials of its studies until each is at its cap.
+
+Every trial trains one run on circle12_r4 with agent perception and the default reward
+(:data:`BASE_OVERRIDES`), the study's (dynamics, frame) pair, the user's run overrides and the
+trial's hyperparameters (:mod:`crowdexp.sweep.space`).
+
+Objective: the mean training episode reward over the last 5% of iterations of ``metrics.csv``
+(at least one iteration; :func:`objective_from_metrics`): the reward "at the end of training",
+free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run.
+
+Cap: before ``study.ask`` a worker counts the trials that take a slot (COMPLETE, PRUNED,
+RUNNING, WAITING, and FAIL by an error of the trial itself; :func:`~crowdexp.sweep.storage.
+takes_slot`); after ``ask`` it counts the slots taken by lower-numbered trials and, when they
+already reach the cap, closes its new trial at once as FAIL ``fail_kind=over_cap`` (no
+parameters, no training). So exactly ``trials`` trials train per study; racing workers leave at
+most ``workers - 1`` empty over-cap placeholders per study, and trial numbers decide which racer
+wins (measured: 8 workers racing for 2-trial studies left 0 or 1 placeholder per study, 2
+workers none). Dead workers' trials are found and freed by :mod:`crowdexp.sweep.storage`.
+
+A trial's run directory is ``<dir>/<dynamics>-<frame>/trial_<number>`` (``config.yaml`` composed
+with Hydra's compose API and saved by ``train``, ``overrides.yaml``, metrics, summary); its
+overrides, result and worker are Optuna user attributes.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import math
+import os
+import random
+import signal
+import statistics
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from crowdexp.errors import ConfigError
+from crowdexp.lock import process_start
+from crowdexp.sweep.space import Space
+from crowdexp.sweep.storage import (
+    HOST,
+    PID_NS,
+    Heartbeat,
+    _first_line,
+    fail_dead_trials,
+    open_storage,
+    study_name,
+    takes_slot,
+)
+
+if TYPE_CHECKING:
+    from crowdexp.sweep.main import SweepOptions
+
+BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
+WINDOW = 0.05  # objective: mean episode reward over this fraction of the last iterations
+# run overrides that say how a trial runs: left out of the record that all workers must share
+RUNTIME_KEYS = ("device", "threads", "progress", "log_every", "checkpoint_every", "n_jobs")
+
+
+def objective_from_metrics(path: Path, window: float = WINDOW) -> dict[str, Any]:
+    """Mean (and standard error) of reward, energy, success over the last iterations."""
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise RuntimeError(f"{path} has no iterations")
+    n = max(1, math.ceil(window * len(rows)))
+    out: dict[str, Any] = {"window": n}
+    for key in ("reward", "energy", "success_rate"):
+        values = [float(r[key]) for r in rows[-n:] if r.get(key) not in (None, "", "nan")]
+        out[key] = statistics.fmean(values) if values else math.nan
+        se = statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else None
+        out[f"{key}_se"] = se
+    return out
+
+
+def trial_overrides(pair: tuple[str, str], overrides: list[str], hparams: list[str]) -> list[str]:
+    """The overrides of one trial: base, pair, the run overrides, then its hyperparameters."""
+    return [*BASE_OVERRIDES, f"dynamics={pair[0]}", f"frame={pair[1]}", "progress=false",
+            *overrides, *hparams]  # fmt: skip
+
+
+@dataclass
+class Worker:
+    """One sweep worker: runs trials of its pairs until every study is at its cap."""
+
+    opts: SweepOptions
+    space: Space
+    overrides: list[str]  # run overrides passed through to every trial
+    index: int = 0  # local worker index (first pair to work on)
+
+    def label(self) -> str:
+        return f"{HOST}:{os.getpid()}" if self.opts.worker < 0 else str(self.opts.worker)
+
+    def trial_overrides(self, pair: tuple[str, str], hparams: list[str]) -> list[str]:
+        return trial_overrides(pair, self.overrides, hparams)
+
+    def open_study(self, storage, pair: tuple[str, str]):
+        import optuna
+
+        name = study_name(self.opts.name, pair)
+        probe = optuna.create_study(
+            study_name=name, storage=storage, direction="maximize", load_if_exists=True
+        )
+        n = len(probe.get_trials(deepcopy=False))
+        key = f"{self.opts.sampler_seed}:{self.label()}:{n}:{pair}"
+        seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:4], "little")
+        study = optuna.load_study(
+            study_name=name, storage=storage, sampler=optuna.samplers.TPESampler(seed=seed)
+        )
+        self._check_consistent(study)
+        return study
+
+    def _check_consistent(self, study) -> None:
+        runtime = tuple(f"{k}=" for k in RUNTIME_KEYS)
+        record = {
+            "overrides": [o for o in self.overrides if not o.startswith(runtime)],
+            "space": self.space.describe(),
+        }
+        attrs = study.user_attrs
+        if "sweep" not in attrs:
+            study.set_user_attr("sweep", record)
+        elif attrs["sweep"] != record:
+            was = attrs["sweep"]
+            if was["overrides"] != record["overrides"]:
+                raise ConfigError(
+                    f"study {study.study_name} was started with other overrides "
+                    f"({was['overrides']}; now {record['overrides']}); rerun with the same ones "
+                    "or use another name="
+                )
+            differ = sorted(
+                n
+                for part in ("searched", "fixed")
+                for n in {*was["space"][part], *record["space"][part]}
+                if was["space"][part].get(n) != record["space"][part].get(n)
+            )
+            raise ConfigError(
+                f"study {study.study_name} was started with another search space (it differs "
+                f"in {', '.join(differ) or 'pinned keys'}; space={self.space.source}); rerun with "
+                "the same space= file and space.* options, or use another name="
+            )
+
+    def fill(self, study, pair: tuple[str, str]) -> int:
+        """Run trials of ``study`` until its cap; return how many this worker trained."""
+        from optuna.exceptions import UpdateFinishedTrialError
+        from optuna.trial import TrialState
+
+        ran = 0
+        while True:
+            fail_dead_trials(study, self.opts.stale_after)
+            trials = study.get_trials(deepcopy=False)
+            if sum(takes_slot(t) for t in trials) >= self.opts.trials:
+                return ran
+            trial = study.ask()
+            process = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(),
+                       "start": process_start(os.getpid())}  # fmt: skip
+            try:
+                trial.set_user_attr("process", process)
+                trial.set_user_attr("worker", self.label())
+                ahead = [t for t in study.get_trials(deepcopy=False) if t.number < trial.number]
+                if sum(takes_slot(t) for t in ahead) >= self.opts.trials:
+                    trial.set_user_attr("fail_kind", "over_cap")
+                    study.tell(trial, state=TrialState.FAIL)
+                    time.sleep(random.random() * 0.2)
+                    continue
+            except UpdateFinishedTrialError:
+                continue  # closed by another worker meanwhile (it looked dead): next one
+            with Heartbeat(study._storage, trial._trial_id, self.opts.heartbeat):
+                self.run_trial(study, trial, pair)
+            ran += 1
+
+    def run_trial(self, study, trial, pair: tuple[str, str]) -> None:
+        from omegaconf import OmegaConf
+        from optuna.exceptions import UpdateFinishedTrialError
+        from optuna.trial import TrialState
+
+        from crowdexp.compose import compose, to_run_config
+        from crowdexp.train import train
+
+        t0 = time.time()
+        run_dir = self.opts.sweep_dir() / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
+        try:
+            hparams = self.space.hparams(self.space.suggest(trial))
+            overrides = self.trial_overrides(pair, hparams)
+            trial.set_user_attr("hparams", hparams)
+            trial.set_user_attr("overrides", overrides)
+            trial.set_user_attr("run_dir", str(run_dir))
+            cfg = to_run_config(compose(overrides))
+            # a trial starts fresh in its own directory (overwrite: a directory left by a trial
+            # of the same number, e.g. a sweep of this directory with another storage)
+            cfg = dataclasses.replace(
+                cfg, run_dir=str(run_dir), resume=False, overwrite=True, seeds=1
+            )
+            run_dir.mkdir(parents=True, exist_ok=True)
+            OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
+            summary = train(cfg)
+            result = objective_from_metrics(run_dir / "metrics.csv")
+            result["eval_reward"] = summary.get("sampled", {}).get("reward")
+            result["eval_energy"] = summary.get("sampled", {}).get("energy")
+            result["train_time_s"] = summary.get("train_time_s")
+            if not math.isfinite(result["reward"]):
+                raise RuntimeError(f"non-finite reward {result['reward']}")
+            for k, v in result.items():
+                trial.set_user_attr(k, v if v is None or math.isfinite(v) else None)
+        except (KeyboardInterrupt, SystemExit):
+            self._fail(study, trial, "interrupted", "the worker was stopped")
+            raise
+        except Exception as e:  # noqa: BLE001 - a bad trial is a FAIL, the sweep goes on
+            self._fail(study, trial, "error", f"{type(e).__name__}: {_first_line(e)}")
+            return
+        try:
+            study.tell(trial, result["reward"])
+        except UpdateFinishedTrialError:
+            print(f"[{study.study_name}] trial {trial.number} was marked failed meanwhile "
+                  "(heartbeat too old?); its result is lost", flush=True)  # fmt: skip
+            return
+        done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+        print(
+            f"[{study.study_name}] trial {trial.number}: reward {result['reward']:.3f} "
+            f"energy {result['energy']:.2f} ({time.time() - t0:.0f} s; "
+            f"{done}/{self.opts.trials} complete; worker {self.label()})",
+            flush=True,
+        )
+
+    def _fail(self, study, trial, kind: str, reason: str) -> None:
+        from optuna.trial import TrialState
+
+        try:
+            trial.set_user_attr("fail_kind", kind)
+            trial.set_user_attr("fail_reason", reason)
+            study.tell(trial, state=TrialState.FAIL)
+        except Exception:  # noqa: BLE001 - best effort; a dead trial is caught on restart
+            pass
+        print(f"[{study.study_name}] trial {trial.number} failed: {reason}", flush=True)
+
+    def run(self) -> int:
+        """Work through the pairs (starting at pair ``index``); return trials trained."""
+        import optuna
+
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        pairs = self.opts.pair_list()
+        start = self.index if self.opts.worker < 0 else self.opts.worker + self.index
+        order = [pairs[(start + k) % len(pairs)] for k in range(len(pairs))]
+        storage = open_storage(self.opts.storage, self.opts.sweep_dir())
+        previous = _stop_on_sigterm()
+        try:
+            return sum(self.fill(self.open_study(storage, p), p) for p in order)
+        finally:
+            _restore_sigterm(previous)
+
+
+def _stop_on_sigterm():
+    """SIGTERM (cluster schedulers) stops like Ctrl-C, so the running trial is marked failed."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _restore_sigterm(previous) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _worker_process(opts: SweepOptions, space: Space, overrides: list[str], index: int) -> None:
+    import sys
+
+    try:
+        Worker(opts, space, overrides, index).run()
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(2)
+    except (KeyboardInterrupt, SystemExit):
+        sys.exit(130)
