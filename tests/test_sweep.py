@@ -1,6 +1,7 @@
 """The hyperparameter sweep: search space, cap with racing workers, dead workers, storages."""
 
 import csv
+import dataclasses
 import math
 import os
 import pwd
@@ -16,20 +17,25 @@ from pathlib import Path
 
 import optuna
 import pytest
+from omegaconf import OmegaConf
 from optuna.trial import TrialState
 
 from crowdexp.cli import main
 from crowdexp.compose import compose_run
 from crowdexp.errors import ConfigError
+from crowdexp.paths import conf_dir
+from crowdexp.registry import options
 from crowdexp.sweep import (
     BASE_OVERRIDES,
     HOST,
     PID_NS,
     SPACE,
+    SweepOptions,
     build_space,
     fail_dead_trials,
     objective_from_metrics,
     open_storage,
+    parse,
     process_start,
     takes_slot,
 )
@@ -117,6 +123,79 @@ def test_space_options_change_ranges_fix_and_pin():
         build_space({"lrr": "1"}, [])
 
 
+def test_space_options_in_hydra_grammar_drop_add_and_set_fields():
+    space, rest = build_space(
+        ["~space.lr", "+space.vf_coef={key:ppo.vf_coef,kind:float,low:0.1,high:1.0}",
+         "space.epochs.high=20", "space.one_minus_gamma.log=false"],
+        ["ppo.lr=1e-3"],
+    )  # fmt: skip
+    assert "lr" not in space.params and rest == ["ppo.lr=1e-3"]  # not searched: a plain override
+    vf = space.searched["vf_coef"]
+    assert list(space.searched)[-1] == "vf_coef" and (vf.low, vf.high, vf.log) == (0.1, 1.0, False)
+    assert (space.searched["epochs"].low, space.searched["epochs"].high) == (15, 20)
+    assert not space.searched["one_minus_gamma"].log
+    assert space.hparams({"vf_coef": 0.5}) == ["ppo.vf_coef=0.5"]
+    with pytest.raises(ConfigError, match="in the space already"):
+        build_space(["+space.lr={key:ppo.lr,kind:float,low:0.1,high:1.0}"], [])
+    with pytest.raises(ConfigError, match="allowed fields"):
+        build_space(["space.lr.lowest=0.1"], [])
+
+
+def test_pairs_as_a_list_or_a_comma_string_and_literal_paths(tmp_path):
+    forms = ["pairs=[polar_vel:egocentric,cart_vel:*]", "pairs=polar_vel:egocentric,cart_vel:*",
+             "pairs='polar_vel:egocentric,cart_vel:*'"]  # fmt: skip
+    got = [parse([f, f"dir={tmp_path}"])[0].pair_list() for f in forms]
+    want = sorted([("polar_vel", "egocentric"), *[("cart_vel", f) for f in options("frame")]])
+    assert all(g == want for g in got)
+    opts, _, rest = parse([f"dir={tmp_path}/a,b", "storage=/tmp/x?y=z", "scenario=circle6"])
+    assert (opts.dir, opts.storage, rest) == (f"{tmp_path}/a,b", "/tmp/x?y=z", ["scenario=circle6"])
+
+
+def test_a_space_file_of_your_own_is_what_the_sweep_searches(tmp_path, monkeypatch, capsys):
+    conf = tmp_path / "conf"
+    shutil.copytree(conf_dir(), conf)
+    monkeypatch.setenv("CROWDEXP_CONF", str(conf))
+    mine = conf / "sweep" / "mine.yaml"
+    mine.write_text(
+        "lr: {key: ppo.lr, kind: float, low: 1.0e-4, high: 2.0e-4, log: true}\n"
+        "vf_coef: {key: ppo.vf_coef, kind: categorical, choices: [0.25, 0.75]}\n"
+    )
+    assert list(build_space({}, [], "mine")[0].searched) == ["lr", "vf_coef"]
+    assert list(build_space({}, [], str(mine))[0].searched) == ["lr", "vf_coef"]  # by path
+    d = tmp_path / "sweep"
+    args = ["sweep", "pairs=polar_vel:egocentric", "trials=2", "space=mine", f"dir={d}", *TINY]
+    assert main(args) == 0
+    trials = studies(open_storage("", d))["default/polar_vel-egocentric"]
+    done = [t for t in trials if t.state == TrialState.COMPLETE]
+    assert len(done) == 2
+    for t in done:
+        assert set(t.params) == {"lr", "vf_coef"}
+        cfg = OmegaConf.load(Path(t.user_attrs["run_dir"]) / "config.yaml")
+        assert 1e-4 <= cfg.ppo.lr <= 2e-4 and cfg.ppo.vf_coef in (0.25, 0.75)
+        assert cfg.model.activation == compose_run([]).model.activation  # searched no more
+    # an edited file is another space: the study started with the old one refuses it
+    mine.write_text("lr: {key: ppo.lr, kind: float, low: 1.0e-4, high: 3.0e-4, log: true}\n")
+    assert main(args) == 2
+    assert "another search space" in capsys.readouterr().err
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("lr: {key: ppo.lr, kind: floot, low: 1.0e-4, high: 2.0e-4}\n")
+    assert main(["sweep", f"space={bad}", f"dir={d}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "lr.kind" in err and "allowed values" in err
+
+
+def test_sweep_help_lists_the_options(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["sweep", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: crowdexp sweep")
+    for f in dataclasses.fields(SweepOptions):
+        assert f"  {f.name}=" in out
+    assert "conf/sweep/" in out and "space.<name>=[low,high]" in out
+    assert main(["sweep", "trials=3", "-h"]) == 0
+    assert list(tmp_path.iterdir()) == []  # nothing written
+
+
 def test_objective_is_the_mean_over_the_last_five_percent(tmp_path):
     path = tmp_path / "metrics.csv"
     # 40 iterations, reward = iteration: window ceil(0.05 * 40) = 2 rows (38, 39) -> mean 38.5,
@@ -178,6 +257,9 @@ def test_running_trials_of_dead_workers_are_failed_and_free_their_slot(tmp_path)
         (["dynamics=polar_vel"], ["pairs="]),
         (["trials=many"], ["trials"]),
         (["ppo.lrr=1"], ["ppo.lrr", "lr"]),
+        (["space=nope"], ["space", "spec"]),
+        (["space.lr.lowest=1"], ["space.lr.lowest", "allowed fields"]),
+        (["pairs=[polar_vel:egocentric,cart_vel:ego]"], ["frame", "egocentric"]),
     ],
 )
 def test_bad_input_is_one_line(args, words, tmp_path, capsys):
