@@ -56,8 +56,10 @@ def test_presets_hold_only_what_differs_from_their_kind():
     # circle12 is the circle kind's defaults: its YAML names the kind and the preset's label
     assert compose_run(["scenario=circle12"]).scenario == CircleConfig(name="circle12")
     assert compose_run(["scenario=circle"]).scenario == CircleConfig()
-    assert make_scenario("circle6").radius == 3.0 == compose_run(["scenario=circle6"]).scenario.radius
-    assert compose_run(["perception=rays", "perception.n_rays=9"]).perception == RaysConfig(n_rays=9)
+    circle6 = compose_run(["scenario=circle6"]).scenario
+    assert make_scenario("circle6").radius == 3.0 == circle6.radius
+    rays = compose_run(["perception=rays", "perception.n_rays=9"]).perception
+    assert rays == RaysConfig(n_rays=9)
 
 
 @pytest.mark.parametrize(
@@ -153,7 +155,8 @@ def test_a_larger_iteration_count_extends_a_finished_run(tmp_path):
     run = [*TINY, f"run_dir={tmp_path}"]
     train(compose_run([*run, "ppo.iterations=2"]))
     summary = train(compose_run([*run, "ppo.iterations=3", "resume=true"]))
-    assert summary["iterations"] == 3 and [int(r["iteration"]) for r in _rows(tmp_path)] == [0, 1, 2]
+    assert summary["iterations"] == 3
+    assert [int(r["iteration"]) for r in _rows(tmp_path)] == [0, 1, 2]
     with pytest.raises(ConfigError, match="fewer than the 3 iterations"):
         train(compose_run([*run, "ppo.iterations=2", "resume=true"]))
     with pytest.raises(ConfigError, match=r"another config: reward\.c_e"):

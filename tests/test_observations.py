@@ -14,8 +14,8 @@ from crowdexp.sim.observations import (
     FRAMES,
     HybridConfig,
     RaysConfig,
-    perception_names,
     nearest_neighbours,
+    perception_names,
     proprioception,
 )
 from crowdexp.sim.rays import cast_rays

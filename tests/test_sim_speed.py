@@ -13,7 +13,7 @@ import math
 import pytest
 import torch
 
-from crowdexp.sim.dynamics import Dynamics, dynamics_names, _StepwisePlan, make_dynamics
+from crowdexp.sim.dynamics import Dynamics, _StepwisePlan, dynamics_names, make_dynamics
 from crowdexp.sim.env import REACH, CrowdEnv, advance
 from crowdexp.sim.physics import find_candidates, resolve_contacts, static_offsets
 from crowdexp.sim.rays import (

@@ -234,9 +234,7 @@ def train_main(argv: list[str]) -> int:
     _register_resolvers()
     GlobalHydra.instance().clear()
     _EXIT["code"] = 0
-    main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")(
-        _task
-    )
+    main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")(_task)
     saved = sys.argv
     sys.argv = ["crowdexp-train", *flags, *overrides]
     try:

@@ -52,6 +52,7 @@ def help_template() -> str:
     """``crowdexp train --help``: groups with their options, the main keys, the config."""
     comments = field_comments(RunConfig)
     keys = [f"  {k:<17} {v}" for k, v in comments.items() if k not in GROUPS]
+    groups = [f"{g}: {', '.join(group_options(g))}" for g in (*GROUPS, "experiment")]
     text = "\n".join(
         [
             "crowdexp train: train shared-parameter PPO crowds (Hydra application).",
@@ -64,7 +65,7 @@ def help_template() -> str:
             "== Configuration groups ==",
             "Compose your configuration from those groups (group=option)",
             "",
-            "$APP_CONFIG_GROUPS",
+            *groups,
             "",
             "== Main keys (key=value; any key of the config below: ppo.lr=3e-4) ==",
             *keys,
@@ -159,7 +160,22 @@ def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = ()) -> No
                 if not isinstance(value, DictConfig):
                     text = o.get_value_element_as_str()
                     check_value(key, text, fields.get(part, Any))
+                    _check_number(key, text, fields.get(part, Any))
             node = node._get_node(part) if isinstance(node, DictConfig) else None
+
+
+def _check_number(key: str, text: str, field_type) -> None:
+    """An int or float field (of any schema) gets text of its type."""
+    if text.strip().lower() in ("null", "none", "~"):
+        return
+    try:
+        if field_type is int:
+            int(text)
+        elif field_type is float:
+            float(text)
+    except ValueError:
+        what = "an integer" if field_type is int else "a number"
+        raise ConfigError(f"{key}={text!r} is not {what}; allowed: {what}") from None
 
 
 def _keys(cfg: DictConfig, prefix: str = "") -> set[str]:
@@ -351,7 +367,7 @@ def options_help(schema: type, command: str, doc: str = "",
             default = f.default_factory()
         else:
             default = "???"
-        lines.append(f"  {f.name}={_show(default):<22} {comments.get(f.name, '')}".rstrip())
+        lines.append(f"  {f.name + '=' + _show(default):<32} {comments.get(f.name, '')}".rstrip())
     return "\n".join(lines)
 
 

@@ -52,7 +52,7 @@ class RunConfig:
     max_steps: int = 200  # decisions per episode (T_max)
     out_root: str = "outputs/runs"  # run directories go under this
     run_dir: str | None = None  # explicit run directory (single seed); default: derived
-    resume: bool = False  # continue the run in the run directory (a larger ppo.iterations extends it)
+    resume: bool = False  # continue the run in its directory (a larger ppo.iterations extends it)
     overwrite: bool = False  # retrain where a run of this config already lives
     checkpoint_every: int = 25  # iterations between checkpoints
     eval_episodes: int = 4  # evaluation episodes per action mode at the end

@@ -113,8 +113,9 @@ def check_run_dir(cfg, run_dir: Path) -> None:
     """Before anything is written: the run directory can be created, and the run that lives
     there (if any) is this one.
 
-    - A directory holding a run of another config is never reused: ConfigError naming the
-      differing keys (only how it runs, :data:`crowdexp.config.RUNTIME_KEYS`, may differ).
+    - A directory holding a run of another config is not reused: ConfigError naming the
+      differing keys (only how it runs, :data:`crowdexp.config.RUNTIME_KEYS`, may differ),
+      unless ``overwrite=true`` (an explicit retrain in that place).
     - ``resume=true`` continues the run; a larger ``ppo.iterations`` extends it, a smaller one
       than it has trained is refused.
     - ``resume=false`` where a run of this config has results is refused unless
@@ -134,12 +135,12 @@ def check_run_dir(cfg, run_dir: Path) -> None:
     keys = sorted(set(old) | set(new))
     free = {*RUNTIME_KEYS, *EXTENDABLE_KEYS}
     diff = [k for k in keys if k not in free and old.get(k) != new.get(k)]
-    if diff:
+    if diff and not cfg.overwrite:
         shown = ", ".join(f"{k}={new.get(k)!r} (saved: {old.get(k)!r})" for k in diff[:3])
         more = f" and {len(diff) - 3} more keys" if len(diff) > 3 else ""
         raise ConfigError(
             f"{run_dir} holds a run of another config: {shown}{more}; allowed: the saved "
-            "values, or another directory (hydra.run.dir=... or run_dir=...)"
+            "values, another directory (hydra.run.dir=... or run_dir=...), or overwrite=true"
         )
     if not cfg.resume:
         if cfg.overwrite:
