@@ -110,12 +110,11 @@ class RaysPerception(Perception):
 
 
 @dataclass
-class HybridConfig(PerceptionConfig):
-    """Hybrid perception: the K nearest agents, plus rays that see only walls and pillars."""
+class HybridConfig(AgentsConfig):
+    """Hybrid perception: the K nearest agents (pillars only through the rays), plus rays that
+    see only walls and pillars."""
 
     kind: str = "hybrid"
-    k_neighbours: int = 10  # K nearest agents perceived (pillars only through the rays)
-    sight_radius: float = 10.0  # [m]
     n_rays: int = 21  # wall/pillar rays
     half_angle: float = 80.0  # [deg]
     max_dist: float = 16.0  # [m]
