@@ -137,7 +137,7 @@ def test_seed_list_form(tmp_path):
 
 def test_evaluate_a_run_directory(tmp_path, capsys):
     assert main(["train", f"out_root={tmp_path}", *TINY]) == 0
-    run = next(tmp_path.glob("*/*/seed0"))
+    run = next(tmp_path.glob("*/*/seed0-*"))
     capsys.readouterr()
     assert main(["evaluate", str(run), "episodes=1", "trajectory=true"]) == 0
     out = json.loads(capsys.readouterr().out)

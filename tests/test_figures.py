@@ -43,7 +43,7 @@ def write_run(run_dir: Path, scenario="circle12", perception="agents", frame="eg
     """A run directory as crowdexp.train writes it, with made-up metrics: reward rises
     linearly from -5 to -5 + 9 * slope, so its final value (last 5% = last iteration) is known."""
     cfg = RunConfig(scenario=ScenarioConfig(name=scenario, n_agents=SCENARIOS.get(scenario, 12)))
-    cfg.perception.kind, cfg.frame.name, cfg.dynamics.name = perception, frame, dynamics
+    cfg.perception.kind, cfg.frame.kind, cfg.dynamics.kind = perception, frame, dynamics
     cfg.seed = seed
     cfg.reward.c_e, cfg.reward.c_c, cfg.ppo.lr = c_e, c_c, lr
     run_dir.mkdir(parents=True)

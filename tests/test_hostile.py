@@ -305,9 +305,9 @@ EVALUATE = [
             ("empty config", "config.yaml", write("config.yaml", "")),
             ("config is a list", "config.yaml", write("config.yaml", "- 1\n- 2\n")),
             ("truncated config", "config.yaml", drop_config_lines()),
-            (
+            (  # the agents config's keys are not those of a rays config: refused on load
                 "config of other perception",
-                "checkpoint.pt",
+                "perception",
                 edit_config("kind: agents", "kind: rays"),
             ),
             (

@@ -34,8 +34,19 @@ from crowdexp.analysis.reward_model import (
     walk_steps,
 )
 from crowdexp.errors import ConfigError
+from crowdexp.sim.reward import RewardConfig
 
 P = RewardModelParams()
+
+
+def test_the_reward_coefficients_are_the_simulators():
+    # one declaration: the model's coefficients are RewardConfig's fields, defaults and rules
+    assert isinstance(P, RewardConfig)
+    spec = RewardConfig()
+    for key in ("c_g", "c_p", "c_v", "c_e", "c_t", "v_0", "e_s", "e_w"):
+        assert getattr(P, key) == getattr(spec, key), key
+    with pytest.raises(ConfigError, match="c_e"):
+        replace(P, c_e=0.0)  # RewardConfig's own check
 
 
 def test_reward_hand_worked_v1():
@@ -223,7 +234,9 @@ def test_main_bad_key_raises(tmp_path):
     assert "c_v" in str(err.value) and "\n" not in str(err.value)
 
 
-@pytest.mark.parametrize("bad", ["gamma=abc", "gamma=1.5", "d=0", "v_step=-1", "T_max=1.5"])
+@pytest.mark.parametrize(
+    "bad", ["gamma=abc", "gamma=1.5", "d=0", "v_step=-1", "T_max=1.5", "c_e=20", "kind=other"]
+)
 def test_main_bad_value_raises(bad, tmp_path):
     with pytest.raises(ConfigError, match=bad.split("=")[0]):
         main([bad, f"out_dir={tmp_path}", "--no-figures"])
@@ -288,4 +301,13 @@ def test_main_overrides_are_applied(tmp_path, capsys):
     main(["--json", "--no-figures", f"out_dir={tmp_path}", "c_v=0.01", "gamma=0.95"])
     doc = json.loads(capsys.readouterr().out)
     assert doc["params"]["c_v"] == 0.01 and doc["params"]["gamma"] == 0.95
+    assert "json" not in doc["params"]  # what to print is not a parameter of the model
     assert doc["v_opt"] > 1.9  # below the threshold the optimum jumps to the fast end
+
+
+def test_flags_and_keys_agree(tmp_path, capsys):
+    # --json / --no-figures are json=true / figures=false; lists in Hydra's grammar
+    q = ["v_step=0.005", "ce_step=0.05", "d_gamma_step=0.005", f"out_dir={tmp_path}"]
+    assert main(["json=true", "figures=false", "gammas=[0.9,1.0]", *q]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["params"]["gammas"] == [0.9, 1.0] and not list(tmp_path.glob("*.png"))

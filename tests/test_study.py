@@ -48,7 +48,7 @@ def test_presets_expand_to_the_spec_grids(tmp_path):
     assert by_grid["circle12"] == [0, 0.001, 0.005, 0.01, 0.05, 0.1, 0.2]
     assert by_grid["crossway50"][-1] == 20 and len(collision) == (7 + 13) * 8
     cfg = [r for r in collision if r.name == "crossway50/reward.c_c=20/seed3"][0].config()
-    assert (cfg.scenario.name, cfg.frame.name, cfg.dynamics.name) == ("crossway50", "egocentric",
+    assert (cfg.scenario.name, cfg.frame.kind, cfg.dynamics.kind) == ("crossway50", "egocentric",
                                                                       "polar_vel")  # fmt: skip
     assert cfg.reward.c_c == 20 and cfg.seed == 3 and cfg.resume
 
@@ -61,8 +61,27 @@ def test_axis_overrides_restrict_the_grid_and_budget_overrides_reach_every_run()
     assert all("ppo.iterations=3" in r.overrides for r in runs)
     cfg = runs[-1].config()
     assert cfg.ppo.iterations == 3 and cfg.seed == 6 and cfg.scenario.name == "circle12"
-    one = runs_of("collision", "reward.c_c=0.0", grids="circle12")  # 0.0 is the preset's 0
+    one = runs_of("collision", "reward.c_c=0.0", grids=["circle12"])  # 0.0 is the preset's 0
     assert [r.name for r in one][:1] == ["circle12/reward.c_c=0/seed0"] and len(one) == 8
+
+
+def test_options_and_axes_take_hydra_lists(tmp_path, capsys):
+    # grids=[...] (or grids=a,b) picks grids; an axis takes a sweep a,b or a list [a,b]
+    args = ["run", "experiment=collision", "grids=[circle12]", "reward.c_c=[0,0.05]", "seeds=1",
+            "hparams=reference", f"out_root={tmp_path}", "dry_run=true"]  # fmt: skip
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "circle12/reward.c_c=0/seed0" in out and "circle12/reward.c_c=0.05/seed0" in out
+    assert "[collision] 2 runs" in out and "crossway50" not in out
+    args[2:4] = ["grids=circle12", "reward.c_c=0,0.05"]
+    assert main(args) == 0
+    assert capsys.readouterr().out == out
+
+
+def test_study_runs_resume(tmp_path):
+    # a study's runs are resumable by design: train() returns a finished run as it is
+    (run,) = runs_of("collision", "reward.c_c=0", grids=["circle12"], seeds=1)
+    assert run.config().resume
 
 
 def test_best_hyperparameters_of_a_sweep_are_used(tmp_path):
@@ -92,6 +111,9 @@ def test_best_hyperparameters_of_a_sweep_are_used(tmp_path):
         (["experiment=collision", "ppo.lrr=1"], ["ppo.lrr"]),
         (["experiment=collision", "reward.c_c=-1"], ["c_c"]),
         (["experiment=mean_vs_sampling", "ppo.lr=1"], ["filters", "scenario"]),
+        (["experiment=collision", "grids=[circle12,circle99]"], ["grids", "circle99"]),
+        (["experiment=collision", "reward.c_c=[0,x]"], ["reward.c_c"]),
+        (["experiment=collision", "seeds=[1,2]"], ["seeds", "one value"]),
     ],
 )
 def test_bad_input_is_one_line(args, words, tmp_path, capsys):

@@ -112,6 +112,15 @@ def test_fd_rmse_by_hand():
     assert fd_rmse(table)["a"] == pytest.approx(0.282843, abs=1e-6)
 
 
+def test_a_hydra_list_of_policies(tmp_path, capsys):
+    # Hydra's list grammar; the comma spelling of the Makefile reads as the same list
+    out = tmp_path / "v"
+    assert main(["validate", "rimea1", "policy=[orca,social_force]", f"out={out}"]) == 0
+    text = capsys.readouterr().out
+    assert "rimea1: orca:" in text and "rimea1: social_force:" in text
+    assert list(pd.read_csv(out / "rimea1.csv")["policy"]) == ["orca", "social_force"]
+
+
 def test_validate_commands(tmp_path, capsys):
     out = tmp_path / "v"
     assert main(["validate", "fd", "policy=orca", "densities=1", f"out={out}"]) == 0
@@ -124,10 +133,10 @@ def test_validate_commands(tmp_path, capsys):
 
 def test_validate_a_trained_run(tmp_path, capsys):
     assert main(["train", f"out_root={tmp_path}", "dynamics=cart_vel", *TINY]) == 0
-    run = next(tmp_path.glob("*/*/seed0"))
+    run = next(tmp_path.glob("*/*/seed0-*"))
     capsys.readouterr()
     assert main(["validate", "juelich", f"policy={run}", f"out={tmp_path / 'v'}"]) == 0
-    assert "juelich: ppo:seed0:" in capsys.readouterr().out
+    assert f"juelich: ppo:{run.name}:" in capsys.readouterr().out
     # the same policy evaluated in larger crowds than it was trained in (6 agents)
     for extra, n in ((["scenario=circle12"], 12), (["scenario.n_agents=9"], 9)):
         assert main(["evaluate", str(run), "episodes=1", *extra]) == 0
@@ -141,9 +150,12 @@ def test_validate_a_trained_run(tmp_path, capsys):
     "args, words",
     [
         (["nope"], ["check", "allowed values", "fd", "bottleneck"]),
-        (["fd", "density=1"], ["unknown option", "densities"]),
-        (["fd", "densities=1,x"], ["densities", "numbers"]),
+        (["fd", "density=1"], ["unknown key", "density", "densities"]),
+        (["fd", "densities=1,x"], ["densities", "'x'", "number"]),
+        (["fd", "densities=[1,x]"], ["densities", "'x'", "number"]),
         (["fd", "densities=6"], ["densities", "5.4"]),
+        (["fd", "densities=[]"], ["densities", "empty"]),
+        (["fd", "policy=[orca,nowhere]"], ["nowhere", "orca"]),
         (["rimea1", "policy=nowhere"], ["policy", "orca", "run directory"]),
         (["bottleneck", "n_agents=1"], ["n_agents", ">= 2"]),
     ],

@@ -10,8 +10,9 @@ import torch
 from PIL import Image
 
 from crowdexp.errors import ConfigError
+from crowdexp.registry import options
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import PERCEPTIONS, ObservationConfig, nearest_neighbours
+from crowdexp.sim.observations import nearest_neighbours
 from crowdexp.sim.rays import cast_rays
 from crowdexp.sim.scenarios import make_scenario, preset_names
 from crowdexp.sim.world import RADIUS
@@ -29,7 +30,7 @@ from crowdexp.viz.scene import (
 
 def _env(name: str, perception: str = "agents", **kw) -> CrowdEnv:
     scenario = make_scenario(name, **kw) if kw else make_scenario(name)
-    return CrowdEnv(scenario, observation=ObservationConfig(perception=perception), seed=0)
+    return CrowdEnv(scenario, perception=perception, seed=0)
 
 
 def _is_png(path) -> bool:
@@ -45,7 +46,7 @@ def test_show_state_every_preset(preset, tmp_path):
     assert path.stat().st_size > 5_000 and _is_png(path)
 
 
-@pytest.mark.parametrize("perception", PERCEPTIONS)
+@pytest.mark.parametrize("perception", sorted(options("perception")))
 def test_show_state_with_perception_overlay(perception, tmp_path):
     env = _env("random20", perception)
     env.reset(0)
@@ -65,10 +66,10 @@ def test_perceived_rays_match_cast_rays():
     valid[0, 0, agent] = False
     ref = cast_rays(
         s.pos[:, agent : agent + 1], s.heading[:, agent : agent + 1], cfg.n_rays,
-        math.radians(cfg.ray_half_angle), cfg.ray_max_dist, env.segments, s.pos, RADIUS, valid,
+        math.radians(cfg.half_angle), cfg.max_dist, env.segments, s.pos, RADIUS, valid,
     )[0, 0].numpy()  # fmt: skip
     np.testing.assert_allclose(dist, ref, atol=1e-5)
-    np.testing.assert_array_equal(hit, ref < cfg.ray_max_dist)
+    np.testing.assert_array_equal(hit, ref < cfg.max_dist)
     np.testing.assert_allclose(origin, s.pos[0, agent].numpy())
     assert dirs.shape == (cfg.n_rays, 2)
 
@@ -135,10 +136,31 @@ def test_show_main_writes_the_png(tmp_path, capsys):
     assert _is_png(out)
 
 
+def test_show_takes_the_run_configs_keys(tmp_path, monkeypatch, capsys):
+    # the environment is the run config's: its defaults, and any key of it (perception.n_rays)
+    import crowdexp.viz.scene as scene
+
+    seen = {}
+
+    def capture(env, path, env_index=0, agent=None):
+        seen.update(env=env, path=path, agent=agent)
+        return path
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(scene, "show_state", capture)
+    assert show_main(["perception=rays", "perception.n_rays=9", "agent=0"]) == 0
+    env = seen["env"]
+    assert env.observer.ray_params[0] == 9 and env.dynamics.name == "polar_vel"
+    assert env.scenario.n_agents == 12 and env.num_envs == 1 and seen["agent"] == 0
+    assert str(seen["path"]) == "outputs/figures/scene_circle12.png"  # the run default
+
+
 @pytest.mark.parametrize(
     ("args", "words"),
     [
-        (["scenario=circle12", "colour=red"], ["colour", "scenario", "perception", "agent"]),
+        (["scenario=circle12", "colour=red"], ["colour", "scenario", "perception"]),
+        (["agent=-1"], ["agent", "allowed"]),
+        (["out=scene.txt"], ["out", ".png"]),
         (["scenario"], ["key=value"]),
         (["seed=zero"], ["seed"]),
         (["scenario=circle12", "agent=12"], ["agent"]),

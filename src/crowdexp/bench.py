@@ -19,100 +19,97 @@ import platform
 import re
 import statistics
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import ObservationConfig
 from crowdexp.sim.scenarios import make_scenario
+from crowdexp.validation import Int
 
-DEFAULTS = {
-    "what": "sim",  # sim | ppo | baselines | all
-    "scenarios": "circle12,crossway50,corridor50",
-    "batches": "1,16,64,256",
-    "perceptions": "physics,agents,rays,hybrid",
-    "dynamics": "polar_vel",
-    "threads": "1",
-    "device": "cpu",
-    "blocks": "5",
-    "steps": "10",
-    "iterations": "3",
-    "out": "outputs/bench",
-    "quick": "false",
-}
-QUICK = {"batches": "1,64", "blocks": "3", "steps": "5"}
 RAYS_MAX_AGENTS = 2000  # ray perception has no cell lists yet: [B, N, N] disc tests
-
-
-def parse(args: list[str]) -> dict[str, str]:
-    given = {}
-    for a in args:
-        key, sep, value = a.partition("=")
-        if not sep or key not in DEFAULTS:
-            raise ConfigError(f"bench: unknown option {a!r}; allowed keys: {', '.join(DEFAULTS)}")
-        given[key] = value
-    if given.get("quick", "false") not in ("true", "false"):
-        raise ConfigError(f"bench: quick={given['quick']!r}; allowed values: true, false")
-    quick = QUICK if given.get("quick") == "true" else {}
-    opts = {**DEFAULTS, **quick, **given}
-    check_options(opts)
-    return opts
-
-
-PERCEPTIONS = ("physics", "agents", "rays", "hybrid")
 WHATS = ("sim", "ppo", "baselines", "all")
+PHYSICS = "physics"  # the "perception" of physics and rewards only (no observation)
+SCENARIOS = ("circle12", "crossway50", "corridor50")
+PERCEPTIONS = (PHYSICS, "agents", "rays", "hybrid")
 
 
-def check_options(opts: dict[str, str]) -> None:
-    """Every option's type, range and choices, and the memory of the largest cell (ConfigError)."""
-    from crowdexp.errors import check_choice
-    from crowdexp.sim.dynamics import DYNAMICS
-    from crowdexp.sim.scenarios import preset_names
-    from crowdexp.validation import check_writable_dir, memory_limit, parse_int, sim_bytes
+@dataclass
+class BenchOptions:
+    """Options of ``crowdexp bench``."""
 
-    check_choice("bench: what", opts["what"], WHATS)
-    check_choice("bench: dynamics", opts["dynamics"], DYNAMICS)
-    if not re.fullmatch(r"cpu|cuda(:\d+)?", opts["device"]):
-        raise ConfigError(f"bench: device={opts['device']!r}; allowed values: cpu, cuda, cuda:K")
-    if opts["device"] != "cpu" and not torch.cuda.is_available():
-        raise ConfigError(
-            f"bench: device={opts['device']!r} but no CUDA device is available; allowed: cpu"
-        )
-    parse_int("threads", opts["threads"], ge=1, le=1024)
-    parse_int("blocks", opts["blocks"], ge=1, le=10_000)
-    parse_int("steps", opts["steps"], ge=1, le=200)
-    parse_int("iterations", opts["iterations"], ge=1, le=10_000)
-    for s in _items("scenarios", opts["scenarios"]):
-        check_choice("bench: scenarios item", s, preset_names())
-    for p in _items("perceptions", opts["perceptions"]):
-        check_choice("bench: perceptions item", p, PERCEPTIONS)
-    batches = [parse_int("batches item", b, ge=1) for b in _items("batches", opts["batches"])]
-    need = max(sim_bytes(max(batches), make_scenario(s).n_agents, k=10, rays=84)
-               for s in _items("scenarios", opts["scenarios"]))  # fmt: skip
-    if need > memory_limit(opts["device"]):
-        raise ConfigError(
-            f"bench: batches={opts['batches']} needs about {need / 1e9:.1f} GB; allowed: at most "
-            f"{memory_limit(opts['device']) / 1e9:.1f} GB (90 % of {opts['device']} memory)"
-        )
-    check_writable_dir("out", opts["out"])
+    what: str = "sim"  # sim | ppo | baselines | all
+    scenarios: list[str] = field(default_factory=lambda: [*SCENARIOS])  # conf/scenario presets
+    batches: list[int] | None = None  # batch sizes B; null: [1,16,64,256] (quick: [1,64])
+    perceptions: list[str] = field(default_factory=lambda: [*PERCEPTIONS])  # physics: no obs.
+    dynamics: str = "polar_vel"  # action model of the simulator table
+    threads: int = 1  # torch threads
+    device: str = "cpu"  # cpu | cuda | cuda:K
+    blocks: int | None = None  # timed blocks per cell (their median); null: 5 (3 with quick=true)
+    steps: int | None = None  # decisions per timed block; null: 10 (5 with quick=true)
+    iterations: int = 3  # PPO iterations timed (what=ppo), after one warm-up iteration
+    out: str = "outputs/bench"  # CSV files go here (make bench: results/bench)
+    quick: bool = False  # a small table: B in 1, 64; fewer blocks and steps
 
+    RULES: ClassVar = {
+        "batches": Int(ge=1),
+        "threads": Int(ge=1, le=1024),
+        "blocks": Int(ge=1, le=10_000),
+        "steps": Int(ge=1, le=200),
+        "iterations": Int(ge=1, le=10_000),
+    }
+    DEFAULTS: ClassVar = {"batches": [1, 16, 64, 256], "blocks": 5, "steps": 10}
+    QUICK: ClassVar = {"batches": [1, 64], "blocks": 3, "steps": 5}
 
-def _items(key: str, text: str) -> list[str]:
-    items = [x.strip() for x in text.split(",")]
-    if not text.strip() or any(not x for x in items):
-        raise ConfigError(f"bench: {key}={text!r}; allowed: a comma-separated list, e.g. 1,64")
-    return items
+    def __post_init__(self):
+        """Fill what is left null with the defaults (or quick=true's)."""
+        for key, value in (self.QUICK if self.quick else self.DEFAULTS).items():
+            if getattr(self, key) is None:
+                setattr(self, key, value)
+
+    def validate(self) -> None:
+        """Every option's type, range and choices, and the memory of the largest cell."""
+        from crowdexp.command_options import check_list, check_rules
+        from crowdexp.registry import options
+        from crowdexp.sim.scenarios import preset_names
+        from crowdexp.validation import check_writable_dir, memory_limit, sim_bytes
+
+        check_rules(self)
+        check_choice("bench: what", self.what, WHATS)
+        check_choice("bench: dynamics", self.dynamics, options("dynamics"))
+        if not re.fullmatch(r"cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(f"bench: device={self.device!r}; allowed values: cpu, cuda, cuda:K")
+        if self.device != "cpu" and not torch.cuda.is_available():
+            raise ConfigError(
+                f"bench: device={self.device!r} but no CUDA device is available; allowed: cpu"
+            )
+        check_list("scenarios", self.scenarios, "presets, e.g. scenarios=[circle12,crossway50]")
+        check_list("perceptions", self.perceptions, "e.g. perceptions=[physics,agents]")
+        check_list("batches", self.batches, "batch sizes, e.g. batches=[1,64]")
+        for s in self.scenarios:
+            check_choice("bench: scenarios item", s, preset_names())
+        for p in self.perceptions:
+            check_choice("bench: perceptions item", p, [PHYSICS, *options("perception")])
+        need = max(sim_bytes(max(self.batches), make_scenario(s).n_agents, k=10, rays=84)
+                   for s in self.scenarios)  # fmt: skip
+        if need > memory_limit(self.device):
+            raise ConfigError(
+                f"bench: batches={self.batches} needs about {need / 1e9:.1f} GB; allowed: at most "
+                f"{memory_limit(self.device) / 1e9:.1f} GB (90 % of {self.device} memory)"
+            )
+        check_writable_dir("out", self.out)
 
 
 def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, device: str,
                    blocks: int, steps: int) -> tuple[float, float]:  # fmt: skip
     """Median agent-decisions per wall second and per CPU second of ``env.step`` with random
     actions."""
-    obs_cfg = ObservationConfig(perception="agents" if perception == "physics" else perception)
-    env = CrowdEnv(make_scenario(scenario), dynamics, batch, observation=obs_cfg, device=device)
-    if perception == "physics":
+    seen = "agents" if perception == PHYSICS else perception
+    env = CrowdEnv(make_scenario(scenario), dynamics, batch, perception=seen, device=device)
+    if perception == PHYSICS:
         env.observer.observe = lambda s: {}  # physics and rewards only
     env.reset(0)
     g = torch.Generator(device=device).manual_seed(0)
@@ -140,20 +137,19 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def bench_sim(opts: dict[str, str]) -> list[dict]:
+def bench_sim(opts: BenchOptions) -> list[dict]:
     rows = []
-    for scenario in opts["scenarios"].split(","):
+    for scenario in opts.scenarios:
         n_agents = make_scenario(scenario).n_agents
-        for perception in opts["perceptions"].split(","):
+        for perception in opts.perceptions:
             if perception in ("rays", "hybrid") and n_agents > RAYS_MAX_AGENTS:
                 why = f"rays test all [B, N, N] discs; not run above {RAYS_MAX_AGENTS:,} agents"
                 print(f"{scenario:11s} {perception:8s} skipped: {why}")
                 continue
-            for b in (int(x) for x in opts["batches"].split(",")):
+            for b in opts.batches:
                 rate, cpu_rate = sim_throughput(
-                    scenario, b, perception, opts["dynamics"], opts["device"],
-                    int(opts["blocks"]), int(opts["steps"]),
-                )  # fmt: skip
+                    scenario, b, perception, opts.dynamics, opts.device, opts.blocks, opts.steps
+                )
                 row = {"scenario": scenario, "perception": perception, "B": b,
                        "agent_decisions_per_s": round(rate),
                        "agent_decisions_per_cpu_s": round(cpu_rate)}  # fmt: skip
@@ -163,14 +159,14 @@ def bench_sim(opts: dict[str, str]) -> list[dict]:
     return rows
 
 
-def bench_ppo(opts: dict[str, str]) -> list[dict]:
+def bench_ppo(opts: BenchOptions) -> list[dict]:
     """circle12, reference PPO: the update's ms per minibatch and GFLOP/s, rollout s/iteration."""
     from crowdexp.rl.throughput import bench_ppo as run
 
-    return run(opts["device"], int(opts["iterations"]))
+    return run(opts.device, opts.iterations)
 
 
-def bench_baselines(opts: dict[str, str]) -> list[dict]:
+def bench_baselines(opts: BenchOptions) -> list[dict]:
     """ORCA and social force driving the simulator (cart_vel): agent-decisions/s at B=64."""
     from crowdexp.baselines.evaluate import baseline_policy
 
@@ -178,20 +174,20 @@ def bench_baselines(opts: dict[str, str]) -> list[dict]:
     batch = 64
     for scenario in ("circle12", "crossway50"):
         for name in ("orca", "social_force"):
-            env = CrowdEnv(make_scenario(scenario), "cart_vel", batch, device=opts["device"])
+            env = CrowdEnv(make_scenario(scenario), "cart_vel", batch, device=opts.device)
             policy = baseline_policy(name, env)
             obs = env.reset(0)
             for _ in range(3):  # warm-up
                 obs = env.step(policy(obs))[0]
             rates, policy_rates = [], []
-            for _ in range(int(opts["blocks"])):
+            for _ in range(opts.blocks):
                 t_policy, t0 = 0.0, time.perf_counter()
-                for _ in range(int(opts["steps"])):
+                for _ in range(opts.steps):
                     tp = time.perf_counter()
                     action = policy(obs)
                     t_policy += time.perf_counter() - tp
                     obs = env.step(action)[0]
-                n = batch * env.num_agents * int(opts["steps"])
+                n = batch * env.num_agents * opts.steps
                 rates.append(n / (time.perf_counter() - t0))
                 policy_rates.append(n / t_policy)
             rate, alone = round(statistics.median(rates)), round(statistics.median(policy_rates))
@@ -213,15 +209,17 @@ def write(rows: list[dict], path: Path) -> None:
 
 
 def bench_main(args: list[str]) -> int:
-    opts = parse(args)
-    torch.set_num_threads(int(opts["threads"]))
-    out = Path(opts["out"])
+    from crowdexp.command_options import parse_command
+
+    opts = parse_command(BenchOptions, args, "bench")
+    torch.set_num_threads(opts.threads)
+    out, device = Path(opts.out), opts.device.split(":")[0]
     print(f"# {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{opts['threads']} thread(s), device {opts['device']}")  # fmt: skip
-    if opts["what"] in ("sim", "all"):
-        write(bench_sim(opts), out / f"sim_{opts['device'].split(':')[0]}.csv")
-    if opts["what"] in ("ppo", "all"):
-        write(bench_ppo(opts), out / f"ppo_{opts['device'].split(':')[0]}.csv")
-    if opts["what"] in ("baselines", "all"):
-        write(bench_baselines(opts), out / f"baselines_{opts['device'].split(':')[0]}.csv")
+          f"{opts.threads} thread(s), device {opts.device}")  # fmt: skip
+    if opts.what in ("sim", "all"):
+        write(bench_sim(opts), out / f"sim_{device}.csv")
+    if opts.what in ("ppo", "all"):
+        write(bench_ppo(opts), out / f"ppo_{device}.csv")
+    if opts.what in ("baselines", "all"):
+        write(bench_baselines(opts), out / f"baselines_{device}.csv")
     return 0

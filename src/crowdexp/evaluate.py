@@ -7,28 +7,42 @@ policy does not depend on N): ``crowdexp evaluate RUN_DIR scenario=circle30`` or
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from crowdexp.config import RunConfig, build_env, flat_choices
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.lock import RunLock
-from crowdexp.train import evaluate_policy, load_model, model_policy, record_trajectory
 from crowdexp.rundir import load_run_config, save_npz
-from crowdexp.validation import parse_bool, parse_int
+from crowdexp.train import evaluate_policy, load_model, model_policy, record_trajectory
+from crowdexp.validation import Int
 
 BASELINES = ("orca", "social_force")
 
 
-def _options(args: list[str]) -> tuple[dict[str, str], list[str]]:
-    """Split ``episodes=``, ``trajectory=``, ``policy=`` from the other overrides."""
-    own, rest = {}, []
-    for a in args:
-        key = a.split("=", 1)[0]
-        if key in ("episodes", "trajectory", "policy") and "=" in a:
-            own[key] = a.split("=", 1)[1]
-        else:
-            rest.append(a)
-    return own, rest
+@dataclass
+class EvaluateOptions:
+    """Options of ``crowdexp evaluate``; every other ``key=value`` is a run override."""
+
+    run_dir: str = ""  # trained run directory (config.yaml, checkpoint.pt); or policy=
+    policy: str = ""  # a baseline instead of a trained run: orca | social_force
+    episodes: int = 4  # evaluation episodes per action mode (sampled, mean action)
+    trajectory: bool = False  # record one mean-action episode into RUN_DIR/trajectory.npz
+
+    RULES: ClassVar = {"episodes": Int(ge=1, le=1_000_000)}
+
+    def validate(self) -> None:
+        from crowdexp.command_options import check_rules
+
+        check_rules(self)
+        if self.policy:
+            check_choice("policy", self.policy, BASELINES)
+        if bool(self.policy) == bool(self.run_dir):
+            raise ConfigError(
+                "evaluate: allowed: one run directory with episodes=N trajectory=true|false "
+                "[scenario=... max_steps=...], or policy=orca|social_force with run overrides"
+            )
 
 
 def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
@@ -45,8 +59,8 @@ def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
         )
     named = any(o.lstrip("+").startswith("scenario=") for o in overrides)
     base = []
-    if not named and cfg.scenario.name in group_options("scenario"):
-        base = [f"scenario={cfg.scenario.name}"]  # dotted keys change the run's own scenario
+    if not named and cfg.scenario.label() in group_options("scenario"):
+        base = [f"scenario={cfg.scenario.label()}"]  # dotted keys change the run's own scenario
     other = compose_run([*base, *overrides])
     steps = other.max_steps if any(o.startswith("max_steps") for o in overrides) else None
     ppo = replace(cfg.ppo, num_envs=other.ppo.num_envs) if named else cfg.ppo  # preset's envs
@@ -59,7 +73,7 @@ def evaluate_run(
     if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
     cfg = load_run_config(run_dir)
-    trained_in = cfg.scenario.name
+    trained_in = cfg.scenario.label()
     if overrides:
         cfg = _other_scenario(cfg, overrides)
     env = build_env(cfg)
@@ -79,22 +93,14 @@ def evaluate_run(
 
 
 def evaluate_main(args: list[str]) -> dict:
-    own, rest = _options(args)
-    episodes = parse_int("episodes", own.get("episodes", "4"), ge=1, le=1_000_000)
-    trajectory = parse_bool("trajectory", own.get("trajectory", "false"))
-    if "policy" in own:
+    """``crowdexp evaluate RUN_DIR [episodes=4] [trajectory=false] [scenario=... max_steps=...]``
+    or ``crowdexp evaluate policy=orca|social_force [episodes=4] [run overrides]``."""
+    from crowdexp.command_options import parse_command, split_run_overrides
+
+    own, overrides = split_run_overrides(EvaluateOptions, args)
+    opts = parse_command(EvaluateOptions, own, "evaluate", ("run_dir",))
+    if opts.policy:
         from crowdexp.baselines.evaluate import evaluate_baseline
 
-        if own["policy"] not in BASELINES:
-            raise ConfigError(
-                f"policy={own['policy']!r} is not known; allowed values: {', '.join(BASELINES)}"
-            )
-        return evaluate_baseline(own["policy"], rest, episodes)
-    dirs = [a for a in rest if "=" not in a]
-    if len(dirs) != 1:
-        raise ConfigError(
-            "evaluate: allowed: one run directory with episodes=N trajectory=true|false "
-            "[scenario=... max_steps=...], or policy=orca|social_force with run overrides"
-        )
-    overrides = [a for a in rest if "=" in a]
-    return evaluate_run(Path(dirs[0]), episodes, trajectory, overrides)
+        return evaluate_baseline(opts.policy, overrides, opts.episodes)
+    return evaluate_run(Path(opts.run_dir), opts.episodes, opts.trajectory, overrides)

@@ -5,7 +5,8 @@ not a Hydra patch of the run config: a grid is not one run). Its keys:
 
 - ``kind``: ``train`` (train every run of the grids) or ``evaluate`` (re-evaluate trained runs);
 - ``seeds``: seeded runs per grid cell (seeds ``seed``, ``seed + 1``, ..., each its own run);
-- ``out_root``: runs go to ``<out_root>/<preset>/<grid>/<axis values>/seed<k>``;
+- ``out_root``: runs go to ``<out_root>/<preset>/<grid>/<axis values>/seed<k>`` (explicit run
+  directories: a study names its runs by their grid cell, and its committed tables list them);
 - ``hparams``: a sweep directory whose ``best/<dynamics>-<frame>.yaml`` give each pair's
   hyperparameters (the reference ones of ``conf/ppo/reference.yaml`` for a pair without one);
 - ``overrides``: Hydra overrides of every run; ``grids``: ``name -> {overrides, axes}``, where
@@ -15,10 +16,12 @@ not a Hydra patch of the run config: a grid is not one run). Its keys:
 
 Each run is composed with the Hydra compose API from, in order: the pair's best hyperparameters,
 the preset's and the grid's overrides, the cell's axis values, the command line's run overrides,
-``seed=<k>``. On the command line an axis key restricts or replaces that axis
-(``dynamics=polar_vel,cart_vel``), ``grids=`` picks grids, ``seeds=`` the seed count, and any
-other ``key=value`` (``ppo.iterations=3``) is a run override of every run: quick runs of any
-preset need no other file.
+``seed=<k>``, and ``resume=true``: a study's runs are resumable by design (a finished run is
+returned as it is, a partial one continues). On the command line an axis key restricts or
+replaces that axis (Hydra's sweep spelling: ``dynamics=polar_vel,cart_vel``), ``grids=`` picks
+grids, ``seeds=`` the seed count (:class:`StudyOptions`), and any other ``key=value``
+(``ppo.iterations=3``) is a run override of every run: quick runs of any preset need no other
+file.
 
 Runs go through ``joblib.Parallel``: local processes (``loky``) by default, a Dask cluster with
 ``backend=dask scheduler=tcp://host:8786`` (joblib's dask backend on a ``distributed.Client``;
@@ -37,12 +40,13 @@ import math
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.jsonio import dumps
-from crowdexp.sweep import best_overrides, split_options
+from crowdexp.sweep import best_overrides
 from crowdexp.validation import SEED_MAX, Int
 
 KINDS = ("train", "evaluate")
@@ -54,11 +58,12 @@ CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluat
 
 @dataclass
 class StudyOptions:
-    """Options of ``crowdexp run``; every other ``key=value`` is a run override."""
+    """Options of ``crowdexp run``; every other ``key=value`` is a run override (of every run),
+    or restricts an axis of the preset's grids."""
 
     experiment: str = ""  # preset: conf/experiment/<name>.yaml
-    grids: str = ""  # comma-separated grids of the preset to run; empty: all
-    seeds: int = -1  # seeds per grid cell; -1: the preset's
+    grids: list[str] = field(default_factory=list)  # grids of the preset to run; empty: all
+    seeds: int | None = None  # seeds per grid cell; null: the preset's
     seed: int = 0  # first seed
     hparams: str = ""  # sweep directory (best/*.yaml); reference: none; empty: the preset's
     backend: str = "loky"  # joblib backend: loky (local processes) | threading | dask
@@ -66,17 +71,22 @@ class StudyOptions:
     n_jobs: int = -1  # parallel runs for loky/threading (-1: one per core); dask: its workers
     out_root: str = ""  # empty: the preset's
     dry_run: bool = False  # list the runs without running them
-    episodes: int = -1  # evaluate presets: episodes per action mode; -1: the preset's
+    episodes: int | None = None  # evaluate presets: episodes per action mode; null: the preset's
     source: str = ""  # evaluate presets: trained runs to evaluate; empty: the preset's
     results: str = ""  # train presets: the tables of finished runs; empty: the preset's (if any)
 
+    RULES: ClassVar = {
+        "seeds": Int(ge=1, le=10_000),
+        "seed": Int(ge=0, le=SEED_MAX),
+        "n_jobs": Int(ge=1, le=4096, also=(-1,)),
+        "episodes": Int(ge=1, le=1_000_000),
+    }
 
-OPTION_RULES = {
-    "seeds": Int(ge=1, le=10_000, also=(-1,)),
-    "seed": Int(ge=0, le=SEED_MAX),
-    "n_jobs": Int(ge=1, le=4096, also=(-1,)),
-    "episodes": Int(ge=1, le=1_000_000, also=(-1,)),
-}
+    def validate(self) -> None:
+        from crowdexp.command_options import check_rules
+
+        check_rules(self)
+        check_choice("backend", self.backend, BACKENDS)
 
 
 @dataclass(frozen=True)
@@ -93,7 +103,7 @@ class RunSpec:
         from crowdexp.compose import compose_run
 
         cfg = compose_run(list(self.overrides))
-        return dataclasses.replace(cfg, run_dir=self.run_dir, resume=True, seeds=1)
+        return dataclasses.replace(cfg, run_dir=self.run_dir, resume=True, seeds=1)  # resumable
 
 
 # --------------------------------------------------------------------------------------- presets
@@ -107,13 +117,13 @@ def load_preset(name: str) -> dict:
     """The preset ``conf/experiment/<name>.yaml`` as a plain dict (checked)."""
     from omegaconf import OmegaConf
 
-    from crowdexp.compose import check_override, conf_dir
+    from crowdexp.paths import conf_dir
 
     if not name:
         raise ConfigError(
             f"run needs experiment=<name>; allowed values: {', '.join(preset_names())}"
         )
-    check_override(f"experiment={name}")  # unknown name: one line with the allowed ones
+    check_choice("experiment", name, preset_names())  # one line with the allowed ones
     preset = OmegaConf.to_container(OmegaConf.load(conf_dir() / "experiment" / f"{name}.yaml"))
     unknown = sorted(set(preset) - set(PRESET_KEYS))
     if unknown:
@@ -125,6 +135,27 @@ def load_preset(name: str) -> dict:
             f"preset {name}: kind={preset['kind']!r}; allowed values: train, evaluate"
         )
     return preset
+
+
+def _key_values(override: str) -> tuple[str, list[str]]:
+    """The key of an override and its values in Hydra's grammar (``a,b`` sweeps, ``[a,b]``,
+    ``range(...)``, or one value)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    if "=" not in override:
+        raise ConfigError(f"override {override!r} is not of the form key=value")
+    try:
+        o = OverridesParser.create().parse_override(override)
+    except HydraException as e:
+        line = str(e).strip().splitlines()[0]
+        raise ConfigError(f"override {override!r}: {line}; allowed: key=value, key=a,b") from None
+    if o.is_sweep_override():
+        return o.key_or_group, [str(v) for v in o.sweep_string_iterator()]
+    value = o.value()
+    if isinstance(value, list):
+        return o.key_or_group, [str(v) for v in value]
+    return o.key_or_group, [override.split("=", 1)[1].strip()]
 
 
 def _is_axis_override(override: str, grids: dict) -> bool:
@@ -153,33 +184,29 @@ def _dir_part(key: str, value: str) -> str:
 def _pair(overrides: list[str], default: tuple[str, str]) -> tuple[str, str]:
     dynamics, frame = default
     for o in overrides:
-        key, value = o.split("=", 1)
+        key, _, value = o.partition("=")
         key = key.lstrip("+")
-        dynamics = value if key in ("dynamics", "dynamics.name") else dynamics
-        frame = value if key in ("frame", "frame.name") else frame
+        dynamics = value if key in ("dynamics", "dynamics.kind") else dynamics
+        frame = value if key in ("frame", "frame.kind") else frame
     return dynamics, frame
 
 
 def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[RunSpec]:
     """Every run of the preset's (chosen) grids, seeds as separate runs."""
-    from crowdexp.compose import check_override, compose_run
+    from crowdexp.compose import compose_run
 
     grids = {str(k): dict(v or {}) for k, v in (preset.get("grids") or {}).items()}
     if opts.grids:
-        chosen = [g.strip() for g in opts.grids.split(",") if g.strip()]
-        for g in chosen:
+        for g in opts.grids:
             if g not in grids:
                 raise ConfigError(f"grids={g!r} is not known; allowed values: {', '.join(grids)}")
-        grids = {g: grids[g] for g in chosen}
+        grids = {g: grids[g] for g in opts.grids}
     axis_args = [o for o in run_overrides if _is_axis_override(o, grids)]
-    plain = [check_override(o) for o in run_overrides if o not in axis_args]
-    replaced: dict[str, list[str]] = {}
-    for o in axis_args:
-        key, value = o.split("=", 1)
-        replaced[key.lstrip("+")] = [v.strip() for v in value.split(",") if v.strip()]
+    plain = [o for o in run_overrides if o not in axis_args]  # checked when composed below
+    replaced = dict(_key_values(o) for o in axis_args)
     hparams = _hparams_dir(opts, preset)
     default_pair = _pair([], _default_pair())
-    n_seeds = opts.seeds if opts.seeds >= 0 else int(preset.get("seeds", 1))
+    n_seeds = opts.seeds if opts.seeds is not None else int(preset.get("seeds", 1))
     out = out_root(opts, preset)
     base = [str(o) for o in preset.get("overrides") or []]
     runs, missing = [], set()
@@ -188,11 +215,8 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
         for key, values in replaced.items():
             if key in axes:
                 axes[key] = [_canonical(v, axes[key]) for v in values]
-        for key, values in axes.items():
-            for v in values:
-                check_override(f"{key}={v}")
         grid_overrides = [*base, *[str(o) for o in grid.get("overrides") or []]]
-        grid_seeds = int(grid.get("seeds", n_seeds)) if opts.seeds < 0 else n_seeds
+        grid_seeds = int(grid.get("seeds", n_seeds)) if opts.seeds is None else n_seeds
         for values in itertools.product(*axes.values()):
             cell = list(zip(axes, values, strict=True))
             cell_overrides = [*grid_overrides, *[f"{k}={v}" for k, v in cell], *plain]
@@ -210,10 +234,11 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
     if missing:
         print(f"note: no sweep result in {hparams} for {', '.join(sorted(missing))}: "
               "reference hyperparameters for those pairs", flush=True)  # fmt: skip
-    first = {}
+    first = {}  # the first run of each grid, and of each value of an axis
     for r in runs:
-        first.setdefault(r.cell[0], r)
-    for r in first.values():
+        for coordinate in r.cell[:-1]:
+            first.setdefault((r.cell[0], coordinate), r)
+    for r in {id(r): r for r in first.values()}.values():
         compose_run(list(r.overrides))  # fail fast on a bad override, before any run starts
     return _share_duplicates(runs) if len(runs) <= MAX_DEDUPE else runs
 
@@ -246,7 +271,7 @@ def _default_pair() -> tuple[str, str]:
     from crowdexp.compose import compose_run
 
     cfg = compose_run([])
-    return cfg.dynamics.name, cfg.frame.name
+    return cfg.dynamics.kind, cfg.frame.kind
 
 
 def _hparams_dir(opts: StudyOptions, preset: dict) -> Path | None:
@@ -462,17 +487,17 @@ def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> 
 
     filters = {}
     for o in run_overrides:
-        key, value = o.split("=", 1)
+        key, values = _key_values(o)
         if key not in CHOICE_KEYS:
             raise ConfigError(f"{opts.experiment} evaluates trained runs; {key}= is not an "
                               f"option; allowed filters: {', '.join(CHOICE_KEYS)}")  # fmt: skip
-        filters[key] = {v.strip() for v in value.split(",")}
+        filters[key] = set(values)
     root = out_root(opts, preset)
     source = opts.source or str(preset.get("source", ""))
     src = Path(source) if "/" in source or not source else root / source
     if not source or not src.is_dir():
         raise ConfigError(f"no trained runs at {src}; train them first (or give source=<dir>)")
-    episodes = opts.episodes if opts.episodes > 0 else int(preset.get("episodes", 16))
+    episodes = opts.episodes if opts.episodes is not None else int(preset.get("episodes", 16))
     out = root / opts.experiment
     items = []
     for summary_path in sorted(src.rglob("summary.json")):
@@ -510,14 +535,14 @@ def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> 
 
 
 def run_main(args: list[str]) -> int:
-    """``crowdexp run experiment=<preset> [grids=...] [seeds=N] [backend=dask ...] [overrides]``."""
+    """``crowdexp run experiment=<preset> [grids=[...]] [seeds=N] [backend=dask ...]
+    [run overrides]``."""
+    from crowdexp.command_options import parse_command, split_run_overrides
     from crowdexp.validation import check_writable_dir
 
-    opts, _, rest = split_options(args, StudyOptions)
+    own, rest = split_run_overrides(StudyOptions, args)
+    opts = parse_command(StudyOptions, own, "run")
     preset = load_preset(opts.experiment)
-    check_choice("backend", opts.backend, BACKENDS)
-    for key, rule in OPTION_RULES.items():
-        rule.check(key, getattr(opts, key))
     check_writable_dir("out_root", out_root(opts, preset))
     if preset.get("kind", "train") == "evaluate":
         return run_evaluate(opts, preset, rest)

@@ -30,17 +30,20 @@ from pathlib import Path
 import pandas as pd
 import yaml
 
-from crowdexp.train import METRICS
-from crowdexp.sim.dynamics import DYNAMICS
-from crowdexp.sim.observations import FRAMES
+from crowdexp.registry import options
 from crowdexp.sim.reward import RewardConfig
+from crowdexp.train import METRICS
 
 CHOICES = ("scenario", "perception", "frame", "dynamics")  # the design choices of SPEC 9.2
 ID_COLUMNS = ("run_dir", "source", "sweep", "trial", *CHOICES, "seed", "n_agents")
 REWARD_COLUMNS = tuple(f"reward.{k}" for k in asdict(RewardConfig()))
 FINAL_FRACTION = 0.05  # final value of a run: mean over its last 5% iterations (at least one)
 _TRIAL = re.compile(r"trial_(\d+)")
-PAIR_DIRS = {f"{d}-{f}" for d in DYNAMICS for f in FRAMES}  # <sweep>/<dynamics>-<frame>/trial_<n>
+
+
+def pair_dirs() -> set[str]:
+    """Names of the pair folders of a sweep: ``<sweep>/<dynamics>-<frame>/trial_<n>``."""
+    return {f"{d}-{f}" for d in options("dynamics") for f in options("frame")}
 
 
 # ----------------------------------------------------------------------------------- finding
@@ -63,7 +66,7 @@ def find_runs(roots: str | Path | Iterable[str | Path] = ("outputs",)) -> list[P
 def sweep_folder(trial_dir: Path) -> Path:
     """The sweep folder of a ``trial_<n>`` run directory (above its pair folder, if any)."""
     parent = trial_dir.parent
-    return parent.parent if parent.name in PAIR_DIRS else parent
+    return parent.parent if parent.name in pair_dirs() else parent
 
 
 def find_sweeps(roots: str | Path | Iterable[str | Path] = ("outputs",)) -> list[Path]:
@@ -99,10 +102,10 @@ def run_choices(run_dir: str | Path) -> dict:
         "source": "sweep" if trial else "train",
         "sweep": str(sweep_folder(run_dir)) if trial else None,
         "trial": int(trial.group(1)) if trial else None,
-        "scenario": scenario.get("name"),
-        "perception": (cfg.get("perception") or {}).get("kind"),
-        "frame": (cfg.get("frame") or {}).get("name"),
-        "dynamics": (cfg.get("dynamics") or {}).get("name"),
+        "scenario": scenario.get("name") or scenario.get("kind"),  # the preset's label
+        "perception": _kind(cfg.get("perception")),
+        "frame": _kind(cfg.get("frame")),
+        "dynamics": _kind(cfg.get("dynamics")),
         "seed": cfg.get("seed"),
         "n_agents": scenario.get("n_agents"),
     }
@@ -111,6 +114,13 @@ def run_choices(run_dir: str | Path) -> dict:
     out.update(_flat("ppo", cfg.get("ppo")))
     out.update(_flat("model", cfg.get("model")))
     return out
+
+
+def _kind(section: dict | None) -> str | None:
+    """The option a config section names: ``kind`` (run directories before the registry of
+    choices named frame and dynamics by ``name``)."""
+    section = section or {}
+    return section.get("kind") or section.get("name")
 
 
 def load_run(run_dir: str | Path) -> pd.DataFrame:

@@ -16,7 +16,9 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -37,10 +39,11 @@ from crowdexp.analysis.aggregate import (
     write_tables,
 )
 from crowdexp.errors import ConfigError
-from crowdexp.sim.dynamics import DYNAMICS
-from crowdexp.sim.observations import FRAMES, PERCEPTIONS
+from crowdexp.registry import options
+from crowdexp.validation import Int
 
-ORDER = {"perception": list(PERCEPTIONS), "frame": list(FRAMES), "dynamics": list(DYNAMICS)}
+# the registered options of each design choice, in registration order
+ORDER = {key: list(options(key)) for key in ("perception", "frame", "dynamics")}
 LABELS = {
     "reward": "episode reward",
     "energy": "energy per agent (J/kg)",
@@ -369,36 +372,37 @@ def make_figures(
     return results
 
 
-def _options(args: list[str], keys: tuple[str, ...]) -> tuple[dict[str, str], list[str]]:
-    opts, positional = {}, []
-    for arg in args:
-        key, sep, value = arg.partition("=")
-        if not sep:
-            positional.append(arg)
-        elif key in keys:
-            opts[key] = value
-        else:
-            raise ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(keys)}")
-    return opts, positional
+@dataclass
+class FiguresOptions:
+    """Options of ``crowdexp figures``."""
+
+    roots: list[str] | None = None  # run directories are searched under these; null: outputs
+    out: str = "outputs/figures"  # figures go here (make figures: results/figures)
+    tables: str = "outputs/tables"  # runs.parquet and final.csv go here
+
+    def validate(self) -> None:
+        from crowdexp.validation import check_writable_dir
+
+        for root in self.roots or ():  # the default outputs/ may not exist yet
+            if not Path(root).is_dir():
+                raise ConfigError(
+                    f"roots: {root!r} is not a directory; allowed: existing directories"
+                )
+        check_writable_dir("out", self.out)
+        check_writable_dir("tables", self.tables)
 
 
 def figures_main(args: list[str]) -> int:
-    """``crowdexp figures [roots=outputs[,more]] [out=outputs/figures] [tables=outputs/tables]``:
+    """``crowdexp figures [roots=[outputs,more]] [out=outputs/figures] [tables=outputs/tables]``:
     write the tables and every figure; one line per figure (its files, or why it is skipped).
     ``make figures`` passes ``out=results/figures tables=results/tables``."""
-    from crowdexp.validation import check_writable_dir
+    from crowdexp.command_options import parse_command
 
-    opts, positional = _options(args, ("roots", "out", "tables"))
-    if positional:
-        raise ConfigError(f"figures takes key=value arguments only, got {positional[0]!r}")
-    roots = [r for r in opts.get("roots", "outputs").split(",") if r]
-    for root in roots if "roots" in opts else ():
-        if not Path(root).is_dir():
-            raise ConfigError(f"roots: {root!r} is not a directory; allowed: existing directories")
-    out = check_writable_dir("out", opts.get("out", "outputs/figures"))
-    tables_dir = check_writable_dir("tables", opts.get("tables", "outputs/tables"))
+    opts = parse_command(FiguresOptions, args, "figures")
+    roots = opts.roots or ["outputs"]
+    out = Path(opts.out)
     df = collect(roots)
-    tables = write_tables(df, tables_dir)
+    tables = write_tables(df, Path(opts.tables))
     print(f"tables: {', '.join(map(str, tables))} ({len(df)} rows)")
     for name, result in make_figures(roots, out, df).items():
         text = f"skipped: {result}" if isinstance(result, str) else ", ".join(map(str, result))
@@ -436,24 +440,42 @@ def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,
     ]
 
 
+@dataclass
+class RenderOptions:
+    """Options of ``crowdexp render``."""
+
+    run_dirs: list[str] = field(default_factory=list)  # run directories (positional)
+    episodes: int = 1  # evaluation episodes when trajectory.npz is recorded again
+    rebuild: bool = False  # record trajectory.npz again from checkpoint.pt
+    fps: int = 12  # frames per second of the GIF
+    stride: int = 2  # every stride-th decision is a GIF frame
+
+    RULES: ClassVar = {
+        "episodes": Int(ge=1, le=10_000),
+        "fps": Int(ge=1, le=100),
+        "stride": Int(ge=1, le=10_000),
+    }
+
+    def validate(self) -> None:
+        from crowdexp.command_options import check_rules
+
+        check_rules(self)
+        if not self.run_dirs:
+            raise ConfigError("render takes at least one run directory")
+        for run_dir in self.run_dirs:
+            if not Path(run_dir).is_dir():
+                raise ConfigError(f"{run_dir} is not a run directory (no such directory)")
+
+
 def render_main(args: list[str]) -> int:
     """``crowdexp render RUN_DIR [RUN_DIR ...] [episodes=1] [rebuild=false] [fps=12]
     [stride=2]``: trajectory.png and trajectory.gif of each run's evaluation episode."""
+    from crowdexp.command_options import parse_command
     from crowdexp.lock import RunLock
-    from crowdexp.validation import parse_bool, parse_int
 
-    opts, dirs = _options(args, ("episodes", "rebuild", "fps", "stride"))
-    if not dirs:
-        raise ConfigError("render takes at least one run directory")
-    rebuild = parse_bool("rebuild", opts.get("rebuild", "false"))
-    episodes = parse_int("episodes", opts.get("episodes", "1"), ge=1, le=10_000)
-    fps = parse_int("fps", opts.get("fps", "12"), ge=1, le=100)
-    stride = parse_int("stride", opts.get("stride", "2"), ge=1, le=10_000)
-    for run_dir in dirs:
-        if not Path(run_dir).is_dir():
-            raise ConfigError(f"{run_dir} is not a run directory (no such directory)")
-    for run_dir in dirs:
+    opts = parse_command(RenderOptions, args, "render", ("run_dirs",))
+    for run_dir in opts.run_dirs:
         with RunLock(run_dir, "rendering"):
-            paths = render_run(run_dir, episodes, rebuild, fps, stride)
+            paths = render_run(run_dir, opts.episodes, opts.rebuild, opts.fps, opts.stride)
         print(", ".join(map(str, paths)))
     return 0

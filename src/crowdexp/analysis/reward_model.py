@@ -33,39 +33,42 @@ with T = min(T_max, ceil(d / (v dt))). Interpretations made here:
   "v* == v_max" would give 0. v* therefore counts as "at v_max" when it needs at most
   vmax_band_steps (default 1) more steps than v_max does; vmax_band_steps=0 is the literal test.
   It is None in the JSON when no c_v in 0..cv_max qualifies.
+- The reward coefficients are the simulator's: :class:`RewardModelParams` is a
+  :class:`~crowdexp.sim.reward.RewardConfig` (same names, defaults, checks and rules as
+  ``reward.<key>`` of a run, written here without the ``reward.`` prefix: ``c_v=0.5``) plus the
+  model's own parameters. ``c_c`` (contacts) does not enter the one-agent model, and the model
+  computes both the comfort form and the energy form whatever ``energy`` says.
 """
 
 from __future__ import annotations
 
 import math
 import sys
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
-from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.jsonio import dumps
+from crowdexp.sim.reward import RewardConfig
+from crowdexp.validation import RULES, Float, Int
 
 _EPS = 1e-9
+GRID_MAX = 1e5  # points of any one grid (speeds, c_e, c_v, gamma) or steps T_max
+REWARD_KEYS = ("c_g", "c_p", "c_v", "c_e", "c_c", "c_t", "v_0", "e_s", "e_w")  # of RewardConfig
 
 
 @dataclass
-class RewardModelParams:
-    c_g: float = 10.0  # goal reward, paid once on arrival (discounted by gamma^T)
-    c_p: float = 1.0  # progress reward per metre walked
-    c_v: float = 0.75  # comfort-speed penalty weight
-    c_e: float = 1.0  # comfort-speed penalty exponent
-    c_t: float = 0.005  # urgency penalty per step
-    v_0: float = 1.33  # comfortable speed, m/s
+class RewardModelParams(RewardConfig):
+    """The SPEC reward's coefficients (inherited from RewardConfig: c_g, c_p, c_v, c_e, c_c,
+    c_t, v_0, energy, e_s, e_w) and the parameters of the one-agent model and its figures."""
+
     gamma: float = 0.99  # discount factor, in (0, 1]
     T_max: int = 200  # episode length, steps
     d: float = 8.0  # distance to the goal, m
     dt: float = 1.0 / 12.0  # decision interval, s
-    e_s: float = 2.23  # standing energy rate, J/(kg s)
-    e_w: float = 1.26  # walking energy coefficient, J s/(kg m^2)
     v_min: float = 0.001  # slowest speed of the grid, m/s (> 0)
     v_max: float = 2.0  # fastest speed of the grid, m/s
     v_step: float = 0.001  # speed grid step (or finer), m/s
@@ -87,6 +90,46 @@ class RewardModelParams:
     d_gamma_step: float = 0.0005  # gamma step (or finer) of that curve
     out_dir: str = "outputs/figures"  # figures, CSV data, reward_model.json (make: results/)
 
+    RULES: ClassVar = {
+        **{k: RULES[f"reward.{k}"] for k in REWARD_KEYS},  # a run's rules of reward.<key>
+        "gamma": Float(gt=0, le=1),
+        "T_max": Int(ge=1, le=int(GRID_MAX)),
+        "d": Float(gt=0),
+        "dt": Float(gt=0),
+        "v_min": Float(gt=0),
+        "v_max": Float(gt=0),
+        "v_step": Float(gt=0),
+        "ce_min": Float(gt=0),
+        "ce_max": Float(gt=0),
+        "ce_step": Float(gt=0),
+        "window_min": Float(),
+        "window_max": Float(),
+        "cv_max": Float(gt=0),
+        "cv_step": Float(gt=0),
+        "vmax_band_steps": Int(ge=0),
+        "cv_plot_max": Float(gt=0),
+        "ce_values": Float(gt=0),
+        "gammas": Float(gt=0, le=1),
+        "ce_gamma_panel": Float(gt=0),
+        "gamma_tol": Float(gt=0, lt=0.1),
+        "d_gamma_min": Float(gt=0, lt=1),
+        "d_gamma_step": Float(gt=0),
+    }
+
+    def validate(self) -> None:
+        validate(self)
+
+
+@dataclass
+class RewardModelOptions(RewardModelParams):
+    """Options of ``crowdexp analyze reward-model``: the model's parameters and what to print."""
+
+    json: bool = False  # print reward_model.json (also: --json)
+    figures: bool = True  # write the PNG figures (--no-figures: false)
+
+
+FLAGS = {"--json": "json=true", "--no-figures": "figures=false"}
+
 
 HEADLINE_KEYS = (
     "ce_opt",
@@ -99,7 +142,6 @@ HEADLINE_KEYS = (
     "energy_goal_progress_reward_opt_v",  # (d) variant with goal and progress terms, at gamma
 )
 ENERGY_TERMS = ("T+1", "T")
-GRID_MAX = 1e5  # points of any one grid (speeds, c_e, c_v, gamma) or steps T_max
 
 
 def _grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -432,7 +474,8 @@ def write_json(
     """Write reward_model.json (headline numbers, the CSV file of each figure's curves, the
     parameters) as strict JSON (nan -> null); return its path and text."""
     files = {k: Path(x).name for k, x in (data_files or {}).items()}
-    text = dumps({**head, "data_files": files, "params": asdict(p)}, indent=2)
+    params = {f.name: getattr(p, f.name) for f in fields(RewardModelParams)}
+    text = dumps({**head, "data_files": files, "params": params}, indent=2)
     path = Path(p.out_dir) / "reward_model.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text + "\n")
@@ -440,36 +483,19 @@ def write_json(
 
 
 def validate(p: RewardModelParams) -> None:
-    checks = [
-        ("gamma", 0 < p.gamma <= 1, "in (0, 1]"),
-        ("d", p.d > 0, "> 0"),
-        ("dt", p.dt > 0, "> 0"),
-        ("T_max", p.T_max >= 1, ">= 1"),
-        ("c_e", p.c_e > 0, "> 0"),
-        ("v_min", 0 < p.v_min < p.v_max, "in (0, v_max)"),
-        ("v_step", p.v_step > 0, "> 0"),
-        ("ce_step", p.ce_step > 0, "> 0"),
-        ("ce_min", 0 < p.ce_min <= p.ce_max, "in (0, ce_max]"),
-        ("cv_step", p.cv_step > 0, "> 0"),
-        ("cv_max", p.cv_max > 0, "> 0"),
-        ("cv_plot_max", p.cv_plot_max > 0, "> 0"),
-        ("vmax_band_steps", p.vmax_band_steps >= 0, ">= 0"),
-        ("window_min", p.window_min < p.window_max, "< window_max"),
-        ("gammas", all(0 < g <= 1 for g in p.gammas), "all in (0, 1]"),
-        ("ce_values", all(c > 0 for c in p.ce_values), "all > 0"),
-        ("ce_gamma_panel", p.ce_gamma_panel > 0, "> 0"),
-        ("gamma_tol", 0 < p.gamma_tol < 0.1, "in (0, 0.1)"),
-        ("d_gamma_min", 0 < p.d_gamma_min < 1, "in (0, 1)"),
-        ("d_gamma_step", p.d_gamma_step > 0, "> 0"),
-    ]
+    """Every number against :attr:`RewardModelParams.RULES`, then what involves several."""
+    from crowdexp.command_options import check_list, check_rules
+
+    check_rules(p)
     check_choice("energy_terms", p.energy_terms, ENERGY_TERMS)
-    for f in fields(p):  # NaN and inf first: every comparison below is False for NaN
-        values = getattr(p, f.name)
-        for x in values if isinstance(values, list) else [values]:
-            if isinstance(x, float) and not math.isfinite(x):
-                raise ConfigError(f"{f.name}={values!r} is not finite; allowed: finite numbers")
-    if not p.gammas or not p.ce_values:
-        raise ConfigError("gammas and ce_values must be non-empty lists; allowed: e.g. [0.9,1.0]")
+    check_choice("kind", p.kind, ["spec"])  # the model is the SPEC reward's
+    check_list("gammas", p.gammas, "e.g. gammas=[0.9,1.0]")
+    check_list("ce_values", p.ce_values, "e.g. ce_values=[1.0,2.0]")
+    checks = [
+        ("v_min", p.v_min < p.v_max, "in (0, v_max)"),
+        ("ce_min", p.ce_min <= p.ce_max, "in (0, ce_max]"),
+        ("window_min", p.window_min < p.window_max, "< window_max"),
+    ]
     for key, ok, rule in checks:
         if not ok:
             raise ConfigError(f"{key}={getattr(p, key)!r} is out of range; allowed: {rule}")
@@ -489,27 +515,10 @@ def validate(p: RewardModelParams) -> None:
 
 
 def parse_params(overrides: list[str]) -> RewardModelParams:
-    """key=value overrides -> validated RewardModelParams (ConfigError on any problem)."""
-    allowed = [f.name for f in fields(RewardModelParams)]
-    for item in overrides:
-        key = item.split("=", 1)[0]
-        if "=" not in item or key not in allowed:
-            raise ConfigError(
-                f"unknown override {item!r} (key {key!r}); allowed keys: {', '.join(allowed)}"
-            )
-    try:
-        cfg = OmegaConf.merge(
-            OmegaConf.structured(RewardModelParams), OmegaConf.from_dotlist(overrides)
-        )
-        p = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None) or "?"
-        msg = str(e).splitlines()[0]
-        raise ConfigError(
-            f"bad value for {key}: {msg}; allowed keys: {', '.join(allowed)}"
-        ) from None
-    validate(p)
-    return p
+    """key=value overrides (Hydra's grammar) -> validated RewardModelParams (ConfigError)."""
+    from crowdexp.command_options import parse_command
+
+    return parse_command(RewardModelParams, overrides, "analyze reward-model")
 
 
 def main(args: list[str]) -> int:
@@ -517,22 +526,18 @@ def main(args: list[str]) -> int:
 
     Always writes reward_model.json and the CSV curves; the PNG figures unless --no-figures.
     """
-    flags = {a for a in args if a.startswith("--")}
-    unknown = flags - {"--json", "--no-figures"}
-    if unknown:
-        raise ConfigError(
-            f"unknown flag {sorted(unknown)[0]!r}; allowed flags: --json, --no-figures"
-        )
-    p = parse_params([a for a in args if not a.startswith("--")])
+    from crowdexp.command_options import parse_command
     from crowdexp.validation import check_writable_dir
 
+    args = [FLAGS.get(a, a) for a in args]
+    p = parse_command(RewardModelOptions, args, "analyze reward-model")
     check_writable_dir("out_dir", p.out_dir)
     head = headline(p)
     data = figure_data(p)
     csvs = write_data(p, data)
-    figs = [] if "--no-figures" in flags else make_figures(p, data)
+    figs = make_figures(p, data) if p.figures else []
     path, text = write_json(p, head, csvs)
-    if "--json" in flags:
+    if p.json:
         print(text)
     else:
         nums = ", ".join(f"{k}={head[k]:.4g}" for k in HEADLINE_KEYS)

@@ -17,6 +17,7 @@ No training and no ``outputs/`` are needed.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -181,16 +182,21 @@ def study_figures(results: Path, out: Path) -> list[Path]:
     return [*written, out / "findings.md"]
 
 
+@dataclass
+class StudyFiguresOptions:
+    """Options of ``crowdexp analyze study``."""
+
+    results: str = "results/study_small"  # the preset's tables (final.csv, curves.parquet)
+    out: str = ""  # figures and findings.md go here; empty: <results>/figures
+
+
 def study_main(args: list[str]) -> int:
     """``crowdexp analyze study [results=results/study_small] [out=<results>/figures]``."""
-    opts = {"results": "results/study_small", "out": ""}
-    for a in args:
-        key, sep, value = a.partition("=")
-        if not sep or key not in opts:
-            raise ConfigError(f"analyze study: unknown option {a!r}; allowed keys: results, out")
-        opts[key] = value
-    results = Path(opts["results"])
-    out = Path(opts["out"]) if opts["out"] else results / "figures"
+    from crowdexp.command_options import parse_command
+
+    opts = parse_command(StudyFiguresOptions, args, "analyze study")
+    results = Path(opts.results)
+    out = Path(opts.out) if opts.out else results / "figures"
     for path in study_figures(results, out):
         print(f"wrote {path}")
     return 0

@@ -1,10 +1,12 @@
 """``crowdexp validate``: pedestrian-science checks of trained policies and of the baselines.
 
-    crowdexp validate fd policy=orca,social_force,RUN_DIR [densities=0.5,1,2,3,4]
+    crowdexp validate fd policy=[orca,social_force,RUN_DIR] [densities=[0.5,1,2,3,4]]
     crowdexp validate rimea1 policy=...        # one walker, 2 m x 40 m: 26-34 s
     crowdexp validate juelich policy=...       # 10 m at 1 m/s in 10 s, also rotated by 45 deg
-    crowdexp validate bottleneck policy=... [widths=0.8,1.0,1.2,1.6,2.0,2.4] [n_agents=100]
+    crowdexp validate bottleneck policy=... [widths=[0.8,1.0,1.2,1.6,2.0,2.4]] [n_agents=100]
     crowdexp validate all policy=...           # the four in a row
+
+(Lists may also be written ``policy=orca,social_force`` or, for one item, ``policy=orca``.)
 
 A policy is ``orca``, ``social_force`` (driving ``cart_vel``, walking at 1.33 m/s when free; the
 Juelich check asks them for 1 m/s; ``speed_sd=0.26`` gives the fundamental diagram's and the
@@ -18,7 +20,9 @@ under ``out`` (default ``outputs/validation``) and prints one line per policy. M
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pandas as pd
@@ -30,23 +34,14 @@ from crowdexp.analysis.pedestrian import (
     density_speed,
     weidmann_speed,
 )
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.sim.record import record_episode
 from crowdexp.sim.validation_scenarios import MAX_DENSITY, Bottleneck, FlowCorridor, walker_corridor
 from crowdexp.sim.world import DT
+from crowdexp.validation import SEED_MAX, Float, Int
 
 CHECKS = ("fd", "rimea1", "juelich", "bottleneck", "all")
 BASELINES = ("orca", "social_force")
-DEFAULTS = {
-    "policy": "orca,social_force",
-    "densities": "0.5,1,2,3,4",
-    "widths": "0.8,1.0,1.2,1.6,2.0,2.4",
-    "n_agents": "100",
-    "speed_sd": "0",
-    "seed": "0",
-    "out": "outputs/validation",
-    "threads": "1",
-}
 # fundamental diagram: corridor 3 m x 30 m fill, measured in x in [-2, 2] over t in [2, 8] s
 FD_WIDTH, FD_FILL, FD_AREA_X, FD_WINDOW = 3.0, 30.0, (-2.0, 2.0), (2.0, 8.0)
 RIMEA1 = {"length": 40.0, "width": 2.0, "speed": 1.33, "range": (26.0, 34.0)}
@@ -90,14 +85,13 @@ def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
             speed = draw.clamp(0.5, 1.9)
         policy = baseline_policy(spec, env, speed)
     else:
-        from crowdexp.config import observation_config
-        from crowdexp.train import load_model, model_policy
         from crowdexp.rundir import load_run_config
+        from crowdexp.train import load_model, model_policy
 
         cfg = load_run_config(Path(spec))
         env = CrowdEnv(
-            scenario, cfg.dynamics.name, 1, reward=cfg.reward,
-            observation=observation_config(cfg), max_steps=max_steps, seed=seed,
+            scenario, cfg.dynamics.kind, 1, reward=cfg.reward, perception=cfg.perception,
+            frame=cfg.frame.kind, max_steps=max_steps, seed=seed,
         )  # fmt: skip
         policy = model_policy(load_model(Path(spec), cfg, env), "mean")
     return record_episode(env, policy, seed)
@@ -271,62 +265,59 @@ def _write(table: pd.DataFrame, path: Path) -> Path:
 
 
 # ---------------------------------------------------------------------------------------- CLI
-def _numbers(key: str, text: str, low: float, high: float) -> list[float]:
-    try:
-        values = [float(x) for x in text.split(",") if x]
-    except ValueError:
-        raise ConfigError(f"{key}={text!r} must be comma-separated numbers") from None
-    if not values or any(not low < v < high for v in values):
-        raise ConfigError(f"{key}={text!r}: every value must lie in ({low:g}, {high:g})")
-    return values
+@dataclass
+class ValidateOptions:
+    """Options of ``crowdexp validate``."""
 
+    check: str = ""  # fd | rimea1 | juelich | bottleneck | all (positional)
+    policy: list[str] = field(default_factory=lambda: [*BASELINES])  # baselines, run directories
+    densities: list[float] = field(default_factory=lambda: [0.5, 1, 2, 3, 4])  # fd [1/m^2]
+    widths: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2, 1.6, 2.0, 2.4])  # [m]
+    n_agents: int = 100  # bottleneck: agents in the room
+    speed_sd: float = 0.0  # fd, bottleneck: sd of the baselines' desired speeds [m/s]
+    seed: int = 0  # layout seed
+    out: str = "outputs/validation"  # CSV files and figures go here
+    threads: int = 1  # torch threads
 
-def _int(key: str, text: str, low: int) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise ConfigError(f"{key}={text!r} must be an integer") from None
-    if value < low:
-        raise ConfigError(f"{key}={value} must be >= {low}")
-    return value
+    RULES: ClassVar = {
+        "densities": Float(gt=0, lt=MAX_DENSITY),
+        "widths": Float(gt=0.4, lt=19.0),
+        "n_agents": Int(ge=2),
+        "speed_sd": Float(ge=0, lt=1),
+        "seed": Int(ge=0, le=SEED_MAX),
+        "threads": Int(ge=1, le=1024),
+    }
 
+    def validate(self) -> None:
+        from crowdexp.command_options import check_list, check_rules
+        from crowdexp.validation import check_writable_dir
 
-def parse(args: list[str]) -> tuple[str, dict[str, str]]:
-    if not args or args[0] not in CHECKS:
-        got = args[0] if args else ""
-        raise ConfigError(f"validate: check={got!r} is not known; allowed values: "
-                          f"{', '.join(CHECKS)}")  # fmt: skip
-    opts = dict(DEFAULTS)
-    for a in args[1:]:
-        key, sep, value = a.partition("=")
-        if not sep or key not in DEFAULTS:
-            keys = ", ".join(DEFAULTS)
-            raise ConfigError(f"validate: unknown option {a!r}; allowed keys: {keys}")
-        opts[key] = value
-    return args[0], opts
+        check_choice("validate: check", self.check, CHECKS)
+        check_rules(self)
+        allowed = f"{', '.join(BASELINES)}, or run directories, e.g. policy=[orca,RUN_DIR]"
+        check_list("policy", self.policy, allowed)
+        check_list("densities", self.densities, "densities, e.g. densities=[0.5,1,2]")
+        check_list("widths", self.widths, "widths, e.g. widths=[0.8,1.2]")
+        for spec in self.policy:
+            check_policy(spec)
+        check_writable_dir("out", self.out)
 
 
 def validate_main(args: list[str]) -> int:
-    check, opts = parse(args)
-    policies = [check_policy(p) for p in opts["policy"].split(",") if p]
-    if not policies:
-        raise ConfigError(f"policy={opts['policy']!r}; allowed values: {', '.join(BASELINES)}, "
-                          "or a run directory")  # fmt: skip
-    seed = _int("seed", opts["seed"], 0)
-    torch.set_num_threads(_int("threads", opts["threads"], 1))
-    densities = _numbers("densities", opts["densities"], 0.0, MAX_DENSITY)
-    widths = _numbers("widths", opts["widths"], 0.4, 19.0)
-    n_agents = _int("n_agents", opts["n_agents"], 2)
-    speed_sd = _numbers("speed_sd", opts["speed_sd"], -1e-9, 1.0)[0]
-    out = Path(opts["out"])
-    chosen = ("fd", "rimea1", "juelich", "bottleneck") if check == "all" else (check,)
+    """``crowdexp validate CHECK [policy=[...]] [densities=[...]] ...`` (module docstring)."""
+    from crowdexp.command_options import parse_command
+
+    opts = parse_command(ValidateOptions, args, "validate", ("check",))
+    policies, seed, speed_sd, out = opts.policy, opts.seed, opts.speed_sd, Path(opts.out)
+    torch.set_num_threads(opts.threads)
+    chosen = ("fd", "rimea1", "juelich", "bottleneck") if opts.check == "all" else (opts.check,)
 
     def log(line: str) -> None:
         print(f"  {line}", flush=True)
 
     for name in chosen:
         if name == "fd":
-            table = fundamental_diagram(policies, densities, seed, log, speed_sd)
+            table = fundamental_diagram(policies, opts.densities, seed, log, speed_sd)
             print(f"wrote {_write(table, out / 'fd.csv')} and {plot_fd(table, out / 'fd.png')}")
             for p, e in fd_rmse(table).items():
                 print(f"fd RMSE to Weidmann: {p}: {e:.3f} m/s")
@@ -338,7 +329,7 @@ def validate_main(args: list[str]) -> int:
                 verdict = "pass" if part["passed"].all() else "FAIL"
                 print(f"{name}: {p}: {times}: {verdict}")
         else:
-            table = bottleneck(policies, widths, n_agents, seed, log, speed_sd)
+            table = bottleneck(policies, opts.widths, opts.n_agents, seed, log, speed_sd)
             plot = plot_bottleneck(table, out / "bottleneck.png")
             print(f"wrote {_write(table, out / 'bottleneck.csv')} and {plot}")
             for p, f in bottleneck_fit(table).items():

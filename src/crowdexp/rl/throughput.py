@@ -84,7 +84,7 @@ def bench_ppo(device: str = "cpu", iterations: int = 3) -> list[dict]:
         k_slots = env.observation_shapes.get("neighbours", (1,))[0]
         flop_per_mb = 6 * model_macs_per_sample(model, k_slots) * full.minibatch_size
         rows.append({
-            "scenario": cfg.scenario.name, "path": path, "threads": torch.get_num_threads(),
+            "scenario": cfg.scenario.label(), "path": path, "threads": torch.get_num_threads(),
             "samples_per_iteration": n,
             "ms_per_2048_minibatch": round(ms_per_mb, 1),
             "effective_gflops": round(flop_per_mb / ms_per_mb / 1e6, 1),

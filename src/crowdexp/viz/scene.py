@@ -10,7 +10,9 @@ goal region is ``goal_half - RADIUS``, the region of SPEC section 2.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -26,6 +28,7 @@ from crowdexp.errors import ConfigError
 from crowdexp.sim.rays import ray_directions
 from crowdexp.sim.record import record_episode  # noqa: F401  (re-exported)
 from crowdexp.sim.world import ARENA_HALF, RADIUS
+from crowdexp.validation import Int
 
 WALL, BLOCK, PILLAR = "0.15", "0.62", "0.3"  # greys
 HIT, MISS, SEEN = "tab:red", "tab:blue", "darkorange"
@@ -141,7 +144,7 @@ def perceived_rays(env, agent: int, env_index: int = 0):
     """
     obs = env.observer
     if not obs.uses_rays:
-        raise ValueError(f"perception {obs.cfg.perception!r} casts no rays")
+        raise ValueError(f"perception {perception_name(env)!r} casts no rays")
     if obs.history is None:
         raise RuntimeError("call env.reset() first")
     n_rays, half_angle, max_dist, _ = obs.ray_params
@@ -159,17 +162,17 @@ def perceived_neighbours(env, agent: int, env_index: int = 0) -> np.ndarray:
     agents (and pillars, in ``agents`` mode) within the sight radius. Returns indices into
     ``cat([pos, pillars])`` of that environment: ``< N`` an agent, ``>= N`` a pillar.
     """
-    cfg, s, b = env.observer.cfg, env.state, env_index
+    p, s, b = env.observer.perception, env.state, env_index
     if not env.observer.uses_agents:
-        raise ValueError(f"perception {cfg.perception!r} perceives no agents")
-    pillars = s.pillars[b] if cfg.perception == "agents" else s.pillars[b, :0]
+        raise ValueError(f"perception {perception_name(env)!r} perceives no agents")
+    pillars = s.pillars[b] if p.pillars_as_neighbours else s.pillars[b, :0]
     bodies = torch.cat([s.pos[b], pillars], 0)  # [M, 2]
     live = torch.cat([~s.done[b], torch.ones(len(pillars), dtype=torch.bool)], 0)
     dist = (bodies - s.pos[b, agent]).norm(dim=-1)
-    ok = live & (dist <= cfg.sight_radius)
+    ok = live & (dist <= p.sight_radius)
     ok[agent] = False
     order = torch.argsort(torch.where(ok, dist, math.inf), stable=True)
-    return order[: min(cfg.k_neighbours, int(ok.sum()))].numpy()
+    return order[: min(p.k_neighbours, int(ok.sum()))].numpy()
 
 
 def draw_perception(ax: Axes, env, agent: int, env_index: int = 0) -> None:
@@ -191,17 +194,23 @@ def draw_perception(ax: Axes, env, agent: int, env_index: int = 0) -> None:
         seen = _np(bodies[torch.as_tensor(perceived_neighbours(env, agent, env_index))])
         for p in seen.reshape(-1, 2):
             ax.add_patch(Circle(p, RADIUS + 0.15, fill=False, edgecolor=SEEN, lw=1.6, zorder=5))
-        sight = env.observer.cfg.sight_radius
+        sight = env.observer.perception.sight_radius
         ax.add_patch(
             Circle(me, sight, fill=False, edgecolor=SEEN, lw=0.8, ls="--", alpha=0.6, zorder=2)
         )
 
 
+def perception_name(env) -> str:
+    """The registered name of an env's perception model (its config's ``kind``)."""
+    p = env.observer.perception
+    return getattr(getattr(p, "cfg", None), "kind", None) or type(p).__name__
+
+
 def _title(env, agent: int | None) -> str:
-    cfg = env.observer.cfg
     title = f"{env.scenario.name}, N={env.num_agents}, {env.dynamics.name}, t={env.state.t}"
     if agent is not None:
-        title += f"\nagent {agent}: {cfg.perception} perception, {cfg.frame} frame"
+        frame = env.observer.frame
+        title += f"\nagent {agent}: {perception_name(env)} perception, {frame} frame"
     return title
 
 
@@ -232,9 +241,9 @@ def show_state(env, path, env_index: int = 0, agent: int | None = None) -> Path:
 
 
 def _zoom_radius(env) -> float:
-    """Half width of the zoom window: the ray range (``rays``) or 5 m, plus a margin."""
+    """Half width of the zoom window: the ray range (rays only) or 5 m, plus a margin."""
     obs = env.observer
-    reach = obs.ray_params[2] if obs.cfg.perception == "rays" else 5.0
+    reach = obs.ray_params[2] if obs.uses_rays and not obs.uses_agents else 5.0
     return min(reach, env.world_half) + 0.8
 
 
@@ -346,61 +355,49 @@ def scenario_overview(path, names=PRESET_OVERVIEW, seed: int = 0) -> Path:
 
 
 # ---------------------------------------------------------------------------------- CLI
-SHOW_KEYS = ("scenario", "dynamics", "perception", "frame", "agent", "seed", "out")
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg")
 
 
-def _parse_show(args: list[str]) -> dict[str, str]:
-    opts: dict[str, str] = {}
-    for arg in args:
-        key, sep, value = arg.partition("=")
-        if not sep:
+@dataclass
+class ShowOptions:
+    """Options of ``crowdexp show``; every other ``key=value`` is a run override that sets up
+    the environment (``scenario=``, ``perception=``, ``perception.n_rays=``, ``frame=``,
+    ``dynamics=``, ``seed=``, ...), with ``crowdexp train``'s defaults."""
+
+    agent: int | None = None  # overlay what this agent perceives (its rays, its neighbours)
+    out: str = ""  # figure file (.png, .pdf, .svg); empty: outputs/figures/scene_<scenario>.png
+
+    RULES: ClassVar = {"agent": Int(ge=0)}
+
+    def validate(self) -> None:
+        from crowdexp.command_options import check_rules
+
+        check_rules(self)
+        if self.out and Path(self.out).suffix.lower() not in FIGURE_SUFFIXES:
             raise ConfigError(
-                f"argument {arg!r} is not key=value; allowed keys: {', '.join(SHOW_KEYS)}"
+                f"out={self.out!r} is not a figure file; allowed: a .png, .pdf or .svg path"
             )
-        if key not in SHOW_KEYS:
-            raise ConfigError(f"unknown key {key!r}; allowed keys: {', '.join(SHOW_KEYS)}")
-        opts[key] = value
-    return opts
-
-
-def _int(opts: dict[str, str], key: str, default: int | None) -> int | None:
-    if key not in opts:
-        return default
-    try:
-        return int(opts[key])
-    except ValueError:
-        raise ConfigError(f"{key}={opts[key]!r} is not an integer; allowed: an integer") from None
 
 
 def show_main(args: list[str]) -> int:
-    """``crowdexp show scenario=crossway50 [dynamics=polar_vel] [perception=agents]
-    [frame=egocentric] [agent=3] [seed=0] [out=outputs/figures/scene_<scenario>.png]``:
-    reset one environment and write a PNG of it (with ``agent``: that agent's perception)."""
-    from crowdexp.sim.env import CrowdEnv
-    from crowdexp.sim.observations import ObservationConfig
-    from crowdexp.sim.scenarios import make_scenario
-    from crowdexp.validation import SEED_MAX, check_writable_dir
+    """``crowdexp show [agent=3] [out=...] [run overrides: scenario=crossway50 perception=rays
+    seed=0 ...]``: reset one environment of that run config and write a picture of it (with
+    ``agent``: what that agent perceives)."""
+    from crowdexp.command_options import parse_command, split_run_overrides
+    from crowdexp.compose import compose_run
+    from crowdexp.config import build_env
+    from crowdexp.validation import check_writable_dir
 
-    opts = _parse_show(args)
-    name = opts.get("scenario", "crossway50")
-    seed, agent = _int(opts, "seed", 0), _int(opts, "agent", None)
-    if not 0 <= seed <= SEED_MAX:
-        raise ConfigError(f"seed={seed} is out of range; allowed: an integer in [0, {SEED_MAX}]")
-    out = opts.get("out", f"outputs/figures/scene_{name}.png")
-    if Path(out).suffix.lower() not in (".png", ".pdf", ".svg"):
-        raise ConfigError(f"out={out!r} is not a figure file; allowed: a .png, .pdf or .svg path")
-    check_writable_dir("out", Path(out).parent)
-    observation = ObservationConfig(
-        frame=opts.get("frame", "egocentric"), perception=opts.get("perception", "agents")
-    )
-    env = CrowdEnv(
-        make_scenario(name), opts.get("dynamics", "polar_vel"), observation=observation,
-        seed=seed,
-    )  # fmt: skip
-    if agent is not None and not 0 <= agent < env.num_agents:
+    own, overrides = split_run_overrides(ShowOptions, args)
+    opts = parse_command(ShowOptions, own, "show")
+    cfg = compose_run(overrides)
+    out = Path(opts.out or f"outputs/figures/scene_{cfg.scenario.label()}.png")
+    check_writable_dir("out", out.parent)
+    env = build_env(cfg, num_envs=1)
+    if opts.agent is not None and opts.agent >= env.num_agents:
         raise ConfigError(
-            f"agent={agent} is out of range; allowed: an integer in [0, {env.num_agents - 1}]"
+            f"agent={opts.agent} is out of range; allowed: an integer in [0, {env.num_agents - 1}]"
         )
-    env.reset(seed)
-    print(show_state(env, out, agent=agent))
+    env.reset(cfg.seed)
+    print(show_state(env, out, agent=opts.agent))
     return 0

@@ -1,0 +1,224 @@
+"""What every command's options share, around the one parser
+(:func:`crowdexp.compose.parse_options`).
+
+A command declares its options as a dataclass beside its main function: fields with trailing
+``# comments`` (they make its ``--help``), ``RULES``, the :class:`~crowdexp.validation.Rule` of
+each number (a list's rule holds for each of its items), and ``validate()`` for what involves
+several fields, choices and paths (it calls :func:`check_rules` first). :func:`parse_command`
+then reads the command line:
+
+- each number's text is checked against ``RULES`` before Hydra merges it, so that
+  ``episodes=abc`` names the key, the value and the allowed range (Hydra's merge error names
+  neither);
+- a list option also takes one value or Hydra's sweep spelling, which a command cannot sweep:
+  ``policy=orca`` is ``policy=[orca]``, ``policy=orca,social_force`` is
+  ``policy=[orca,social_force]``;
+- ``+key=`` of an option sets it like ``key=`` (every option exists; Hydra's ``+`` adds keys),
+  ``+key=`` of an unknown key is refused like ``key=``; ``~key`` resets an option to its
+  default;
+- a positional list field (``render RUN_DIR [RUN_DIR ...]``) takes every leading bare argument;
+- an option named like a Hydra config group (``bench dynamics=``, ``run experiment=``), which
+  Hydra's compose would read as a choice of that group, is set on the parsed options with
+  OmegaConf (its type checked) and validated again.
+
+Everything else (grammar, unknown keys, types, booleans, one-line errors) is
+:func:`~crowdexp.compose.parse_options`'s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import typing
+from typing import Any, TypeVar
+
+from crowdexp.errors import ConfigError
+
+T = TypeVar("T")
+
+
+# ------------------------------------------------------------------------------------ fields
+def _hints(schema: type) -> dict[str, Any]:
+    return typing.get_type_hints(schema)
+
+
+def _is_list(hint: Any) -> bool:
+    """``list[...]`` or ``list[...] | None``."""
+    if typing.get_origin(hint) in (list, tuple):
+        return True
+    return any(typing.get_origin(a) in (list, tuple) for a in typing.get_args(hint))
+
+
+def field_names(schema: type) -> list[str]:
+    return [f.name for f in dataclasses.fields(schema)]
+
+
+def is_bare(arg: str) -> bool:
+    """A positional argument: no ``=``, not a flag, not ``~key``."""
+    return "=" not in arg and not arg.startswith(("-", "~", "+"))
+
+
+def split_run_overrides(schema: type, args: list[str]) -> tuple[list[str], list[str]]:
+    """``(the command's own arguments, run overrides)`` of a command that passes the rest of
+    its command line on to the run config (``evaluate``, ``run``, ``show``): an argument is the
+    command's when it is positional or a flag or its key (without ``+``/``~``) is an option."""
+    names = set(field_names(schema))
+    own, rest = [], []
+    for a in args:
+        key = a.split("=", 1)[0].lstrip("+~").split(".")[0]
+        (own if is_bare(a) or a.startswith("-") or key in names else rest).append(a)
+    return own, rest
+
+
+def _quote(text: str) -> str:
+    """A value as Hydra text (paths may hold characters of the grammar)."""
+    if re.fullmatch(r"[\w./:@-]+", text) and text.lower() not in ("null", "true", "false"):
+        return text
+    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+
+# ------------------------------------------------------------------------------------ parsing
+def parse_command(schema: type[T], args: list[str], command: str,
+                  positional: tuple[str, ...] = ()) -> T:  # fmt: skip
+    """The options of ``command``: ``schema`` from ``args`` (see the module docstring)."""
+    from crowdexp.compose import parse_options
+
+    hints = _hints(schema)
+    args = list(args)
+    named = []
+    for name in positional:
+        if _is_list(hints.get(name)):
+            items = []
+            while args and is_bare(args[0]):
+                items.append(_quote(args.pop(0)))
+            if items:
+                named.append(f"{name}=[{','.join(items)}]")
+        elif args and is_bare(args[0]):
+            named.append(f"{name}={_quote(args.pop(0))}")
+    checked = [_check(a, schema, hints, command) for a in args]
+    groups = _group_names() & set(field_names(schema))
+    clash = [a for a in checked if a.split("=", 1)[0].lstrip("+~") in groups]
+    opts = parse_options(schema, [a for a in named + checked if a not in clash], command)
+    return _set_outside_hydra(opts, clash, command) if clash else opts
+
+
+def _group_names() -> set[str]:
+    """Names Hydra's compose reads as config groups: the run config's and conf/'s folders."""
+    from crowdexp.config import GROUPS
+    from crowdexp.paths import conf_dir
+
+    return {*GROUPS, "hydra", *(p.name for p in conf_dir().iterdir() if p.is_dir())}
+
+
+def _set_outside_hydra(opts, overrides: list[str], command: str):
+    """``opts`` with ``overrides`` of fields named like config groups (see the module
+    docstring); parse_options composes options inside conf/, where such a key is a group."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    defaults = type(opts)()
+    node = OmegaConf.structured(opts)
+    for arg in overrides:
+        o = OverridesParser.create().parse_override(arg)
+        key = o.key_or_group
+        value = getattr(defaults, key) if o.type == OverrideType.DEL else o.value()
+        try:
+            node[key] = value
+        except OmegaConfBaseException as e:
+            raise ConfigError(f"{command}: {key}={value!r}: {_first_line(e)}") from None
+    opts = OmegaConf.to_object(node)
+    if hasattr(opts, "validate"):
+        opts.validate()
+    return opts
+
+
+def _check(arg: str, schema: type, hints: dict, command: str) -> str:
+    """One ``key=value`` argument, checked against the schema's rules and rewritten as above."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from hydra.errors import HydraException
+
+    if "=" not in arg and not arg.startswith("~"):
+        return arg  # parse_options names it and the allowed keys
+    key_text, _, raw = arg.partition("=")
+    names = field_names(schema)
+    try:
+        o = OverridesParser.create().parse_override(arg)
+    except HydraException as e:
+        key = key_text.lstrip("+~")
+        what = _allowed(schema, key, hints) if key in names else "key=value, lists key=[a,b]"
+        raise ConfigError(
+            f"{command}: {key}={raw!r} cannot be read ({_first_line(e)}); allowed: {what}"
+        ) from None
+    key = o.key_or_group
+    if key.split(".")[0] not in names or o.package:
+        if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD):
+            raise ConfigError(f"unknown key {key!r}; allowed keys of {command}: {', '.join(names)}")
+        return arg  # parse_options names it and the allowed keys
+    if o.type == OverrideType.DEL:
+        return arg
+    is_list = key in names and _is_list(hints.get(key))
+    if is_list and not isinstance(o.value(), list):
+        if o.is_sweep_override():
+            items = list(o.sweep_string_iterator())
+        elif raw.strip() == "":
+            items = []
+        elif o.value() is None:
+            items = None
+        else:
+            items = [str(o.value())]
+        if items is not None:
+            arg = f"{key}=[{','.join(_quote(i) for i in items)}]"
+            o = OverridesParser.create().parse_override(arg)
+    elif not is_list and (o.is_sweep_override() or isinstance(o.value(), list)):
+        raise ConfigError(
+            f"{command}: {key}={raw!r} is a list of values; allowed: one value "
+            f"({_allowed(schema, key, hints)})"
+        )
+    rule = getattr(schema, "RULES", {}).get(key)
+    value = o.value()
+    if rule is not None and value is not None:
+        if isinstance(value, list):
+            for item in value:
+                _check_text(key, item, rule)
+        else:
+            _check_text(key, raw.strip(), rule)
+    return arg if o.type == OverrideType.CHANGE else arg.lstrip("+")
+
+
+def _check_text(key: str, item: Any, rule) -> None:
+    from crowdexp.validation import parse_number
+
+    text = str(item).lower() if isinstance(item, bool) else str(item)
+    parse_number(key, text, rule)
+
+
+def _allowed(schema: type, key: str, hints: dict) -> str:
+    rule = getattr(schema, "RULES", {}).get(key)
+    if _is_list(hints.get(key)):
+        return f"a list {key}=[a,b]" + (f" of {rule.allowed()} items" if rule else "")
+    return rule.allowed() if rule else f"{key}=<value>"
+
+
+def _first_line(e: Exception) -> str:
+    lines = [s.strip() for s in str(e).splitlines() if s.strip()]
+    return lines[0] if lines else type(e).__name__
+
+
+# ------------------------------------------------------------------------------------- values
+def check_rules(opts) -> None:
+    """Every value of ``opts`` that has a rule in its ``RULES`` (each item of a list), as
+    composed: defaults and values from Python are checked too."""
+    for key, rule in getattr(opts, "RULES", {}).items():
+        value = getattr(opts, key)
+        for item in value if isinstance(value, (list, tuple)) else [value]:
+            if item is not None:
+                rule.check(key, item)
+
+
+def check_list(key: str, values: list, allowed: str) -> None:
+    """A list option must not be empty."""
+    if not values:
+        raise ConfigError(f"{key}=[] is empty; allowed: {allowed}")
