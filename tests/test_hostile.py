@@ -528,7 +528,47 @@ RENDER = [
     _case(("frobnicate",), ["frobnicate"]),
 ]
 
-CASES = TRAIN + EVALUATE + BENCH + SHOW + ANALYZE + SWEEP + RUN_CMD + FIGURES + RENDER
+VALIDATE = [
+    _case(("validate",), ["check", "fd"]),
+    _case(("validate", "nope"), ["check", "fd"]),
+    *[
+        _case(("validate", "fd", o), [o.split("=")[0].lstrip("+")])
+        for o in (
+            "policy=nowhere",
+            "policy=[]",
+            "densities=6",
+            "densities=[1,x]",
+            "densities=nan",
+            "widths=0.1",
+            "n_agents=1",
+            "speed_sd=-1",
+            "seed=-1",
+            "threads=0",
+            "out=/etc/passwd",
+            "foo=1",
+            "+foo=1",
+        )
+    ],
+]
+
+# Hydra's grammar on the other commands: lists where one value goes, bad lists, added keys
+GRAMMAR = [
+    _case(("evaluate", RUN, "episodes=[1,2]"), ["episodes", "one value"]),
+    _case(("evaluate", RUN, "+foo=1"), ["foo"]),
+    _case(("bench", "scenarios=[circle12,nowhere]"), ["scenarios", "nowhere"]),
+    _case(("bench", "batches=[1,abc]"), ["batches", "abc"]),
+    _case(("bench", "threads=1,2"), ["threads", "one value"]),
+    _case(("show", "agent=[1]"), ["agent", "one value"]),
+    _case(("analyze", "reward-model", "gammas=[0.5,2]"), ["gammas"]),
+    _case(("analyze", "reward-model", "+foo=1"), ["foo"]),
+    _case(("analyze", "study", "foo=1"), ["foo"]),
+    _case(("figures", "roots=[/nonexistent]"), ["roots"]),
+    _case(("render", RUN, "fps=[1,2]"), ["fps", "one value"]),
+    _case(("run", "experiment=exponent", "grids=[circle30,nope]"), ["grids", "nope"]),
+]
+
+CASES = (TRAIN + EVALUATE + BENCH + SHOW + ANALYZE + SWEEP + RUN_CMD + FIGURES + RENDER + VALIDATE
+         + GRAMMAR)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ runner
@@ -572,7 +612,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(
 def test_the_table_covers_every_command():
     commands = {p.values[0][0] for p in CASES}
     assert {"train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures",
-            "render"} <= commands  # fmt: skip
+            "render", "validate"} <= commands  # fmt: skip
     assert len(CASES) >= 180
 
 

@@ -13,6 +13,8 @@
     crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
+`crowdexp <command> --help` lists the options of a command; a list option is key=[a,b] (quote
+it in a shell) or key=a,b.
 
 Bad input exits with status 2 and one line naming the key, the value and what is allowed; a
 training run that diverges (non-finite loss or parameters) exits with status 1 and one line.
@@ -32,6 +34,57 @@ COMMANDS = (
     "train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render",
     "validate",
 )  # fmt: skip
+RUN_OVERRIDES = "Every other key=value is a run override (crowdexp train's keys)."
+# `crowdexp <command> --help`: command -> (module, options class, positional fields, doc); the
+# options class is the one that command's main parses (crowdexp.command_options.parse_command)
+OPTIONS = {
+    "evaluate": ("crowdexp.evaluate", "EvaluateOptions", ("run_dir",),
+                 "Re-evaluate a trained run (or a baseline: policy=orca) as JSON, optionally in "
+                 "another crowd (scenario=..., scenario.n_agents=..., max_steps=...). "
+                 + RUN_OVERRIDES),
+    "bench": ("crowdexp.bench", "BenchOptions", (),
+              "Simulator (what=sim), training (ppo) and baseline throughput, as CSV files."),
+    "show": ("crowdexp.viz.scene", "ShowOptions", (),
+             "Reset one environment of a run config and draw it (with agent=: what it "
+             "perceives). " + RUN_OVERRIDES),
+    "figures": ("crowdexp.analysis.figures", "FiguresOptions", (),
+                "Tables and every figure that the run directories under roots allow."),
+    "render": ("crowdexp.analysis.figures", "RenderOptions", ("run_dirs",),
+               "trajectory.png and trajectory.gif of each run's evaluation episode."),
+    "analyze reward-model": ("crowdexp.analysis.reward_model", "RewardModelOptions", (),
+                             "The one-agent reward model of SPEC section 10 (no simulator): "
+                             "figures, CSV curves, reward_model.json. Flags: --json, "
+                             "--no-figures."),
+    "analyze study": ("crowdexp.analysis.study_figures", "StudyFiguresOptions", (),
+                      "Figures and findings of a study preset from its committed tables."),
+    "validate": ("crowdexp.analysis.validation", "ValidateOptions", ("check",),
+                 "Pedestrian-science checks of baselines and trained runs."),
+    "run": ("crowdexp.study", "StudyOptions", (),
+            "The study presets of conf/experiment through joblib. An axis key restricts the "
+            "preset's grids (dynamics=polar_vel,cart_vel); " + RUN_OVERRIDES.lower()),
+}  # fmt: skip
+
+
+def command_help(command: str) -> str:
+    """The ``--help`` text of a command of :data:`OPTIONS` (its options with their defaults)."""
+    import importlib
+    import textwrap
+
+    from crowdexp.compose import options_help
+
+    module, cls, positional, doc = OPTIONS[command]
+    schema = getattr(importlib.import_module(module), cls)
+    return options_help(schema, command, textwrap.fill(doc, 96), positional)
+
+
+def _helps(command: str, rest: list[str]) -> list[str]:
+    """The commands of :data:`OPTIONS` whose help ``crowdexp <command> ... --help`` asks for."""
+    if not {"-h", "--help"} & set(rest):
+        return []
+    if command == "analyze":
+        named = f"analyze {rest[0]}"
+        return [named] if named in OPTIONS else [k for k in OPTIONS if k.startswith("analyze ")]
+    return [command] if command in OPTIONS else []
 
 
 def cmd_train(args: list[str]) -> int:
@@ -116,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     command, rest = argv[0], argv[1:]
+    if helps := _helps(command, rest):  # train (Hydra's --help) and sweep are not in OPTIONS
+        print("\n\n".join(command_help(c) for c in helps))
+        return 0
     handler = globals().get(f"cmd_{command}")
     configure()  # one thread unless the command's own `threads=` says otherwise
     try:
