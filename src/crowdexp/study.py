@@ -234,13 +234,15 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
     if missing:
         print(f"note: no sweep result in {hparams} for {', '.join(sorted(missing))}: "
               "reference hyperparameters for those pairs", flush=True)  # fmt: skip
+    if len(runs) <= MAX_DEDUPE:
+        return _share_duplicates(runs)  # composes every cell: a bad override fails here
     first = {}  # the first run of each grid, and of each value of an axis
     for r in runs:
         for coordinate in r.cell[:-1]:
             first.setdefault((r.cell[0], coordinate), r)
     for r in {id(r): r for r in first.values()}.values():
         compose_run(list(r.overrides))  # fail fast on a bad override, before any run starts
-    return _share_duplicates(runs) if len(runs) <= MAX_DEDUPE else runs
+    return runs
 
 
 MAX_DEDUPE = 2000  # presets up to this size are checked for runs that repeat another's config
@@ -254,9 +256,14 @@ def _share_duplicates(runs: list[RunSpec]) -> list[RunSpec]:
     it.
     """
     canonical: dict[str, str] = {}
+    cells: dict[tuple[str, ...], object] = {}  # a cell's config, composed once for its seeds
     out = []
     for r in runs:
-        cfg = dataclasses.asdict(r.config())
+        *cell, seed = r.overrides  # seed=<k> comes last and sets only the seed
+        if tuple(cell) not in cells:
+            cells[tuple(cell)] = RunSpec(r.name, r.run_dir, tuple(cell), r.cell).config()
+        cfg = dataclasses.asdict(cells[tuple(cell)])
+        cfg["seed"] = int(seed.split("=", 1)[1])
         cfg.pop("run_dir")
         key = json.dumps(cfg, sort_keys=True, default=str)
         out.append(dataclasses.replace(r, run_dir=canonical.setdefault(key, r.run_dir)))
