@@ -4,12 +4,10 @@ lazy ones inside functions, and ``importlib.import_module("...")`` with a litera
 - The simulator (``crowdexp/sim/``) imports neither the pictures nor the configuration layer:
   it is a library of tensors that the CLI, training and the adapters (``crowdexp.pettingzoo``)
   build on.
-- The learning code (``crowdexp/rl/``) does not import the configuration layer either, except
-  the modules in ``RL_CONFIG_EXEMPT`` (none: run management, ``crowdexp/train.py``, lives
-  above both).
-
-``KNOWN_VIOLATIONS`` lists the imports that break a rule today and are still to be fixed; each
-must still be there (so that a fixed one leaves the list), and nothing else may break a rule.
+- The learning code (``crowdexp/rl/``) does not import the configuration layer either: run
+  management (``crowdexp/train.py``, ``crowdexp/throughput.py``) lives above both.
+- The registry (``crowdexp/registry.py``), which ``sim/`` and ``rl/`` may import, imports
+  nothing of crowdexp but its errors.
 """
 
 from __future__ import annotations
@@ -25,11 +23,6 @@ PACKAGE = Path(crowdexp.__file__).resolve().parent  # src/crowdexp
 CONFIG_LAYER = ("crowdexp.config", "crowdexp.compose", "crowdexp.cli", "hydra")
 SIM_FORBIDDEN = ("crowdexp.viz", *CONFIG_LAYER)
 RL_FORBIDDEN = CONFIG_LAYER
-RL_CONFIG_EXEMPT: frozenset[str] = frozenset()  # modules of rl/ allowed the config layer
-# (module, imported module) pairs that break a rule today, to be fixed
-KNOWN_VIOLATIONS = frozenset(
-    {("crowdexp.rl.throughput", "crowdexp.config")}  # builds its PPO bench from a RunConfig
-)
 
 
 def module_name(path: Path) -> str:
@@ -95,7 +88,7 @@ def violations(subpackage: str, forbidden: tuple[str, ...], exempt=frozenset()) 
 
 
 def all_violations() -> set:
-    return violations("sim", SIM_FORBIDDEN) | violations("rl", RL_FORBIDDEN, RL_CONFIG_EXEMPT)
+    return violations("sim", SIM_FORBIDDEN) | violations("rl", RL_FORBIDDEN)
 
 
 def test_the_walk_sees_lazy_relative_and_dynamic_imports():
@@ -124,22 +117,18 @@ class A:
 
 def test_the_simulator_imports_no_pictures_and_no_configuration():
     assert list((PACKAGE / "sim").rglob("*.py")), "no simulator sources found"
-    assert sorted(violations("sim", SIM_FORBIDDEN) - KNOWN_VIOLATIONS) == []
+    assert sorted(violations("sim", SIM_FORBIDDEN)) == []
 
 
 def test_the_learning_code_imports_no_configuration():
     assert list((PACKAGE / "rl").rglob("*.py")), "no learning sources found"
-    assert sorted(violations("rl", RL_FORBIDDEN, RL_CONFIG_EXEMPT) - KNOWN_VIOLATIONS) == []
+    assert sorted(violations("rl", RL_FORBIDDEN)) == []
 
 
-@pytest.mark.parametrize("pair", sorted(KNOWN_VIOLATIONS))
-def test_every_known_violation_is_still_there(pair):
-    # a fixed one must leave KNOWN_VIOLATIONS, so that it cannot come back unnoticed
-    assert pair in all_violations(), f"{pair[0]} no longer imports {pair[1]}: drop it"
-
-
-@pytest.mark.parametrize("module", sorted(RL_CONFIG_EXEMPT))
-def test_every_exemption_still_exists(module):
-    # a module that moved away must leave the exemption set, so that the rule covers rl/ whole
-    path = PACKAGE.parent.joinpath(*module.split(".")).with_suffix(".py")
-    assert path.is_file(), f"{module} is gone: drop it from RL_CONFIG_EXEMPT"
+def test_the_registry_is_a_leaf():
+    path = PACKAGE / "registry.py"
+    names = imported_names(path.read_text(), "crowdexp.registry")
+    assert {n for n in names if n.startswith("crowdexp")} <= {
+        "crowdexp.errors",
+        "crowdexp.errors.ConfigError",
+    }

@@ -17,9 +17,6 @@ then reads the command line:
   ``+key=`` of an unknown key is refused like ``key=``; ``~key`` resets an option to its
   default;
 - a positional list field (``render RUN_DIR [RUN_DIR ...]``) takes every leading bare argument;
-- an option named like a Hydra config group (``bench dynamics=``, ``run experiment=``), which
-  Hydra's compose would read as a choice of that group, is set on the parsed options with
-  OmegaConf (its type checked) and validated again.
 
 Everything else (grammar, unknown keys, types, booleans, one-line errors) is
 :func:`~crowdexp.compose.parse_options`'s.
@@ -96,42 +93,7 @@ def parse_command(schema: type[T], args: list[str], command: str,
         elif args and is_bare(args[0]):
             named.append(f"{name}={_quote(args.pop(0))}")
     checked = [_check(a, schema, hints, command) for a in args]
-    groups = _group_names() & set(field_names(schema))
-    clash = [a for a in checked if a.split("=", 1)[0].lstrip("+~") in groups]
-    opts = parse_options(schema, [a for a in named + checked if a not in clash], command)
-    return _set_outside_hydra(opts, clash, command) if clash else opts
-
-
-def _group_names() -> set[str]:
-    """Names Hydra's compose reads as config groups: the run config's and conf/'s folders."""
-    from crowdexp.config import GROUPS
-    from crowdexp.paths import conf_dir
-
-    return {*GROUPS, "hydra", *(p.name for p in conf_dir().iterdir() if p.is_dir())}
-
-
-def _set_outside_hydra(opts, overrides: list[str], command: str):
-    """``opts`` with ``overrides`` of fields named like config groups (see the module
-    docstring); parse_options composes options inside conf/, where such a key is a group."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.core.override_parser.types import OverrideType
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    defaults = type(opts)()
-    node = OmegaConf.structured(opts)
-    for arg in overrides:
-        o = OverridesParser.create().parse_override(arg)
-        key = o.key_or_group
-        value = getattr(defaults, key) if o.type == OverrideType.DEL else o.value()
-        try:
-            node[key] = value
-        except OmegaConfBaseException as e:
-            raise ConfigError(f"{command}: {key}={value!r}: {_first_line(e)}") from None
-    opts = OmegaConf.to_object(node)
-    if hasattr(opts, "validate"):
-        opts.validate()
-    return opts
+    return parse_options(schema, named + checked, command)
 
 
 def _check(arg: str, schema: type, hints: dict, command: str) -> str:

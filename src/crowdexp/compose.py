@@ -297,7 +297,9 @@ def parse_options(schema: type[T], args: list[str], command: str,
     is ``evaluate run_dir=RUN_DIR``). Returns a ``schema`` instance; its ``validate()`` runs if
     it has one. Errors are one-line :class:`ConfigError` naming the key and what is allowed.
     """
-    from hydra.core.config_store import ConfigStore
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
 
     args = list(args)
     named = []
@@ -313,16 +315,12 @@ def parse_options(schema: type[T], args: list[str], command: str,
         )
     overrides = named + args
     parsed = _parse(overrides)
-    name = f"crowdexp_{command.replace(' ', '_')}_options"
-    ConfigStore.instance().store(name=name, node=schema)
-    base = _compose([], (), name)
-    check_keys(parsed, base)
-    cfg = _compose(overrides, (), name)
-    from omegaconf.errors import OmegaConfBaseException
-
-    try:
+    cfg = OmegaConf.structured(schema)
+    check_keys(parsed, cfg)
+    try:  # Hydra's own application of value overrides (+, ~, ++): options have no groups
+        ConfigLoaderImpl._apply_overrides_to_config(parsed, cfg)
         opts = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as e:
+    except (HydraException, OmegaConfBaseException) as e:
         raise ConfigError(f"{command}: {_first_line(e)}") from None
     if hasattr(opts, "validate"):
         opts.validate()
