@@ -15,8 +15,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 import crowdexp
 
 PACKAGE = Path(crowdexp.__file__).resolve().parent  # src/crowdexp
