@@ -28,6 +28,7 @@ from crowdexp.registry import options
 from crowdexp.validation import check_value
 
 SCHEMA = "run_schema"
+_STORED: dict = {}  # what store() last put into the ConfigStore
 T = TypeVar("T")
 
 
@@ -37,6 +38,9 @@ def store() -> None:
     call again after registering an option)."""
     from hydra.core.config_store import ConfigStore
 
+    stored = tuple((g, n, o.config) for g in CHOICE_GROUPS for n, o in options(g).items())
+    if _STORED.get("options") == stored:
+        return  # nothing registered since the last call
     cs = ConfigStore.instance()
     schema = OmegaConf.structured(RunConfig)
     for group in CHOICE_GROUPS:
@@ -46,6 +50,7 @@ def store() -> None:
         for name, opt in options(group).items():
             cs.store(group=group, name=name, node=opt.default())
     store_hydra_help()
+    _STORED["options"] = stored
 
 
 def help_template() -> str:
@@ -233,10 +238,15 @@ def compose(
     parsed = _parse(overrides)
     check_groups(parsed, config_dirs)
     chosen = (*GROUPS, "experiment")
-    choices = [o for o, p in zip(overrides, parsed, strict=True) if p.key_or_group in chosen]
-    base = _compose(choices, config_dirs, config_name)  # what the chosen groups hold
-    check_keys([p for p in parsed if p.key_or_group not in chosen], base, GROUPS)
-    return _compose(overrides, config_dirs, config_name)
+    values = [p for p in parsed if p.key_or_group not in chosen]
+    try:
+        cfg = _compose(overrides, config_dirs, config_name)
+    except ConfigError:  # name the bad key against what the chosen groups hold, if it is one
+        choices = [o for o, p in zip(overrides, parsed, strict=True) if p.key_or_group in chosen]
+        check_keys(values, _compose(choices, config_dirs, config_name), GROUPS)
+        raise
+    check_keys(values, cfg, GROUPS)  # types and ranges of the values, as the user wrote them
+    return cfg
 
 
 def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: str) -> DictConfig:
