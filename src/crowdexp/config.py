@@ -45,8 +45,8 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     seed: int = 0  # seed of the first run
-    seeds: int = 1  # seeded copies: seed, seed + 1, ..., each in its own run directory
-    n_jobs: int = -1  # parallel joblib workers for seeded copies (-1: one per core)
+    seeds: int = 1  # crowdexp train: seeded copies seed, seed + 1, ... (a multirun over seed)
+    n_jobs: int = -1  # crowdexp train -m: jobs run at a time by the joblib launcher (-1: cores)
     threads: int = 1  # torch intra-op threads per run
     device: str = "cpu"  # cpu | cuda | cuda:K
     max_steps: int = 200  # decisions per episode (T_max)

@@ -284,20 +284,3 @@ def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
     tmp.write_text(dumps(summary, indent=2, default=str))
     os.replace(tmp, run_dir / "summary.json")
     return summary
-
-
-def train_seeds(cfg: RunConfig, seed_list: list[int] | None = None) -> list[dict]:
-    """Seeded copies in parallel through joblib (``cfg.n_jobs`` workers, ``cfg.threads`` torch
-    threads each): the seeds of ``seed_list``, else ``cfg.seed, cfg.seed + 1, ...`` (``cfg.seeds``
-    of them). Each run gets its own directory."""
-    from dataclasses import replace
-
-    from joblib import Parallel, delayed
-
-    seed_list = seed_list or [cfg.seed + k for k in range(cfg.seeds)]
-    runs = [replace(cfg, seed=s, seeds=1) for s in seed_list]
-    if len(runs) == 1:
-        return [train(runs[0])]
-    if cfg.run_dir:
-        runs = [replace(r, run_dir=str(Path(cfg.run_dir) / f"seed{r.seed}")) for r in runs]
-    return Parallel(n_jobs=cfg.n_jobs)(delayed(train)(r) for r in runs)

@@ -108,8 +108,3 @@ def make_reward(cfg=None):
         return cfg
     option("reward", cfg.kind)
     return build("reward", cfg)
-
-
-def reward_terms(arrived, progress, speed, contacts, energy, live, cfg: RewardConfig):
-    """The SPEC reward of one decision: (reward ``[B, N]``, unweighted terms by name)."""
-    return make_reward(cfg)(Outcome(arrived, progress, speed, contacts, energy, live))
