@@ -29,7 +29,7 @@ import re
 import typing
 from typing import Any, TypeVar
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 
 T = TypeVar("T")
 
@@ -112,7 +112,7 @@ def _check(arg: str, schema: type, hints: dict, command: str) -> str:
         key = key_text.lstrip("+~")
         what = _allowed(schema, key, hints) if key in names else "key=value, lists key=[a,b]"
         raise ConfigError(
-            f"{command}: {key}={raw!r} cannot be read ({_first_line(e)}); allowed: {what}"
+            f"{command}: {key}={raw!r} cannot be read ({first_lines(e, 1)}); allowed: {what}"
         ) from None
     key = o.key_or_group
     if key.split(".")[0] not in names or o.package:
@@ -162,11 +162,6 @@ def _allowed(schema: type, key: str, hints: dict) -> str:
     if _is_list(hints.get(key)):
         return f"a list {key}=[a,b]" + (f" of {rule.allowed()} items" if rule else "")
     return rule.allowed() if rule else f"{key}=<value>"
-
-
-def _first_line(e: Exception) -> str:
-    lines = [s.strip() for s in str(e).splitlines() if s.strip()]
-    return lines[0] if lines else type(e).__name__
 
 
 # ------------------------------------------------------------------------------------- values

@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 from crowdexp.config import CHOICE_GROUPS, GROUPS, RunConfig, run_config_from_dict
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 from crowdexp.paths import conf_dir
 from crowdexp.registry import options
 from crowdexp.validation import check_value
@@ -114,7 +114,7 @@ def _parse(overrides: list[str]):
         try:
             out.append(parser.parse_override(o))
         except HydraException as e:
-            raise ConfigError(f"override {o!r}: {_first_line(e)}") from None
+            raise ConfigError(f"override {o!r}: {first_lines(e)}") from None
     return out
 
 
@@ -265,7 +265,7 @@ def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: st
                 config_name=config_name, overrides=(search if config_dirs else []) + overrides
             )
     except (HydraException, OmegaConfBaseException) as e:
-        raise ConfigError(_first_line(e)) from None
+        raise ConfigError(first_lines(e)) from None
 
 
 def _abs(path: str) -> str:
@@ -285,7 +285,7 @@ def to_run_config(cfg: DictConfig) -> RunConfig:
     try:
         plain = OmegaConf.to_container(cfg, resolve=True)
     except OmegaConfBaseException as e:
-        raise ConfigError(_first_line(e)) from None
+        raise ConfigError(first_lines(e)) from None
     plain.pop("experiment", None)
     plain.pop("hydra", None)
     run = run_config_from_dict(plain)
@@ -331,7 +331,7 @@ def parse_options(schema: type[T], args: list[str], command: str,
         ConfigLoaderImpl._apply_overrides_to_config(parsed, cfg)
         opts = OmegaConf.to_object(cfg)
     except (HydraException, OmegaConfBaseException) as e:
-        raise ConfigError(f"{command}: {_first_line(e)}") from None
+        raise ConfigError(f"{command}: {first_lines(e)}") from None
     if hasattr(opts, "validate"):
         opts.validate()
     return opts
@@ -385,8 +385,3 @@ def _show(value) -> str:
     if isinstance(value, (list, tuple)):
         return "[" + ",".join(map(str, value)) + "]"
     return "null" if value is None else str(value)
-
-
-def _first_line(e: Exception) -> str:
-    text = str(e).strip().splitlines()
-    return " ".join(line.strip() for line in text[:2] if line.strip()) or type(e).__name__

@@ -19,7 +19,7 @@ import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 from crowdexp.registry import build, config_of
 from crowdexp.rl.networks import ModelConfig
 from crowdexp.rl.ppo import PPOConfig
@@ -151,7 +151,7 @@ def run_config_from_dict(plain: dict) -> RunConfig:
     try:
         rest = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
     except OmegaConfBaseException as e:
-        raise ConfigError(_first_line(e)) from None
+        raise ConfigError(first_lines(e)) from None
     for group, value in typed.items():
         setattr(rest, group, value)
     return rest
@@ -166,18 +166,13 @@ def _typed(group: str, node: dict):
         merged = OmegaConf.merge(OmegaConf.structured(default), node)
         return OmegaConf.to_object(merged)
     except ConfigKeyError as e:
-        key = getattr(e, "key", None) or _first_line(e)
+        key = getattr(e, "key", None) or first_lines(e)
         allowed = ", ".join(f for f in asdict(default) if f != "kind")
         raise ConfigError(
             f"unknown key {group}.{key} for {group} kind {node['kind']!r}; allowed keys: {allowed}"
         ) from None
     except OmegaConfBaseException as e:
-        raise ConfigError(f"{group}: {_first_line(e)}") from None
-
-
-def _first_line(e: Exception) -> str:
-    text = [line.strip() for line in str(e).strip().splitlines() if line.strip()]
-    return " ".join(text[:2]) or type(e).__name__
+        raise ConfigError(f"{group}: {first_lines(e)}") from None
 
 
 def build_scenario(cfg: ScenarioConfig) -> Scenario:

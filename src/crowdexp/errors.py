@@ -1,6 +1,12 @@
 """One exception type for bad user input; the CLI prints it as a single line."""
 
 
+def first_lines(e: BaseException | None, n: int = 2) -> str:
+    """The first ``n`` non-empty lines of an exception's message, joined (a one-line error)."""
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    return " ".join(lines[:n]) if lines else type(e).__name__
+
+
 class ConfigError(ValueError):
     """Bad user input (unknown name, out-of-range value, impossible scenario)."""
 

@@ -16,15 +16,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "elapsed")
 TRAJECTORY_KEYS = ("pos", "done")
 
 
 def first_line(e: BaseException) -> str:
-    lines = [x.strip() for x in str(e).splitlines() if x.strip()]
-    return " ".join(lines[:2])[:200] if lines else type(e).__name__
+    return first_lines(e)[:200]
 
 
 # ------------------------------------------------------------------------------- checkpoint

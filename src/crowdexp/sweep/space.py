@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 
 DEFAULT = "spec"  # conf/sweep/spec.yaml
 KINDS = ("categorical", "float", "int")
@@ -154,7 +154,7 @@ class Param:
             return FloatDistribution(self.low, self.high, log=self.log)
         except ValueError as e:
             raise ConfigError(
-                f"{where}: {self.name}=[{self.low},{self.high}]: {_first_line(e)}; allowed: "
+                f"{where}: {self.name}=[{self.low},{self.high}]: {first_lines(e, 1)}; allowed: "
                 "low <= high (and low > 0 on a log scale)"
             ) from None
 
@@ -207,11 +207,6 @@ def _number(where: str, key: str, value: Any, kind: str) -> float | int:
     return int(value) if kind == "int" else float(value)
 
 
-def _first_line(e: BaseException) -> str:
-    lines = [s.strip() for s in str(e).strip().splitlines() if s.strip()]
-    return lines[0] if lines else type(e).__name__
-
-
 # ------------------------------------------------------------------------------------ files
 def space_path(space: str) -> Path:
     """The YAML file of ``space=``: a file stem of ``conf/sweep/`` or a path to a YAML file."""
@@ -247,7 +242,7 @@ def load_space(space: str = DEFAULT) -> dict[str, Param]:
     try:
         table = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     except (OSError, OmegaConfBaseException, ValueError) as e:  # yaml errors are ValueErrors
-        raise ConfigError(f"{where} cannot be read: {_first_line(e)}") from None
+        raise ConfigError(f"{where} cannot be read: {first_lines(e, 1)}") from None
     if not isinstance(table, dict) or not table:
         raise ConfigError(f"{where}: no entries; allowed: name: {{key: ..., kind: ..., ...}}")
     params = {str(n): Param.from_dict(str(n), e, where) for n, e in table.items()}
@@ -355,7 +350,7 @@ def _apply(params: dict[str, Param], fixed: dict[str, Any], arg: str) -> None:
     try:
         o = OverridesParser.create().parse_override(arg)
     except HydraException as e:
-        raise ConfigError(f"{arg}: {_first_line(e)}; allowed: space.<name>={allowed}") from None
+        raise ConfigError(f"{arg}: {first_lines(e, 1)}; allowed: space.<name>={allowed}") from None
     name, _, part = o.key_or_group.removeprefix("space.").partition(".")
     where = f"space.{name}"
     known = ", ".join(params)
@@ -412,5 +407,5 @@ def _apply(params: dict[str, Param], fixed: dict[str, Any], arg: str) -> None:
     except ConfigError:
         raise
     except ValueError as e:
-        raise ConfigError(f"{where}={text}: {_first_line(e)}; allowed: {allowed}") from None
+        raise ConfigError(f"{where}={text}: {first_lines(e, 1)}; allowed: {allowed}") from None
     fixed.pop(name, None)

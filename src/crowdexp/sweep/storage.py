@@ -23,7 +23,7 @@ import threading
 import time
 from pathlib import Path
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 from crowdexp.lock import PID_NS as _PID_NS
 from crowdexp.lock import process_start
 
@@ -72,7 +72,7 @@ def open_storage(storage: str, sweep_dir: Path):
             # a torn last record (a worker killed mid-write) is set aside, never fatal
             return JournalStorage(RepairingJournalFileBackend(str(path)))
         except (OSError, ValueError) as e:
-            raise ConfigError(f"cannot open journal storage {path}: {_first_line(e)}") from None
+            raise ConfigError(f"cannot open journal storage {path}: {first_lines(e, 1)}") from None
     storage = storage_url(storage)
     kwargs: dict = {}
     if storage.startswith("postgresql"):
@@ -86,12 +86,7 @@ def open_storage(storage: str, sweep_dir: Path):
             if "OperationalError" in type(e).__name__ or attempt == 3:
                 break  # unreachable server: no point retrying; else a table-creation race
             time.sleep(0.5 + random.random())
-    raise ConfigError(f"cannot open storage {storage_label(storage)}: {_first_line(last)}")
-
-
-def _first_line(e: BaseException | None) -> str:
-    lines = [s.strip() for s in str(e).strip().splitlines() if s.strip()]
-    return lines[0] if lines else type(e).__name__
+    raise ConfigError(f"cannot open storage {storage_label(storage)}: {first_lines(last, 1)}")
 
 
 # --------------------------------------------------------------------------------------- studies

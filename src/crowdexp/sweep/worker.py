@@ -38,14 +38,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, first_lines
 from crowdexp.lock import process_start
 from crowdexp.sweep.space import Space
 from crowdexp.sweep.storage import (
     HOST,
     PID_NS,
     Heartbeat,
-    _first_line,
     fail_dead_trials,
     open_storage,
     study_name,
@@ -209,7 +208,7 @@ class Worker:
             self._fail(study, trial, "interrupted", "the worker was stopped")
             raise
         except Exception as e:  # noqa: BLE001 - a bad trial is a FAIL, the sweep goes on
-            self._fail(study, trial, "error", f"{type(e).__name__}: {_first_line(e)}")
+            self._fail(study, trial, "error", f"{type(e).__name__}: {first_lines(e, 1)}")
             return
         try:
             study.tell(trial, result["reward"])
