@@ -22,12 +22,46 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 from torch.distributions import Normal
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.rl import native
 from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum
 
-ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU}
+
+class _NativeTanh(torch.autograd.Function):
+    """``tanh`` through :func:`crowdexp.rl.native.tanh`, with torch's gradient ``g (1 - y^2)``."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        y = native.tanh(x)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)
+
+
+class Tanh(nn.Tanh):
+    """``nn.Tanh`` computed by the compiled CPU kernel (:mod:`crowdexp.rl.native`), ~9x faster
+    than torch's on an AVX2 CPU and equal to it within a few units in the last place.
+    ``native = False`` (see :attr:`ActorCritic.fast_kernel`) selects torch's tanh."""
+
+    native = True
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not (self.native and x.device.type == "cpu" and x.dtype == torch.float32):
+            return torch.tanh(x)
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _NativeTanh.apply(x)
+        return native.tanh(x)
+
+
+ACTIVATIONS = {"tanh": Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU}
 POOLINGS = ("sum", "mean")
 OBS_KEYS = ("self", "neighbours", "neighbour_mask", "rays")
 HIDDEN_GAIN = math.sqrt(2.0)  # orthogonal gain of hidden layers (CleanRL), whatever the activation
@@ -159,8 +193,9 @@ class ActorCritic(nn.Module):
     ``[B, N] -> [M]``) and return tensors with the same leading dims; ``A = action_dim``.
 
     On the CPU the trunks' neighbour sums run through the set kernel
-    (:mod:`crowdexp.rl.set_mlp`): the same function with the same parameters, ~1.6x faster.
-    ``fast_kernel = False`` selects the plain modules, the reference the kernel is tested against.
+    (:mod:`crowdexp.rl.set_mlp`) and tanh through the compiled kernel (:class:`Tanh`): the same
+    function with the same parameters. ``fast_kernel = False`` selects the plain modules and
+    torch's tanh, the reference the fast path is tested against.
     """
 
     def __init__(
@@ -180,6 +215,18 @@ class ActorCritic(nn.Module):
         self.critic_head = layer_init(nn.Linear(self.critic_trunk.out_dim, 1), std=1.0)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(cfg.log_std_init)))
         self.fast_kernel = True
+
+    @property
+    def fast_kernel(self) -> bool:
+        """The CPU fast path: set kernel and compiled tanh (True) or the plain modules."""
+        return self._fast_kernel
+
+    @fast_kernel.setter
+    def fast_kernel(self, on: bool) -> None:
+        self._fast_kernel = bool(on)
+        for module in self.modules():
+            if isinstance(module, Tanh):
+                module.native = self._fast_kernel
 
     def _features(self, trunk: Trunk, obs: dict[str, Tensor]) -> Tensor:
         """`trunk`'s features, its neighbour sum through the set kernel on the CPU.

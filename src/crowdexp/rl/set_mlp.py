@@ -21,6 +21,8 @@ import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
+from crowdexp.rl import native
+
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU's default negative slope
 CHUNK_ROWS = 2048  # rows per chunk: a [2048, 64] fp32 block is 512 KiB, inside L2
 
@@ -28,19 +30,31 @@ CHUNK_ROWS = 2048  # rows per chunk: a [2048, 64] fp32 block is 512 KiB, inside 
 def _activate_(z: Tensor, activation: str) -> Tensor:
     """`activation` applied in place to a pre-activation block ``[R, H]``."""
     if activation == "tanh":
-        return z.tanh_()
+        return native.tanh_(z)
     if activation == "relu":
         return z.relu_()
     return nn.functional.leaky_relu_(z, LEAKY_SLOPE)
 
 
-def _activation_backward(grad: Tensor, out: Tensor, activation: str) -> Tensor:
-    """Gradient through `activation`, from its *output* ``out`` ``[R, H]``."""
+def _linear_activate(h: Tensor, w: Tensor, b: Tensor, out: Tensor, activation: str) -> Tensor:
+    """``activation(h @ w.T + b)`` into ``out [R, H]`` (a contiguous block): for tanh the matmul
+    then bias and tanh in one compiled pass over the block while it is in cache."""
     if activation == "tanh":
-        return torch.ops.aten.tanh_backward(grad, out)
+        return native.bias_tanh_(torch.mm(h, w.t(), out=out), b)
+    return _activate_(torch.addmm(b, h, w.t(), out=out), activation)
+
+
+def _activation_backward_(grad: Tensor, out: Tensor, grad_bias: Tensor, activation: str) -> Tensor:
+    """Gradient through `activation` ``[R, H]``, from its *output* ``out``; adds its column sum
+    (the layer's bias gradient) into ``grad_bias [H]``. `grad` may be overwritten."""
+    if activation == "tanh":
+        return native.tanh_backward_(grad, out, grad_bias)
     if activation == "relu":
-        return torch.ops.aten.threshold_backward(grad, out, 0.0)
-    return torch.ops.aten.leaky_relu_backward(grad, out, LEAKY_SLOPE, True)
+        grad = torch.ops.aten.threshold_backward(grad, out, 0.0)
+    else:
+        grad = torch.ops.aten.leaky_relu_backward(grad, out, LEAKY_SLOPE, True)
+    grad_bias += grad.sum(0)
+    return grad
 
 
 class MaskedSetMLP(torch.autograd.Function):
@@ -64,7 +78,7 @@ class MaskedSetMLP(torch.autograd.Function):
             e = min(s + CHUNK_ROWS, V)
             h = rows[s:e]
             for w, b, out in zip(weights, biases, outs, strict=True):
-                h = _activate_(torch.addmm(b, h, w.t(), out=out[s:e]), activation)
+                h = _linear_activate(h, w, b, out[s:e], activation)
             pooled.index_add_(0, owner[s:e], h)
         ctx.save_for_backward(rows, owner, *outs, *weights)
         ctx.activation, ctx.layers = activation, len(weights)
@@ -76,18 +90,22 @@ class MaskedSetMLP(torch.autograd.Function):
         rows, owner, *rest = ctx.saved_tensors
         n, activation = ctx.layers, ctx.activation
         outs, weights = rest[:n], rest[n:]
-        grad_w = [torch.zeros_like(w) for w in weights]
-        grad_b = [w.new_zeros(w.shape[0]) for w in weights]
+        # weight gradients accumulate as [in, out] (input.T @ grad): several times faster than
+        # grad.T @ input when a layer's input is narrow (psi's first layer reads 4 features)
+        grad_wt = [w.new_zeros((w.shape[1], w.shape[0])) for w in weights]
+        # bias gradients are summed in float64 (the compiled tanh backward adds into them)
+        grad_b = [w.new_zeros(w.shape[0], dtype=torch.float64) for w in weights]
         for s in range(0, rows.shape[0], CHUNK_ROWS):
             e = min(s + CHUNK_ROWS, rows.shape[0])
             g = grad_pooled.index_select(0, owner[s:e])  # [R, H]: d pooled / d psi(x) = 1
             for i in reversed(range(n)):
-                g = _activation_backward(g, outs[i][s:e], activation)
-                grad_b[i] += g.sum(0)
-                grad_w[i].addmm_(g.t(), outs[i - 1][s:e] if i > 0 else rows[s:e])
+                g = _activation_backward_(g, outs[i][s:e], grad_b[i], activation)
+                grad_wt[i].addmm_((outs[i - 1][s:e] if i > 0 else rows[s:e]).t(), g)
                 if i > 0:
                     g = g @ weights[i]
-        grads = [t for pair in zip(grad_w, grad_b, strict=True) for t in pair]
+        grads = [
+            t for gw, gb in zip(grad_wt, grad_b, strict=True) for t in (gw.t().contiguous(), gb)
+        ]
         return (None, None, None, *grads)
 
 
