@@ -67,8 +67,8 @@ def library() -> ctypes.CDLL | None:
         detail = getattr(err, "stderr", b"") or b""
         log.warning("building the native tanh failed (%s %s): torch's tanh is used", err, detail)
         return None
-    lib.crowdexp_tanh_.argtypes = [ctypes.c_void_p, ctypes.c_int64]
-    lib.crowdexp_tanh_.restype = None
+    lib.crowdexp_tanh.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64]
+    lib.crowdexp_tanh.restype = None
     lib.crowdexp_bias_tanh_.argtypes = [
         ctypes.c_void_p,
         ctypes.c_void_p,
@@ -94,7 +94,7 @@ def tanh_(x: Tensor) -> Tensor:
     lib = library()
     if lib is None or not _native_ok(x):
         return x.tanh_()
-    lib.crowdexp_tanh_(x.data_ptr(), x.numel())
+    lib.crowdexp_tanh(x.data_ptr(), x.data_ptr(), x.numel())
     return x
 
 
@@ -129,6 +129,9 @@ def tanh_backward_(grad: Tensor, y: Tensor, grad_bias: Tensor) -> Tensor:
 
 def tanh(x: Tensor) -> Tensor:
     """``torch.tanh(x)`` (no autograd), through the compiled kernel where :func:`tanh_` uses it."""
-    if library() is None or x.dtype != torch.float32 or x.device.type != "cpu":
+    lib = library()
+    if lib is None or not _native_ok(x):
         return torch.tanh(x)
-    return tanh_(x.clone(memory_format=torch.contiguous_format))
+    y = torch.empty_like(x)
+    lib.crowdexp_tanh(x.data_ptr(), y.data_ptr(), x.numel())
+    return y

@@ -1,4 +1,4 @@
-/* tanh over a float32 array, in place: the activation of the PPO networks on the CPU.
+/* tanh over a float32 array: the activation of the PPO networks on the CPU.
  *
  * torch's CPU tanh runs at ~3.5 ns per element on an AVX2 machine, which made it a third of a
  * PPO minibatch. This is the rational approximation that Eigen (and through it XLA and
@@ -47,8 +47,8 @@ static inline float tanh_one(float a) {
     return p / q;
 }
 
-static void tanh_scalar(float *y, int64_t n) {
-    for (int64_t i = 0; i < n; ++i) y[i] = tanh_one(y[i]);
+static void tanh_scalar(const float *x, float *y, int64_t n) {
+    for (int64_t i = 0; i < n; ++i) y[i] = tanh_one(x[i]);
 }
 
 static void bias_tanh_scalar(float *y, const float *b, int64_t rows, int64_t cols) {
@@ -87,10 +87,10 @@ __attribute__((target("avx2,fma"))) static inline __m256 tanh8(__m256 a) {
     return _mm256_blendv_ps(_mm256_div_ps(p, q), a, small);
 }
 
-__attribute__((target("avx2,fma"))) static void tanh_avx2(float *y, int64_t n) {
+__attribute__((target("avx2,fma"))) static void tanh_avx2(const float *x, float *y, int64_t n) {
     int64_t i = 0;
-    for (; i + 8 <= n; i += 8) _mm256_storeu_ps(y + i, tanh8(_mm256_loadu_ps(y + i)));
-    tanh_scalar(y + i, n - i);
+    for (; i + 8 <= n; i += 8) _mm256_storeu_ps(y + i, tanh8(_mm256_loadu_ps(x + i)));
+    tanh_scalar(x + i, y + i, n - i);
 }
 
 /* y[r, c] = tanh(y[r, c] + b[c]) for a row-major [rows, cols] block: a Linear layer's bias and
@@ -135,11 +135,12 @@ int crowdexp_tanh_vectorized(void) {
     return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 }
 
-void crowdexp_tanh_(float *y, int64_t n) {
+/* y = tanh(x) for n floats; y may be x */
+void crowdexp_tanh(const float *x, float *y, int64_t n) {
     if (crowdexp_tanh_vectorized())
-        tanh_avx2(y, n);
+        tanh_avx2(x, y, n);
     else
-        tanh_scalar(y, n);
+        tanh_scalar(x, y, n);
 }
 
 void crowdexp_bias_tanh_(float *y, const float *b, int64_t rows, int64_t cols) {
@@ -162,7 +163,7 @@ void crowdexp_tanh_backward_(float *g, const float *y, double *grad_b, int64_t r
                              int64_t cols) {
     tanh_backward_scalar(g, y, grad_b, rows, cols);
 }
-void crowdexp_tanh_(float *y, int64_t n) { tanh_scalar(y, n); }
+void crowdexp_tanh(const float *x, float *y, int64_t n) { tanh_scalar(x, y, n); }
 void crowdexp_bias_tanh_(float *y, const float *b, int64_t rows, int64_t cols) {
     bias_tanh_scalar(y, b, rows, cols);
 }
