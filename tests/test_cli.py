@@ -149,6 +149,11 @@ def test_resume_continues_without_losing_or_duplicating(tmp_path):
     # seeds derive from (seed, iteration): the resumed run equals the uninterrupted one
     for a, b in zip(rows, ref, strict=True):
         assert float(a["reward"]) == pytest.approx(float(b["reward"]), rel=1e-5)
+    # CPU seconds accumulate across the resume like the wall time: positive, increasing
+    cpu = [float(r["cpu_time"]) for r in rows]
+    assert 0 < cpu[0] < cpu[1] < cpu[2] < cpu[3]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["train_cpu_s"] == pytest.approx(cpu[3])
 
 
 def test_a_larger_iteration_count_extends_a_finished_run(tmp_path):

@@ -5,9 +5,10 @@ Measured in one process, so that the ratios hold on a noisy machine, in CPU seco
 the update's wall time is reported too):
 
 - the update at the reference settings (circle12, 20 epochs, minibatch 2048, KL stop off so every
-  epoch runs), as ms per 2048 samples, for the ``plain`` path (``nn.Module`` layers, the
-  multi-kernel Adam: the implementation before the set kernel) and the ``fast`` path (the default:
-  :mod:`crowdexp.rl.set_mlp`, fused Adam);
+  epoch runs), as ms per 2048 samples, for the ``plain`` path (``nn.Module`` layers, torch's
+  tanh, the multi-kernel Adam, the rollout under ``no_grad``: the implementation before the PPO
+  speed work) and the ``fast`` path (the default: :mod:`crowdexp.rl.set_mlp`, the compiled tanh
+  of :mod:`crowdexp.rl.native`, fused Adam, the rollout under ``inference_mode``);
 - its effective GFLOP/s, counting 6 FLOP per multiply-add of every Linear layer (2 forward, 4
   backward) and psi once per neighbour slot;
 - the GFLOP/s of a plain fp32 and a bf16 matmul of psi's shape ``[L * K, 64] @ [64, 64]``;
@@ -24,6 +25,7 @@ import torch
 from torch import nn
 
 from crowdexp.config import RunConfig, build_env
+from crowdexp.rl import native
 from crowdexp.rl.networks import ActorCritic
 from crowdexp.rl.ppo import collect_rollout, make_optimizer, ppo_update
 
@@ -85,6 +87,7 @@ def bench_ppo(device: str = "cpu", iterations: int = 3) -> list[dict]:
         flop_per_mb = 6 * model_macs_per_sample(model, k_slots) * full.minibatch_size
         rows.append({
             "scenario": cfg.scenario.label(), "path": path, "threads": torch.get_num_threads(),
+            "native_tanh": path == "fast" and native.available(),
             "samples_per_iteration": n,
             "ms_per_2048_minibatch": round(ms_per_mb, 1),
             "effective_gflops": round(flop_per_mb / ms_per_mb / 1e6, 1),

@@ -129,10 +129,13 @@ class MetricsLog:
             w.writerow(row)
 
 
-def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float) -> None:
+def _save_checkpoint(
+    path: Path, model, optimizer, iteration: int, elapsed: float, cpu_elapsed: float | None
+) -> None:
     tmp = path.with_suffix(".tmp")
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict()}
-    torch.save({**state, "iteration": iteration, "elapsed": elapsed}, tmp)
+    times = {"elapsed": elapsed, "cpu_elapsed": cpu_elapsed}
+    torch.save({**state, "iteration": iteration, **times}, tmp)
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
 
 
@@ -200,13 +203,16 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     env = build_env(cfg)
     model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
     optimizer = make_optimizer(model, cfg.ppo.lr)
-    start, elapsed = 0, 0.0
+    # wall and CPU seconds of training so far; the CPU time (this process, all its threads) is
+    # what a run costs on a shared machine; None when resumed from a checkpoint without it
+    start, elapsed, cpu_elapsed = 0, 0.0, 0.0
     ckpt_path = run_dir / "checkpoint.pt"
     if cfg.resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, env.device)
         load_state(model, ckpt["model"], ckpt_path)
         load_state(optimizer, ckpt["optimizer"], ckpt_path)
         start, elapsed = ckpt["iteration"], ckpt["elapsed"]
+        cpu_elapsed = ckpt.get("cpu_elapsed")
     elif not cfg.resume:  # a fresh run (check_run_dir allowed it: overwrite=true or no results)
         for stale in ("metrics.csv", "checkpoint.pt", "summary.json", "trajectory.npz"):
             (run_dir / stale).unlink(missing_ok=True)
@@ -219,7 +225,7 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     iterations = cfg.ppo.iterations
     t_run = time.perf_counter()
     for it in range(start, iterations):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         # rollout: one full episode of every environment
         rollout, _ = collect_rollout(env, model, seed=iteration_seed(cfg.seed, it))
         episode = episode_metrics(env)
@@ -240,7 +246,10 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
         t2 = time.perf_counter()
         samples = int(rollout.live.sum())
         elapsed += t2 - t0
+        if cpu_elapsed is not None:
+            cpu_elapsed += time.process_time() - c0
         row = {"iteration": it, "samples": samples, "time": elapsed, **episode, **stats}
+        row["cpu_time"] = math.nan if cpu_elapsed is None else cpu_elapsed
         row["charts/samples_per_s"] = samples / (t2 - t0)
         row["charts/rollout_s"], row["charts/update_s"] = t1 - t0, t2 - t1
         row["charts/entropy_coef"] = entropy_coef(cfg.ppo, it)
@@ -250,7 +259,7 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k if "/" in k else f"episode/{k}", v, it)
         if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
-            _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed)
+            _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed, cpu_elapsed)
             saved = it + 1
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
@@ -263,11 +272,13 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
                 flush=True,
             )
     writer.close()
-    summary = finish(cfg, run_dir, env, model, elapsed)
+    summary = finish(cfg, run_dir, env, model, elapsed, cpu_elapsed)
     return summary
 
 
-def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
+def finish(
+    cfg: RunConfig, run_dir: Path, env, model, elapsed: float, cpu_elapsed: float | None = None
+) -> dict:
     """Final evaluation (sampled and mean action), ``summary.json`` and ``trajectory.npz``."""
     gen = torch.Generator(device=env.device).manual_seed(EVAL_SEED)
     summary = {
@@ -275,6 +286,7 @@ def finish(cfg: RunConfig, run_dir: Path, env, model, elapsed: float) -> dict:
         "choices": flat_choices(cfg),
         "iterations": cfg.ppo.iterations,
         "train_time_s": elapsed,
+        "train_cpu_s": cpu_elapsed,
         "sampled": evaluate_policy(env, model_policy(model, "sampled", gen), cfg.eval_episodes),
         "mean_action": evaluate_policy(env, model_policy(model, "mean"), cfg.eval_episodes),
         "config": asdict(cfg),

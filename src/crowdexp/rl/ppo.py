@@ -147,9 +147,11 @@ def collect_rollout(env, model: ActorCritic, seed: int | None = None) -> tuple[R
     live = torch.empty((T, M), dtype=torch.bool, device=device)
     done_before = torch.zeros(M, dtype=torch.bool, device=device)
     infos = []
-    # inference mode: no autograd bookkeeping at all, ~1.3x cheaper per step than no_grad for
-    # these tiny ops; the tensors it makes (the env's state, the infos) are read-only outside it
-    with torch.inference_mode():
+    # inference mode: no autograd bookkeeping at all, ~1.2-1.3x cheaper per step than no_grad
+    # for these tiny ops; the tensors it makes (the env's state, the infos) are read-only
+    # outside it. The plain path (`model.fast_kernel = False`, the reference the fast path is
+    # measured against) keeps no_grad.
+    with torch.inference_mode() if model.fast_kernel else torch.no_grad():
         for t in range(T):
             flat = {}
             for k, v in obs.items():
