@@ -65,12 +65,15 @@ def test_bias_tanh_matches_torch():
 @needs_native
 def test_tanh_backward_matches_torch():
     torch.manual_seed(1)
-    for rows, cols in [(2048, 64), (33, 13), (1, 9)]:
+    for rows, cols in [(2048, 64), (100, 136), (33, 13), (1, 9)]:
         grad, y = torch.randn(rows, cols), torch.rand(rows, cols) * 2 - 1
         bias_grad = torch.full((cols,), 0.5, dtype=torch.float64)
         want = torch.ops.aten.tanh_backward(grad, y)
-        out = native.tanh_backward_(grad.clone(), y, bias_grad)
+        out = native.tanh_backward(grad, y, bias_grad)
         torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-7)
+        in_place = grad.clone()
+        assert native.tanh_backward(in_place, y, bias_grad.clone(), out=in_place) is in_place
+        assert torch.equal(in_place, out)
         torch.testing.assert_close(bias_grad, want.double().sum(0) + 0.5, rtol=1e-6, atol=1e-5)
 
 

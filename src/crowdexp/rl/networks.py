@@ -27,7 +27,7 @@ from torch.distributions import Normal
 
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.rl import native
-from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum
+from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum, run_mlp
 
 
 class _NativeTanh(torch.autograd.Function):
@@ -135,11 +135,11 @@ class DeepSets(nn.Module):
         (by the set kernel, see :meth:`ActorCritic.features`).
         """
         if masked_sum is None:
-            masked_sum = (self.psi(x) * mask.unsqueeze(-1).to(x.dtype)).sum(-2)  # [*L, H]
+            masked_sum = (run_mlp(self.psi, x) * mask.unsqueeze(-1).to(x.dtype)).sum(-2)  # [*L, H]
         pooled = masked_sum
         if self.pooling == "mean":
             pooled = pooled / mask.sum(-1, keepdim=True).to(x.dtype).clamp_min(1.0)
-        return self.phi(pooled)
+        return run_mlp(self.phi, pooled)
 
 
 class Trunk(nn.Module):
@@ -166,9 +166,9 @@ class Trunk(nn.Module):
         """Features ``[*L, out_dim]``; `masked_sum` as in :meth:`DeepSets.forward`."""
         x = torch.cat([obs["self"], obs["rays"]], -1) if self.has_rays else obs["self"]
         if not self.has_neighbours:
-            return self.flat(x)
+            return run_mlp(self.flat, x)
         sets = self.neighbours(obs["neighbours"], obs["neighbour_mask"], masked_sum)  # [*L, H_n]
-        return self.common(torch.cat([self.proprio(x), sets], -1))
+        return run_mlp(self.common, torch.cat([run_mlp(self.proprio, x), sets], -1))
 
 
 def check_obs_shapes(obs_shapes: dict[str, tuple[int, ...]]) -> None:

@@ -1,6 +1,6 @@
-"""A fast CPU kernel for the Deep Sets sum ``pooled[l] = sum_k mask[l, k] * psi(x[l, k])``.
+"""Fast CPU kernels of the networks: the Deep Sets sum and the ``Linear, Tanh`` layers.
 
-The neighbour MLP ``psi`` runs on ``L * K`` rows (20,480 per 2048-sample minibatch at K = 10). In
+The Deep Sets sum is ``pooled[l] = sum_k mask[l, k] * psi(x[l, k])``; the neighbour MLP ``psi`` runs on ``L * K`` rows (20,480 per 2048-sample minibatch at K = 10). In
 eager PyTorch each of its elementwise ops (bias, activation, mask, and their gradients) makes a
 pass over a ``[L * K, H]`` tensor that does not fit in cache. :class:`MaskedSetMLP` computes the
 same function with a hand-written backward that
@@ -10,8 +10,11 @@ same function with a hand-written backward that
 - walks the rows in cache-sized chunks, so a matmul's output, its activation and its gradient are
   still in cache when the next op reads them.
 
-It is an ``autograd.Function`` over the same ``nn.Linear`` parameters as the plain modules, so the
-model, its checkpoints and its gradients (up to float round-off) are unchanged;
+Every other ``Linear, Tanh`` pair (proprioception, phi, the common MLP) runs through
+:func:`run_mlp`: one matmul, then bias and tanh in one compiled pass (:mod:`crowdexp.rl.native`).
+
+Both are ``autograd.Function`` s over the same ``nn.Linear`` parameters as the plain modules, so
+the model, its checkpoints and its gradients (up to float round-off) are unchanged;
 ``tests/test_set_mlp.py`` checks outputs and gradients against the plain modules.
 """
 
@@ -48,7 +51,7 @@ def _activation_backward_(grad: Tensor, out: Tensor, grad_bias: Tensor, activati
     """Gradient through `activation` ``[R, H]``, from its *output* ``out``; adds its column sum
     (the layer's bias gradient) into ``grad_bias [H]``. `grad` may be overwritten."""
     if activation == "tanh":
-        return native.tanh_backward_(grad, out, grad_bias)
+        return native.tanh_backward(grad, out, grad_bias, out=grad)
     if activation == "relu":
         grad = torch.ops.aten.threshold_backward(grad, out, 0.0)
     else:
@@ -107,6 +110,48 @@ class MaskedSetMLP(torch.autograd.Function):
             t for gw, gb in zip(grad_wt, grad_b, strict=True) for t in (gw.t().contiguous(), gb)
         ]
         return (None, None, None, *grads)
+
+
+class LinearTanh(torch.autograd.Function):
+    """``tanh(x @ W.T + b)`` for ``x [R, F]``, ``W [H, F]``: one matmul, then bias and tanh in one
+    compiled pass; the backward takes the tanh gradient and the bias gradient in one pass and the
+    weight gradient as ``x.T @ grad`` (the fast orientation for narrow inputs)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+        y = native.bias_tanh_(torch.mm(x, weight.t()), bias)
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad: Tensor):
+        x, weight, y = ctx.saved_tensors
+        grad_b = y.new_zeros(y.shape[1], dtype=torch.float64)
+        g = native.tanh_backward(grad.contiguous(), y, grad_b)
+        grad_w = torch.mm(x.t(), g).t().contiguous()
+        grad_x = g @ weight if ctx.needs_input_grad[0] else None
+        return grad_x, grad_w, grad_b.float()
+
+
+def run_mlp(mlp: nn.Sequential, x: Tensor) -> Tensor:
+    """``mlp(x)`` for ``x [*L, F]``, each ``Linear, Tanh`` pair through :class:`LinearTanh` where
+    the Tanh module is set to the compiled kernel (its ``native`` flag) and `x` is CPU float32;
+    any other module runs as itself."""
+    layers, h, i = list(mlp), x, 0
+    while i < len(layers):
+        linear, act = layers[i], layers[i + 1] if i + 1 < len(layers) else None
+        fused = isinstance(linear, nn.Linear) and getattr(act, "native", False)
+        if not (fused and h.device.type == "cpu" and h.dtype == torch.float32):
+            h, i = linear(h), i + 1  # any other module, or the plain path
+            continue
+        flat = h.reshape(-1, h.shape[-1])
+        if torch.is_grad_enabled() and (flat.requires_grad or linear.weight.requires_grad):
+            flat = LinearTanh.apply(flat, linear.weight, linear.bias)
+        else:
+            flat = native.bias_tanh_(torch.mm(flat, linear.weight.t()), linear.bias)
+        h, i = flat.reshape(*h.shape[:-1], flat.shape[-1]), i + 2
+    return h
 
 
 def activation_name(mlp: nn.Sequential) -> str:

@@ -1,4 +1,4 @@
-"""Compiled helpers for the CPU hot path of training: today one, an in-place float32 tanh.
+"""Compiled helpers for the CPU hot path of training: float32 tanh, forward and backward.
 
 The C source (``tanh.c`` beside this file) is compiled on first use with the system C compiler
 (``$CC``, else ``cc``) into a per-user cache (``$CROWDEXP_CACHE``, else
@@ -76,8 +76,8 @@ def library() -> ctypes.CDLL | None:
         ctypes.c_int64,
     ]
     lib.crowdexp_bias_tanh_.restype = None
-    lib.crowdexp_tanh_backward_.argtypes = [ctypes.c_void_p] * 3 + [ctypes.c_int64] * 2
-    lib.crowdexp_tanh_backward_.restype = None
+    lib.crowdexp_tanh_backward.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_int64] * 2
+    lib.crowdexp_tanh_backward.restype = None
     if not lib.crowdexp_tanh_vectorized():
         log.info("this CPU has no AVX2 + FMA: torch's tanh is used")
         return None
@@ -113,18 +113,21 @@ def bias_tanh_(y: Tensor, bias: Tensor) -> Tensor:
     return y
 
 
-def tanh_backward_(grad: Tensor, y: Tensor, grad_bias: Tensor) -> Tensor:
-    """Through ``y = tanh(z)`` for ``[R, H]`` blocks: ``grad *= 1 - y^2`` in place, and
-    ``grad_bias [H]`` (float64) += ``grad.sum(0)``, in one compiled pass."""
+def tanh_backward(grad: Tensor, y: Tensor, grad_bias: Tensor, out: Tensor | None = None) -> Tensor:
+    """Through ``y = tanh(z)`` for ``[R, H]`` blocks: returns ``grad * (1 - y^2)`` (written into
+    `out`, which may be `grad`; a new tensor when None) and adds its column sums into
+    ``grad_bias [H]`` (float64), in one compiled pass."""
     lib = library()
-    if lib is None or grad.dim() != 2 or not _native_ok(grad, y) or not grad_bias.is_contiguous():
-        grad = torch.ops.aten.tanh_backward(grad, y)
-        grad_bias += grad.sum(0)
-        return grad
-    lib.crowdexp_tanh_backward_(
-        grad.data_ptr(), y.data_ptr(), grad_bias.data_ptr(), grad.shape[0], grad.shape[1]
+    ok = grad.dim() == 2 and _native_ok(grad, y) and grad_bias.is_contiguous()
+    if lib is None or not ok or (out is not None and not _native_ok(out)):
+        result = torch.ops.aten.tanh_backward(grad, y)
+        grad_bias += result.sum(0)
+        return result if out is None else out.copy_(result)
+    out = torch.empty_like(grad) if out is None else out
+    lib.crowdexp_tanh_backward(
+        grad.data_ptr(), y.data_ptr(), out.data_ptr(), grad_bias.data_ptr(), *grad.shape
     )
-    return grad
+    return out
 
 
 def tanh(x: Tensor) -> Tensor:

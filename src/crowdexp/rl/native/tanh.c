@@ -56,12 +56,13 @@ static void bias_tanh_scalar(float *y, const float *b, int64_t rows, int64_t col
         for (int64_t c = 0; c < cols; ++c) y[c] = tanh_one(y[c] + b[c]);
 }
 
-static void tanh_backward_scalar(float *g, const float *y, double *grad_b, int64_t rows,
-                                 int64_t cols) {
-    for (int64_t r = 0; r < rows; ++r, g += cols, y += cols)
+static void tanh_backward_scalar(const float *g, const float *y, float *out, double *grad_b,
+                                 int64_t rows, int64_t cols) {
+    for (int64_t r = 0; r < rows; ++r, g += cols, y += cols, out += cols)
         for (int64_t c = 0; c < cols; ++c) {
-            g[c] = g[c] * (1.0f - y[c] * y[c]);
-            grad_b[c] += g[c];
+            const float v = g[c] * (1.0f - y[c] * y[c]);
+            out[c] = v;
+            grad_b[c] += v;
         }
 }
 
@@ -106,28 +107,49 @@ __attribute__((target("avx2,fma"))) static void bias_tanh_avx2(float *y, const f
     }
 }
 
-/* g[r, c] *= 1 - y[r, c]^2 (the gradient through y = tanh(z)) for row-major [rows, cols]
- * blocks, and grad_b[c] += sum_r g[r, c] (the bias gradient, summed in double) */
+/* the bias gradient's column sums run in float registers over blocks of FLUSH_ROWS rows, each
+ * block's sum then added into the float64 total */
+#define FLUSH_ROWS 32
+
+__attribute__((target("avx2,fma"))) static inline void flush8(double *dst, __m256 *acc) {
+    __m256d lo = _mm256_cvtps_pd(_mm256_castps256_ps128(*acc));
+    __m256d hi = _mm256_cvtps_pd(_mm256_extractf128_ps(*acc, 1));
+    _mm256_storeu_pd(dst, _mm256_add_pd(_mm256_loadu_pd(dst), lo));
+    _mm256_storeu_pd(dst + 4, _mm256_add_pd(_mm256_loadu_pd(dst + 4), hi));
+    *acc = _mm256_setzero_ps();
+}
+
 __attribute__((target("avx2,fma"))) static void tanh_backward_avx2(
-    float *g, const float *y, double *grad_b, int64_t rows, int64_t cols) {
+    const float *g, const float *y, float *out, double *grad_b, int64_t rows, int64_t cols) {
     const __m256 one = _mm256_set1_ps(1.0f);
-    for (int64_t r = 0; r < rows; ++r, g += cols, y += cols) {
-        int64_t c = 0;
-        for (; c + 8 <= cols; c += 8) {
-            __m256 yv = _mm256_loadu_ps(y + c);
-            __m256 v = _mm256_mul_ps(_mm256_loadu_ps(g + c),
-                                     _mm256_sub_ps(one, _mm256_mul_ps(yv, yv)));
-            _mm256_storeu_ps(g + c, v);
-            __m256d lo = _mm256_cvtps_pd(_mm256_castps256_ps128(v));
-            __m256d hi = _mm256_cvtps_pd(_mm256_extractf128_ps(v, 1));
-            _mm256_storeu_pd(grad_b + c, _mm256_add_pd(_mm256_loadu_pd(grad_b + c), lo));
-            _mm256_storeu_pd(grad_b + c + 4, _mm256_add_pd(_mm256_loadu_pd(grad_b + c + 4), hi));
+    const int64_t cols8 = cols - cols % 8;
+    for (int64_t c0 = 0; c0 < cols8; c0 += 64) { /* blocks of up to 8 vectors of columns */
+        const int64_t width = cols8 - c0 < 64 ? (cols8 - c0) / 8 : 8;
+        __m256 acc[8];
+        for (int j = 0; j < 8; ++j) acc[j] = _mm256_setzero_ps();
+        for (int64_t r = 0; r < rows; ++r) {
+            const float *gr = g + r * cols + c0, *yr = y + r * cols + c0;
+            float *outr = out + r * cols + c0;
+            for (int j = 0; j < width; ++j) {
+                __m256 yv = _mm256_loadu_ps(yr + 8 * j);
+                __m256 v = _mm256_mul_ps(_mm256_loadu_ps(gr + 8 * j),
+                                         _mm256_sub_ps(one, _mm256_mul_ps(yv, yv)));
+                _mm256_storeu_ps(outr + 8 * j, v);
+                acc[j] = _mm256_add_ps(acc[j], v);
+            }
+            if (r % FLUSH_ROWS == FLUSH_ROWS - 1)
+                for (int j = 0; j < width; ++j) flush8(grad_b + c0 + 8 * j, &acc[j]);
         }
-        for (; c < cols; ++c) {
-            g[c] = g[c] * (1.0f - y[c] * y[c]);
-            grad_b[c] += g[c];
-        }
+        for (int j = 0; j < width; ++j) flush8(grad_b + c0 + 8 * j, &acc[j]);
     }
+    if (cols8 < cols) /* the last cols % 8 columns */
+        for (int64_t r = 0; r < rows; ++r)
+            for (int64_t c = cols8; c < cols; ++c) {
+                const float yv = y[r * cols + c];
+                const float v = g[r * cols + c] * (1.0f - yv * yv);
+                out[r * cols + c] = v;
+                grad_b[c] += v;
+            }
 }
 
 /* 1 where the 8-wide loop runs on this CPU, 0 where only the scalar loop would */
@@ -150,18 +172,20 @@ void crowdexp_bias_tanh_(float *y, const float *b, int64_t rows, int64_t cols) {
         bias_tanh_scalar(y, b, rows, cols);
 }
 
-void crowdexp_tanh_backward_(float *g, const float *y, double *grad_b, int64_t rows,
-                             int64_t cols) {
+/* out = g (1 - y^2) (the gradient through y = tanh(z); out may be g) for row-major [rows, cols]
+ * blocks, and grad_b[c] += sum_r out[r, c] (the bias gradient) */
+void crowdexp_tanh_backward(const float *g, const float *y, float *out, double *grad_b,
+                            int64_t rows, int64_t cols) {
     if (crowdexp_tanh_vectorized())
-        tanh_backward_avx2(g, y, grad_b, rows, cols);
+        tanh_backward_avx2(g, y, out, grad_b, rows, cols);
     else
-        tanh_backward_scalar(g, y, grad_b, rows, cols);
+        tanh_backward_scalar(g, y, out, grad_b, rows, cols);
 }
 #else
 int crowdexp_tanh_vectorized(void) { return 0; }
-void crowdexp_tanh_backward_(float *g, const float *y, double *grad_b, int64_t rows,
-                             int64_t cols) {
-    tanh_backward_scalar(g, y, grad_b, rows, cols);
+void crowdexp_tanh_backward(const float *g, const float *y, float *out, double *grad_b,
+                            int64_t rows, int64_t cols) {
+    tanh_backward_scalar(g, y, out, grad_b, rows, cols);
 }
 void crowdexp_tanh(const float *x, float *y, int64_t n) { tanh_scalar(x, y, n); }
 void crowdexp_bias_tanh_(float *y, const float *b, int64_t rows, int64_t cols) {
