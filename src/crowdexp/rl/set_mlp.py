@@ -1,9 +1,10 @@
 """Fast CPU kernels of the networks: the Deep Sets sum and the ``Linear, Tanh`` layers.
 
-The Deep Sets sum is ``pooled[l] = sum_k mask[l, k] * psi(x[l, k])``; the neighbour MLP ``psi`` runs on ``L * K`` rows (20,480 per 2048-sample minibatch at K = 10). In
-eager PyTorch each of its elementwise ops (bias, activation, mask, and their gradients) makes a
-pass over a ``[L * K, H]`` tensor that does not fit in cache. :class:`MaskedSetMLP` computes the
-same function with a hand-written backward that
+The Deep Sets sum is ``pooled[l] = sum_k mask[l, k] * psi(x[l, k])``; the neighbour MLP
+``psi`` runs on ``L * K`` rows (20,480 per 2048-sample minibatch at K = 10). In eager PyTorch
+each of its elementwise ops (bias, activation, mask, and their gradients) makes a pass over a
+``[L * K, H]`` tensor that does not fit in cache. :class:`MaskedSetMLP` computes the same
+function with a hand-written backward that
 
 - packs the valid slots first: empty slots are never computed, and the mask multiply becomes a
   scatter-add into the owning sample;
