@@ -67,9 +67,14 @@ class Plan:
     of substep k - 1 (complex ``[B * N]``; ``None`` for k = 0, or where the model does not carry
     velocity, i.e. ``needs_vel`` is False). ``finish(vel)``: heading and speed ``[B, N]`` after
     the last substep, given the final velocity after collisions.
+
+    ``repeatable``: ``velocity(k, vel)`` depends on nothing but k and vel (no state carried from
+    one call to the next), so a substep may be computed again; :func:`crowdexp.sim.env.advance`
+    then integrates a decision ahead of its contact tests (and redoes what a contact changes).
     """
 
     needs_vel = False
+    repeatable = False
 
     def velocity(self, k: int, vel: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
@@ -118,6 +123,8 @@ def _headings(heading, turn, substeps):
 class _ConstantPlan(Plan):
     """The same velocity in every substep (cart_vel)."""
 
+    repeatable = True
+
     def __init__(self, v, heading, speed):
         self.v, self.heading, self.speed = _flat_complex(v), heading, speed
 
@@ -130,6 +137,8 @@ class _ConstantPlan(Plan):
 
 class _PolarVelPlan(Plan):
     """Headings known up front: v_k = s exp(i phi_k), all K at once."""
+
+    repeatable = True
 
     def __init__(self, cmd, heading, speed, substeps):
         phi = _headings(heading, cmd[..., 0], substeps)  # [K, B, N]
@@ -179,6 +188,8 @@ class CartAcc(Dynamics):
 
 class _CartAccPlan(Plan):
     """v_k = (1 - lambda h) v_{k-1} + a h, with v_{k-1} the velocity after collisions."""
+
+    repeatable = True
 
     needs_vel = True
 
@@ -236,6 +247,8 @@ class PolarAcc(Dynamics):
 class _PolarAccPlan(Plan):
     """s_k = max(0, (1 - lambda h) s'_{k-1} + a h), v_k = s_k exp(i phi_k), where
     s'_{k-1} = max(0, v_{k-1} . exp(i phi_{k-1})) is the speed after collisions."""
+
+    repeatable = True
 
     needs_vel = True
 

@@ -22,6 +22,9 @@ from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segm
 # How much closer two bodies can get during one decision: both walk at most V_MAX * DT, and
 # projections can push a little further; contacts beyond this reach are never missed.
 REACH = 3 * V_MAX * DT
+# Crowds up to this many agents (B * N) integrate a decision ahead of its contact tests when
+# they have agent pairs only (see advance); larger ones have contacts somewhere in most substeps.
+SPECULATE_MAX_AGENTS = 256
 
 
 @dataclass
@@ -242,12 +245,35 @@ def advance(
     lo = torch.where(live0[..., None], goal - goal_half, math.inf).reshape(-1, 2)
     hi = torch.where(live0[..., None], goal + goal_half, math.inf).reshape(-1, 2)
     rows = x_all.unbind(0)
-    # the goal test runs only if someone can reach its goal box during this decision
-    gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - rows[0]
-    goal_test = bool((_sq(gap) <= REACH**2).any())
+    goal_test = None  # whether the goal test runs (someone can reach its goal box); when needed
+    k_first = 0  # the first substep that the loop below runs
+    if plan.repeatable and not solver.n_statics and bn <= SPECULATE_MAX_AGENTS:
+        # Small crowds with agent pairs only: integrate the whole decision first, then look for
+        # contacts and arrivals in all substeps at once. The substeps before the first one with
+        # either are final (their projection changes nothing and nobody leaves); the loop below
+        # runs from there on, as if these substeps had gone through it.
+        v_after = None
+        for k in range(k_sub):
+            x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
+            if plan.needs_vel:
+                v_after = (x - rows[k]) * (1 / H)
+        xs = x_all[1:]  # [K, B * N] before any projection
+        xs_real = torch.view_as_real(xs)  # [K, B * N, 2]
+        # someone inside its goal box (the goal test below: clamping leaves it where it is)
+        arrive = ((torch.clamp(xs_real, lo, hi) - xs_real) == 0).all(-1).any(-1)  # [K]
+        touch = solver.may_touch(xs) if solver.n_pairs else torch.zeros_like(arrive)  # [K]
+        flags = torch.stack([touch, arrive], 1).tolist()  # one host sync
+        if any(a for _, a in flags):
+            goal_test = _can_reach_goal(pos, lo, hi, rows[0])
+        k_first = next(
+            (k for k, (t, a) in enumerate(flags) if t or (a and goal_test)), k_sub
+        )  # fmt: skip
+    if k_first < k_sub and goal_test is None:
+        goal_test = _can_reach_goal(pos, lo, hi, rows[0])
     n_live = None  # [B * N] substeps walked, where someone arrived during this decision
-    v_after = None  # velocity after collisions of the previous substep (carried models)
-    for k in range(k_sub):
+    # velocity after collisions of the previous substep (carried models)
+    v_after = (rows[k_first] - rows[k_first - 1]) * (1 / H) if k_first and plan.needs_vel else None
+    for k in range(k_first, k_sub):
         x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
         solver.solve(x)
         if plan.needs_vel:
@@ -292,6 +318,13 @@ def advance(
         heading = torch.where(moving, torch.atan2(vel[..., 1], vel[..., 0]), heading)
     out = (contacts, energy, path, walked, arrival_time)
     return (pos, vel, heading, speed, done, *(t.view(b, n) for t in out))
+
+
+def _can_reach_goal(pos, lo, hi, x0) -> bool:
+    """Whether an agent is within ``REACH`` of its goal box ``[lo, hi]`` ``[B * N, 2]`` (one host
+    sync): the goal test runs only then. pos ``[B, N, 2]``, x0 the same as complex ``[B * N]``."""
+    gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - x0
+    return bool((_sq(gap) <= REACH**2).any())
 
 
 def _complex_of(dtype: torch.dtype) -> torch.dtype:

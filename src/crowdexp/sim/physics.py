@@ -41,6 +41,7 @@ _TINY = 1e-30  # added to distances: coincident discs get a zero push, not 0 * i
 _FAR = 1e6  # how far an excluded segment end vertex is pushed (as ``static_offsets`` does)
 ACTIVE_MIN_PAIRS = 512  # pair lists at least this long are cut to the pairs near contact
 ACTIVE_GAP = 0.04  # [m] the cut keeps pairs closer than 2r + this
+CLEAR_MARGIN = 1e-4  # relative margin of ContactSolver.may_touch over the contact distance
 
 
 def _sq(z: torch.Tensor) -> torch.Tensor:
@@ -326,6 +327,7 @@ class ContactSolver:
             )  # fmt: skip
         self.n_segments = n_segments
         self.n_pillars = int(cand.static_i.shape[0]) - n_segments
+        self.n_statics = self.n_segments + self.n_pillars
         static_agent, static_start = cand.static_i, cand.static_a.to(real_dtype)
         self.seg_agent = static_agent[:n_segments]  # [Ws] flat agent index
         self.pillar_agent = static_agent[n_segments:]  # [Wp] flat agent index
@@ -343,6 +345,8 @@ class ContactSolver:
         # where dist < 2r - tol, i.e. r / dist > pair_hit
         self.radius_t, self.pair_hit = _const(r, alive), r / (2 * r - tol)
         self.pair_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
+        # squared distance beyond which a pair is apart by far more than rounding (may_touch)
+        self.pair_clear_sq = ((2 * r - tol) * (1 + CLEAR_MARGIN)) ** 2
         # limits of what the rounds read back: r / dist of a pair overlapping by `settle`;
         # a static correction f = md / dist - 1 moves by md f / (1 + f), `settle` at
         # f = settle / (md - settle); the squared move a cut pair list allows
@@ -413,6 +417,15 @@ class ContactSolver:
         for agent, push in pushes:
             x.index_add_(0, agent, push)
         self.static_top = dict(tops)
+
+    def may_touch(self, xs: torch.Tensor) -> torch.Tensor:
+        """Whether a listed pair may be in contact at positions ``xs [K, B * N]`` (complex, K
+        substeps before their projection): ``[K]`` bool, False only where every pair is farther
+        apart than ``2r - tol`` by a margin far above rounding (``CLEAR_MARGIN``). There
+        :meth:`solve` finds no contact and changes nothing, provided the lists hold agent pairs
+        only and every listed agent is alive. NaN positions may touch."""
+        off = xs.index_select(1, self.pair_i) - xs.index_select(1, self.pair_j)  # [K, E]
+        return ~(_sq(off) >= self.pair_clear_sq).all(1)
 
     def _pair_eval(self, x, pair_i, pair_j, pair_pen):
         """Offsets ``[E]`` (j -> i) and r / dist ``[E]`` (tiny where an agent is done)."""
