@@ -14,7 +14,7 @@ import torch
 
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
 from crowdexp.sim.observations import Observer, Perception, make_perception
-from crowdexp.sim.physics import EPS, ContactSolver, _sq, find_candidates
+from crowdexp.sim.physics import EPS, ContactSolver, _const, _sq, find_candidates
 from crowdexp.sim.reward import Outcome, RewardConfig, make_reward
 from crowdexp.sim.scenarios import Scenario
 from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segments
@@ -113,10 +113,12 @@ class CrowdEnv:
             pillars=lay["pillars"],
             done=torch.zeros_like(zeros, dtype=torch.bool),
         )
-        self._totals = {
-            k: zeros.clone()
-            for k in (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
-        }
+        # episode totals [T, B, N], one row per name, updated with one add per step; _totals
+        # holds the rows as views by name
+        names = (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
+        self._total = zeros.new_zeros(len(names), *zeros.shape)
+        self._totals = dict(zip(names, self._total.unbind(0), strict=True))
+        self._dist = None  # distance to the goal after the last step (see _goal_distance)
         self.observer.reset(self.state)
         return self.observer.observe(self.state)
 
@@ -131,7 +133,7 @@ class CrowdEnv:
         self._check_action(action)
         s, rw = self.state, self.reward
         live0 = ~s.done
-        dist0 = (s.goal - s.pos).norm(dim=-1)
+        dist0 = self._goal_distance(s)
         out = advance(
             self.dynamics, self.dynamics.command(action), s.pos, s.vel, s.heading, s.speed,
             s.done, s.goal, s.goal_half, s.pillars, self.segments,
@@ -141,19 +143,30 @@ class CrowdEnv:
         s.pos, s.vel, s.heading, s.speed = pos, vel, _wrap(heading), speed
         arrived = (done & live0).to(pos.dtype)
         s.done, s.t = done, s.t + 1
-        progress = dist0 - (s.goal - pos).norm(dim=-1)
+        progress = dist0 - self._goal_distance(s)
         mean_speed = path / walked.clamp_min(H)  # speed after physics, over the decision
         reward, terms = rw(Outcome(arrived, progress, mean_speed, contacts, energy, live0, s))
         reward = reward * live0
-        for name, value in terms.items():
-            self._totals[name] += value
-        self._totals["reward"] += reward
-        self._totals["path"] += path
-        self._totals["walked"] += walked
-        self._totals["time_to_goal"] += arrival_time
+        per_step = [terms[name] for name in rw.term_names]  # in the order of _total's rows
+        self._total += torch.stack([*per_step, reward, path, walked, arrival_time])
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
         return obs, reward, done, info
+
+    def _goal_distance(self, s: State) -> torch.Tensor:
+        """Distance of each agent to its goal ``[B, N]``. The value computed at the end of a
+        step is the next step's starting distance: it is kept while ``pos`` and ``goal`` are the
+        same tensors, unchanged (a state edited in place or replaced gets a fresh one)."""
+        kept = self._dist
+        if (
+            kept is not None
+            and kept[0] is s.pos and kept[1] == s.pos._version
+            and kept[2] is s.goal and kept[3] == s.goal._version
+        ):  # fmt: skip
+            return kept[4]
+        dist = (s.goal - s.pos).norm(dim=-1)
+        self._dist = (s.pos, s.pos._version, s.goal, s.goal._version, dist)
+        return dist
 
     def _check_action(self, action) -> None:
         """ValueError on a step before reset, an action that is not a ``[B, N, 2]`` float
@@ -333,4 +346,5 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
     """Wrap to (-pi, pi]."""
-    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+    pi = _const(math.pi, angle)
+    return torch.remainder(angle + pi, _const(2 * math.pi, angle)) - pi
