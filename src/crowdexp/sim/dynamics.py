@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.registry import build, option, options, register
+from crowdexp.sim.physics import _const
 from crowdexp.sim.world import A_MAX, DAMPING, TURN_PER_SUBSTEP, V_MAX, H
 
 
@@ -116,7 +117,7 @@ class _StepwisePlan(Plan):
 
 def _headings(heading, turn, substeps):
     """``[K, B, N]`` headings after each of K substeps turning ``turn [B, N]`` per substep."""
-    k = torch.arange(1, substeps + 1, device=heading.device, dtype=heading.dtype)
+    k = _const(tuple(float(i) for i in range(1, substeps + 1)), heading)  # 1, ..., K
     return torch.addcmul(heading, turn, k[:, None, None])
 
 
@@ -212,8 +213,10 @@ class PolarVel(Dynamics):
     polar = True
 
     def command(self, action):
-        t = torch.tanh(action)
-        return torch.stack([t[..., 0] * TURN_PER_SUBSTEP, V_MAX * t[..., 1].clamp_min(0)], -1)
+        # (tanh(a0) * turn, v_max * max(tanh(a1), 0)): clamping after the product is the same
+        cmd = torch.tanh(action) * _const((TURN_PER_SUBSTEP, V_MAX), action)
+        cmd[..., 1].clamp_min_(0)
+        return cmd
 
     def velocity(self, cmd, vel, heading, speed):
         heading = heading + cmd[..., 0]
@@ -232,8 +235,7 @@ class PolarAcc(Dynamics):
     polar = True
 
     def command(self, action):
-        t = torch.tanh(action)
-        return torch.stack([t[..., 0] * TURN_PER_SUBSTEP, A_MAX * t[..., 1]], -1)
+        return torch.tanh(action) * _const((TURN_PER_SUBSTEP, A_MAX), action)  # [B, N, 2]
 
     def velocity(self, cmd, vel, heading, speed):
         heading = heading + cmd[..., 0]

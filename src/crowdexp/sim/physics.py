@@ -257,8 +257,9 @@ def _lower_inf(n: int, dtype, device) -> torch.Tensor:
 _CONSTS: dict = {}
 
 
-def _const(value: float, like: torch.Tensor) -> torch.Tensor:
-    """A cached 0-dim tensor: arithmetic with it dispatches ~2x faster than with a Python float."""
+def _const(value: float | tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
+    """A cached 0-dim tensor (``[len(value)]`` for a tuple) of ``like``'s dtype and device:
+    arithmetic with it dispatches ~2x faster than with a Python float, with the same result."""
     key = (value, like.dtype, like.device)
     if key not in _CONSTS:
         _CONSTS[key] = torch.tensor(value, dtype=like.dtype, device=like.device)

@@ -15,6 +15,7 @@ import torch
 
 from crowdexp.errors import ConfigError
 from crowdexp.registry import build, option, register
+from crowdexp.sim.physics import _const
 
 TERMS = ("goal", "progress", "comfort", "collision", "urgency", "energy")
 
@@ -73,13 +74,18 @@ class SpecReward:
     def terms(self, d: Outcome) -> dict[str, torch.Tensor]:
         """Unweighted terms ``[B, N]`` by name, zero where not live."""
         m = d.live.to(d.speed.dtype)
+        comfort = (d.speed - _const(self.cfg.v_0, d.speed)).abs().pow(self.cfg.c_e)
+        # the masked terms in one product [5, B, N]
+        goal, progress, comfort, collision, energy = (
+            torch.stack([d.arrived, d.progress, comfort, d.contacts, d.energy]) * m
+        ).unbind(0)
         return {
-            "goal": d.arrived * m,
-            "progress": d.progress * m,
-            "comfort": (d.speed - self.cfg.v_0).abs().pow(self.cfg.c_e) * m,
-            "collision": d.contacts * m,
+            "goal": goal,
+            "progress": progress,
+            "comfort": comfort,
+            "collision": collision,
             "urgency": m,
-            "energy": d.energy * m,
+            "energy": energy,
         }
 
     def weights(self) -> dict[str, float]:
@@ -96,7 +102,7 @@ class SpecReward:
         reward = torch.zeros_like(d.speed)
         for name, w in self.weights().items():
             if w != 0.0:
-                reward = reward + w * terms[name]
+                reward = reward + _const(w, reward) * terms[name]
         return reward, terms
 
 
