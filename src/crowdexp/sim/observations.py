@@ -21,6 +21,7 @@ import torch
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.registry import build, option, options, register
 from crowdexp.sim import spatial
+from crowdexp.sim.physics import _const
 from crowdexp.sim.rays import cast_rays, ray_features
 from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
 
@@ -154,35 +155,37 @@ def _facing(heading: torch.Tensor) -> torch.Tensor:
 
 
 def proprioception(
-    frame: str, pos, heading, vel, goal, world_half: float = ARENA_HALF
+    frame: str, pos, heading, vel, goal, world_half: float = ARENA_HALF, facing=None
 ) -> torch.Tensor:
     """``[B, N, 8]``: position, (cos, sin) heading, goal (absolute) or goal offset, velocity.
 
     Absolute positions (own, goal) are divided by ``world_half``, offsets by ``POS_SCALE``.
+    facing: ``_facing(heading)`` when already at hand (egocentric frame).
     """
     angle = torch.stack([heading.cos(), heading.sin()], -1)
-    here = pos / world_half
+    here = pos / _const(world_half, pos)
     if frame == "absolute":
         parts = [here, goal / world_half, angle, vel / VEL_SCALE]
     elif frame == "relative":
         parts = [here, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
     else:  # R_phi (g - p), R_phi v as complex products with exp(-i phi)
-        rot = torch.complex(angle[..., 0], -angle[..., 1])
-        offset = (_cplx(goal) - _cplx(pos)) * (rot * (1 / POS_SCALE))
-        v = _cplx(vel) * (rot * (1 / VEL_SCALE))
+        rot = _facing(heading) if facing is None else facing
+        offset = (_cplx(goal) - _cplx(pos)) * (rot * _const(1 / POS_SCALE, rot))
+        v = _cplx(vel) * (rot * _const(1 / VEL_SCALE, rot))
         parts = [here, angle, torch.view_as_real(offset), torch.view_as_real(v)]
     return torch.cat(parts, -1)
 
 
 def nearest_neighbours(
     frame: str, pos, heading, vel, live, pillars, k: int, sight_radius: float,
-    world_half: float = ARENA_HALF,
+    world_half: float = ARENA_HALF, facing=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The K nearest other live agents and pillars within ``sight_radius``, nearest first.
 
     pos, vel ``[B, N, 2]``, heading ``[B, N]``, live ``[B, N]``, pillars ``[B, P, 2]``.
     Returns features ``[B, N, K, 4]`` (position and velocity in the frame) and mask ``[B, N, K]``.
-    Absolute positions are divided by ``world_half``, offsets by ``POS_SCALE``.
+    Absolute positions are divided by ``world_half``, offsets by ``POS_SCALE``. facing:
+    ``_facing(heading)`` when already at hand (egocentric frame).
 
     Offsets are complex ``[B, N, M]`` (M = N + P); the K nearest come from a top-k of the squared
     distance, with +inf for done agents and for oneself. From ``spatial.KNN_GRID_MIN`` agents on,
@@ -190,40 +193,45 @@ def nearest_neighbours(
     """
     b, n = live.shape
     dt = pos.dtype
+    n_pillars = pillars.shape[1]
     me = _cplx(pos)  # [B, N]
-    others = torch.cat([me, _cplx(pillars.to(dt))], 1)  # [B, M]
+    others = torch.cat([me, _cplx(pillars.to(dt))], 1) if n_pillars else me  # [B, M]
     m = others.shape[1]
     kk = min(k, m)
     if n >= spatial.KNN_GRID_MIN:  # cell lists: the same K nearest (see crowdexp.sim.spatial)
         d2k, idx = _grid_nearest(pos, live, pillars.to(dt), kk, sight_radius)
+        rel = others.gather(1, idx.view(b, -1)).view(b, n, kk) - me[:, :, None]  # [B, N, kk]
     else:
         offset = others[:, None] - me[:, :, None]  # [B, N, M]
-        hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
-        hidden[:, :n].masked_fill_(~live, math.inf)  # done agents are not perceived
+        # 0, or inf for done agents, who are not perceived [B, M]
+        if n_pillars:
+            hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
+            hidden[:, :n].masked_fill_(~live, math.inf)
+        else:
+            hidden = torch.where(live, _const(0.0, pos), _const(math.inf, pos))
         d2 = torch.addcmul(hidden[:, None], offset.real, offset.real).addcmul_(
             offset.imag, offset.imag
         )  # [B, N, M]
         d2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # not oneself
         d2k, idx = d2.topk(kk, dim=-1, largest=False, sorted=True)  # [B, N, kk]
-    mask = d2k <= sight_radius**2
-    rel = others.gather(1, idx.view(b, -1)).view(b, n, kk) - me[:, :, None]  # [B, N, kk]
-    flat = (idx + torch.arange(b, device=pos.device)[:, None, None] * m).view(-1)
-    others_vel = torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1)  # [B, M]
-    v = others_vel.view(-1).index_select(0, flat).view(b, n, kk)
-    scale = mask.to(dt)
+        rel = offset.gather(2, idx)  # [B, N, kk]
+    mask = d2k <= _const(sight_radius**2, d2k)
+    # velocities of the K nearest (pillars stand still) [B, N, kk]
+    others_vel = (
+        torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1) if n_pillars else _cplx(vel)
+    )
+    v = others_vel[:, None].expand(b, n, m).gather(2, idx)
     pos_scale = world_half if frame == "absolute" else POS_SCALE
     if frame == "absolute":
         rel = rel + me[:, :, None]
     elif frame == "egocentric":
-        rot = _facing(heading)[:, :, None]
+        rot = (_facing(heading) if facing is None else facing)[:, :, None]
         rel, v = rel * rot, v * rot
-    feat = torch.cat(
-        [
-            torch.view_as_real(rel * (scale * (1 / pos_scale))),
-            torch.view_as_real(v * (scale * (1 / VEL_SCALE))),
-        ],
-        -1,
-    )
+    # 1 / scale where perceived, else 0
+    zero = _const(0.0, pos)
+    pos_weight = torch.where(mask, _const(1 / pos_scale, pos), zero)
+    vel_weight = torch.where(mask, _const(1 / VEL_SCALE, pos), zero)
+    feat = torch.cat([torch.view_as_real(rel * pos_weight), torch.view_as_real(v * vel_weight)], -1)
     if kk < k:  # pad empty slots
         feat = torch.cat([feat, feat.new_zeros(b, n, k - kk, 4)], 2)
         mask = torch.cat([mask, mask.new_zeros(b, n, k - kk)], 2)
@@ -292,13 +300,14 @@ class Observer:
         self.history = None
 
     def observe(self, s) -> dict[str, torch.Tensor]:
-        p, frame = self.perception, self.frame
-        obs = {"self": proprioception(frame, s.pos, s.heading, s.vel, s.goal, self.env.world_half)}
+        p, frame, world_half = self.perception, self.frame, self.env.world_half
+        facing = _facing(s.heading) if frame == "egocentric" else None  # shared by both parts
+        obs = {"self": proprioception(frame, s.pos, s.heading, s.vel, s.goal, world_half, facing)}
         if self.uses_agents:
             pillars = s.pillars if p.pillars_as_neighbours else s.pillars[:, :0]
             obs["neighbours"], obs["neighbour_mask"] = nearest_neighbours(
                 frame, s.pos, s.heading, s.vel, ~s.done, pillars,
-                p.k_neighbours, p.sight_radius, self.env.world_half,
+                p.k_neighbours, p.sight_radius, world_half, facing,
             )  # fmt: skip
         if self.uses_rays:
             now = self._rays(s)
