@@ -253,10 +253,12 @@ def advance(
     plan = dyn.plan(cmd, vel, heading, speed, k_sub)
     x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
     x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
-    step = (alive * H).to(x_all.dtype)  # [B * N] seconds walked per substep (0: done)
+    h, inv_h = _const(H, alive), _const(1 / H, x_all)  # 0-dim constants: faster than floats
+    step = (alive * h).to(x_all.dtype)  # [B * N] seconds walked per substep (0: done)
     # goal boxes enlarged by nothing (goal_half already holds the radius); empty once done
-    lo = torch.where(live0[..., None], goal - goal_half, math.inf).reshape(-1, 2)
-    hi = torch.where(live0[..., None], goal + goal_half, math.inf).reshape(-1, 2)
+    live_box, inf = live0[..., None], _const(math.inf, pos)
+    lo = torch.where(live_box, goal - goal_half, inf).reshape(-1, 2)
+    hi = torch.where(live_box, goal + goal_half, inf).reshape(-1, 2)
     rows = x_all.unbind(0)
     goal_test = None  # whether the goal test runs (someone can reach its goal box); when needed
     k_first = 0  # the first substep that the loop below runs
@@ -269,7 +271,7 @@ def advance(
         for k in range(k_sub):
             x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
             if plan.needs_vel:
-                v_after = (x - rows[k]) * (1 / H)
+                v_after = (x - rows[k]) * inv_h
         xs = x_all[1:]  # [K, B * N] before any projection
         xs_real = torch.view_as_real(xs)  # [K, B * N, 2]
         # someone inside its goal box (the goal test below: clamping leaves it where it is)
@@ -285,12 +287,12 @@ def advance(
         goal_test = _can_reach_goal(pos, lo, hi, rows[0])
     n_live = None  # [B * N] substeps walked, where someone arrived during this decision
     # velocity after collisions of the previous substep (carried models)
-    v_after = (rows[k_first] - rows[k_first - 1]) * (1 / H) if k_first and plan.needs_vel else None
+    v_after = (rows[k_first] - rows[k_first - 1]) * inv_h if k_first and plan.needs_vel else None
     for k in range(k_first, k_sub):
         x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
         solver.solve(x)
         if plan.needs_vel:
-            v_after = (x - rows[k]) * (1 / H)
+            v_after = (x - rows[k]) * inv_h
         if not goal_test:
             continue
         gap = torch.view_as_complex(torch.clamp(torch.view_as_real(x), lo, hi)) - x  # 0: inside
@@ -300,19 +302,19 @@ def advance(
                 n_live = alive * k_sub
             n_live = n_live.masked_fill(arrived, k + 1)
             alive = alive.masked_fill(arrived, 0.0)
-            step = (alive * H).to(x_all.dtype)
+            step = (alive * h).to(x_all.dtype)
             lo = lo.masked_fill(arrived[:, None], math.inf)
             hi = hi.masked_fill(arrived[:, None], math.inf)
             solver.set_alive(alive)
     # per decision: velocities, energy, path from the displacements [K, B * N]
     disp = x_all[1:] - x_all[:-1]
-    sq = _sq(disp) * (1 / H**2)  # squared speed [K, B * N]
-    vel_c = disp[-1] * (1 / H)
+    sq = _sq(disp) * _const(1 / H**2, alive)  # squared speed [K, B * N]
+    vel_c = disp[-1] * inv_h
     heading, speed = plan.finish(vel_c)
     speed_sq = sq.sum(0)
     if n_live is None:  # nobody arrived: the agents live at the start walked every substep
-        walked = alive * (k_sub * H)
-        path = (sq + EPS).sqrt_().sum(0) * (alive * H)
+        walked = alive * _const(k_sub * H, alive)
+        path = (sq + _const(EPS, alive)).sqrt_().sum(0) * (alive * h)
         arrival_time = torch.zeros_like(alive)
     else:
         walked = n_live * H
@@ -321,7 +323,7 @@ def advance(
         path = ((sq + EPS).sqrt_() * walking).sum(0) * H
         arrived_now = live0.reshape(-1) & (alive <= 0)
         arrival_time = torch.where(arrived_now, t0 + n_live * H, 0.0)
-    energy = e_s * walked + (e_w * H) * speed_sq
+    energy = walked * _const(e_s, walked) + speed_sq * _const(e_w * H, walked)
     contacts = solver.contacts(bn)
     vel = torch.view_as_real(vel_c).view(b, n, 2)
     pos = torch.view_as_real(x_all[-1]).view(b, n, 2)

@@ -29,7 +29,7 @@ agent, or the closest point of the static body) to the agent, "dist" its length.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -131,10 +131,15 @@ def find_candidates(
     # Wall segments (contact at r): every agent inside a segment's bounding box grown by
     # r + reach. An agent is inside a box when clamping it to the box leaves it where it is.
     table = _segment_table(segments, device, dtype)
+    flat = None
     if table is not None:
-        box_lo, box_hi = table.lo - (radius + reach), table.hi + (radius + reach)  # [S, 2]
+        box_lo, box_hi = table.grown(radius + reach)  # [S, 2]
         clamped = torch.view_as_complex(torch.clamp(pos_nan[:, :, None], box_lo, box_hi))
         flat = (clamped == z[:, :, None]).view(-1).nonzero().squeeze(1)  # (b N + i) S + s
+    n_pillars = pillars.shape[1]
+    if (flat is None or not flat.shape[0]) and not n_pillars:  # no statics (the common case)
+        return Candidates(pair_i, pair_j, *_no_statics(device, dtype), n_segments=0)
+    if flat is not None:
         n_segs = box_lo.shape[0]
         seg_agent, seg_index = flat // n_segs, flat % n_segs  # [Ws] flat agent, segment index
         seg_start = table.start.index_select(0, seg_index)  # complex [Ws]
@@ -146,7 +151,6 @@ def find_candidates(
         seg_inv_len2 = pos.new_zeros(0)
     n_seg_rows = seg_agent.shape[0]  # Ws
     # Pillars (points, contact at 2r): agents within 2r + reach of a pillar of their environment.
-    n_pillars = pillars.shape[1]
     if n_pillars:
         centres = torch.view_as_complex(pillars.to(dtype).contiguous())  # [B, P]
         near = _sq(z[:, :, None] - centres[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
@@ -178,6 +182,22 @@ def find_candidates(
         ),
         n_segments=n_seg_rows,
     )
+
+
+_EMPTY: dict = {}
+
+
+def _no_statics(device, dtype) -> tuple[torch.Tensor, ...]:
+    """The static fields of :class:`Candidates` without any static contact (cached, empty):
+    static_i, static_a, static_u, static_inv_len2, static_open, static_dist."""
+    key = (device, dtype)
+    if key not in _EMPTY:
+        flat = torch.zeros(0, dtype=dtype, device=device)
+        _EMPTY[key] = (
+            torch.zeros(0, dtype=torch.long, device=device), flat.view(0, 2), flat.view(0, 2),
+            flat, torch.zeros(0, dtype=torch.bool, device=device), flat,
+        )  # fmt: skip
+    return _EMPTY[key]
 
 
 def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -213,6 +233,13 @@ class _SegmentTable:
     hi: torch.Tensor
     source: torch.Tensor  # held, so that its id is not reused while cached
     version: int
+    boxes: dict = field(default_factory=dict)  # pad -> bounding boxes grown by pad (lo, hi)
+
+    def grown(self, pad: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounding boxes grown by ``pad`` on every side, lo and hi ``[S, 2]`` (cached)."""
+        if pad not in self.boxes:
+            self.boxes[pad] = (self.lo - pad, self.hi + pad)
+        return self.boxes[pad]
 
 
 _SEGMENTS: dict = {}
@@ -329,16 +356,18 @@ class ContactSolver:
         self.n_segments = n_segments
         self.n_pillars = int(cand.static_i.shape[0]) - n_segments
         self.n_statics = self.n_segments + self.n_pillars
-        static_agent, static_start = cand.static_i, cand.static_a.to(real_dtype)
+        static_agent = cand.static_i
         self.seg_agent = static_agent[:n_segments]  # [Ws] flat agent index
         self.pillar_agent = static_agent[n_segments:]  # [Wp] flat agent index
         cplx = torch.view_as_complex
-        self.seg_start = cplx(static_start[:n_segments].contiguous())  # a, complex [Ws]
-        self.seg_dir = cplx(cand.static_u[:n_segments].to(real_dtype).contiguous())  # u [Ws]
-        # t = Re((x - a) conj(u)) / |u|^2: keep -conj(u) / |u|^2 to get -t in one product
-        seg_inv_len2 = cand.static_inv_len2[:n_segments].to(real_dtype)
-        self.seg_neg_t_factor = -self.seg_dir.conj().resolve_conj() * seg_inv_len2  # [Ws]
-        self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
+        if self.n_statics:  # (their geometry is only read by _statics)
+            static_start = cand.static_a.to(real_dtype)
+            self.seg_start = cplx(static_start[:n_segments].contiguous())  # a, complex [Ws]
+            self.seg_dir = cplx(cand.static_u[:n_segments].to(real_dtype).contiguous())  # u [Ws]
+            # t = Re((x - a) conj(u)) / |u|^2: keep -conj(u) / |u|^2 to get -t in one product
+            seg_inv_len2 = cand.static_inv_len2[:n_segments].to(real_dtype)
+            self.seg_neg_t_factor = -self.seg_dir.conj().resolve_conj() * seg_inv_len2  # [Ws]
+            self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
         r = radius
         # distance penalty of a constraint whose agents are all alive (see set_alive)
         self.tiny_pen = _const(_TINY, alive)
@@ -346,8 +375,8 @@ class ContactSolver:
         # where dist < 2r - tol, i.e. r / dist > pair_hit
         self.radius_t, self.pair_hit = _const(r, alive), r / (2 * r - tol)
         self.pair_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
-        # squared distance beyond which a pair is apart by far more than rounding (may_touch)
-        self.pair_clear_sq = ((2 * r - tol) * (1 + CLEAR_MARGIN)) ** 2
+        # distance beyond which a pair is apart by far more than rounding (may_touch)
+        self.pair_clear = _const((2 * r - tol) * (1 + CLEAR_MARGIN), alive)
         # limits of what the rounds read back: r / dist of a pair overlapping by `settle`;
         # a static correction f = md / dist - 1 moves by md f / (1 + f), `settle` at
         # f = settle / (md - settle); the squared move a cut pair list allows
@@ -426,7 +455,7 @@ class ContactSolver:
         :meth:`solve` finds no contact and changes nothing, provided the lists hold agent pairs
         only and every listed agent is alive. NaN positions may touch."""
         off = xs.index_select(1, self.pair_i) - xs.index_select(1, self.pair_j)  # [K, E]
-        return ~(_sq(off) >= self.pair_clear_sq).all(1)
+        return ~(off.abs() >= self.pair_clear).all(1)
 
     def _pair_eval(self, x, pair_i, pair_j, pair_pen):
         """Offsets ``[E]`` (j -> i) and r / dist ``[E]`` (tiny where an agent is done)."""
