@@ -118,7 +118,7 @@ class _StepwisePlan(Plan):
 def _headings(heading, turn, substeps):
     """``[K, B, N]`` headings after each of K substeps turning ``turn [B, N]`` per substep."""
     k = _const(tuple(float(i) for i in range(1, substeps + 1)), heading)  # 1, ..., K
-    return torch.addcmul(heading, turn, k[:, None, None])
+    return torch.addcmul(heading, turn, k.view(-1, 1, 1))
 
 
 class _ConstantPlan(Plan):

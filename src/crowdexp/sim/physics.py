@@ -216,9 +216,29 @@ def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, to
         lhs = torch.cat([pos_nan, sq_norm, one], -1)  # [B, N, 4]
         rhs = torch.cat([pos_nan * -2.0, one, sq_norm], -1)  # [B, N, 4]
         d2 = torch.baddbmm(_lower_inf(n, dtype, device), lhs, rhs.transpose(1, 2))  # [B, N, N]
-    flat = (d2 < cutoff**2).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
-    pair_i = flat // n  # b N + i
-    return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
+    flat = (d2 < _const(cutoff**2, d2)).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
+    if d2.numel() > _PAIR_TABLE_MAX:
+        pair_i = flat // n  # b N + i
+        return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
+    first, second = _pair_tables(d2.shape[0], n, device)
+    return first.index_select(0, flat), second.index_select(0, flat)
+
+
+_PAIR_TABLE_MAX = 1 << 16  # [B, N, N] up to this size have their pair tables cached
+_PAIR_TABLES: dict = {}
+
+
+def _pair_tables(b: int, n: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat index (b N + i) N + j of ``[B, N, N]`` -> flat agent indices b N + i and b N + j,
+    as two cached tables ``[B N N]``."""
+    key = (b, n, device)
+    if key not in _PAIR_TABLES:
+        flat = torch.arange(b * n * n, device=device)
+        first = flat // n
+        if len(_PAIR_TABLES) > 16:
+            _PAIR_TABLES.clear()
+        _PAIR_TABLES[key] = (first, first - first % n + flat % n)
+    return _PAIR_TABLES[key]
 
 
 @dataclass
@@ -467,7 +487,8 @@ class ContactSolver:
 
         After ``min_rounds`` the rounds stop once no pair overlaps by more than ``settle`` and
         the last static round corrected no agent by more than ``settle``. One host sync per
-        round from then on.
+        round from then on. With pairs only, the round before the first test reads too: if no
+        pair touches then, the next round would see the same offsets and stop, so it is skipped.
 
         Long pair lists are cut after round 0 to the pairs within ``ACTIVE_GAP`` of contact; the
         others cannot touch while no agent has moved more than half that since round 0, which is
@@ -481,6 +502,10 @@ class ContactSolver:
         for it in range(self.max_rounds):
             may_stop = it >= self.min_rounds
             idle = it == 0 and not n_statics  # pairs only: no contact -> nothing to do
+            # pairs only, the round before the first stopping test: with no contact now, this
+            # round's pushes are zero, the next round sees the same offsets and stops
+            before_stop = it + 1 == self.min_rounds and it and not n_statics and x_round0 is None
+            done_after = False  # stop after this round's (zero) pushes
             # 1. pair offsets and r / dist from the current positions
             if n_pairs:
                 off, r_over_dist = self._pair_eval(x, pair_i, pair_j, pair_pen)
@@ -488,7 +513,7 @@ class ContactSolver:
                 break
             # 2. stopping tests (and the check of a cut list), read back in one sync; each
             # value has its limit in self.limits
-            if may_stop or idle or x_round0 is not None:
+            if may_stop or idle or x_round0 is not None or (before_stop and n_pairs):
                 reads = {}
                 if n_pairs:
                     reads["pairs"] = r_over_dist.max()
@@ -504,6 +529,7 @@ class ContactSolver:
                     got["pairs"] = r_over_dist.max().item()
                 if idle and got.get("pairs", 0.0) <= self.pair_hit:
                     break  # no contact and nothing else to do: the rounds change nothing
+                done_after = before_stop and got["pairs"] <= self.pair_hit
                 if may_stop and all(got[k] < self.limits[k] for k in got if k != "moved"):
                     break  # settled: no overlap and no static correction beyond `settle`
             # 3. pairs: each agent of an overlapping pair moves by half the overlap
@@ -523,6 +549,8 @@ class ContactSolver:
                     push = off * factor
                     x.index_add_(0, pair_i, push)
                     x.index_add_(0, pair_j, push.neg_())
+                if done_after:
+                    break  # zero pushes, applied all the same (x + 0 turns -0.0 into +0.0)
             # 4. statics after the pairs, so that no agent ends the round inside a wall
             if n_statics:
                 self._statics(x, it == 0, it + 1 >= self.min_rounds)
