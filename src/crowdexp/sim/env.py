@@ -248,13 +248,15 @@ def advance(
     bn, k_sub = b * n, SUBSTEPS
     live0 = ~done
     cand = find_candidates(pos, live0, segments, pillars, RADIUS, REACH)
-    alive = live0.reshape(-1).to(pos.dtype)  # [B * N]
+    live_flat = live0.reshape(-1)
+    alive = torch.where(live_flat, _const(1.0, pos), _const(0.0, pos))  # [B * N] 1: live
     solver = ContactSolver(cand, alive, RADIUS, max_rounds=max_contact_rounds, lists_alive=True)
     plan = dyn.plan(cmd, vel, heading, speed, k_sub)
     x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
     x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
     h, inv_h = _const(H, alive), _const(1 / H, x_all)  # 0-dim constants: faster than floats
-    step = (alive * h).to(x_all.dtype)  # [B * N] seconds walked per substep (0: done)
+    h_step, no_step = _const(H, x_all), _const(0.0, x_all)
+    step = torch.where(live_flat, h_step, no_step)  # [B * N] seconds walked per substep
     # goal boxes enlarged by nothing (goal_half already holds the radius); empty once done
     live_box, inf = live0[..., None], _const(math.inf, pos)
     lo = torch.where(live_box, goal - goal_half, inf).reshape(-1, 2)
@@ -302,7 +304,7 @@ def advance(
                 n_live = alive * k_sub
             n_live = n_live.masked_fill(arrived, k + 1)
             alive = alive.masked_fill(arrived, 0.0)
-            step = (alive * h).to(x_all.dtype)
+            step = step.masked_fill(arrived, 0.0)
             lo = lo.masked_fill(arrived[:, None], math.inf)
             hi = hi.masked_fill(arrived[:, None], math.inf)
             solver.set_alive(alive)

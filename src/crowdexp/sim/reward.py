@@ -74,7 +74,9 @@ class SpecReward:
     def terms(self, d: Outcome) -> dict[str, torch.Tensor]:
         """Unweighted terms ``[B, N]`` by name, zero where not live."""
         m = d.live.to(d.speed.dtype)
-        comfort = (d.speed - _const(self.cfg.v_0, d.speed)).abs().pow(self.cfg.c_e)
+        comfort = (d.speed - _const(self.cfg.v_0, d.speed)).abs()
+        if self.cfg.c_e != 1.0:  # (x ** 1 is a copy of x)
+            comfort = comfort.pow(self.cfg.c_e)
         # the masked terms in one product [5, B, N]
         goal, progress, comfort, collision, energy = (
             torch.stack([d.arrived, d.progress, comfort, d.contacts, d.energy]) * m
@@ -100,9 +102,11 @@ class SpecReward:
         """Weighted reward ``[B, N]`` and the unweighted terms."""
         terms = self.terms(d)
         reward = torch.zeros_like(d.speed)
-        for name, w in self.weights().items():
-            if w != 0.0:
-                reward = reward + _const(w, reward) * terms[name]
+        paid = {name: w for name, w in self.weights().items() if w != 0.0}
+        if paid:  # w * term of every paid term in one product [P, B, N], summed in order
+            w = _const(tuple(paid.values()), reward).view(-1, *[1] * reward.dim())
+            for weighted in (torch.stack([terms[name] for name in paid]) * w).unbind(0):
+                reward = reward + weighted
         return reward, terms
 
 
