@@ -243,6 +243,12 @@ def advance(
     path are computed from the displacements once per decision. Host syncs: whether anyone can
     reach its goal box this decision; then, if so, the goal test of each substep (an arrival
     updates the live masks); and the solver's stopping tests.
+
+    Small crowds (``B * N <= SPECULATE_MAX_AGENTS``) whose candidate lists hold agent pairs
+    only, with a repeatable plan, first integrate the whole decision and test all substeps at
+    once (one sync) for a possible contact (:meth:`ContactSolver.may_touch`) and an arrival; the
+    substep loop then starts at the first of them (most decisions of a sparse crowd have none).
+    The results are the same bit for bit.
     """
     b, n = done.shape
     bn, k_sub = b * n, SUBSTEPS
