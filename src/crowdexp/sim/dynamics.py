@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 
 from crowdexp.registry import build, option, options, register
+from crowdexp.sim.physics import _const
 from crowdexp.sim.world import A_MAX, DAMPING, TURN_PER_SUBSTEP, V_MAX, H
 
 
@@ -67,9 +68,14 @@ class Plan:
     of substep k - 1 (complex ``[B * N]``; ``None`` for k = 0, or where the model does not carry
     velocity, i.e. ``needs_vel`` is False). ``finish(vel)``: heading and speed ``[B, N]`` after
     the last substep, given the final velocity after collisions.
+
+    ``repeatable``: ``velocity(k, vel)`` depends on nothing but k and vel (no state carried from
+    one call to the next), so a substep may be computed again; :func:`crowdexp.sim.env.advance`
+    then integrates a decision ahead of its contact tests (and redoes what a contact changes).
     """
 
     needs_vel = False
+    repeatable = False
 
     def velocity(self, k: int, vel: torch.Tensor | None) -> torch.Tensor:
         raise NotImplementedError
@@ -111,12 +117,14 @@ class _StepwisePlan(Plan):
 
 def _headings(heading, turn, substeps):
     """``[K, B, N]`` headings after each of K substeps turning ``turn [B, N]`` per substep."""
-    k = torch.arange(1, substeps + 1, device=heading.device, dtype=heading.dtype)
-    return torch.addcmul(heading, turn, k[:, None, None])
+    k = _const(tuple(float(i) for i in range(1, substeps + 1)), heading)  # 1, ..., K
+    return torch.addcmul(heading, turn, k.view(-1, 1, 1))
 
 
 class _ConstantPlan(Plan):
     """The same velocity in every substep (cart_vel)."""
+
+    repeatable = True
 
     def __init__(self, v, heading, speed):
         self.v, self.heading, self.speed = _flat_complex(v), heading, speed
@@ -130,6 +138,8 @@ class _ConstantPlan(Plan):
 
 class _PolarVelPlan(Plan):
     """Headings known up front: v_k = s exp(i phi_k), all K at once."""
+
+    repeatable = True
 
     def __init__(self, cmd, heading, speed, substeps):
         phi = _headings(heading, cmd[..., 0], substeps)  # [K, B, N]
@@ -180,6 +190,8 @@ class CartAcc(Dynamics):
 class _CartAccPlan(Plan):
     """v_k = (1 - lambda h) v_{k-1} + a h, with v_{k-1} the velocity after collisions."""
 
+    repeatable = True
+
     needs_vel = True
 
     def __init__(self, cmd, vel, heading, speed):
@@ -201,8 +213,10 @@ class PolarVel(Dynamics):
     polar = True
 
     def command(self, action):
-        t = torch.tanh(action)
-        return torch.stack([t[..., 0] * TURN_PER_SUBSTEP, V_MAX * t[..., 1].clamp_min(0)], -1)
+        # (tanh(a0) * turn, v_max * max(tanh(a1), 0)): clamping after the product is the same
+        cmd = torch.tanh(action) * _const((TURN_PER_SUBSTEP, V_MAX), action)
+        cmd[..., 1].clamp_min_(0)
+        return cmd
 
     def velocity(self, cmd, vel, heading, speed):
         heading = heading + cmd[..., 0]
@@ -221,8 +235,7 @@ class PolarAcc(Dynamics):
     polar = True
 
     def command(self, action):
-        t = torch.tanh(action)
-        return torch.stack([t[..., 0] * TURN_PER_SUBSTEP, A_MAX * t[..., 1]], -1)
+        return torch.tanh(action) * _const((TURN_PER_SUBSTEP, A_MAX), action)  # [B, N, 2]
 
     def velocity(self, cmd, vel, heading, speed):
         heading = heading + cmd[..., 0]
@@ -236,6 +249,8 @@ class PolarAcc(Dynamics):
 class _PolarAccPlan(Plan):
     """s_k = max(0, (1 - lambda h) s'_{k-1} + a h), v_k = s_k exp(i phi_k), where
     s'_{k-1} = max(0, v_{k-1} . exp(i phi_{k-1})) is the speed after collisions."""
+
+    repeatable = True
 
     needs_vel = True
 

@@ -14,7 +14,7 @@ import torch
 
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
 from crowdexp.sim.observations import Observer, Perception, make_perception
-from crowdexp.sim.physics import EPS, ContactSolver, _sq, find_candidates
+from crowdexp.sim.physics import EPS, ContactSolver, _const, _sq, find_candidates
 from crowdexp.sim.reward import Outcome, RewardConfig, make_reward
 from crowdexp.sim.scenarios import Scenario
 from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segments
@@ -22,6 +22,9 @@ from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segm
 # How much closer two bodies can get during one decision: both walk at most V_MAX * DT, and
 # projections can push a little further; contacts beyond this reach are never missed.
 REACH = 3 * V_MAX * DT
+# Crowds up to this many agents (B * N) integrate a decision ahead of its contact tests when
+# they have agent pairs only (see advance); larger ones have contacts somewhere in most substeps.
+SPECULATE_MAX_AGENTS = 256
 
 
 @dataclass
@@ -110,10 +113,12 @@ class CrowdEnv:
             pillars=lay["pillars"],
             done=torch.zeros_like(zeros, dtype=torch.bool),
         )
-        self._totals = {
-            k: zeros.clone()
-            for k in (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
-        }
+        # episode totals [T, B, N], one row per name, updated with one add per step; _totals
+        # holds the rows as views by name
+        names = (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
+        self._total = zeros.new_zeros(len(names), *zeros.shape)
+        self._totals = dict(zip(names, self._total.unbind(0), strict=True))
+        self._dist = None  # distance to the goal after the last step (see _goal_distance)
         self.observer.reset(self.state)
         return self.observer.observe(self.state)
 
@@ -128,7 +133,7 @@ class CrowdEnv:
         self._check_action(action)
         s, rw = self.state, self.reward
         live0 = ~s.done
-        dist0 = (s.goal - s.pos).norm(dim=-1)
+        dist0 = self._goal_distance(s)
         out = advance(
             self.dynamics, self.dynamics.command(action), s.pos, s.vel, s.heading, s.speed,
             s.done, s.goal, s.goal_half, s.pillars, self.segments,
@@ -138,19 +143,30 @@ class CrowdEnv:
         s.pos, s.vel, s.heading, s.speed = pos, vel, _wrap(heading), speed
         arrived = (done & live0).to(pos.dtype)
         s.done, s.t = done, s.t + 1
-        progress = dist0 - (s.goal - pos).norm(dim=-1)
+        progress = dist0 - self._goal_distance(s)
         mean_speed = path / walked.clamp_min(H)  # speed after physics, over the decision
         reward, terms = rw(Outcome(arrived, progress, mean_speed, contacts, energy, live0, s))
         reward = reward * live0
-        for name, value in terms.items():
-            self._totals[name] += value
-        self._totals["reward"] += reward
-        self._totals["path"] += path
-        self._totals["walked"] += walked
-        self._totals["time_to_goal"] += arrival_time
+        per_step = [terms[name] for name in rw.term_names]  # in the order of _total's rows
+        self._total += torch.stack([*per_step, reward, path, walked, arrival_time])
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
         return obs, reward, done, info
+
+    def _goal_distance(self, s: State) -> torch.Tensor:
+        """Distance of each agent to its goal ``[B, N]``. The value computed at the end of a
+        step is the next step's starting distance: it is kept while ``pos`` and ``goal`` are the
+        same tensors, unchanged (a state edited in place or replaced gets a fresh one)."""
+        kept = self._dist
+        if (
+            kept is not None
+            and kept[0] is s.pos and kept[1] == s.pos._version
+            and kept[2] is s.goal and kept[3] == s.goal._version
+        ):  # fmt: skip
+            return kept[4]
+        dist = (s.goal - s.pos).norm(dim=-1)
+        self._dist = (s.pos, s.pos._version, s.goal, s.goal._version, dist)
+        return dist
 
     def _check_action(self, action) -> None:
         """ValueError on a step before reset, an action that is not a ``[B, N, 2]`` float
@@ -227,31 +243,64 @@ def advance(
     path are computed from the displacements once per decision. Host syncs: whether anyone can
     reach its goal box this decision; then, if so, the goal test of each substep (an arrival
     updates the live masks); and the solver's stopping tests.
+
+    Small crowds (``B * N <= SPECULATE_MAX_AGENTS``) whose candidate lists hold agent pairs
+    only, with a repeatable plan, first integrate the whole decision and test all substeps at
+    once (one sync) for a possible contact (:meth:`ContactSolver.may_touch`) and an arrival; the
+    substep loop then starts at the first of them (most decisions of a sparse crowd have none).
+    The results are the same bit for bit.
     """
     b, n = done.shape
     bn, k_sub = b * n, SUBSTEPS
     live0 = ~done
     cand = find_candidates(pos, live0, segments, pillars, RADIUS, REACH)
-    alive = live0.reshape(-1).to(pos.dtype)  # [B * N]
+    live_flat = live0.reshape(-1)
+    alive = torch.where(live_flat, _const(1.0, pos), _const(0.0, pos))  # [B * N] 1: live
     solver = ContactSolver(cand, alive, RADIUS, max_rounds=max_contact_rounds, lists_alive=True)
     plan = dyn.plan(cmd, vel, heading, speed, k_sub)
     x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
     x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
-    step = (alive * H).to(x_all.dtype)  # [B * N] seconds walked per substep (0: done)
+    h, inv_h = _const(H, alive), _const(1 / H, x_all)  # 0-dim constants: faster than floats
+    h_step, no_step = _const(H, x_all), _const(0.0, x_all)
+    step = torch.where(live_flat, h_step, no_step)  # [B * N] seconds walked per substep
     # goal boxes enlarged by nothing (goal_half already holds the radius); empty once done
-    lo = torch.where(live0[..., None], goal - goal_half, math.inf).reshape(-1, 2)
-    hi = torch.where(live0[..., None], goal + goal_half, math.inf).reshape(-1, 2)
+    live_box, inf = live0[..., None], _const(math.inf, pos)
+    lo = torch.where(live_box, goal - goal_half, inf).reshape(-1, 2)
+    hi = torch.where(live_box, goal + goal_half, inf).reshape(-1, 2)
     rows = x_all.unbind(0)
-    # the goal test runs only if someone can reach its goal box during this decision
-    gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - rows[0]
-    goal_test = bool((_sq(gap) <= REACH**2).any())
+    goal_test = None  # whether the goal test runs (someone can reach its goal box); when needed
+    k_first = 0  # the first substep that the loop below runs
+    if plan.repeatable and not solver.n_statics and bn <= SPECULATE_MAX_AGENTS:
+        # Small crowds with agent pairs only: integrate the whole decision first, then look for
+        # contacts and arrivals in all substeps at once. The substeps before the first one with
+        # either are final (their projection changes nothing and nobody leaves); the loop below
+        # runs from there on, as if these substeps had gone through it.
+        v_after = None
+        for k in range(k_sub):
+            x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
+            if plan.needs_vel:
+                v_after = (x - rows[k]) * inv_h
+        xs = x_all[1:]  # [K, B * N] before any projection
+        xs_real = torch.view_as_real(xs)  # [K, B * N, 2]
+        # someone inside its goal box (the goal test below: clamping leaves it where it is)
+        arrive = ((torch.clamp(xs_real, lo, hi) - xs_real) == 0).all(-1).any(-1)  # [K]
+        touch = solver.may_touch(xs) if solver.n_pairs else torch.zeros_like(arrive)  # [K]
+        flags = torch.stack([touch, arrive], 1).tolist()  # one host sync
+        if any(a for _, a in flags):
+            goal_test = _can_reach_goal(pos, lo, hi, rows[0])
+        k_first = next(
+            (k for k, (t, a) in enumerate(flags) if t or (a and goal_test)), k_sub
+        )  # fmt: skip
+    if k_first < k_sub and goal_test is None:
+        goal_test = _can_reach_goal(pos, lo, hi, rows[0])
     n_live = None  # [B * N] substeps walked, where someone arrived during this decision
-    v_after = None  # velocity after collisions of the previous substep (carried models)
-    for k in range(k_sub):
+    # velocity after collisions of the previous substep (carried models)
+    v_after = (rows[k_first] - rows[k_first - 1]) * inv_h if k_first and plan.needs_vel else None
+    for k in range(k_first, k_sub):
         x = torch.addcmul(rows[k], plan.velocity(k, v_after), step, out=rows[k + 1])
         solver.solve(x)
         if plan.needs_vel:
-            v_after = (x - rows[k]) * (1 / H)
+            v_after = (x - rows[k]) * inv_h
         if not goal_test:
             continue
         gap = torch.view_as_complex(torch.clamp(torch.view_as_real(x), lo, hi)) - x  # 0: inside
@@ -261,19 +310,19 @@ def advance(
                 n_live = alive * k_sub
             n_live = n_live.masked_fill(arrived, k + 1)
             alive = alive.masked_fill(arrived, 0.0)
-            step = (alive * H).to(x_all.dtype)
+            step = step.masked_fill(arrived, 0.0)
             lo = lo.masked_fill(arrived[:, None], math.inf)
             hi = hi.masked_fill(arrived[:, None], math.inf)
             solver.set_alive(alive)
     # per decision: velocities, energy, path from the displacements [K, B * N]
     disp = x_all[1:] - x_all[:-1]
-    sq = _sq(disp) * (1 / H**2)  # squared speed [K, B * N]
-    vel_c = disp[-1] * (1 / H)
+    sq = _sq(disp) * _const(1 / H**2, alive)  # squared speed [K, B * N]
+    vel_c = disp[-1] * inv_h
     heading, speed = plan.finish(vel_c)
     speed_sq = sq.sum(0)
     if n_live is None:  # nobody arrived: the agents live at the start walked every substep
-        walked = alive * (k_sub * H)
-        path = (sq + EPS).sqrt_().sum(0) * (alive * H)
+        walked = alive * _const(k_sub * H, alive)
+        path = (sq + _const(EPS, alive)).sqrt_().sum(0) * (alive * h)
         arrival_time = torch.zeros_like(alive)
     else:
         walked = n_live * H
@@ -282,7 +331,7 @@ def advance(
         path = ((sq + EPS).sqrt_() * walking).sum(0) * H
         arrived_now = live0.reshape(-1) & (alive <= 0)
         arrival_time = torch.where(arrived_now, t0 + n_live * H, 0.0)
-    energy = e_s * walked + (e_w * H) * speed_sq
+    energy = walked * _const(e_s, walked) + speed_sq * _const(e_w * H, walked)
     contacts = solver.contacts(bn)
     vel = torch.view_as_real(vel_c).view(b, n, 2)
     pos = torch.view_as_real(x_all[-1]).view(b, n, 2)
@@ -294,10 +343,18 @@ def advance(
     return (pos, vel, heading, speed, done, *(t.view(b, n) for t in out))
 
 
+def _can_reach_goal(pos, lo, hi, x0) -> bool:
+    """Whether an agent is within ``REACH`` of its goal box ``[lo, hi]`` ``[B * N, 2]`` (one host
+    sync): the goal test runs only then. pos ``[B, N, 2]``, x0 the same as complex ``[B * N]``."""
+    gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - x0
+    return bool((_sq(gap) <= REACH**2).any())
+
+
 def _complex_of(dtype: torch.dtype) -> torch.dtype:
     return torch.complex128 if dtype == torch.float64 else torch.complex64
 
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
     """Wrap to (-pi, pi]."""
-    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+    pi = _const(math.pi, angle)
+    return torch.remainder(angle + pi, _const(2 * math.pi, angle)) - pi

@@ -29,7 +29,7 @@ agent, or the closest point of the static body) to the agent, "dist" its length.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -41,6 +41,7 @@ _TINY = 1e-30  # added to distances: coincident discs get a zero push, not 0 * i
 _FAR = 1e6  # how far an excluded segment end vertex is pushed (as ``static_offsets`` does)
 ACTIVE_MIN_PAIRS = 512  # pair lists at least this long are cut to the pairs near contact
 ACTIVE_GAP = 0.04  # [m] the cut keeps pairs closer than 2r + this
+CLEAR_MARGIN = 1e-4  # relative margin of ContactSolver.may_touch over the contact distance
 
 
 def _sq(z: torch.Tensor) -> torch.Tensor:
@@ -130,10 +131,15 @@ def find_candidates(
     # Wall segments (contact at r): every agent inside a segment's bounding box grown by
     # r + reach. An agent is inside a box when clamping it to the box leaves it where it is.
     table = _segment_table(segments, device, dtype)
+    flat = None
     if table is not None:
-        box_lo, box_hi = table.lo - (radius + reach), table.hi + (radius + reach)  # [S, 2]
+        box_lo, box_hi = table.grown(radius + reach)  # [S, 2]
         clamped = torch.view_as_complex(torch.clamp(pos_nan[:, :, None], box_lo, box_hi))
         flat = (clamped == z[:, :, None]).view(-1).nonzero().squeeze(1)  # (b N + i) S + s
+    n_pillars = pillars.shape[1]
+    if (flat is None or not flat.shape[0]) and not n_pillars:  # no statics (the common case)
+        return Candidates(pair_i, pair_j, *_no_statics(device, dtype), n_segments=0)
+    if flat is not None:
         n_segs = box_lo.shape[0]
         seg_agent, seg_index = flat // n_segs, flat % n_segs  # [Ws] flat agent, segment index
         seg_start = table.start.index_select(0, seg_index)  # complex [Ws]
@@ -145,7 +151,6 @@ def find_candidates(
         seg_inv_len2 = pos.new_zeros(0)
     n_seg_rows = seg_agent.shape[0]  # Ws
     # Pillars (points, contact at 2r): agents within 2r + reach of a pillar of their environment.
-    n_pillars = pillars.shape[1]
     if n_pillars:
         centres = torch.view_as_complex(pillars.to(dtype).contiguous())  # [B, P]
         near = _sq(z[:, :, None] - centres[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
@@ -179,6 +184,22 @@ def find_candidates(
     )
 
 
+_EMPTY: dict = {}
+
+
+def _no_statics(device, dtype) -> tuple[torch.Tensor, ...]:
+    """The static fields of :class:`Candidates` without any static contact (cached, empty):
+    static_i, static_a, static_u, static_inv_len2, static_open, static_dist."""
+    key = (device, dtype)
+    if key not in _EMPTY:
+        flat = torch.zeros(0, dtype=dtype, device=device)
+        _EMPTY[key] = (
+            torch.zeros(0, dtype=torch.long, device=device), flat.view(0, 2), flat.view(0, 2),
+            flat, torch.zeros(0, dtype=torch.bool, device=device), flat,
+        )  # fmt: skip
+    return _EMPTY[key]
+
+
 def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Pairs i < j closer than ``cutoff`` from all ``[B, N, N]`` distances, as flat indices
     ``[E]`` ordered by (i, j). pos_nan ``[B, N, 2]`` (NaN = done, never listed)."""
@@ -195,9 +216,29 @@ def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, to
         lhs = torch.cat([pos_nan, sq_norm, one], -1)  # [B, N, 4]
         rhs = torch.cat([pos_nan * -2.0, one, sq_norm], -1)  # [B, N, 4]
         d2 = torch.baddbmm(_lower_inf(n, dtype, device), lhs, rhs.transpose(1, 2))  # [B, N, N]
-    flat = (d2 < cutoff**2).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
-    pair_i = flat // n  # b N + i
-    return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
+    flat = (d2 < _const(cutoff**2, d2)).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
+    if d2.numel() > _PAIR_TABLE_MAX:
+        pair_i = flat // n  # b N + i
+        return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
+    first, second = _pair_tables(d2.shape[0], n, device)
+    return first.index_select(0, flat), second.index_select(0, flat)
+
+
+_PAIR_TABLE_MAX = 1 << 16  # [B, N, N] up to this size have their pair tables cached
+_PAIR_TABLES: dict = {}
+
+
+def _pair_tables(b: int, n: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Flat index (b N + i) N + j of ``[B, N, N]`` -> flat agent indices b N + i and b N + j,
+    as two cached tables ``[B N N]``."""
+    key = (b, n, device)
+    if key not in _PAIR_TABLES:
+        flat = torch.arange(b * n * n, device=device)
+        first = flat // n
+        if len(_PAIR_TABLES) > 16:
+            _PAIR_TABLES.clear()
+        _PAIR_TABLES[key] = (first, first - first % n + flat % n)
+    return _PAIR_TABLES[key]
 
 
 @dataclass
@@ -212,6 +253,13 @@ class _SegmentTable:
     hi: torch.Tensor
     source: torch.Tensor  # held, so that its id is not reused while cached
     version: int
+    boxes: dict = field(default_factory=dict)  # pad -> bounding boxes grown by pad (lo, hi)
+
+    def grown(self, pad: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounding boxes grown by ``pad`` on every side, lo and hi ``[S, 2]`` (cached)."""
+        if pad not in self.boxes:
+            self.boxes[pad] = (self.lo - pad, self.hi + pad)
+        return self.boxes[pad]
 
 
 _SEGMENTS: dict = {}
@@ -256,8 +304,9 @@ def _lower_inf(n: int, dtype, device) -> torch.Tensor:
 _CONSTS: dict = {}
 
 
-def _const(value: float, like: torch.Tensor) -> torch.Tensor:
-    """A cached 0-dim tensor: arithmetic with it dispatches ~2x faster than with a Python float."""
+def _const(value: float | tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
+    """A cached 0-dim tensor (``[len(value)]`` for a tuple) of ``like``'s dtype and device:
+    arithmetic with it dispatches ~2x faster than with a Python float, with the same result."""
     key = (value, like.dtype, like.device)
     if key not in _CONSTS:
         _CONSTS[key] = torch.tensor(value, dtype=like.dtype, device=like.device)
@@ -326,16 +375,19 @@ class ContactSolver:
             )  # fmt: skip
         self.n_segments = n_segments
         self.n_pillars = int(cand.static_i.shape[0]) - n_segments
-        static_agent, static_start = cand.static_i, cand.static_a.to(real_dtype)
+        self.n_statics = self.n_segments + self.n_pillars
+        static_agent = cand.static_i
         self.seg_agent = static_agent[:n_segments]  # [Ws] flat agent index
         self.pillar_agent = static_agent[n_segments:]  # [Wp] flat agent index
         cplx = torch.view_as_complex
-        self.seg_start = cplx(static_start[:n_segments].contiguous())  # a, complex [Ws]
-        self.seg_dir = cplx(cand.static_u[:n_segments].to(real_dtype).contiguous())  # u [Ws]
-        # t = Re((x - a) conj(u)) / |u|^2: keep -conj(u) / |u|^2 to get -t in one product
-        seg_inv_len2 = cand.static_inv_len2[:n_segments].to(real_dtype)
-        self.seg_neg_t_factor = -self.seg_dir.conj().resolve_conj() * seg_inv_len2  # [Ws]
-        self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
+        if self.n_statics:  # (their geometry is only read by _statics)
+            static_start = cand.static_a.to(real_dtype)
+            self.seg_start = cplx(static_start[:n_segments].contiguous())  # a, complex [Ws]
+            self.seg_dir = cplx(cand.static_u[:n_segments].to(real_dtype).contiguous())  # u [Ws]
+            # t = Re((x - a) conj(u)) / |u|^2: keep -conj(u) / |u|^2 to get -t in one product
+            seg_inv_len2 = cand.static_inv_len2[:n_segments].to(real_dtype)
+            self.seg_neg_t_factor = -self.seg_dir.conj().resolve_conj() * seg_inv_len2  # [Ws]
+            self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
         r = radius
         # distance penalty of a constraint whose agents are all alive (see set_alive)
         self.tiny_pen = _const(_TINY, alive)
@@ -343,6 +395,8 @@ class ContactSolver:
         # where dist < 2r - tol, i.e. r / dist > pair_hit
         self.radius_t, self.pair_hit = _const(r, alive), r / (2 * r - tol)
         self.pair_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
+        # distance beyond which a pair is apart by far more than rounding (may_touch)
+        self.pair_clear = _const((2 * r - tol) * (1 + CLEAR_MARGIN), alive)
         # limits of what the rounds read back: r / dist of a pair overlapping by `settle`;
         # a static correction f = md / dist - 1 moves by md f / (1 + f), `settle` at
         # f = settle / (md - settle); the squared move a cut pair list allows
@@ -414,6 +468,15 @@ class ContactSolver:
             x.index_add_(0, agent, push)
         self.static_top = dict(tops)
 
+    def may_touch(self, xs: torch.Tensor) -> torch.Tensor:
+        """Whether a listed pair may be in contact at positions ``xs [K, B * N]`` (complex, K
+        substeps before their projection): ``[K]`` bool, False only where every pair is farther
+        apart than ``2r - tol`` by a margin far above rounding (``CLEAR_MARGIN``). There
+        :meth:`solve` finds no contact and changes nothing, provided the lists hold agent pairs
+        only and every listed agent is alive. NaN positions may touch."""
+        off = xs.index_select(1, self.pair_i) - xs.index_select(1, self.pair_j)  # [K, E]
+        return ~(off.abs() >= self.pair_clear).all(1)
+
     def _pair_eval(self, x, pair_i, pair_j, pair_pen):
         """Offsets ``[E]`` (j -> i) and r / dist ``[E]`` (tiny where an agent is done)."""
         off = x.index_select(0, pair_i) - x.index_select(0, pair_j)
@@ -424,7 +487,8 @@ class ContactSolver:
 
         After ``min_rounds`` the rounds stop once no pair overlaps by more than ``settle`` and
         the last static round corrected no agent by more than ``settle``. One host sync per
-        round from then on.
+        round from then on. With pairs only, the round before the first test reads too: if no
+        pair touches then, the next round would see the same offsets and stop, so it is skipped.
 
         Long pair lists are cut after round 0 to the pairs within ``ACTIVE_GAP`` of contact; the
         others cannot touch while no agent has moved more than half that since round 0, which is
@@ -438,6 +502,10 @@ class ContactSolver:
         for it in range(self.max_rounds):
             may_stop = it >= self.min_rounds
             idle = it == 0 and not n_statics  # pairs only: no contact -> nothing to do
+            # pairs only, the round before the first stopping test: with no contact now, this
+            # round's pushes are zero, the next round sees the same offsets and stops
+            before_stop = it + 1 == self.min_rounds and it and not n_statics and x_round0 is None
+            done_after = False  # stop after this round's (zero) pushes
             # 1. pair offsets and r / dist from the current positions
             if n_pairs:
                 off, r_over_dist = self._pair_eval(x, pair_i, pair_j, pair_pen)
@@ -445,7 +513,7 @@ class ContactSolver:
                 break
             # 2. stopping tests (and the check of a cut list), read back in one sync; each
             # value has its limit in self.limits
-            if may_stop or idle or x_round0 is not None:
+            if may_stop or idle or x_round0 is not None or (before_stop and n_pairs):
                 reads = {}
                 if n_pairs:
                     reads["pairs"] = r_over_dist.max()
@@ -461,6 +529,7 @@ class ContactSolver:
                     got["pairs"] = r_over_dist.max().item()
                 if idle and got.get("pairs", 0.0) <= self.pair_hit:
                     break  # no contact and nothing else to do: the rounds change nothing
+                done_after = before_stop and got["pairs"] <= self.pair_hit
                 if may_stop and all(got[k] < self.limits[k] for k in got if k != "moved"):
                     break  # settled: no overlap and no static correction beyond `settle`
             # 3. pairs: each agent of an overlapping pair moves by half the overlap
@@ -480,6 +549,8 @@ class ContactSolver:
                     push = off * factor
                     x.index_add_(0, pair_i, push)
                     x.index_add_(0, pair_j, push.neg_())
+                if done_after:
+                    break  # zero pushes, applied all the same (x + 0 turns -0.0 into +0.0)
             # 4. statics after the pairs, so that no agent ends the round inside a wall
             if n_statics:
                 self._statics(x, it == 0, it + 1 >= self.min_rounds)
