@@ -2,8 +2,8 @@
 
 - small pair-only crowds integrate a decision ahead of its contact tests
   (``env.SPECULATE_MAX_AGENTS``) and redo what a contact or an arrival changes;
-- the goal distance of one step is reused as the next step's start, unless the state was
-  edited or replaced in between.
+- progress follows a state edited or replaced between steps, and a step under
+  ``torch.inference_mode`` (the training rollout) gives the same results.
 """
 
 from __future__ import annotations
@@ -96,3 +96,17 @@ def test_goal_distance_follows_edited_states():
     unedited, in_place, replaced = run("none"), run("in_place"), run("replaced")
     _assert_same(dict(enumerate(in_place)), dict(enumerate(replaced)), "edited")
     assert not torch.equal(in_place[0], unedited[0])  # the edit moved the starting distance
+
+
+def test_steps_under_inference_mode():
+    # the training rollout steps the env under torch.inference_mode (no version counters)
+    env = CrowdEnv(make_scenario("circle12"), "polar_vel", num_envs=2)
+    env.reset(1)
+    g = torch.Generator().manual_seed(0)
+    actions = [torch.randn(2, 12, 2, generator=g) for _ in range(4)]
+    with torch.inference_mode():
+        inside = [env.step(a)[1] for a in actions]
+    env.reset(1)
+    outside = [env.step(a)[1] for a in actions]
+    for a, b in zip(inside, outside, strict=True):
+        assert torch.equal(a, b)

@@ -118,7 +118,6 @@ class CrowdEnv:
         names = (*self.reward.term_names, "reward", "path", "walked", "time_to_goal")
         self._total = zeros.new_zeros(len(names), *zeros.shape)
         self._totals = dict(zip(names, self._total.unbind(0), strict=True))
-        self._dist = None  # distance to the goal after the last step (see _goal_distance)
         self.observer.reset(self.state)
         return self.observer.observe(self.state)
 
@@ -133,7 +132,7 @@ class CrowdEnv:
         self._check_action(action)
         s, rw = self.state, self.reward
         live0 = ~s.done
-        dist0 = self._goal_distance(s)
+        dist0 = (s.goal - s.pos).norm(dim=-1)
         out = advance(
             self.dynamics, self.dynamics.command(action), s.pos, s.vel, s.heading, s.speed,
             s.done, s.goal, s.goal_half, s.pillars, self.segments,
@@ -143,7 +142,7 @@ class CrowdEnv:
         s.pos, s.vel, s.heading, s.speed = pos, vel, _wrap(heading), speed
         arrived = (done & live0).to(pos.dtype)
         s.done, s.t = done, s.t + 1
-        progress = dist0 - self._goal_distance(s)
+        progress = dist0 - (s.goal - pos).norm(dim=-1)
         mean_speed = path / walked.clamp_min(H)  # speed after physics, over the decision
         reward, terms = rw(Outcome(arrived, progress, mean_speed, contacts, energy, live0, s))
         reward = reward * live0
@@ -152,21 +151,6 @@ class CrowdEnv:
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
         return obs, reward, done, info
-
-    def _goal_distance(self, s: State) -> torch.Tensor:
-        """Distance of each agent to its goal ``[B, N]``. The value computed at the end of a
-        step is the next step's starting distance: it is kept while ``pos`` and ``goal`` are the
-        same tensors, unchanged (a state edited in place or replaced gets a fresh one)."""
-        kept = self._dist
-        if (
-            kept is not None
-            and kept[0] is s.pos and kept[1] == s.pos._version
-            and kept[2] is s.goal and kept[3] == s.goal._version
-        ):  # fmt: skip
-            return kept[4]
-        dist = (s.goal - s.pos).norm(dim=-1)
-        self._dist = (s.pos, s.pos._version, s.goal, s.goal._version, dist)
-        return dist
 
     def _check_action(self, action) -> None:
         """ValueError on a step before reset, an action that is not a ``[B, N, 2]`` float
