@@ -22,7 +22,7 @@ from crowdexp.lock import HOST, PID_NS, RunLock, process_start
 
 TINY = ["ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=20", "eval_episodes=1",
         "scenario=circle6", "ppo.num_envs=1", "progress=false", "checkpoint_every=1"]  # fmt: skip
-TIMING = ("time", "charts/samples_per_s", "charts/rollout_s", "charts/update_s")
+TIMING = ("time", "cpu_time", "charts/samples_per_s", "charts/rollout_s", "charts/update_s")
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 
