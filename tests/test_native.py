@@ -125,18 +125,27 @@ def test_build_goes_to_the_cache_once(tmp_path):
     assert len(built) == 1
 
 
-def test_tanh_module_values_and_gradient():
-    from crowdexp.rl.networks import Tanh
+def test_fused_linear_tanh_values_and_gradients():
+    from crowdexp.rl.networks import Tanh, mlp
+    from crowdexp.rl.set_mlp import run_mlp
 
-    x = (torch.randn(64, 32) * 2).requires_grad_()
-    act = Tanh()
-    y = act(x)
-    (grad,) = torch.autograd.grad(y, x, torch.ones_like(y))
-    ref = torch.tanh(x)
-    (ref_grad,) = torch.autograd.grad(ref, x, torch.ones_like(ref))
-    torch.testing.assert_close(y, ref, rtol=0, atol=4e-7)
-    torch.testing.assert_close(grad, ref_grad, rtol=0, atol=1e-6)
+    torch.manual_seed(0)
+    layers = mlp(8, [32, 16], "tanh")
+    x = torch.randn(5, 64, 8).requires_grad_()  # any leading dims
+    params = [x, *layers.parameters()]
+    fused = run_mlp(layers, x)
+    plain = layers(x)  # the modules themselves: torch's tanh
+    torch.testing.assert_close(fused, plain, rtol=0, atol=1e-6)
+    upstream = torch.randn_like(plain)
+    for a, b in zip(
+        torch.autograd.grad(fused, params, upstream),
+        torch.autograd.grad(plain, params, upstream),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
     with torch.no_grad():
-        torch.testing.assert_close(act(x), ref, rtol=0, atol=4e-7)
-    act.native = False  # the plain path: torch's own tanh, bit for bit
-    assert torch.equal(act(x), ref)
+        torch.testing.assert_close(run_mlp(layers, x), plain, rtol=0, atol=1e-6)
+    for module in layers:
+        if isinstance(module, Tanh):
+            module.native = False  # the plain path: the modules, bit for bit
+    assert torch.equal(run_mlp(layers, x), plain)

@@ -22,43 +22,18 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
-from torch.autograd.function import once_differentiable
 from torch.distributions import Normal
 
 from crowdexp.errors import ConfigError, check_choice
-from crowdexp.rl import native
 from crowdexp.rl.set_mlp import CHUNK_ROWS, masked_set_sum, run_mlp
 
 
-class _NativeTanh(torch.autograd.Function):
-    """``tanh`` through :func:`crowdexp.rl.native.tanh`, with torch's gradient ``g (1 - y^2)``."""
-
-    @staticmethod
-    def forward(ctx, x: Tensor) -> Tensor:
-        y = native.tanh(x)
-        ctx.save_for_backward(y)
-        return y
-
-    @staticmethod
-    @once_differentiable
-    def backward(ctx, grad: Tensor) -> Tensor:
-        (y,) = ctx.saved_tensors
-        return torch.ops.aten.tanh_backward(grad, y)
-
-
 class Tanh(nn.Tanh):
-    """``nn.Tanh`` computed by the compiled CPU kernel (:mod:`crowdexp.rl.native`), ~9x faster
-    than torch's on an AVX2 CPU and equal to it within a few units in the last place.
-    ``native = False`` (see :attr:`ActorCritic.fast_kernel`) selects torch's tanh."""
+    """``nn.Tanh`` that :func:`~crowdexp.rl.set_mlp.run_mlp` fuses with the ``Linear`` before it
+    into the compiled CPU kernel (:mod:`crowdexp.rl.native`) while ``native`` is True; on its
+    own, and with ``native = False`` (see :attr:`ActorCritic.fast_kernel`), it is torch's tanh."""
 
     native = True
-
-    def forward(self, x: Tensor) -> Tensor:
-        if not (self.native and x.device.type == "cpu" and x.dtype == torch.float32):
-            return torch.tanh(x)
-        if torch.is_grad_enabled() and x.requires_grad:
-            return _NativeTanh.apply(x)
-        return native.tanh(x)
 
 
 ACTIVATIONS = {"tanh": Tanh, "relu": nn.ReLU, "leaky_relu": nn.LeakyReLU}

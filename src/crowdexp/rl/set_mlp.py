@@ -32,9 +32,7 @@ CHUNK_ROWS = 2048  # rows per chunk: a [2048, 64] fp32 block is 512 KiB, inside 
 
 
 def _activate_(z: Tensor, activation: str) -> Tensor:
-    """`activation` applied in place to a pre-activation block ``[R, H]``."""
-    if activation == "tanh":
-        return native.tanh_(z)
+    """`activation` (relu | leaky_relu) applied in place to a pre-activation block ``[R, H]``."""
     if activation == "relu":
         return z.relu_()
     return nn.functional.leaky_relu_(z, LEAKY_SLOPE)
