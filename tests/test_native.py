@@ -42,14 +42,12 @@ def test_tanh_special_values():
 
 
 @needs_native
-def test_tanh_in_place_and_every_length():
+def test_tanh_of_every_length():
     # the 8-wide loop and the scalar tail give the same bits for the same value
     x = torch.randn(1000) * 3
     whole = native.tanh(x)
     for n in (1, 7, 8, 9, 15, 16, 17):
-        part = x[:n].clone()
-        assert native.tanh_(part) is part
-        assert torch.equal(part, whole[:n])
+        assert torch.equal(native.tanh(x[:n].clone()), whole[:n])
 
 
 @needs_native
@@ -81,7 +79,7 @@ def test_fallbacks_on_other_dtypes_and_layouts():
     x = torch.randn(6, 5, dtype=torch.float64)
     assert torch.equal(native.tanh(x), torch.tanh(x))  # not float32: torch's
     t = torch.randn(5, 6).t()  # not contiguous
-    torch.testing.assert_close(native.tanh_(t.clone()), torch.tanh(t), rtol=0, atol=4e-7)
+    torch.testing.assert_close(native.tanh(t), torch.tanh(t), rtol=0, atol=4e-7)
     y = torch.randn(4, 3, dtype=torch.float64)
     b = torch.randn(3, dtype=torch.float64)
     torch.testing.assert_close(native.bias_tanh_(y.clone(), b), torch.tanh(y + b))

@@ -89,15 +89,6 @@ def available() -> bool:
     return library() is not None
 
 
-def tanh_(x: Tensor) -> Tensor:
-    """``x.tanh_()``: in place, through the compiled kernel for contiguous CPU float32 tensors."""
-    lib = library()
-    if lib is None or not _native_ok(x):
-        return x.tanh_()
-    lib.crowdexp_tanh(x.data_ptr(), x.data_ptr(), x.numel())
-    return x
-
-
 def _native_ok(*tensors: Tensor) -> bool:
     return all(
         t.dtype == torch.float32 and t.device.type == "cpu" and t.is_contiguous() for t in tensors
@@ -131,7 +122,8 @@ def tanh_backward(grad: Tensor, y: Tensor, grad_bias: Tensor, out: Tensor | None
 
 
 def tanh(x: Tensor) -> Tensor:
-    """``torch.tanh(x)`` (no autograd), through the compiled kernel where :func:`tanh_` uses it."""
+    """``torch.tanh(x)`` (no autograd), through the compiled kernel for contiguous CPU float32
+    tensors."""
     lib = library()
     if lib is None or not _native_ok(x):
         return torch.tanh(x)
