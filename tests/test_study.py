@@ -1,6 +1,7 @@
 """Study presets: grid expansion, best hyperparameters, joblib/Dask runs, skip on rerun."""
 
 import csv
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -27,7 +28,8 @@ def runs_of(name: str, *args: str, **opts):
 
 def test_presets_expand_to_the_spec_grids(tmp_path):
     assert group_options("experiment") == ["all_scenarios", "collision", "exponent",
-                                           "mean_vs_sampling", "study_small"]  # fmt: skip
+                                           "mean_vs_sampling", "study_circle12",
+                                           "study_small"]  # fmt: skip
     runs = runs_of("all_scenarios", out_root=str(tmp_path))
     assert len(runs) == 4 * 3 * 4 * 3 * 8  # scenarios x perceptions x dynamics x frames x seeds
     assert len({r.run_dir for r in runs}) == len(runs)
@@ -51,6 +53,39 @@ def test_presets_expand_to_the_spec_grids(tmp_path):
     assert (cfg.scenario.name, cfg.frame.kind, cfg.dynamics.kind) == ("crossway50", "egocentric",
                                                                       "polar_vel")  # fmt: skip
     assert cfg.reward.c_c == 20 and cfg.seed == 3 and cfg.resume
+
+
+def test_the_circle12_campaign_is_42_runs_at_the_reference_budget(tmp_path):
+    from crowdexp.compose import compose_run
+
+    runs = runs_of("study_circle12", out_root=str(tmp_path))
+    assert len(runs) == 42 and len({r.run_dir for r in runs}) == 42
+    cells = {tuple(kv for kv in r.cell if kv[0] != "seed") for r in runs}
+    assert len(cells) == 14  # 12 (dynamics, frame) pairs with agents, rays and hybrid
+    reference = compose_run([]).ppo
+    for r in (runs[0], runs[-1]):
+        cfg = r.config()
+        assert cfg.scenario.name == "circle12" and cfg.scenario.radius == 6
+        assert cfg.ppo == dataclasses.replace(reference, iterations=1000)
+        assert cfg.eval_episodes == 8 and cfg.threads == 1
+    rays = [r for r in runs if r.name == "perception/rays/seed1"][0].config()
+    assert (rays.perception.kind, rays.frame.kind, rays.dynamics.kind) == ("rays", "egocentric",
+                                                                         "polar_vel")  # fmt: skip
+    # the campaign's order: seeds 0 and 1 of every cell (28 runs), then seed 2 (run_train sorts
+    # the runs to train by seed, stably)
+    order = sorted(runs, key=lambda r: int(dict(r.cell)["seed"]))
+    assert {dict(r.cell)["seed"] for r in order[:28]} == {"0", "1"}
+    assert {dict(r.cell)["seed"] for r in order[28:]} == {"2"}
+
+
+def test_progress_line_counts_runs_and_cpu_hours():
+    from crowdexp.analysis.study_tables import progress
+
+    final = pd.DataFrame({"train_time_s": [4000.0, 3700.0], "train_cpu_s": [3600.0, float("nan")]})
+    # CPU time 3600 s, wall time where CPU time is missing: 3700 s; mean 3650 s for 40 left
+    assert progress(final, 42) == ("2/42 runs recorded; 2.0 CPU hours spent, about 40.6 left at "
+                                   "61 CPU-min per run")  # fmt: skip
+    assert progress(final.iloc[:0], 42) == "0/42 runs recorded"
 
 
 def test_axis_overrides_restrict_the_grid_and_budget_overrides_reach_every_run():
@@ -187,6 +222,7 @@ def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
     for mode in ("mean_action", "sampled"):
         for m in ("reward", "energy", "efficiency", "success_rate", "contacts_per_agent"):
             assert final[f"{mode}.{m}"].notna().all()
+    assert (final["train_cpu_s"] > 0).all()
     trained = list(out.rglob("summary.json"))
     assert len(trained) == 3  # the shared run was trained once
     curves = pd.read_parquet(results / "curves.parquet")
@@ -195,7 +231,9 @@ def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
     shutil.rmtree(out)
     capsys.readouterr()
     assert main(["run", *args]) == 0
-    assert "4 finished already, 0 to run" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "4 finished already, 0 to run" in out_text
+    assert "4/4 runs recorded" in out_text
     assert not out.exists() or not list(out.rglob("summary.json"))
     # figures and findings from the tables alone
     figs = tmp_path / "figs"

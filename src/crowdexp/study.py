@@ -442,6 +442,8 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
         for r in runs:
             print(r.name, " ".join(r.overrides))
         print(f"[{opts.experiment}] {len(runs)} runs under {root}")
+        if tables:
+            print(f"[{opts.experiment}] {_progress(tables, runs)}")
         return 0
     recorded = tables.recorded() if tables else set()
     done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists() or r.name in recorded]
@@ -451,6 +453,7 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
     if tables:
         tables.record([r for r in done if r.name not in recorded])
+        print(f"[{opts.experiment}] {_progress(tables, runs)}", flush=True)
     todo = list({r.run_dir: r for r in runs if r not in done}.values())  # duplicates train once
     todo.sort(key=lambda r: int(dict(r.cell)["seed"]))  # every cell's first seed first
     on_done = None
@@ -458,7 +461,11 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
         by_dir: dict[str, list[RunSpec]] = {}
         for r in runs:
             by_dir.setdefault(r.run_dir, []).append(r)
-        on_done = lambda res: tables.record(by_dir[res["run_dir"]])  # noqa: E731
+
+        def on_done(res: dict) -> None:
+            tables.record(by_dir[res["run_dir"]])
+            print(f"[{opts.experiment}] {_progress(tables, runs)}", flush=True)
+
     tasks = [delayed(train_one)(r) for r in todo]
     results = run_tasks(opts.experiment, tasks, len(todo) + len(done), opts, on_done)
     n = index_runs(root / "runs.csv", runs)
@@ -477,6 +484,14 @@ def _results_tables(opts: StudyOptions, preset: dict):
     from crowdexp.analysis.study_tables import StudyTables
 
     return StudyTables(Path(path))
+
+
+def _progress(tables, runs: list[RunSpec]) -> str:
+    from crowdexp.analysis.study_tables import progress
+
+    names = {r.name for r in runs}
+    final = tables.final()
+    return progress(final[final["run"].isin(names)] if len(final) else final, len(names))
 
 
 def _trained_otherwise(spec: RunSpec) -> bool:

@@ -31,6 +31,8 @@ def final_row(spec, summary: dict) -> dict:
     row.update({k: summary["choices"].get(k) for k in CHOICES})
     row["iterations"] = summary.get("iterations")
     row["train_time_s"] = round(float(summary.get("train_time_s") or 0.0), 1)
+    cpu = summary.get("train_cpu_s")  # null for a run resumed from a checkpoint without it
+    row["train_cpu_s"] = float("nan") if cpu is None else float(cpu)
     for mode in MODES:
         values = summary.get(mode) or {}
         for m in METRICS:
@@ -87,6 +89,22 @@ class StudyTables:
         all_curves = pd.concat([c for c in (old, *curves) if len(c)], ignore_index=True)
         _atomic(self.curves_path, lambda p: all_curves.to_parquet(p, index=False))
         return len(rows)
+
+
+def progress(final: pd.DataFrame, total: int) -> str:
+    """One line: runs recorded / `total`, CPU hours spent, and the CPU hours left at the mean
+    CPU time of the recorded runs (wall time where a run has no CPU time)."""
+    done = len(final)
+    if not done:
+        return f"0/{total} runs recorded"
+    cpu = final["train_cpu_s"] if "train_cpu_s" in final else pd.Series([float("nan")] * done)
+    seconds = cpu.fillna(final["train_time_s"]).astype(float)
+    spent = seconds.sum() / 3600
+    left = seconds.mean() / 3600 * max(total - done, 0)
+    return (
+        f"{done}/{total} runs recorded; {spent:.1f} CPU hours spent, "
+        f"about {left:.1f} left at {seconds.mean() / 60:.0f} CPU-min per run"
+    )
 
 
 def _atomic(path: Path, write) -> None:
