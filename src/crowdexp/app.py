@@ -181,7 +181,7 @@ def _register_resolvers() -> None:
 def _plain(root) -> dict:
     from omegaconf import OmegaConf
 
-    node = OmegaConf.masked_copy(root, [k for k in root if k not in ("hydra", "experiment")])
+    node = OmegaConf.masked_copy(root, [k for k in root if k != "hydra"])
     return OmegaConf.to_container(node, resolve=True)
 
 
@@ -219,11 +219,11 @@ def train_main(argv: list[str]) -> int:
     """``crowdexp train ARGS``: check, then hand the command line to Hydra."""
     import hydra
 
-    from crowdexp.compose import store
+    from crowdexp.compose import normalise, store
     from crowdexp.paths import conf_dir
 
     flags, overrides, facts = split_argv(argv)
-    overrides = seeds_to_sweep(overrides, facts)
+    overrides = normalise(seeds_to_sweep(overrides, facts))  # Hydra composes what was checked
     if facts["multirun"] and not any(f in ("-m", "--multirun") for f in flags):
         flags.append("--multirun")
     if not facts["help"]:

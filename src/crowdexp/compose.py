@@ -57,7 +57,7 @@ def help_template() -> str:
     """``crowdexp train --help``: groups with their options, the main keys, the config."""
     comments = field_comments(RunConfig)
     keys = [f"  {k:<17} {v}" for k, v in comments.items() if k not in GROUPS]
-    groups = [f"{g}: {', '.join(group_options(g))}" for g in (*GROUPS, "experiment")]
+    groups = [f"{g}: {', '.join(group_options(g))}" for g in GROUPS]
     text = "\n".join(
         [
             "crowdexp train: train shared-parameter PPO crowds (Hydra application).",
@@ -143,7 +143,7 @@ def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = ()) -> No
 
     for o in overrides:
         key = o.key_or_group
-        if key in groups or key.split(".")[0] in ("hydra", "experiment") or o.package:
+        if key in groups or key.split(".")[0] == "hydra" or o.package:
             continue
         if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and key not in _keys(typed):
             continue  # adding a key is the user's explicit wish; Hydra checks the schema
@@ -197,7 +197,13 @@ def check_groups(overrides, config_dirs: tuple[str, ...] = ()) -> None:
     """Every group override names a known option of a known group."""
     for o in overrides:
         bare = o.key_or_group
-        if bare in GROUPS or bare == "experiment":
+        if bare == "experiment":
+            raise ConfigError(
+                "experiment= is not a train option: a preset is a grid of runs; run it with "
+                f"`crowdexp run experiment=<name>`; allowed names: "
+                f"{', '.join(group_options('experiment'))}"
+            )
+        if bare in GROUPS:
             if o.is_sweep_override():
                 values = [str(v) for v in o.sweep_string_iterator()]
             else:
@@ -211,18 +217,17 @@ def check_groups(overrides, config_dirs: tuple[str, ...] = ()) -> None:
 
 
 # ----------------------------------------------------------------------------- composing
-def _normalise(overrides: list[str]) -> list[str]:
-    """``+dynamics=polar_vel`` (README spelling) selects the group option like
-    ``dynamics=polar_vel``; ``experiment=x`` adds the preset like ``+experiment=x``; YAML's
-    ``.inf`` spelling of infinity is accepted."""
+def normalise(overrides: list[str]) -> list[str]:
+    """The overrides as Hydra composes them: ``+dynamics=polar_vel`` (the design's spelling)
+    selects the group option like ``dynamics=polar_vel`` (every group already has a default, so
+    Hydra's own ``+group`` would append a second one); YAML's ``.inf`` spelling of infinity is
+    accepted. ``crowdexp train`` hands these, not the raw command line, to Hydra."""
     out = []
     for o in overrides:
         key, _, value = o.partition("=")
         bare = key.lstrip("+~")
-        if bare in GROUPS and key.startswith("+") and not key.startswith("++"):
+        if bare in GROUPS and key.startswith("+"):
             o = f"{bare}={value}"
-        elif bare == "experiment" and not key.startswith(("+", "~")):
-            o = f"+experiment={value}"
         elif value.strip().lower() in (".inf", "+.inf", "-.inf"):
             o = f"{key}={value.strip().lower().replace('.inf', 'inf')}"
         out.append(o)
@@ -234,10 +239,10 @@ def compose(
 ) -> DictConfig:
     """The Hydra config of ``conf/`` (and ``config_dirs``, searched first) with checked
     overrides; one-line ConfigError on any bad key, value or option."""
-    overrides = _normalise(list(overrides))
+    overrides = normalise(list(overrides))
     parsed = _parse(overrides)
     check_groups(parsed, config_dirs)
-    chosen = (*GROUPS, "experiment")
+    chosen = GROUPS
     values = [p for p in parsed if p.key_or_group not in chosen]
     try:
         cfg = _compose(overrides, config_dirs, config_name)
@@ -278,15 +283,13 @@ def _abs(path: str) -> str:
 
 
 def to_run_config(cfg: DictConfig) -> RunConfig:
-    """The typed, validated RunConfig of a composed config (``experiment`` and ``hydra``
-    keys dropped)."""
+    """The typed, validated RunConfig of a composed config (the ``hydra`` key dropped)."""
     from omegaconf.errors import OmegaConfBaseException
 
     try:
         plain = OmegaConf.to_container(cfg, resolve=True)
     except OmegaConfBaseException as e:
         raise ConfigError(first_lines(e)) from None
-    plain.pop("experiment", None)
     plain.pop("hydra", None)
     run = run_config_from_dict(plain)
     run.validate()

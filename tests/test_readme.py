@@ -1,0 +1,180 @@
+"""Every command line shown in README.md runs as typed (a tiny budget appended).
+
+The commands are read from the README's ``bash`` blocks, so a documented command that does not
+work is a failing test here. Each runs in a fresh working directory through ``crowdexp.cli.main``
+(the same entry point as the console script), with the budget of :data:`TINY` appended as extra
+overrides (later overrides win). Placeholders stand for a tiny trained run: ``RUN_DIR``, the
+``outputs/runs/.../seed0-*`` glob, and ``outputs/demo/circle6`` where a command reads it; ``...``
+in ``crowdexp train ... resume=true`` stands for that run's own overrides.
+"""
+
+from __future__ import annotations
+
+import glob
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from crowdexp.cli import main
+from crowdexp.config import GROUPS
+
+ROOT = Path(__file__).resolve().parents[1]
+README = ROOT / "README.md"
+TRAIN_TINY = ["ppo.iterations=1", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=10",
+              "eval_episodes=1", "ppo.num_envs=1", "progress=false"]  # fmt: skip
+TINY = {  # per command (and sub-command): the budget appended to the README's line
+    "train": TRAIN_TINY,
+    "evaluate": ["episodes=1", "max_steps=10"],
+    "validate": ["densities=[1]", "widths=[1.0]", "n_agents=10"],
+    "bench": [
+        "quick=true",
+        "scenarios=[circle12]",
+        "batches=[1]",
+        "perceptions=[agents]",
+        "blocks=1",
+        "steps=1",
+    ],  # fmt: skip
+    "analyze": [],
+    "sweep": ["trials=1", *TRAIN_TINY],
+    "run": [
+        "scenario=circle12",
+        "perception=agents",
+        "dynamics=polar_vel",
+        "frame=egocentric",
+        "seeds=1",
+        "n_jobs=1",
+        *TRAIN_TINY,
+    ],  # fmt: skip
+    "show": [],
+    "render": [],
+    "figures": [],
+}
+NO_BUDGET = ("--help", "--cfg")  # print and exit: nothing to shorten
+
+
+def bash_blocks(text: str) -> list[str]:
+    return re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+
+
+def readme_commands() -> list[str]:
+    """The ``crowdexp`` and ``make`` lines of the README's bash blocks (continuations joined,
+    comments dropped)."""
+    out = []
+    for block in bash_blocks(README.read_text()):
+        joined = re.sub(r"\\\n\s*", " ", block)
+        for line in joined.splitlines():
+            line = line.strip()
+            if line.startswith(("crowdexp ", ".venv/bin/crowdexp", "make ")):
+                out.append(" ".join(shlex.split(line, comments=True)))
+    return out
+
+
+COMMANDS = [c for c in readme_commands() if not c.startswith("make ")]
+
+
+def test_the_readme_shows_the_design_command_first_and_every_make_target_exists():
+    commands = readme_commands()
+    assert "crowdexp train +dynamics=polar_vel" in commands
+    assert len(COMMANDS) >= 20
+    makefile = (ROOT / "Makefile").read_text()
+    targets = set(re.findall(r"^([a-z][a-z-]*):", makefile, flags=re.M))
+    for c in commands:
+        if c.startswith("make "):
+            for target in c.split()[1:]:
+                assert target in targets, f"README names `make {target}`, the Makefile has none"
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory) -> Path:
+    """A tiny run of the default config (the main job's directory layout)."""
+    root = tmp_path_factory.mktemp("readme-run")
+    assert main(["train", f"out_root={root}", *TRAIN_TINY]) == 0
+    (run,) = root.glob("circle12/agents-egocentric-polar_vel/seed0-*")
+    return run
+
+
+def _my_conf(cwd: Path) -> None:
+    """``my_conf/scenario/ring8.yaml`` as the README's "How to extend" shows it."""
+    for block in re.findall(r"```yaml\n(.*?)```", README.read_text(), flags=re.S):
+        if "name: ring8" in block:
+            (cwd / "my_conf" / "scenario").mkdir(parents=True)
+            (cwd / "my_conf" / "scenario" / "ring8.yaml").write_text(block)
+            return
+    raise AssertionError("the README shows no my_conf/scenario/ring8.yaml")
+
+
+def _arguments(command: str, cwd: Path, run: Path) -> list[str]:
+    """The README's command line as argv, its placeholders resolved in `cwd`."""
+    words = command.split()
+    words = words[1:] if words[0].endswith("crowdexp") else words
+    name = words[0]
+    reads_demo = name != "train" and "outputs/demo/circle6" in command
+    if "RUN_DIR" in command or "..." in words:
+        shutil.copytree(run, cwd / "run")
+    if "seed0-*" in command:
+        shutil.copytree(run, cwd / "outputs/runs/circle12/agents-egocentric-polar_vel/seed0-x")
+    if reads_demo:
+        shutil.copytree(run, cwd / "outputs/demo/circle6")
+    if "--config-dir" in words:
+        _my_conf(cwd)
+    args = []
+    for w in words[1:]:
+        if w == "...":  # the run's own config, extended by one iteration
+            args += ["run_dir=run", *TRAIN_TINY, "ppo.iterations=2"]
+            continue
+        w = w.replace("RUN_DIR", "run")
+        matches = sorted(glob.glob(w, root_dir=cwd)) if "*" in w else []
+        args += matches or [w]
+    budget = [] if any(f in args for f in NO_BUDGET) else TINY[name]
+    if name == "train" and "--config-dir" in args:
+        budget = [b for b in budget if not b.startswith("ppo.num_envs")]
+    return [name, *args, *budget]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_readme_command_runs_as_typed(command, trained_run, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = _arguments(command, tmp_path, trained_run)
+    if any(a in ("-m", "--multirun") or a.startswith(("seeds=", "n_jobs=")) for a in argv):
+        # joblib's worker processes outlive a call and keep the directory they started in:
+        # a multirun gets processes of its own, started here, as the console script would
+        r = subprocess.run([sys.executable, "-m", "crowdexp.cli", *argv], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=600)  # fmt: skip
+        code, err = r.returncode, r.stderr
+    else:
+        try:
+            code = main(argv)
+        except SystemExit as e:  # --help of Hydra and argparse
+            code = e.code or 0
+        err = capsys.readouterr().err
+    assert code == 0, f"{command!r} ({argv}) exited {code}: {err[-2000:]}"
+    if argv[0] == "train" and not set(argv) & {"--help", "--cfg"}:
+        summaries = list(tmp_path.rglob("summary.json"))
+        assert summaries, f"{command!r} trained nothing"
+
+
+def test_the_design_command_trains_polar_vel_and_a_refused_one_writes_nothing(tmp_path):
+    out = tmp_path / "out"
+    assert main(["train", "+dynamics=cart_acc", f"out_root={out}", *TRAIN_TINY]) == 0
+    (summary,) = out.rglob("summary.json")
+    assert "agents-egocentric-cart_acc" in str(summary)
+    config = yaml.safe_load((summary.parent / "config.yaml").read_text())
+    assert config["dynamics"]["kind"] == "cart_acc"
+    # every group takes the +group=option form
+    options = {"scenario": "circle6", "perception": "rays", "frame": "absolute", "dynamics": "cart_vel",
+               "reward": "energy", "model": "deepsets", "ppo": "reference"}  # fmt: skip
+    assert set(options) == set(GROUPS)
+    for group, option in options.items():
+        assert main(["train", f"+{group}={option}", "--cfg", "job"]) == 0, group
+    # refused: nothing on disk
+    bad = tmp_path / "bad"
+    assert main(["train", "+dynamics=nope", f"run_dir={bad}", *TRAIN_TINY]) == 2
+    assert main(["train", "experiment=collision", f"run_dir={bad}", *TRAIN_TINY]) == 2
+    assert main(["train", "+dynamics=polar_vel", "ppo.lr=-1", f"run_dir={bad}"]) == 2
+    assert not bad.exists()
