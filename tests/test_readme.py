@@ -168,7 +168,8 @@ def test_the_design_command_trains_polar_vel_and_a_refused_one_writes_nothing(tm
     assert config["dynamics"]["kind"] == "cart_acc"
     # every group takes the +group=option form
     options = {"scenario": "circle6", "perception": "rays", "frame": "absolute",
-               "dynamics": "cart_vel", "reward": "energy", "model": "deepsets", "ppo": "reference"}  # fmt: skip
+               "dynamics": "cart_vel", "reward": "energy", "model": "deepsets",
+               "ppo": "reference"}  # fmt: skip
     assert set(options) == set(GROUPS)
     for group, option in options.items():
         assert main(["train", f"+{group}={option}", "--cfg", "job"]) == 0, group
