@@ -179,3 +179,19 @@ def test_the_design_command_trains_polar_vel_and_a_refused_one_writes_nothing(tm
     assert main(["train", "experiment=collision", f"run_dir={bad}", *TRAIN_TINY]) == 2
     assert main(["train", "+dynamics=polar_vel", "ppo.lr=-1", f"run_dir={bad}"]) == 2
     assert not bad.exists()
+
+
+def test_the_pettingzoo_keywords_the_readme_and_docstring_name_are_the_constructors():
+    import inspect
+
+    from crowdexp.pettingzoo import crowd_v0
+    from crowdexp.pettingzoo.env import CrowdParallelEnv
+
+    taken = set(inspect.signature(CrowdParallelEnv.__init__).parameters) - {"self"}
+    text = " ".join(README.read_text().split())
+    listed = re.search(r"both pass PettingZoo's API tests\. Keywords: (.*?)\. Observations", text)
+    assert listed, "README's PettingZoo section lists no keywords"
+    assert set(re.findall(r"`(\w+)(?:=[^`]*)?`", listed.group(1))) - {"Scenario"} == taken
+    doc = " ".join(crowd_v0.__doc__.split())
+    named = re.search(r"\((``scenario``.*?)\)\.", doc)
+    assert set(re.findall(r"``(\w+)``", named.group(1))) == taken

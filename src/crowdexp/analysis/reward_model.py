@@ -514,13 +514,6 @@ def validate(p: RewardModelParams) -> None:
         )
 
 
-def parse_params(overrides: list[str]) -> RewardModelParams:
-    """key=value overrides (Hydra's grammar) -> validated RewardModelParams (ConfigError)."""
-    from crowdexp.command_options import parse_command
-
-    return parse_command(RewardModelParams, overrides, "analyze reward-model")
-
-
 def main(args: list[str]) -> int:
     """`crowdexp analyze reward-model [key=value ...] [--json] [--no-figures]`.
 

@@ -6,9 +6,10 @@
     aec = crowd_v0.env(scenario="circle12")  # the AEC form, through PettingZoo's conversion
 
 Keyword arguments are those of :class:`crowdexp.pettingzoo.env.CrowdParallelEnv`
-(``scenario`` a preset name or a Scenario, ``dynamics``, ``observation``, ``reward``,
-``max_steps``, ``seed``, ``render_mode``). The version suffix changes when the observations,
-actions, rewards or episode rules change in a way that makes old results incomparable.
+(``scenario`` a preset name or a Scenario, ``dynamics``, ``perception``, ``frame``,
+``reward``, ``max_steps``, ``seed``, ``render_mode``). The version suffix changes when the
+observations, actions, rewards or episode rules change in a way that makes old results
+incomparable.
 """
 
 from __future__ import annotations

@@ -118,16 +118,6 @@ def draw_agents(ax: Axes, pos, heading, done=None, colours: np.ndarray | None = 
     return [discs, ticks]
 
 
-def draw_scene(
-    ax: Axes, boxes, pillars, pos, heading, goal, goal_half, done=None,
-    arena_half: float = ARENA_HALF,
-) -> None:  # fmt: skip
-    """Walls, blocks, pillars, goal regions and agents (coloured by agent) of one environment."""
-    draw_static(ax, boxes, pillars, arena_half)
-    draw_goals(ax, goal, goal_half)
-    draw_agents(ax, pos, heading, done)
-
-
 def _scene_of(ax: Axes, env, env_index: int = 0) -> None:
     s, b = env.state, env_index
     draw_static(ax, env.boxes, s.pillars[b], env.world_half, env.walls)
