@@ -205,3 +205,17 @@ def test_real_tiny_run_aggregates_and_renders(tmp_path):
 def test_render_rejects_a_non_run(tmp_path, capsys):
     assert cli_main(["render", str(tmp_path)]) == 2
     assert "not a run directory" in capsys.readouterr().err
+
+
+def test_a_reward_terms_total_is_aggregated_without_a_list_to_edit(tmp_path):
+    # METRICS comes from the reward's terms; a user's own term's total_<name> column is kept too
+    assert [m for m in METRICS if m.startswith("total_")] == [
+        "total_goal", "total_progress", "total_comfort", "total_collision", "total_urgency",
+        "total_energy",
+    ]  # fmt: skip
+    run = write_run(tmp_path / "runs" / "circle12" / "seed0")
+    metrics = pd.read_csv(run / "metrics.csv")
+    metrics["total_queue"] = np.arange(len(metrics), dtype=float)
+    metrics.to_csv(run / "metrics.csv", index=False)
+    final = final_table(collect(tmp_path / "runs"))
+    assert final["total_queue"].tolist() == [ITERATIONS - 1]  # the last 5 %: the last iteration

@@ -35,12 +35,11 @@ from crowdexp.rl.ppo import (
 from crowdexp.rundir import check_run_dir, load_checkpoint, load_state, read_summary, save_npz
 from crowdexp.runtime import configure
 from crowdexp.sim.record import record_episode
+from crowdexp.sim.reward import TERMS
 
-METRICS = (
-    "reward", "energy", "success_rate", "contacts_per_agent", "mean_speed", "path_length",
-    "time_to_goal", "efficiency", "energy_lower_bound", "total_goal", "total_progress",
-    "total_comfort", "total_collision", "total_urgency", "total_energy",
-)  # fmt: skip
+EPISODE_METRICS = ("reward", "energy", "success_rate", "contacts_per_agent", "mean_speed",
+                   "path_length", "time_to_goal", "efficiency", "energy_lower_bound")  # fmt: skip
+METRICS = (*EPISODE_METRICS, *(f"total_{t}" for t in TERMS))  # a reward term's total: total_<term>
 EVAL_SEED = 10**9  # evaluation episodes use seeds EVAL_SEED + k, never seen in training
 
 

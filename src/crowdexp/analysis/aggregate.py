@@ -172,7 +172,8 @@ def final_table(df: pd.DataFrame) -> pd.DataFrame:
     summary.json (``eval_sampled_<metric>``, ``eval_mean_<metric>``) when present."""
     if df.empty:
         return pd.DataFrame(columns=[*df.columns, "iterations"])
-    metrics = [m for m in METRICS if m in df.columns]
+    metrics = [m for m in METRICS if m in df.columns]  # and the totals of a user's own terms:
+    metrics += [c for c in df.columns if c.startswith("total_") and c not in metrics]
     sections = ("reward", "ppo", "model")
     config = [c for c in df.columns if c in ID_COLUMNS or c.split(".")[0] in sections]
     rows = []
