@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study study-figures clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign study-figures clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -61,6 +61,9 @@ figures: ## every figure that the existing runs allow -> results/figures/, and t
 
 study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/study_small/
 	$(BIN)/crowdexp run experiment=study_small n_jobs=2
+
+campaign: ## the circle12 study at the real budget (42 runs, ~26 CPU-hours; resumable; JOBS=2) -> results/study_circle12/
+	$(BIN)/crowdexp run experiment=study_circle12 n_jobs=$(or $(JOBS),1)
 
 study-figures: ## the reduced study's figures and findings from its committed tables alone
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures

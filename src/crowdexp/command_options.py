@@ -25,7 +25,6 @@ Everything else (grammar, unknown keys, types, booleans, one-line errors) is
 from __future__ import annotations
 
 import dataclasses
-import re
 import typing
 from typing import Any, TypeVar
 
@@ -67,18 +66,11 @@ def split_run_overrides(schema: type, args: list[str]) -> tuple[list[str], list[
     return own, rest
 
 
-def _quote(text: str) -> str:
-    """A value as Hydra text (paths may hold characters of the grammar)."""
-    if re.fullmatch(r"[\w./:@-]+", text) and text.lower() not in ("null", "true", "false"):
-        return text
-    return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
-
-
 # ------------------------------------------------------------------------------------ parsing
 def parse_command(schema: type[T], args: list[str], command: str,
                   positional: tuple[str, ...] = ()) -> T:  # fmt: skip
     """The options of ``command``: ``schema`` from ``args`` (see the module docstring)."""
-    from crowdexp.compose import parse_options
+    from crowdexp.compose import parse_options, quote
 
     hints = _hints(schema)
     args = list(args)
@@ -87,11 +79,11 @@ def parse_command(schema: type[T], args: list[str], command: str,
         if _is_list(hints.get(name)):
             items = []
             while args and is_bare(args[0]):
-                items.append(_quote(args.pop(0)))
+                items.append(quote(args.pop(0)))
             if items:
                 named.append(f"{name}=[{','.join(items)}]")
         elif args and is_bare(args[0]):
-            named.append(f"{name}={_quote(args.pop(0))}")
+            named.append(f"{name}={quote(args.pop(0))}")
     checked = [_check(a, schema, hints, command) for a in args]
     return parse_options(schema, named + checked, command)
 
@@ -101,6 +93,8 @@ def _check(arg: str, schema: type, hints: dict, command: str) -> str:
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import OverrideType
     from hydra.errors import HydraException
+
+    from crowdexp.compose import quote
 
     if "=" not in arg and not arg.startswith("~"):
         return arg  # parse_options names it and the allowed keys
@@ -132,7 +126,7 @@ def _check(arg: str, schema: type, hints: dict, command: str) -> str:
         else:
             items = [str(o.value())]
         if items is not None:
-            arg = f"{key}=[{','.join(_quote(i) for i in items)}]"
+            arg = f"{key}=[{','.join(quote(i) for i in items)}]"
             o = OverridesParser.create().parse_override(arg)
     elif not is_list and (o.is_sweep_override() or isinstance(o.value(), list)):
         raise ConfigError(

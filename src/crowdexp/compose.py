@@ -318,7 +318,7 @@ def parse_options(schema: type[T], args: list[str], command: str,
     named = []
     for name in positional:
         if args and "=" not in args[0] and not args[0].startswith(("-", "~", "+")):
-            named.append(f"{name}={_quote(args.pop(0))}")
+            named.append(f"{name}={quote(args.pop(0))}")
     extra = [a for a in args if "=" not in a and not a.startswith("~")]
     if extra:
         allowed = ", ".join(f.name for f in dataclasses.fields(schema))
@@ -340,9 +340,10 @@ def parse_options(schema: type[T], args: list[str], command: str,
     return opts
 
 
-def _quote(text: str) -> str:
-    """A positional value as a Hydra string (paths may hold characters of the grammar)."""
-    if re.fullmatch(r"[\w./:@-]+", text):
+def quote(text: str) -> str:
+    """A value as Hydra text, taken literally (paths may hold characters of the grammar, and a
+    path named ``null`` or ``true`` is still a path)."""
+    if re.fullmatch(r"[\w./:@-]+", text) and text.lower() not in ("null", "true", "false"):
         return text
     return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
 
