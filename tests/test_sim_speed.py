@@ -8,13 +8,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
 
 from crowdexp.sim.dynamics import Dynamics, _StepwisePlan, dynamics_names, make_dynamics
-from crowdexp.sim.env import REACH, CrowdEnv, advance
+from crowdexp.sim.env import REACH, CrowdEnv, World, advance
 from crowdexp.sim.physics import find_candidates, resolve_contacts, static_offsets
 from crowdexp.sim.rays import (
     cast_rays,
@@ -256,14 +257,13 @@ def test_vectorised_plans_match_stepwise_dynamics(name):
     speed = torch.rand(s.speed.shape, generator=g) * 2
     done = torch.rand(s.done.shape, generator=g) < 0.1
     action = torch.randn(s.vel.shape, generator=g) * 2
-    outs = [
-        advance(
-            dyn, dyn.command(action), s.pos, vel, s.heading, speed, done, s.goal, s.goal_half,
-            s.pillars, env.segments, 0.0, 2.23, 1.26, 20,
-        )
-        for dyn in (fast, slow)
-    ]  # fmt: skip
-    names = ("pos", "vel", "heading", "speed", "done", "contacts", "energy", "path", "walked")
-    for key, a, b in zip(names, outs[0], outs[1], strict=False):
-        torch.testing.assert_close(a, b, atol=2e-4, rtol=1e-4, msg=key)
-    assert outs[0][1].shape == s.vel.shape and SUBSTEPS == 10
+    start = dataclasses.replace(s, vel=vel, speed=speed, done=done)
+    outs = []
+    for dyn in (fast, slow):
+        after, motion = advance(start, dyn.command(action), World(dyn, env.segments, 2.23, 1.26))
+        outs.append({**{k: getattr(after, k) for k in ("pos", "vel", "heading", "speed", "done")},
+                     **vars(motion)})  # fmt: skip
+    for key in outs[0]:
+        torch.testing.assert_close(outs[0][key], outs[1][key], atol=2e-4, rtol=1e-4, msg=key)
+    assert outs[0]["vel"].shape == s.vel.shape and SUBSTEPS == 10
+    assert start.vel is vel and after.t == s.t + 1  # the state given is not changed

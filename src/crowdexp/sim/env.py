@@ -7,6 +7,7 @@ All agents of an environment reset together; the episode ends after ``max_steps`
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -42,6 +43,32 @@ class State:
     pillars: torch.Tensor
     done: torch.Tensor
     t: int = 0
+
+
+@dataclass(frozen=True)
+class World:
+    """What a decision moves through: the action model, the wall segments ``[S, 4]``, the
+    Whittle coefficients ``e_s`` [J/(kg s)] and ``e_w`` [J s/(kg m^2)] and the most Jacobi rounds
+    of the contact projection per substep."""
+
+    dynamics: Dynamics
+    segments: torch.Tensor
+    e_s: float
+    e_w: float
+    max_contact_rounds: int = 20
+
+
+@dataclass(frozen=True)
+class Motion:
+    """What one decision did, per agent ``[B, N]``, summed over the substeps while live:
+    contacts, energy [J/kg], path [m] and time walked [s]; and the arrival time [s] (0 unless the
+    agent arrived during this decision)."""
+
+    contacts: torch.Tensor
+    energy: torch.Tensor
+    path: torch.Tensor
+    walked: torch.Tensor
+    arrival_time: torch.Tensor
 
 
 class CrowdEnv:
@@ -130,27 +157,22 @@ class CrowdEnv:
         ``t`` and ``episode_over``.
         """
         self._check_action(action)
-        s, rw = self.state, self.reward
-        live0 = ~s.done
-        dist0 = (s.goal - s.pos).norm(dim=-1)
-        out = advance(
-            self.dynamics, self.dynamics.command(action), s.pos, s.vel, s.heading, s.speed,
-            s.done, s.goal, s.goal_half, s.pillars, self.segments,
-            s.t * SUBSTEPS * H, rw.e_s, rw.e_w, self.max_contact_rounds,
-        )  # fmt: skip
-        pos, vel, heading, speed, done, contacts, energy, path, walked, arrival_time = out
-        s.pos, s.vel, s.heading, s.speed = pos, vel, _wrap(heading), speed
-        arrived = (done & live0).to(pos.dtype)
-        s.done, s.t = done, s.t + 1
-        progress = dist0 - (s.goal - pos).norm(dim=-1)
-        mean_speed = path / walked.clamp_min(H)  # speed after physics, over the decision
-        reward, terms = rw(Outcome(arrived, progress, mean_speed, contacts, energy, live0, s))
+        s0, rw = self.state, self.reward
+        world = World(self.dynamics, self.segments, rw.e_s, rw.e_w, self.max_contact_rounds)
+        s, m = advance(s0, self.dynamics.command(action), world)
+        self.state = s
+        live0 = ~s0.done
+        arrived = (s.done & live0).to(s.pos.dtype)
+        progress = (s0.goal - s0.pos).norm(dim=-1) - (s.goal - s.pos).norm(dim=-1)
+        mean_speed = m.path / m.walked.clamp_min(H)  # speed after physics, over the decision
+        outcome = Outcome(arrived, progress, mean_speed, m.contacts, m.energy, live0, s)
+        reward, terms = rw(outcome)
         reward = reward * live0
         per_step = [terms[name] for name in rw.term_names]  # in the order of _total's rows
-        self._total += torch.stack([*per_step, reward, path, walked, arrival_time])
+        self._total += torch.stack([*per_step, reward, m.path, m.walked, m.arrival_time])
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
-        return obs, reward, done, info
+        return obs, reward, s.done, info
 
     def _check_action(self, action) -> None:
         """ValueError on a step before reset, an action that is not a ``[B, N, 2]`` float
@@ -209,17 +231,14 @@ class CrowdEnv:
         return out
 
 
-def advance(
-    dyn: Dynamics, cmd, pos, vel, heading, speed, done, goal, goal_half, pillars, segments,
-    t0: float, e_s: float, e_w: float, max_contact_rounds: int,
-):  # fmt: skip
+def advance(state: State, cmd: torch.Tensor, world: World) -> tuple[State, Motion]:
     """One decision: ``SUBSTEPS`` x (dynamics -> integrate -> contacts -> goal test).
 
-    A pure function of tensors (``[B, N, ...]``). Done agents are frozen (zero velocity) and take
-    no part in contacts; their heading, speed and velocity are left as they come. Returns the new
-    pos, vel, heading, speed, done and, summed over the substeps while live: contacts, energy
-    [J/kg], path [m], time walked [s]; and the arrival time [s] (0 unless the agent arrived
-    during this decision).
+    A pure function: ``state`` (not changed) and the held command ``cmd [B, N, 2]`` (the
+    dynamics' squashed action) -> the state after the decision (new pos, vel, heading wrapped to
+    (-pi, pi], speed, done, t + 1; goals, starts and pillars shared) and its :class:`Motion`.
+    Done agents are frozen (zero velocity) and take no part in contacts; their heading, speed
+    and velocity are left as they come.
 
     Speed: positions live in one flat complex buffer ``X [SUBSTEPS + 1, B * N]`` (x + iy), the
     dynamics plan the substeps' velocities up front (:meth:`Dynamics.plan`), the contact
@@ -234,14 +253,18 @@ def advance(
     substep loop then starts at the first of them (most decisions of a sparse crowd have none).
     The results are the same bit for bit.
     """
+    dyn, pos, done = world.dynamics, state.pos, state.done
+    goal, goal_half = state.goal, state.goal_half
+    t0 = state.t * SUBSTEPS * H
     b, n = done.shape
     bn, k_sub = b * n, SUBSTEPS
     live0 = ~done
-    cand = find_candidates(pos, live0, segments, pillars, RADIUS, REACH)
+    cand = find_candidates(pos, live0, world.segments, state.pillars, RADIUS, REACH)
     live_flat = live0.reshape(-1)
     alive = torch.where(live_flat, _const(1.0, pos), _const(0.0, pos))  # [B * N] 1: live
-    solver = ContactSolver(cand, alive, RADIUS, max_rounds=max_contact_rounds, lists_alive=True)
-    plan = dyn.plan(cmd, vel, heading, speed, k_sub)
+    solver = ContactSolver(cand, alive, RADIUS, max_rounds=world.max_contact_rounds,
+                           lists_alive=True)  # fmt: skip
+    plan = dyn.plan(cmd, state.vel, state.heading, state.speed, k_sub)
     x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
     x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
     h, inv_h = _const(H, alive), _const(1 / H, x_all)  # 0-dim constants: faster than floats
@@ -315,7 +338,7 @@ def advance(
         path = ((sq + EPS).sqrt_() * walking).sum(0) * H
         arrived_now = live0.reshape(-1) & (alive <= 0)
         arrival_time = torch.where(arrived_now, t0 + n_live * H, 0.0)
-    energy = walked * _const(e_s, walked) + speed_sq * _const(e_w * H, walked)
+    energy = walked * _const(world.e_s, walked) + speed_sq * _const(world.e_w * H, walked)
     contacts = solver.contacts(bn)
     vel = torch.view_as_real(vel_c).view(b, n, 2)
     pos = torch.view_as_real(x_all[-1]).view(b, n, 2)
@@ -323,8 +346,10 @@ def advance(
     if not dyn.polar:  # holonomic agents face their velocity
         moving = (vel * vel).sum(-1) > 1e-12
         heading = torch.where(moving, torch.atan2(vel[..., 1], vel[..., 0]), heading)
-    out = (contacts, energy, path, walked, arrival_time)
-    return (pos, vel, heading, speed, done, *(t.view(b, n) for t in out))
+    after = dataclasses.replace(state, pos=pos, vel=vel, heading=_wrap(heading), speed=speed,
+                                done=done, t=state.t + 1)  # fmt: skip
+    motion = (contacts, energy, path, walked, arrival_time)
+    return after, Motion(*(t.view(b, n) for t in motion))
 
 
 def _can_reach_goal(pos, lo, hi, x0) -> bool:
