@@ -49,6 +49,11 @@ def _world(seed: int) -> dict[str, torch.Tensor]:
     }
 
 
+# the 10,000-agent preset takes minutes on 2 cores: in `make test`, not `make test-fast`
+PRESETS = [pytest.param(p, marks=pytest.mark.slow) if p == "crowd10000" else p
+           for p in preset_names()]  # fmt: skip
+
+
 def _moved(w: dict, angle: float, shift: tuple[float, float]) -> dict:
     """The same world rotated by ``angle`` about the origin, then translated by ``shift``."""
     c, s = math.cos(angle), math.sin(angle)
@@ -322,7 +327,7 @@ def test_hybrid_stack_setting():
 
 
 # -------------------------------------------------------------------- shapes on every preset
-@pytest.mark.parametrize("preset", preset_names())
+@pytest.mark.parametrize("preset", PRESETS)
 @pytest.mark.parametrize("perception", perception_names())
 def test_every_preset_and_model_gives_finite_observations(preset, perception):
     g = torch.Generator().manual_seed(0)

@@ -76,6 +76,9 @@ def readme_commands() -> list[str]:
 
 
 COMMANDS = [c for c in readme_commands() if not c.startswith("make ")]
+SLOW = (" -m ", "seeds=", "validate all")  # process pools and every check: `make test` only
+CASES = [pytest.param(c, marks=pytest.mark.slow) if any(s in f"{c} " for s in SLOW) else c
+         for c in COMMANDS]  # fmt: skip
 
 
 def test_the_readme_shows_the_design_command_first_and_every_make_target_exists():
@@ -137,7 +140,7 @@ def _arguments(command: str, cwd: Path, run: Path) -> list[str]:
     return [name, *args, *budget]
 
 
-@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("command", CASES)
 def test_readme_command_runs_as_typed(command, trained_run, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     argv = _arguments(command, tmp_path, trained_run)

@@ -26,6 +26,7 @@ def runs_of(name: str, *args: str, **opts):
     return expand(o, load_preset(name), list(args))
 
 
+@pytest.mark.slow  # composes every run of every preset (~900 configs)
 def test_presets_expand_to_the_spec_grids(tmp_path):
     assert group_options("experiment") == ["all_scenarios", "collision", "exponent",
                                            "mean_vs_sampling", "study_circle12",

@@ -27,6 +27,10 @@ from crowdexp.viz.scene import (
     show_state,
 )
 
+# the 10,000-agent preset takes minutes on 2 cores: in `make test`, not `make test-fast`
+PRESETS = [pytest.param(p, marks=pytest.mark.slow) if p == "crowd10000" else p
+           for p in preset_names()]  # fmt: skip
+
 
 def _env(name: str, perception: str = "agents", **kw) -> CrowdEnv:
     scenario = make_scenario(name, **kw) if kw else make_scenario(name)
@@ -38,7 +42,7 @@ def _is_png(path) -> bool:
         return im.format == "PNG" and im.size[0] > 100 and im.size[1] > 100
 
 
-@pytest.mark.parametrize("preset", preset_names())
+@pytest.mark.parametrize("preset", PRESETS)
 def test_show_state_every_preset(preset, tmp_path):
     env = _env(preset)
     env.reset(0)
