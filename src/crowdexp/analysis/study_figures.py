@@ -1,17 +1,24 @@
-"""Figures and findings of a study preset, drawn from its committed tables alone.
+"""Figures, tables and findings of a study preset, drawn from its committed tables alone.
 
-``crowdexp analyze study [results=results/study_small] [out=<results>/figures]`` reads
-``final.csv`` and ``curves.parquet`` (:mod:`crowdexp.analysis.study_tables`) and writes:
+``crowdexp analyze study [results=results/study_small] [out=<results>/figures]
+[compare=<another study>]`` reads ``final.csv`` and ``curves.parquet``
+(:mod:`crowdexp.analysis.study_tables`), computes every table once
+(:func:`crowdexp.analysis.findings.analyse`) and writes:
 
-- ``pairs.png``: energy / straight-line bound and success rate of every (dynamics, frame) pair;
-- ``perception.png``: the same for each perception model, per scenario;
-- ``collision.png``, ``exponent.png``: efficiency, contacts and success against c_c and c_e;
-- ``mean_vs_sampling.png``: every grid's runs evaluated with the mean action and with sampling;
-- ``curves_<grid>.png``: training reward and energy, mean +- standard error over seeds;
-- ``findings.md``: the tables of the README's findings (means +- standard errors, run counts).
+- ``<grid>.png``: per grid, each cell's reward, energy / straight-line bound, success, contacts
+  per agent, energy and mean speed (mean ± s.e. over seeds; hatched: not converged; n per bar);
+- ``choices_<scenario>.png``: SPEC 9.2's form: each choice averaged over the others, and the
+  best combination, the same six metrics;
+- ``curves_<grid>.png``: training reward and energy, mean ± s.e. bands over seeds, full and
+  zoomed (the last half of training); a curve whose range dwarfs the rest gets its own panel;
+- ``mean_vs_sampling.png``: the paired difference sampled - mean action of every metric;
+- ``compare.png`` (with ``compare=``): the matched cells of both studies against each other;
+- ``findings.md`` and its tables as CSV: ``convergence.csv`` (one row per distinct run with
+  ``converged``), ``cells.csv``, ``rankings.csv``, ``choices.csv``, ``contrasts.csv``,
+  ``mean_vs_sampling.csv`` (and ``compare.csv``).
 
-Bars and bands are means with their standard error over seeds (seaborn ``errorbar="se"``).
-No training and no ``outputs/`` are needed.
+No training and no ``outputs/`` are needed; a study with only a few runs (cells of one run,
+no spread) gets the same files, with missing standard errors and tests said to be missing.
 """
 
 from __future__ import annotations
@@ -20,165 +27,394 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import seaborn as sns
+from matplotlib.ticker import MaxNLocator
 
-from crowdexp.analysis.figures import ORDER, _figure, _save, _style
+from crowdexp.analysis import study_cells as sc
+from crowdexp.analysis.convergence import TEST_COLUMNS
+from crowdexp.analysis.figures import _figure, _save, _style
+from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render, sort_cells
 from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
 
-PRIMARY = "mean_action"  # the action mode of the headline numbers
-HEADLINE = ["efficiency", "success_rate", "contacts_per_agent", "energy"]  # findings columns
+PRIMARY = sc.PRIMARY
 METRIC_LABELS = {
     "efficiency": "energy / straight-line bound",
     "success_rate": "success rate",
     "contacts_per_agent": "contacts per agent",
     "energy": "energy [J/kg]",
     "reward": "episode reward",
+    "mean_speed": "mean speed [m/s]",
 }
+PALETTE = "colorblind"
+STYLES = ["-", "--", ":", "-."]
+HATCH = "///"  # a cell that has not converged
+DWARF = 3.0  # a curve whose range is this many times the others' gets its own panel
 
 
-def _mean_se(values: pd.Series) -> str:
-    v = values.dropna()
-    if len(v) == 0:
-        return "-"
-    se = v.std(ddof=1) / math.sqrt(len(v)) if len(v) > 1 else float("nan")
-    return f"{v.mean():.3g} ± {se:.2g}" if math.isfinite(se) else f"{v.mean():.3g}"
+# ------------------------------------------------------------------------------------- bars
+def _bars(ax, cells: pd.DataFrame, x: str, hue: str | None, metric: str, colours: dict):
+    """Bars of ``cells[metric]`` ± ``<metric>.se``: groups by `x`, one bar per `hue` value."""
+    xs = list(dict.fromkeys(cells[x]))
+    hues = list(dict.fromkeys(cells[hue])) if hue else [None]
+    width = 0.8 / len(hues)
+    for j, h in enumerate(hues):
+        part = cells if h is None else cells[cells[hue] == h]
+        pos = [xs.index(v) + (j - (len(hues) - 1) / 2) * width for v in part[x]]
+        colour = colours[h] if h is not None else colours[None]
+        bars = ax.bar(pos, part[metric], width * 0.92, yerr=part[f"{metric}.se"].fillna(0),
+                      color=colour, edgecolor="0.25", linewidth=0.6, capsize=2,
+                      label=None if h is None else sc._text(h))  # fmt: skip
+        for bar, mark in zip(bars, part["converged"], strict=True):
+            if mark != "yes":
+                bar.set_hatch(HATCH)
+    ax.set_xticks(range(len(xs)), [sc._text(v) for v in xs], rotation=20)
+    ax.set_ylabel(METRIC_LABELS[metric])
+    if metric == "success_rate":
+        ax.set_ylim(0, 1.05)
 
 
-def findings_table(final: pd.DataFrame, by: list[str], metrics: list[str], mode: str = PRIMARY):
-    """Markdown table: one row per value of `by`, ``mean ± se`` of each metric, and ``n``."""
-    head = [*by, *(METRIC_LABELS.get(m, m) for m in metrics), "n"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    ranks = {key: {v: i for i, v in enumerate(_order_of(final, key))} for key in by}
-    final = final.sort_values(by, key=lambda col: col.map(ranks[col.name]), kind="stable")
-    for keys, group in final.groupby(by, sort=False):
-        keys = keys if isinstance(keys, tuple) else (keys,)
-        cells = [str(k) for k in keys] + [_mean_se(group[f"{mode}.{m}"]) for m in metrics]
-        lines.append("| " + " | ".join([*cells, str(len(group))]) + " |")
-    return "\n".join(lines)
+def _n_text(cells: pd.DataFrame) -> str:
+    ns = sorted(set(cells["n"]))
+    return f"n = {ns[0]} runs per bar" if len(ns) == 1 else f"n = {ns[0]}-{ns[-1]} runs per bar"
 
 
-def _bars(final: pd.DataFrame, x: str, hue: str | None, name: str, out: Path, title: str):
-    metrics = ["efficiency", "success_rate", "contacts_per_agent"]
+def grid_figure(g: Grid, out: Path) -> list[Path]:
+    """``<grid>.png``: the six metrics of every cell of the grid."""
+    x = g.labels[0]
+    hue = g.labels[1] if len(g.labels) > 1 else None
+    hues = list(dict.fromkeys(g.cells[hue])) if hue else []
+    colours = dict(zip(hues, _palette(len(hues)), strict=False))
+    colours[None] = _palette(1)[0]
     with _style():
-        fig = _figure((4.2 * len(metrics), 3.6))
-        axes = fig.subplots(1, len(metrics))
-        for ax, m in zip(axes, metrics, strict=True):
-            sns.barplot(data=final, x=x, y=f"{PRIMARY}.{m}", hue=hue, errorbar="se", ax=ax,
-                        order=_order_of(final, x), hue_order=_order_of(final, hue) if hue else None,
-                        palette="deep" if hue else None, legend=ax is axes[0])  # fmt: skip
-            ax.set_ylabel(METRIC_LABELS[m])
-            ax.tick_params(axis="x", rotation=20)
-        fig.suptitle(f"{title} (mean action, mean ± s.e. over seeds)")
-        return _save(fig, out, name, pdf=False)
+        fig = _figure((13.0, 6.6))
+        axes = fig.subplots(2, 3).ravel()
+        for ax, m in zip(axes, sc.SHOWN, strict=True):
+            _bars(ax, g.cells, x, hue, m, colours)
+            ax.set_xlabel(x)
+        _legend(fig, axes[0], hue, hatch=not (g.cells["converged"] == "yes").all())
+        fig.suptitle(f"grid {g.name}: mean action, mean ± s.e. over seeds, {_n_text(g.cells)}")
+        return _save(fig, out, g.name, pdf=False)
 
 
-def _order_of(df: pd.DataFrame, key: str | None) -> list | None:
-    if key is None:
+def _legend(fig, ax, title, hatch: bool):
+    from matplotlib.patches import Patch
+
+    handles, labels = ax.get_legend_handles_labels()
+    if hatch:
+        handles.append(Patch(facecolor="white", edgecolor="0.25", hatch=HATCH))
+        labels.append("not converged")
+    if handles:
+        fig.legend(handles, labels, loc="outside right upper", title=title, frameon=False,
+                   fontsize="small")  # fmt: skip
+
+
+def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
+    """``choices_<scenario>.png``: rows = metrics, columns = design axes (each choice averaged
+    over the others) and the best cells; every panel on its own scale."""
+    part = part.reset_index(drop=True)
+    best = part["axis"].str.startswith("best by")
+    axes_names = list(dict.fromkeys(part.loc[~best, "axis"]))
+    columns = [*axes_names, *(["best"] if best.any() else [])]
+    palette = _palette(len(columns))
+    with _style():
+        fig = _figure((2.4 * len(columns) + 1.0, 1.9 * len(sc.SHOWN) + 1.2))
+        grid = fig.subplots(len(sc.SHOWN), len(columns), squeeze=False)
+        for j, column in enumerate(columns):
+            rows = part[best] if column == "best" else part[part["axis"] == column]
+            names = [("energy" if not a.startswith("best by reward") else "reward")
+                     if column == "best" else c for a, c in zip(rows["axis"], rows["choice"],
+                                                                 strict=True)]  # fmt: skip
+            ticks = [f"{name} ({n})" for name, n in zip(names, rows["n"], strict=True)]
+            for i, m in enumerate(sc.SHOWN):
+                ax = grid[i][j]
+                bars = ax.bar(
+                    range(len(rows)),
+                    rows[m],
+                    0.75,
+                    yerr=rows[f"{m}.se"].fillna(0),
+                    color=palette[j],
+                    edgecolor="0.25",
+                    linewidth=0.6,
+                    capsize=2,
+                )
+                for bar, mark in zip(bars, rows["converged"], strict=True):
+                    if mark != "yes":
+                        bar.set_hatch(HATCH)
+                if m == "success_rate":
+                    ax.set_ylim(0, 1.05)
+                ax.set_xticks(range(len(rows)), ticks if i == len(sc.SHOWN) - 1 else [],
+                              rotation=30, ha="right", fontsize="small")  # fmt: skip
+                if j == 0:
+                    ax.set_ylabel(LABELS[m])
+            title = column if column != "best" else "best cell by"
+            grid[0][j].set_title(title, fontsize="medium")
+        if best.any():
+            text = "; ".join(
+                f"by {a.removeprefix('best by ').split(' (')[0]}: {c}"
+                for a, c in zip(part.loc[best, "axis"], part.loc[best, "choice"], strict=True)
+            )
+            keys = part.loc[best, "axis"].iloc[0].split(" (", 1)[1].split(")")[0]
+            fig.supxlabel(f"best cells ({keys}): {text}", fontsize="small")
+        from matplotlib.patches import Patch
+
+        fig.legend([Patch(facecolor="white", edgecolor="0.25", hatch=HATCH)], ["not converged"],
+                   loc="outside right upper", frameon=False, fontsize="small")  # fmt: skip
+        fig.suptitle(f"{scenario}: each choice averaged over the others, and the best cells "
+                     f"(mean action, mean ± s.e. over runs; (n) runs)")  # fmt: skip
+        return _save(fig, out, f"choices_{scenario}", pdf=False)
+
+
+def _palette(n: int) -> list:
+    """:data:`PALETTE` with its two orange-red colours apart (blue, orange, green, pink, ...)."""
+    base = sns.color_palette(PALETTE, 10)
+    order = [0, 1, 2, 4, 3, 5, 6, 7, 8, 9]
+    return [base[order[i % 10]] for i in range(max(n, 1))]
+
+
+# ----------------------------------------------------------------------------------- curves
+def _band_table(df: pd.DataFrame, metric: str) -> pd.DataFrame:
+    g = df.groupby(["hue", "iteration"], sort=False)[metric]
+    t = g.agg(["mean", "std", "count"]).reset_index()
+    t["se"] = (t["std"] / np.sqrt(t["count"])).where(t["count"] > 1, 0.0)
+    return t
+
+
+def _dwarfing(bands: pd.DataFrame) -> str | None:
+    """The hue whose mean curve spans more than :data:`DWARF` times the others together."""
+    if bands["hue"].nunique() < 3:
         return None
-    present = list(dict.fromkeys(df[key].dropna()))
-    known = [v for v in ORDER.get(key, []) if v in present]
-    rest = sorted((v for v in present if v not in known), key=_numeric_first)
-    return known + rest
+    lo = bands.groupby("hue")["mean"].min()
+    hi = bands.groupby("hue")["mean"].max()
+    worst, ratio = None, DWARF
+    for h in lo.index:
+        rest_span = hi.drop(h).max() - lo.drop(h).min()
+        span = max(hi.max(), hi[h]) - min(lo.min(), lo[h])
+        if rest_span > 0 and span / rest_span > ratio:
+            worst, ratio = h, span / rest_span
+    return worst
 
 
-def _numeric_first(v):
-    try:
-        return (0, float(v), "")
-    except (TypeError, ValueError):
-        return (1, 0.0, str(v))
+def _draw(ax, bands: pd.DataFrame, style: dict, hues: list, x_from: float | None = None):
+    lows, highs = [], []
+    for h in hues:
+        b = bands[bands["hue"] == h]
+        if x_from is not None:
+            b = b[b["iteration"] >= x_from]
+        if b.empty:
+            continue
+        colour, line = style[h]
+        ax.plot(b["iteration"], b["mean"], color=colour, linestyle=line, linewidth=1.3, label=h)
+        ax.fill_between(b["iteration"], b["mean"] - b["se"], b["mean"] + b["se"], color=colour,
+                        alpha=0.2, linewidth=0)  # fmt: skip
+        lows.append((b["mean"] - b["se"]).min())
+        highs.append((b["mean"] + b["se"]).max())
+    if x_from is not None and lows and bands["iteration"].max() > x_from:
+        lo, hi = min(lows), max(highs)
+        pad = 0.05 * (hi - lo) if hi > lo else 1.0
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set_xlim(x_from, bands["iteration"].max())
 
 
-def _curves(curves: pd.DataFrame, final: pd.DataFrame, grid: str, hue: str, out: Path):
-    keep = ["run", hue, *(["scenario"] if grid == "perception" else [])]
-    runs = final[final["grid"] == grid][keep]
+def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
+    """``curves_<grid>.png``: rows = (facet, metric), columns = full, zoomed, dwarfing curve."""
+    labels = list(g.labels)
+    facet = "scenario" if "scenario" in labels and len(labels) > 1 else None
+    hue_cols = [c for c in labels if c != facet]
+    runs = g.runs[["run", *labels]].copy()
+    runs["hue"] = runs[hue_cols].map(sc._text).agg("/".join, axis=1)
+    cells = g.cells.copy()
+    cells["hue"] = cells[hue_cols].map(sc._text).agg("/".join, axis=1)
+    mark = {(c[facet] if facet else None, c["hue"]): "" if c["converged"] == "yes" else " †"
+            for _, c in cells.iterrows()}  # fmt: skip
     df = curves.merge(runs, on="run")
     if df.empty:
         return []
-    facet = "scenario" if grid == "perception" else None
-    facets = _order_of(df, facet) if facet else [None]
+    hues = list(dict.fromkeys(sort_cells(runs, hue_cols)["hue"]))
+    style = _curve_style(runs.drop_duplicates("hue"), hue_cols, hues)
+    facets = list(dict.fromkeys(df[facet])) if facet else [None]
+    panels = []
+    for value in facets:
+        part = df if value is None else df[df[facet] == value]
+        for metric in ("reward", "energy"):
+            bands = _band_table(part, metric)
+            panels.append((value, metric, bands, _dwarfing(bands)))
+    extra = any(p[3] is not None for p in panels)
+    half = float(df["iteration"].min() + (df["iteration"].max() - df["iteration"].min()) / 2)
     with _style():
-        fig = _figure((11.0, 3.2 * len(facets)))
-        axes = fig.subplots(len(facets), 2, squeeze=False)
-        for row, value in zip(axes, facets, strict=True):
-            part = df if value is None else df[df[facet] == value]
-            for ax, metric in zip(row, ("reward", "energy"), strict=True):
-                sns.lineplot(data=part, x="iteration", y=metric, hue=hue, errorbar="se", ax=ax,
-                             hue_order=_order_of(df, hue), palette="tab20" if grid == "pairs"
-                             else "deep", legend=ax is axes[0][0])  # fmt: skip
-                ax.set_ylabel(METRIC_LABELS[metric] + (f" ({value})" if value else ""))
-        legend = axes[0][0].get_legend()
-        if legend is not None:  # one legend for the figure, on its right
-            handles, labels = axes[0][0].get_legend_handles_labels()
-            legend.remove()
-            fig.legend(handles, labels, loc="outside right upper", title=hue, fontsize="small",
-                       frameon=False)  # fmt: skip
-        fig.suptitle(f"{grid}: training curves (sampled actions), mean ± s.e. over seeds")
-        return _save(fig, out, f"curves_{grid}", pdf=False)
+        fig = _figure((15.0 if extra else 11.0, 3.0 * len(panels) + 0.3 * len(hues) / 4 + 0.8))
+        axes = fig.subplots(len(panels), 3 if extra else 2, squeeze=False)
+        for row, (value, metric, bands, dwarf) in zip(axes, panels, strict=True):
+            keep = [h for h in hues if h != dwarf and h in set(bands["hue"])]
+            _draw(row[0], bands, style, keep)
+            _draw(row[1], bands, style, keep, x_from=half)
+            name = METRIC_LABELS[metric] + (f" ({value})" if value else "")
+            row[0].set_ylabel(name)
+            row[0].set_title("full" + (f", {dwarf} on the right" if dwarf else ""),
+                             fontsize="small")  # fmt: skip
+            row[1].set_title("zoomed: last half of training", fontsize="small")
+            if extra:
+                if dwarf:
+                    _draw(row[2], bands, style, [dwarf])
+                    row[2].set_title(f"{dwarf}{mark[(value, dwarf)]}: its own scale",
+                                     fontsize="small")  # fmt: skip
+                else:
+                    row[2].set_axis_off()
+        for ax in axes[-1]:
+            ax.set_xlabel("iteration")
+        from matplotlib.lines import Line2D
+
+        title = "/".join(hue_cols) + " († not converged)"
+        for k, value in enumerate(facets):  # each facet its own marks
+            shown = [h for h in hues if (value, h) in mark]
+            handles = [Line2D([], [], color=style[h][0], linestyle=style[h][1]) for h in shown]
+            names = [h + mark[(value, h)] for h in shown]
+            if facet:
+                axes[2 * k][0].legend(handles, names, title=title, fontsize="x-small",
+                                      title_fontsize="x-small")  # fmt: skip
+            else:
+                fig.legend(
+                    handles,
+                    names,
+                    loc="outside lower center",
+                    title=title,
+                    ncols=min(len(shown), 4),
+                    fontsize="small",
+                    frameon=False,
+                )
+        fig.suptitle(f"grid {g.name}: training curves (sampled actions), mean ± s.e. over "
+                     f"seeds, {_n_text(g.cells).replace('bar', 'curve')}")  # fmt: skip
+        return _save(fig, out, f"curves_{g.name}", pdf=False)
 
 
-def _mean_vs_sampling(final: pd.DataFrame, out: Path):
-    long = []
-    for mode in ("mean_action", "sampled"):
-        part = final[["grid", f"{mode}.efficiency", f"{mode}.success_rate"]].copy()
-        part.columns = ["grid", "efficiency", "success_rate"]
-        part["mode"] = mode
-        long.append(part)
-    df = pd.concat(long, ignore_index=True)
+def _curve_style(runs: pd.DataFrame, hue_cols: list[str], hues: list[str]) -> dict:
+    """Colour by the first hue column, line style by the second (distinct at a glance)."""
+    first = list(dict.fromkeys(runs[hue_cols[0]]))
+    palette = _palette(len(first))
+    second = list(dict.fromkeys(runs[hue_cols[1]])) if len(hue_cols) > 1 else []
+    style = {}
+    for _, r in runs.iterrows():
+        colour = palette[first.index(r[hue_cols[0]]) % len(palette)]
+        line = STYLES[second.index(r[hue_cols[1]]) % len(STYLES)] if second else "-"
+        style[r["hue"]] = (colour, line)
+    return style
+
+
+# ------------------------------------------------------------------------- mean vs sampling
+def mean_vs_sampling_figure(t: pd.DataFrame, out: Path) -> list[Path]:
+    """``mean_vs_sampling.png``: sampled - mean action, paired mean ± s.e., per run subset."""
+    subsets = list(dict.fromkeys(t["runs"]))
+    y = np.arange(len(subsets))[::-1]
     with _style():
-        fig = _figure((9.0, 3.4))
-        axes = fig.subplots(1, 2)
-        for ax, m in zip(axes, ("efficiency", "success_rate"), strict=True):
-            sns.barplot(data=df, x="grid", y=m, hue="mode", errorbar="se", ax=ax,
-                        order=_order_of(df, "grid"), legend=ax is axes[0])  # fmt: skip
-            ax.set_ylabel(METRIC_LABELS[m])
-        fig.suptitle("mean action against sampling, per grid (mean ± s.e. over runs)")
+        fig = _figure((15.0, 2.2 + 1.1 * len(subsets)))
+        axes = fig.subplots(2, 3, sharey=True)
+        for i, (ax, m) in enumerate(zip(axes.ravel(), sc.SHOWN, strict=True)):
+            part = t[t["metric"] == m].set_index("runs").reindex(subsets)
+            ax.errorbar(part["difference"], y, xerr=part["se"].fillna(0), fmt="o", capsize=3,
+                        color=sns.color_palette(PALETTE, 1)[0])  # fmt: skip
+            ax.axvline(0.0, color="0.4", linewidth=0.8)
+            for yy, d, n, p in zip(y, part["difference"], part["n"], part["p"], strict=True):
+                ax.annotate(
+                    f"p{_p(p)}, n={int(n)}",
+                    (d, yy),
+                    xytext=(0, 6),
+                    textcoords="offset points",
+                    ha="center",
+                    fontsize="x-small",
+                )
+            ax.set_ylim(-0.6, len(subsets) - 0.4)
+            if i % 3 == 0:
+                ax.set_yticks(y, [s.replace(" bring", "\nbring") for s in subsets],
+                              fontsize="small")  # fmt: skip
+            ax.set_xlabel(f"sampled - mean action: {METRIC_LABELS[m]}")
+            ax.xaxis.set_major_locator(MaxNLocator(5))
+        fig.suptitle("sampling against the mean action, paired over the distinct runs "
+                     "(mean ± s.e. of the difference; p: paired t-test)")  # fmt: skip
         return _save(fig, out, "mean_vs_sampling", pdf=False)
 
 
-def study_figures(results: Path, out: Path) -> list[Path]:
-    """Every figure and ``findings.md`` of the tables under `results`; returns written files."""
+def _p(p) -> str:
+    return ": -" if not math.isfinite(p) else ("<0.001" if p < 0.001 else f"={p:.2g}")
+
+
+def compare_figure(a: Analysis, out: Path) -> list[Path]:
+    """``compare.png``: each matched cell, this study (y) against the other (x)."""
+    m = a.compared
+    metrics = ["efficiency", "reward", "success_rate"]
+    with _style():
+        fig = _figure((13.0, 4.2))
+        axes = fig.subplots(1, 3)
+        for ax, metric in zip(axes, metrics, strict=True):
+            for conv_ok, face in ((True, None), (False, "none")):
+                ok = m["converged"].eq("yes") & m["converged.compared"].eq("yes")
+                part = m[ok if conv_ok else ~ok]
+                colour = sns.color_palette(PALETTE, 1)[0]
+                ax.errorbar(part[f"{metric}.compared"], part[metric], fmt="o",
+                            xerr=part[f"{metric}.se.compared"].fillna(0),
+                            yerr=part[f"{metric}.se"].fillna(0), capsize=2, color=colour,
+                            markerfacecolor=face, label="both converged" if conv_ok else
+                            "not converged in one")  # fmt: skip
+            lo = np.nanmin([m[metric].min(), m[f"{metric}.compared"].min()])
+            hi = np.nanmax([m[metric].max(), m[f"{metric}.compared"].max()])
+            ax.plot([lo, hi], [lo, hi], color="0.5", linewidth=0.8)
+            ax.set_xlabel(f"{METRIC_LABELS[metric]} ({a.compared_name})")
+            ax.set_ylabel(f"{METRIC_LABELS[metric]} ({a.name})")
+        axes[0].legend(fontsize="small")
+        fig.suptitle(f"{a.name} against {a.compared_name}: {len(m)} cells with the same choices")
+        return _save(fig, out, "compare", pdf=False)
+
+
+# -------------------------------------------------------------------------------- the files
+def _csv(df: pd.DataFrame, path: Path) -> Path:
+    df = df.drop(columns=[c for c in ("runs",) if c in df and df[c].map(type).eq(list).any()])
+    df.to_csv(path, index=False, float_format="%.6g")
+    return path
+
+
+def _load(results: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     tables = StudyTables(results)
-    final, curves = tables.final(), tables.curves()
+    final = tables.final()
     if final.empty:
         raise ConfigError(f"results={results}: no final.csv with finished runs there")
-    final = final.copy()
-    final["pair"] = final["dynamics"] + "/" + final["frame"]
-    written: list[Path] = []
-    sections = []
-    grids = set(final["grid"])
-    if "pairs" in grids:
-        pairs = final[final["grid"] == "pairs"]
-        written += _bars(pairs, "dynamics", "frame", "pairs", out, "circle12: (dynamics, frame)")
-        written += _curves(curves, final, "pairs", "pair", out)
-        sections.append(("Which (dynamics, frame) pair? (circle12, agent perception)",
-                         findings_table(pairs, ["dynamics", "frame"], HEADLINE)))  # fmt: skip
-    if "perception" in grids:
-        perc = final[final["grid"] == "perception"]
-        for scenario in _order_of(perc, "scenario"):
-            part = perc[perc["scenario"] == scenario]
-            written += _bars(part, "perception", None, f"perception_{scenario}", out,
-                             f"{scenario}: perception model (egocentric polar_vel)")  # fmt: skip
-        written += _curves(curves, final, "perception", "perception", out)
-        sections.append(("Which perception model? (egocentric, polar_vel)",
-                         findings_table(perc, ["scenario", "perception"], HEADLINE)))  # fmt: skip
-    for grid, key in (("collision", "reward.c_c"), ("exponent", "reward.c_e")):
-        if grid in grids:
-            part = final[final["grid"] == grid]
-            written += _bars(part, key, None, grid, out, f"circle12: {key}")
-            written += _curves(curves, final, grid, key, out)
-            sections.append((f"{key} (circle12, egocentric polar_vel, agents)",
-                             findings_table(part, [key], HEADLINE)))  # fmt: skip
-    written += _mean_vs_sampling(final, out)
-    both = [findings_table(final, ["grid"], ["efficiency", "success_rate"], mode)
-            for mode in ("mean_action", "sampled")]  # fmt: skip
-    sections.append(("Mean action (first table) against sampling (second)", "\n\n".join(both)))
+    return final, tables.curves()
+
+
+def study_figures(results: Path, out: Path, compare: Path | None = None) -> list[Path]:
+    """Every figure, table and ``findings.md`` of the study under `results` (beside the study
+    under `compare`, when given); returns the written files."""
+    final, curves = _load(results)
+    other = None
+    if compare is not None:
+        if not (Path(compare) / "final.csv").exists():
+            raise ConfigError(f"compare={compare}: no final.csv there (a study's results folder)")
+        other = (Path(compare).name, *_load(Path(compare)))
+    a = analyse(Path(results).name, final, curves, other)
     out.mkdir(parents=True, exist_ok=True)
-    text = [f"# Findings of {results.name} (mean action; mean ± s.e. over seeds; n runs)", ""]
-    for title, table in sections:
-        text += [f"## {title}", "", table, ""]
-    (out / "findings.md").write_text("\n".join(text))
+    written: list[Path] = []
+    for g in a.grids:
+        written += grid_figure(g, out)
+        written += curves_figure(g, curves, out)
+    for scenario, part in a.choices.groupby("scenario", sort=False):
+        written += choices_figure(scenario, part, out)
+    written += mean_vs_sampling_figure(a.mean_vs_sampling, out)
+    tables = {
+        "convergence.csv": a.runs[["run", "grids", *sc.CELL, "seed", "converged",
+                                   *[c for c in TEST_COLUMNS if c in a.runs]]],
+        "cells.csv": a.cells,
+        "rankings.csv": pd.DataFrame([{"grid": g.name, **r} for g in a.grids for r in g.rankings]),
+        "choices.csv": a.choices,
+        "contrasts.csv": a.contrasts,
+        "mean_vs_sampling.csv": a.mean_vs_sampling,
+    }  # fmt: skip
+    if a.compared is not None:
+        tables["compare.csv"] = a.compared
+        if len(a.compared):
+            written += compare_figure(a, out)
+    for name, df in tables.items():
+        written.append(_csv(df, out / name))
+    (out / "findings.md").write_text(render(a))
     return [*written, out / "findings.md"]
 
 
@@ -188,15 +424,17 @@ class StudyFiguresOptions:
 
     results: str = "results/study_small"  # the preset's tables (final.csv, curves.parquet)
     out: str = ""  # figures and findings.md go here; empty: <results>/figures
+    compare: str = ""  # another study's results folder: its answer beside this one, per cell
 
 
 def study_main(args: list[str]) -> int:
-    """``crowdexp analyze study [results=results/study_small] [out=<results>/figures]``."""
+    """``crowdexp analyze study [results=...] [out=<results>/figures] [compare=...]``."""
     from crowdexp.command_options import parse_command
 
     opts = parse_command(StudyFiguresOptions, args, "analyze study")
     results = Path(opts.results)
     out = Path(opts.out) if opts.out else results / "figures"
-    for path in study_figures(results, out):
+    compare = Path(opts.compare) if opts.compare else None
+    for path in study_figures(results, out, compare):
         print(f"wrote {path}")
     return 0
