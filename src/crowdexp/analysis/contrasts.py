@@ -2,8 +2,8 @@
 
 - :func:`welch`: two independent groups of runs (two cells, or two choices averaged over the
   others): difference of means b - a, its standard error sqrt(s_a^2/n_a + s_b^2/n_b), Welch's t,
-  degrees of freedom and two-sided p-value, and the effect size d = difference / sqrt((s_a^2 +
-  s_b^2) / 2);
+  Welch-Satterthwaite degrees of freedom and two-sided p-value (Student's t, scipy.stats.t),
+  and the effect size d = difference / sqrt((s_a^2 + s_b^2) / 2);
 - :func:`paired`: the same runs measured two ways (mean action against sampling): mean
   difference, its standard error s_d / sqrt(n), the paired t-test's p-value and d_z = mean / s_d,
   and how many runs have b < a.
@@ -22,6 +22,7 @@ import pandas as pd
 from scipy import stats
 
 NAN = float("nan")
+TINY = 1e-12  # a spread this small relative to the means is rounding, not spread
 
 
 def welch(a, b) -> dict:
@@ -36,11 +37,15 @@ def welch(a, b) -> dict:
     va, vb = a.var(ddof=1), b.var(ddof=1)
     se = math.sqrt(va / len(a) + vb / len(b))
     out["se"] = se
-    if se == 0.0:
+    if se <= TINY * max(abs(out["mean_a"]), abs(out["mean_b"]), 1.0):
         out["note"] = "no spread"
         return out
-    res = stats.ttest_ind(b, a, equal_var=False)
-    out.update(t=float(res.statistic), df=float(res.df), p=float(res.pvalue))
+    # scipy.stats.ttest_ind(b, a, equal_var=False), written out: it warns of precision loss
+    # on a group whose runs are all equal (success 1.0), where these formulas are exact
+    qa, qb = va / len(a), vb / len(b)
+    t = out["difference"] / se
+    df = (qa + qb) ** 2 / (qa**2 / (len(a) - 1) + qb**2 / (len(b) - 1))
+    out.update(t=t, df=df, p=float(2 * stats.t.sf(abs(t), df)))
     out["d"] = out["difference"] / math.sqrt((va + vb) / 2)
     return out
 
@@ -58,7 +63,7 @@ def paired(a, b) -> dict:
         return out
     sd = diff.std(ddof=1)
     out["se"] = sd / math.sqrt(len(diff))
-    if sd == 0.0:
+    if sd <= TINY * max(abs(out["mean_a"]), abs(out["mean_b"]), 1.0):
         out["note"] = "no spread"
         return out
     res = stats.ttest_rel(b, a)

@@ -216,13 +216,13 @@ def ranking_sentences(rankings: list[dict], what: str) -> list[str]:
         if r is None:
             continue
         if r["best"] is None:
-            out.append(f"{what}: {r['note']}, so no ranking by {_criterion(metric)} [{r['id']}].")
+            out.append(f"{what}: no ranking by {_criterion(metric)}: {r['note']} [{r['id']}].")
             continue
         text = (f"{what}, by {_criterion(metric)}"
                 + (f" (among the {r['cells']} cells where at least {sc.ARRIVE:.0%} arrive)"
                    if metric == "efficiency" else "")
-                + f": best {r['best']} ({mean_se(r['best_mean'], r['best_se'])}, n = "
-                  f"{r['best_n']})")  # fmt: skip
+                + f": best {r['best']} ({mean_se(r['best_mean'], r['best_se'])}, "
+                  f"{_n(r['best_n'])})")  # fmt: skip
         if "second" in r:
             text += (
                 f", then {r['second']} ({mean_se(r['second_mean'], r['second_se'])}); "
@@ -250,6 +250,10 @@ def ranking_sentences(rankings: list[dict], what: str) -> list[str]:
 
 def _criterion(metric: str) -> str:
     return "energy / bound" if metric == "efficiency" else metric
+
+
+def _n(n) -> str:
+    return "n = 1, no spread" if n == 1 else f"n = {n}"
 
 
 def _verdict(r) -> str:
@@ -456,7 +460,7 @@ def compare_section(a: Analysis) -> tuple[list[str], list[str]]:
 def _best_text(r: dict) -> str:
     if r["best"] is None:
         return r["note"]
-    text = f"{r['best']} ({mean_se(r['best_mean'], r['best_se'])}, n = {r['best_n']}"
+    text = f"{r['best']} ({mean_se(r['best_mean'], r['best_se'])}, {_n(r['best_n'])}"
     return (
         text + ("" if r["best_converged"] == "yes" else f", converged {r['best_converged']}") + ")"
     )

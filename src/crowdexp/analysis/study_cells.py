@@ -73,13 +73,9 @@ def fixed_choices(final: pd.DataFrame, grid: str) -> dict:
 def grid_cells(final: pd.DataFrame, runs: pd.DataFrame, grid: str) -> tuple[pd.DataFrame, list]:
     """The distinct runs of every cell that matches `grid`'s fixed choices, and the table's
     row labels: the choices that vary among them, and those that the grid's run names spell
-    (``pairs/<dynamics>/<frame>/seed<k>``, ``collision/reward.c_c=<v>/seed<k>``), so that a grid
-    with one cell so far is labelled as it will be when full."""
-    fixed = fixed_choices(final, grid)
-    keep = np.ones(len(runs), dtype=bool)
-    for c, v in fixed.items():
-        keep &= (runs[c] == v).to_numpy()
-    part = runs[keep]
+    (``pairs/<dynamics>/<frame>/seed<k>``, ``collision/reward.c_c=<v>/seed<k>``). A choice the
+    names spell is the grid's axis even while one value of it is in (a study filling up), so it
+    does not filter: the perception grid holds the agents cell that the pairs grid trained."""
     rows = final[final["grid"] == grid]
     segments = [set(str(name).split("/")) for name in rows["run"]]
     named = [
@@ -89,6 +85,11 @@ def grid_cells(final: pd.DataFrame, runs: pd.DataFrame, grid: str) -> tuple[pd.D
             {_text(v), f"{c}={_text(v)}"} & seg for v, seg in zip(rows[c], segments, strict=True)
         )
     ]
+    keep = np.ones(len(runs), dtype=bool)
+    for c, v in fixed_choices(final, grid).items():
+        if c not in named:
+            keep &= (runs[c] == v).to_numpy()
+    part = runs[keep]
     labels = [c for c in CELL if part[c].nunique() > 1 or c in named] or ["scenario"]
     return part, labels
 
