@@ -156,7 +156,7 @@ def test_distinct_runs_paired_once_and_rankings_flag_unconverged_cells():
     # both egocentric seeds rise together (drift 5 against a spread of 0.1): not converged
     assert energy["best_converged"] == "no (2/2)" and energy["rests_on_unconverged"]
     text = render(a)
-    assert "This ranking rests on cells that have not converged: polar_vel/egocentric" in text
+    assert "This ranking rests on cells not shown to have converged: polar_vel/egocentric" in text
     assert "**yes**" in text  # the rankings table says so too
     # the collision grid ranks by energy, not by reward across different c_c
     collision = next(g for g in a.grids if g.name == "collision")

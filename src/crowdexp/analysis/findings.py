@@ -16,7 +16,6 @@ import pandas as pd
 
 from crowdexp.analysis import convergence as conv
 from crowdexp.analysis import study_cells as sc
-from crowdexp.analysis.figures import ORDER
 
 LABELS = {
     "reward": "reward",
@@ -68,7 +67,7 @@ def analyse(name: str, final: pd.DataFrame, curves: pd.DataFrame, other=None) ->
     for g in [*(g for g in GRID_ORDER if g in present), *sorted(set(present) - set(GRID_ORDER))]:
         part, labels = sc.grid_cells(final, runs, g)
         labels = sorted(labels, key=LABEL_ORDER.index)
-        cells = sort_cells(sc.cell_summary(part), labels)
+        cells = sc.sort_cells(sc.cell_summary(part), labels)
         grids.append(Grid(g, sc.fixed_choices(final, g), labels, part, cells))
         for scenario in dict.fromkeys(cells["scenario"]):  # rankings never cross scenarios
             own = [c for c in labels if c != "scenario"] or labels
@@ -103,23 +102,6 @@ def _compared_rankings(a: Analysis, other_runs, other_cells):
             sides.append(sc.ranking(runs, mine.reset_index(drop=True), labels))
         out.append((scenario, labels, *sides))
     return out
-
-
-def sort_cells(cells: pd.DataFrame, labels: list[str]) -> pd.DataFrame:
-    """`cells` in the registered order of each label column (numbers ascending)."""
-
-    def key(col):
-        known = ORDER.get(col.name, [])
-        return col.map(lambda v: (0, known.index(v), 0.0) if v in known else _num(v))
-
-    return cells.sort_values(labels, key=key, kind="stable").reset_index(drop=True)
-
-
-def _num(v):
-    try:
-        return (1, 0, float(v))
-    except (TypeError, ValueError):
-        return (2, 0, 0.0)
 
 
 def _number(a: Analysis) -> None:
@@ -234,7 +216,7 @@ def ranking_sentences(rankings: list[dict], what: str) -> list[str]:
         if r["rests_on_unconverged"]:
             shaky = [f"{r[k]} ({r[k + '_converged']})" for k in ("best", "second")
                      if k in r and r[k + "_converged"] != "yes"]  # fmt: skip
-            text += " This ranking rests on cells that have not converged: " + ", ".join(shaky)
+            text += " This ranking rests on cells not shown to have converged: " + ", ".join(shaky)
             text += "."
         out.append(text)
     e, w = by.get("efficiency"), by.get("reward")

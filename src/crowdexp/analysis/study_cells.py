@@ -24,6 +24,7 @@ import pandas as pd
 
 from crowdexp.analysis.contrasts import axis_contrasts, balanced, paired, welch
 from crowdexp.analysis.convergence import cell_mark, run_convergence
+from crowdexp.analysis.figures import ORDER
 
 CELL = ["scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e"]
 AXES = ["frame", "dynamics", "perception", "reward.c_c", "reward.c_e"]
@@ -62,6 +63,23 @@ def cell_summary(runs: pd.DataFrame, mode: str = PRIMARY, by: list[str] = CELL) 
         row["runs"] = list(group["run"])
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def sort_cells(cells: pd.DataFrame, labels: list[str]) -> pd.DataFrame:
+    """`cells` in the registered order of each label column (numbers ascending)."""
+
+    def key(col):
+        known = ORDER.get(col.name, [])
+        return col.map(lambda v: (0, known.index(v), 0.0) if v in known else _num(v))
+
+    return cells.sort_values(labels, key=key, kind="stable").reset_index(drop=True)
+
+
+def _num(v):
+    try:
+        return (1, 0, float(v))
+    except (TypeError, ValueError):
+        return (2, 0, 0.0)
 
 
 def fixed_choices(final: pd.DataFrame, grid: str) -> dict:
@@ -163,7 +181,7 @@ def choices(runs: pd.DataFrame) -> pd.DataFrame:
                 continue
             slices, full = balanced(part, axis, [a for a in AXES if a != axis])
             pooled = pd.concat(slices)
-            summary = cell_summary(pooled, by=[axis])
+            summary = sort_cells(cell_summary(pooled, by=[axis]), [axis])
             for row in summary.to_dict("records"):
                 row.update(scenario=scenario, axis=axis, choice=_text(row.pop(axis)),
                            over=f"{len(slices)}" + ("" if full else " (unbalanced)"))  # fmt: skip

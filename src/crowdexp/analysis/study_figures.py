@@ -35,7 +35,8 @@ from matplotlib.ticker import MaxNLocator
 from crowdexp.analysis import study_cells as sc
 from crowdexp.analysis.convergence import TEST_COLUMNS
 from crowdexp.analysis.figures import _figure, _save, _style
-from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render, sort_cells
+from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
+from crowdexp.analysis.study_cells import sort_cells
 from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
 
@@ -120,7 +121,7 @@ def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
     columns = [*axes_names, *(["best"] if best.any() else [])]
     palette = _palette(len(columns))
     with _style():
-        fig = _figure((2.4 * len(columns) + 1.0, 1.9 * len(sc.SHOWN) + 1.2))
+        fig = _figure((max(2.4 * len(columns) + 1.0, 9.0), 1.9 * len(sc.SHOWN) + 1.2))
         grid = fig.subplots(len(sc.SHOWN), len(columns), squeeze=False)
         for j, column in enumerate(columns):
             rows = part[best] if column == "best" else part[part["axis"] == column]
@@ -158,12 +159,10 @@ def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
             )
             keys = part.loc[best, "axis"].iloc[0].split(" (", 1)[1].split(")")[0]
             fig.supxlabel(f"best cells ({keys}): {text}", fontsize="small")
-        from matplotlib.patches import Patch
-
-        fig.legend([Patch(facecolor="white", edgecolor="0.25", hatch=HATCH)], ["not converged"],
-                   loc="outside right upper", frameon=False, fontsize="small")  # fmt: skip
-        fig.suptitle(f"{scenario}: each choice averaged over the others, and the best cells "
-                     f"(mean action, mean ± s.e. over runs; (n) runs)")  # fmt: skip
+        fig.suptitle(
+            f"{scenario}: each choice averaged over the others, and the best cells\n"
+            f"(mean action, mean ± s.e. over runs; (n) runs; hatched: not converged)"
+        )
         return _save(fig, out, f"choices_{scenario}", pdf=False)
 
 
