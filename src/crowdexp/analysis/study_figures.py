@@ -34,7 +34,7 @@ from matplotlib.ticker import MaxNLocator
 
 from crowdexp.analysis import study_cells as sc
 from crowdexp.analysis.convergence import TEST_COLUMNS
-from crowdexp.analysis.figures import _figure, _save, _style
+from crowdexp.analysis.figures import _figure, _style
 from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
 from crowdexp.analysis.study_cells import sort_cells
 from crowdexp.analysis.study_tables import StudyTables
@@ -53,6 +53,16 @@ PALETTE = "colorblind"
 STYLES = ["-", "--", ":", "-."]
 HATCH = "///"  # a cell that has not converged
 DWARF = 3.0  # a curve whose range is this many times the others' gets its own panel
+
+
+DPI = 100  # PNG only; the study's figures are many panels, kept light and quick to write
+
+
+def _save(fig, out: Path, name: str) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"{name}.png"
+    fig.savefig(path, dpi=DPI)
+    return [path]
 
 
 # ------------------------------------------------------------------------------------- bars
@@ -97,7 +107,7 @@ def grid_figure(g: Grid, out: Path) -> list[Path]:
             ax.set_xlabel(x)
         _legend(fig, axes[0], hue, hatch=not (g.cells["converged"] == "yes").all())
         fig.suptitle(f"grid {g.name}: mean action, mean ± s.e. over seeds, {_n_text(g.cells)}")
-        return _save(fig, out, g.name, pdf=False)
+        return _save(fig, out, g.name)
 
 
 def _legend(fig, ax, title, hatch: bool):
@@ -163,7 +173,7 @@ def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
             f"{scenario}: each choice averaged over the others, and the best cells\n"
             f"(mean action, mean ± s.e. over runs; (n) runs; hatched: not converged)"
         )
-        return _save(fig, out, f"choices_{scenario}", pdf=False)
+        return _save(fig, out, f"choices_{scenario}")
 
 
 def _palette(n: int) -> list:
@@ -285,7 +295,7 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
                 )
         fig.suptitle(f"grid {g.name}: training curves (sampled actions), mean ± s.e. over "
                      f"seeds, {_n_text(g.cells).replace('bar', 'curve')}")  # fmt: skip
-        return _save(fig, out, f"curves_{g.name}", pdf=False)
+        return _save(fig, out, f"curves_{g.name}")
 
 
 def _curve_style(runs: pd.DataFrame, hue_cols: list[str], hues: list[str]) -> dict:
@@ -331,7 +341,7 @@ def mean_vs_sampling_figure(t: pd.DataFrame, out: Path) -> list[Path]:
             ax.xaxis.set_major_locator(MaxNLocator(5))
         fig.suptitle("sampling against the mean action, paired over the distinct runs "
                      "(mean ± s.e. of the difference; p: paired t-test)")  # fmt: skip
-        return _save(fig, out, "mean_vs_sampling", pdf=False)
+        return _save(fig, out, "mean_vs_sampling")
 
 
 def _p(p) -> str:
@@ -362,7 +372,7 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
             ax.set_ylabel(f"{METRIC_LABELS[metric]} ({a.name})")
         axes[0].legend(fontsize="small")
         fig.suptitle(f"{a.name} against {a.compared_name}: {len(m)} cells with the same choices")
-        return _save(fig, out, "compare", pdf=False)
+        return _save(fig, out, "compare")
 
 
 # -------------------------------------------------------------------------------- the files
