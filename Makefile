@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study study-figures clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study study-figures sweep-demo sweep-demo-figures clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -64,6 +64,24 @@ study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/st
 
 study-figures: ## the reduced study's figures and findings from its committed tables alone
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
+
+# the measured sweep: one pair, the SPEC 9.1 space, the same trials and sampler seed with and
+# without pruning, one worker on one core; about 2.4 CPU-hours in all (README: "Pruning")
+SWEEP_DEMO_DIR ?= outputs/sweeps/demo
+SWEEP_DEMO_RESULTS ?= results/sweep_demo
+SWEEP_DEMO_BUDGET ?= trials=30 ppo.iterations=80
+SWEEP_DEMO_PRUNER ?= pruner=median pruner.n_startup_trials=5 pruner.n_warmup_steps=20
+SWEEP_DEMO_RUN := $(BIN)/crowdexp sweep name=demo pairs=polar_vel:egocentric sampler_seed=0 \
+	worker=0 n_workers=1 threads=1 $(SWEEP_DEMO_BUDGET)
+
+sweep-demo: ## sweep with and without pruning (hours; resumable) -> results/sweep_demo/
+	$(SWEEP_DEMO_RUN) dir=$(SWEEP_DEMO_DIR)-none pruner=none
+	$(SWEEP_DEMO_RUN) dir=$(SWEEP_DEMO_DIR)-median $(SWEEP_DEMO_PRUNER)
+	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS) \
+		'sweeps=[none:$(SWEEP_DEMO_DIR)-none,median:$(SWEEP_DEMO_DIR)-median]'
+
+sweep-demo-figures: ## the sweep demo's top-5 bars and summary from its committed tables
+	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS)
 
 clean: ## remove caches (keeps outputs/)
 	rm -rf .pytest_cache .ruff_cache .hypothesis

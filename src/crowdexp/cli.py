@@ -10,6 +10,7 @@
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
     crowdexp analyze study [results=results/study_small]    # figures from committed tables
+    crowdexp analyze sweep [sweeps=none:DIR,median:DIR] [results=results/sweep_demo]
     crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
@@ -57,6 +58,9 @@ OPTIONS = {
                              "--no-figures."),
     "analyze study": ("crowdexp.analysis.study_figures", "StudyFiguresOptions", (),
                       "Figures and findings of a study preset from its committed tables."),
+    "analyze sweep": ("crowdexp.sweep.report", "SweepReportOptions", (),
+                      "Sweeps side by side (e.g. with and without pruning): their tables and "
+                      "the SPEC 9.1 top-5 bars, drawn from the tables."),
     "validate": ("crowdexp.analysis.validation", "ValidateOptions", ("check",),
                  "Pedestrian-science checks of baselines and trained runs."),
     "run": ("crowdexp.study", "StudyOptions", (),
@@ -113,8 +117,12 @@ def cmd_show(args: list[str]) -> int:
 
 
 def cmd_analyze(args: list[str]) -> int:
-    if not args or args[0] not in ("reward-model", "study"):
-        raise ConfigError("analyze: unknown analysis; allowed values: reward-model, study")
+    if not args or args[0] not in ("reward-model", "study", "sweep"):
+        raise ConfigError("analyze: unknown analysis; allowed values: reward-model, study, sweep")
+    if args[0] == "sweep":
+        from crowdexp.sweep.report import report_main
+
+        return report_main(args[1:])
     if args[0] == "study":
         from crowdexp.analysis.study_figures import study_main
 

@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
@@ -41,6 +42,8 @@ METRICS = (
     "time_to_goal", "efficiency", "energy_lower_bound", "total_goal", "total_progress",
     "total_comfort", "total_collision", "total_urgency", "total_energy",
 )  # fmt: skip
+# ``on_iteration(iterations done, metrics row)`` of :func:`train`; it may raise to stop the run
+IterationHook = Callable[[int, dict], None]
 EVAL_SEED = 10**9  # evaluation episodes use seeds EVAL_SEED + k, never seen in training
 
 
@@ -156,19 +159,24 @@ def _non_finite(stats: dict, model) -> str | None:
 
 
 # ------------------------------------------------------------------------------------- training
-def train(cfg: RunConfig) -> dict:
+def train(cfg: RunConfig, on_iteration: IterationHook | None = None) -> dict:
     """Train one seeded run; returns its summary (also written to ``summary.json``).
 
     Checked before anything is written (config, run directory, a resumed run's saved config);
     the run directory is locked while this process writes it (:class:`crowdexp.lock.RunLock`).
     Training stops with :class:`TrainingDiverged` at the first non-finite loss or parameter; the
     checkpoint on disk stays the last good one.
+
+    ``on_iteration(done, row)``, if given, is called after each iteration is logged (and
+    checkpointed when due) with the number of iterations done (1, 2, ...) and that iteration's
+    ``metrics.csv`` row; an exception it raises stops training there (no final evaluation, no
+    ``summary.json``) and propagates. It only observes: the run's numbers are the same with it.
     """
     cfg.validate()
     run_dir = run_directory(cfg)
     check_start(cfg, run_dir)
     with RunLock(run_dir, "training"):
-        return _train(cfg, run_dir)
+        return _train(cfg, run_dir, on_iteration)
 
 
 def check_start(cfg: RunConfig, run_dir: Path) -> None:
@@ -188,7 +196,7 @@ def check_start(cfg: RunConfig, run_dir: Path) -> None:
         raise ConfigError(f"cannot create the run directory {run_dir}: {e.strerror}") from None
 
 
-def _train(cfg: RunConfig, run_dir: Path) -> dict:
+def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = None) -> dict:
     from omegaconf import OmegaConf
     from torch.utils.tensorboard import SummaryWriter
 
@@ -271,6 +279,12 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
                 f"samples/s ETA {eta / 60:.1f} min",
                 flush=True,
             )
+        if on_iteration is not None:
+            try:
+                on_iteration(it + 1, row)
+            except BaseException:
+                writer.close()
+                raise
     writer.close()
     summary = finish(cfg, run_dir, env, model, elapsed, cpu_elapsed)
     return summary

@@ -2,8 +2,10 @@
 
 ``<dir>/top5.csv``: the best 5 COMPLETE trials of every study (reward, its standard error,
 energy, success, evaluation, parameters, overrides, run directory), pairs in the registry's
-order. ``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters as Hydra
-overrides, read by the study presets (``crowdexp run``) through :func:`best_overrides`.
+order. ``<dir>/trials.csv``: every trial of every study (state, objective, the iteration a
+pruned trial stopped at, CPU seconds, parameters), what a sweep cost and what pruning saved.
+``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters as Hydra overrides,
+read by the study presets (``crowdexp run``) through :func:`best_overrides`.
 """
 
 from __future__ import annotations
@@ -20,20 +22,31 @@ if TYPE_CHECKING:
 TOP = 5  # rows per pair in top5.csv
 
 
+TRIAL_ATTRS = ("reward_se", "energy", "energy_se", "success_rate", "iterations", "pruned_at",
+               "train_time_s", "train_cpu_s", "trial_cpu_s", "fail_kind")  # fmt: skip
+
+
 def export(storage, opts: SweepOptions) -> tuple[Path, list[Path]]:
-    """Write ``top5.csv`` and ``best/<dynamics>-<frame>.yaml`` for every study of the sweep."""
+    """Write ``top5.csv``, ``trials.csv`` and ``best/<dynamics>-<frame>.yaml`` for every study
+    of the sweep."""
     import optuna
     from omegaconf import OmegaConf
     from optuna.trial import TrialState
 
     sweep_dir = opts.sweep_dir()
     names = set(optuna.get_all_study_names(storage))
-    rows, best_files = [], []
+    rows, every, best_files = [], [], []
     for pair in every_pair():
         name = study_name(opts.name, pair)
         if name not in names:
             continue
         study = optuna.load_study(study_name=name, storage=storage)
+        for t in study.get_trials(deepcopy=False):
+            row = {"pair": f"{pair[0]}-{pair[1]}", "trial": t.number, "state": t.state.name,
+                   "reward": t.value}  # fmt: skip
+            row.update({k: t.user_attrs.get(k) for k in TRIAL_ATTRS})
+            row.update({f"param.{k}": v for k, v in sorted(t.params.items())})
+            every.append(row)
         done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
         done = sorted(done, key=lambda t: (-t.value, t.number))
         for rank, t in enumerate(done[:TOP], 1):
@@ -41,7 +54,7 @@ def export(storage, opts: SweepOptions) -> tuple[Path, list[Path]]:
             row = {"pair": f"{pair[0]}-{pair[1]}", "dynamics": pair[0], "frame": pair[1],
                    "rank": rank, "trial": t.number, "reward": t.value}  # fmt: skip
             for k in ("reward_se", "energy", "energy_se", "success_rate", "eval_reward",
-                      "eval_energy", "train_time_s"):  # fmt: skip
+                      "eval_energy", "train_time_s", "train_cpu_s", "trial_cpu_s"):  # fmt: skip
                 row[k] = a.get(k)
             row.update({f"param.{k}": v for k, v in sorted(t.params.items())})
             row["hparams"] = " ".join(a.get("hparams", []))
@@ -57,15 +70,20 @@ def export(storage, opts: SweepOptions) -> tuple[Path, list[Path]]:
             OmegaConf.save(OmegaConf.create(record), path)
             best_files.append(path)
     table = sweep_dir / "top5.csv"
-    table.parent.mkdir(parents=True, exist_ok=True)
+    _write_csv(table, rows, ["pair", "rank", "trial", "reward"])
+    _write_csv(sweep_dir / "trials.csv", every, ["pair", "trial", "state", "reward"])
+    return table, best_files
+
+
+def _write_csv(path: Path, rows: list[dict], empty: list[str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     columns: list[str] = []
     for r in rows:
         columns += [k for k in r if k not in columns]
-    with table.open("w", newline="") as f:
-        w = csv.DictWriter(f, columns or ["pair", "rank", "trial", "reward"])
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, columns or empty)
         w.writeheader()
         w.writerows(rows)
-    return table, best_files
 
 
 def best_overrides(sweep_dir: Path, dynamics: str, frame: str) -> list[str] | None:

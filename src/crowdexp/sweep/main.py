@@ -7,6 +7,7 @@ A command line holds three kinds of ``key=value`` arguments, all in Hydra's over
   ``pairs=polar_vel:egocentric,cart_vel:*``; ``storage=``, ``dir=`` and ``space=`` are taken
   literally, so URLs and paths need no quoting);
 - ``space.<name>...`` options of the search space (:mod:`crowdexp.sweep.space`);
+- ``pruner.<param>=<value>`` options of the pruner (:mod:`crowdexp.sweep.pruning`);
 - everything else: run overrides passed through to every trial (``ppo.epochs=1``,
   ``scenario=circle6``), checked by composing one trial's config before anything is written.
 """
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.sweep import pruning
 from crowdexp.sweep.export import export
 from crowdexp.sweep.space import FORBIDDEN, Space, build_space, space_path
 from crowdexp.sweep.storage import every_pair, open_storage, storage_label
@@ -41,10 +43,16 @@ change it here with space.<name>=[low,high] (range), space.<name>=[a,b] (choices
 space.<name>=<value> (fixed), space.<name>.<field>=<value>, ~space.<name> (not searched),
 '+space.<name>={key:ppo.vf_coef,kind:float,low:0.1,high:1.0}' (quoted: a shell
 expands {a,b}).
+Pruning (default none: every trial runs to the end, as SPEC 9.1): pruner=median or
+pruner=hyperband stops hopeless trials early (Optuna's MedianPruner, HyperbandPruner) on the
+running objective reported after each iteration; their options, Optuna's names:
+pruner.n_startup_trials=5, pruner.n_warmup_steps=0, pruner.interval_steps=1,
+pruner.n_min_trials=1 (median); pruner.min_resource=1, pruner.max_resource=<ppo.iterations>,
+pruner.reduction_factor=3, pruner.bootstrap_count=0 (hyperband); steps are iterations done.
 Every other key=value is a run override of every trial (ppo.epochs=1 pins a searched key).
-At the end: <dir>/top5.csv and <dir>/best/<dynamics>-<frame>.yaml."""
+At the end: <dir>/top5.csv, <dir>/trials.csv and <dir>/best/<dynamics>-<frame>.yaml."""
 
-LITERAL = ("storage", "dir", "space")  # string options taken as typed (URLs, paths)
+LITERAL = ("storage", "dir", "space", "pruner")  # strings taken as typed (URLs, paths, none)
 
 
 @dataclass
@@ -63,6 +71,8 @@ class SweepOptions:
     heartbeat: float = 60.0  # seconds between heartbeats of a running trial
     stale_after: float = 600.0  # a RUNNING trial without a heartbeat this long has died
     export_only: bool = False  # only export top5.csv and best/ from the storage
+    pruner: str = "none"  # none | median | hyperband (options: pruner.<param>=, see above)
+    pruner_params: dict[str, int] = field(default_factory=dict)  # set as pruner.<param>=
 
     def sweep_dir(self) -> Path:
         return Path(self.dir or f"outputs/sweeps/{self.name}").resolve()
@@ -83,6 +93,7 @@ class SweepOptions:
             )
         self.pair_list()
         space_path(self.space)
+        pruning.check_params(self.pruner, self.pruner_params)
 
 
 OPTION_RULES = {
@@ -190,11 +201,12 @@ def check_trial(opts: SweepOptions, space: Space, overrides: list[str]) -> None:
     pair = opts.pair_list()[0]
     probe = space.hparams(space.suggest(optuna.trial.FixedTrial(space.corner())))
     try:
-        to_run_config(compose(trial_overrides(pair, overrides, probe)))
+        cfg = to_run_config(compose(trial_overrides(pair, overrides, probe)))
     except ConfigError as e:
         # the run overrides alone (and the pinned keys): their own error, else the space's
         to_run_config(compose(trial_overrides(pair, overrides, list(space.pinned))))
         raise ConfigError(f"search space (space={space.source}): {e}") from None
+    pruning.resolved(opts.pruner, opts.pruner_params, cfg.ppo.iterations)  # e.g. min_resource
 
 
 def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
@@ -202,22 +214,29 @@ def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
     from crowdexp.compose import parse_options
 
     names = [f.name for f in dataclasses.fields(SweepOptions)]
-    option_args, space_args, run_args = [], [], []
+    option_args, space_args, pruner_args, run_args = [], [], [], []
     for a in args:
         if "=" not in a and not a.startswith("~"):
             raise ConfigError(
                 f"argument {a!r} is not of the form key=value; allowed keys: {', '.join(names)}, "
-                "space.<name> and run overrides"
+                "space.<name>, pruner.<param> and run overrides"
             )
         key = a.split("=", 1)[0].lstrip("+~")
         if key in names:
             option_args.append(_option_arg(a, key))
         elif key.startswith("space."):
             space_args.append(a)
+        elif key.startswith("pruner."):
+            pruner_args.append(a)
         else:
             run_args.append(a)
     _check_numbers(option_args)
     opts = parse_options(SweepOptions, option_args, "sweep")
+    if pruner_args:
+        opts.pruner_params = {
+            **opts.pruner_params,
+            **pruning.parse_params(opts.pruner, pruner_args),
+        }
     space, rest = build_space(space_args, check_run_overrides(run_args), opts.space)
     check_trial(opts, space, rest)
     return opts, space, rest

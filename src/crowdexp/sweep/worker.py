@@ -6,7 +6,10 @@ trial's hyperparameters (:mod:`crowdexp.sweep.space`).
 
 Objective: the mean training episode reward over the last 5% of iterations of ``metrics.csv``
 (at least one iteration; :func:`objective_from_metrics`): the reward "at the end of training",
-free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run.
+free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run. With a
+pruner (:mod:`crowdexp.sweep.pruning`) a trial reports the running value of the same mean after
+every iteration and may end early as PRUNED: its run directory then holds ``pruned.json``
+(where and why it stopped; no ``summary.json``, no final evaluation).
 
 Cap: before ``study.ask`` a worker counts the trials that take a slot (COMPLETE, PRUNED,
 RUNNING, WAITING, and FAIL by an error of the trial itself; :func:`~crowdexp.sweep.storage.
@@ -40,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 from crowdexp.errors import ConfigError, first_lines
 from crowdexp.lock import process_start
+from crowdexp.sweep import pruning
 from crowdexp.sweep.space import Space
 from crowdexp.sweep.storage import (
     HOST,
@@ -60,13 +64,16 @@ WINDOW = 0.05  # objective: mean episode reward over this fraction of the last i
 RUNTIME_KEYS = ("device", "threads", "progress", "log_every", "checkpoint_every", "n_jobs")
 
 
-def objective_from_metrics(path: Path, window: float = WINDOW) -> dict[str, Any]:
-    """Mean (and standard error) of reward, energy, success over the last iterations."""
+def objective_from_metrics(
+    path: Path, window: float = WINDOW, n: int | None = None
+) -> dict[str, Any]:
+    """Mean (and standard error) of reward, energy, success over the last iterations: the last
+    ``n`` rows, by default ``ceil(window x rows)``."""
     with path.open() as f:
         rows = list(csv.DictReader(f))
     if not rows:
         raise RuntimeError(f"{path} has no iterations")
-    n = max(1, math.ceil(window * len(rows)))
+    n = n or max(1, math.ceil(window * len(rows)))
     out: dict[str, Any] = {"window": n}
     for key in ("reward", "energy", "success_rate"):
         values = [float(r[key]) for r in rows[-n:] if r.get(key) not in (None, "", "nan")]
@@ -90,6 +97,7 @@ class Worker:
     space: Space
     overrides: list[str]  # run overrides passed through to every trial
     index: int = 0  # local worker index (first pair to work on)
+    _iterations: int | None = dataclasses.field(default=None, init=False, repr=False)
 
     def label(self) -> str:
         return f"{HOST}:{os.getpid()}" if self.opts.worker < 0 else str(self.opts.worker)
@@ -107,11 +115,28 @@ class Worker:
         n = len(probe.get_trials(deepcopy=False))
         key = f"{self.opts.sampler_seed}:{self.label()}:{n}:{pair}"
         seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:4], "little")
-        study = optuna.load_study(
-            study_name=name, storage=storage, sampler=optuna.samplers.TPESampler(seed=seed)
-        )
+        pruner = pruning.make_pruner(self.opts.pruner, self.opts.pruner_params, self.iterations())
+        study = optuna.load_study(study_name=name, storage=storage, pruner=pruner,
+                                  sampler=optuna.samplers.TPESampler(seed=seed))  # fmt: skip
         self._check_consistent(study)
         return study
+
+    def iterations(self) -> int:
+        """``ppo.iterations`` of the trials (the run overrides and pinned keys composed)."""
+        if self._iterations is None:
+            from crowdexp.compose import compose, to_run_config
+
+            pair = self.opts.pair_list()[0]
+            base = trial_overrides(pair, self.overrides, list(self.space.pinned))
+            self._iterations = to_run_config(compose(base)).ppo.iterations
+        return self._iterations
+
+    def pruner_record(self) -> dict[str, Any] | None:
+        """The pruner and all its parameters, as the study records it (None: no pruner)."""
+        if self.opts.pruner == "none":
+            return None
+        params = pruning.resolved(self.opts.pruner, self.opts.pruner_params, self.iterations())
+        return {"kind": self.opts.pruner, **params}
 
     def _check_consistent(self, study) -> None:
         runtime = tuple(f"{k}=" for k in RUNTIME_KEYS)
@@ -119,6 +144,8 @@ class Worker:
             "overrides": [o for o in self.overrides if not o.startswith(runtime)],
             "space": self.space.describe(),
         }
+        if self.pruner_record() is not None:  # absent without one: studies of before pruning
+            record["pruner"] = self.pruner_record()
         attrs = study.user_attrs
         if "sweep" not in attrs:
             study.set_user_attr("sweep", record)
@@ -129,6 +156,12 @@ class Worker:
                     f"study {study.study_name} was started with other overrides "
                     f"({was['overrides']}; now {record['overrides']}); rerun with the same ones "
                     "or use another name="
+                )
+            if was.get("pruner") != record.get("pruner"):
+                raise ConfigError(
+                    f"study {study.study_name} was started with pruner "
+                    f"{_pruner_text(was.get('pruner'))} (now {_pruner_text(record.get('pruner'))});"
+                    " rerun with the same pruner= and pruner.* options, or use another name="
                 )
             differ = sorted(
                 n
@@ -172,6 +205,7 @@ class Worker:
             ran += 1
 
     def run_trial(self, study, trial, pair: tuple[str, str]) -> None:
+        import optuna
         from omegaconf import OmegaConf
         from optuna.exceptions import UpdateFinishedTrialError
         from optuna.trial import TrialState
@@ -179,7 +213,8 @@ class Worker:
         from crowdexp.compose import compose, to_run_config
         from crowdexp.train import train
 
-        t0 = time.time()
+        t0, c0 = time.time(), time.process_time()
+        reporter = None
         run_dir = self.opts.sweep_dir() / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
         try:
             hparams = self.space.hparams(self.space.suggest(trial))
@@ -195,15 +230,28 @@ class Worker:
             )
             run_dir.mkdir(parents=True, exist_ok=True)
             OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
-            summary = train(cfg)
+            if self.opts.pruner != "none":
+                rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
+                reporter = pruning.Reporter(trial, rows)
+            summary = train(cfg, on_iteration=reporter)
             result = objective_from_metrics(run_dir / "metrics.csv")
             result["eval_reward"] = summary.get("sampled", {}).get("reward")
             result["eval_energy"] = summary.get("sampled", {}).get("energy")
             result["train_time_s"] = summary.get("train_time_s")
+            result["train_cpu_s"] = summary.get("train_cpu_s")
+            result["trial_cpu_s"] = time.process_time() - c0  # training and evaluation
+            result["iterations"] = cfg.ppo.iterations
             if not math.isfinite(result["reward"]):
                 raise RuntimeError(f"non-finite reward {result['reward']}")
             for k, v in result.items():
                 trial.set_user_attr(k, v if v is None or math.isfinite(v) else None)
+        except optuna.TrialPruned:
+            rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
+            result = objective_from_metrics(run_dir / "metrics.csv", n=rows)
+            result.update(_times(run_dir / "metrics.csv"), trial_cpu_s=time.process_time() - c0)
+            result["iterations"] = reporter.last[0]
+            self._pruned(study, trial, run_dir, reporter, result, t0)
+            return
         except (KeyboardInterrupt, SystemExit):
             self._fail(study, trial, "interrupted", "the worker was stopped")
             raise
@@ -223,6 +271,32 @@ class Worker:
             f"{done}/{self.opts.trials} complete; worker {self.label()})",
             flush=True,
         )
+
+    def _pruned(self, study, trial, run_dir: Path, reporter, result: dict, t0: float) -> None:
+        """Close a trial its pruner stopped: ``pruned.json`` in its run directory, the partial
+        result as user attributes, then PRUNED (Optuna's value: its last report)."""
+        from optuna.exceptions import UpdateFinishedTrialError
+        from optuna.trial import TrialState
+
+        from crowdexp.jsonio import dumps
+
+        step, value = reporter.last
+        marker = {"state": "PRUNED", "study": study.study_name, "trial": trial.number,
+                  "pruner": self.pruner_record(), "iterations_done": step,
+                  "iterations": self.iterations(), "running_reward": value, **result}  # fmt: skip
+        (run_dir / "pruned.json").write_text(dumps(marker, indent=2, default=str) + "\n")
+        try:
+            trial.set_user_attr("pruned_at", step)
+            for k, v in result.items():
+                trial.set_user_attr(k, v if v is None or math.isfinite(v) else None)
+            study.tell(trial, state=TrialState.PRUNED)
+        except UpdateFinishedTrialError:
+            print(f"[{study.study_name}] trial {trial.number} was marked failed meanwhile "
+                  "(heartbeat too old?)", flush=True)  # fmt: skip
+            return
+        print(f"[{study.study_name}] trial {trial.number}: pruned after iteration {step}/"
+              f"{self.iterations()}, running reward {value:.3f} ({time.time() - t0:.0f} s; "
+              f"worker {self.label()})", flush=True)  # fmt: skip
 
     def _fail(self, study, trial, kind: str, reason: str) -> None:
         from optuna.trial import TrialState
@@ -249,6 +323,21 @@ class Worker:
             return sum(self.fill(self.open_study(storage, p), p) for p in order)
         finally:
             _restore_sigterm(previous)
+
+
+def _times(path: Path) -> dict[str, float | None]:
+    """Training wall and CPU seconds so far: the last row of ``metrics.csv``."""
+    with path.open() as f:
+        last = list(csv.DictReader(f))[-1]
+    times = {"train_time_s": last.get("time"), "train_cpu_s": last.get("cpu_time")}
+    return {k: float(v) if v not in (None, "", "nan") else None for k, v in times.items()}
+
+
+def _pruner_text(record: dict[str, Any] | None) -> str:
+    if not record:
+        return "none"
+    params = ", ".join(f"{k}={v}" for k, v in record.items() if k != "kind")
+    return f"{record['kind']} ({params})"
 
 
 def _stop_on_sigterm():

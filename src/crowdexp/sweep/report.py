@@ -1,0 +1,203 @@
+"""Sweeps side by side (``crowdexp analyze sweep``): tables, then SPEC 9.1 bars from them.
+
+``crowdexp analyze sweep sweeps=[none:outputs/sweeps/demo-none,median:outputs/sweeps/demo-median]
+results=results/sweep_demo`` copies each sweep's ``trials.csv`` and ``top5.csv`` (exported from its
+storage, :mod:`crowdexp.sweep.export`; run directories left out) to
+``<results>/<label>_trials.csv`` and ``<label>_top5.csv`` and writes ``<results>/summary.csv``:
+per sweep and pair, the trials that took a slot (COMPLETE and PRUNED), those pruned, failed and
+over-cap ones, iterations trained, CPU hours (training and evaluation of every trial), the best
+objective and its trial, and, against the first sweep, the CPU ratio and how many of the first
+sweep's top-5 parameter sets were pruned here (a pruned trial has the parameters of one of them).
+
+Without ``sweeps=`` (and after it) the figures are drawn from the tables in ``results`` alone:
+``<results>/figures/top5_<pair>.png``, the top-5 trials of every sweep as the bars of SPEC 9.1
+(final reward and energy; error bars: their standard error over the objective's window of
+iterations), and ``summary.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from crowdexp.errors import ConfigError
+from crowdexp.validation import check_name
+
+SLOT_STATES = ("COMPLETE", "PRUNED")  # the trials Optuna's cap (MaxTrialsCallback) counts
+
+
+@dataclass
+class SweepReportOptions:
+    """Options of ``crowdexp analyze sweep``."""
+
+    sweeps: list[str] = field(default_factory=list)  # label:sweep_dir,...; empty: tables only
+    results: str = "results/sweep_demo"  # tables are written (sweeps=) and read here
+    out: str = ""  # figures and summary.md; empty: <results>/figures
+
+    def labelled(self) -> list[tuple[str, Path]]:
+        out = []
+        for item in self.sweeps:
+            label, sep, where = str(item).partition(":")
+            if not sep or not where:
+                raise ConfigError(
+                    f"sweeps item {item!r} is not label:dir; allowed: e.g. "
+                    "none:outputs/sweeps/demo-none"
+                )
+            check_name("sweeps label", label)
+            path = Path(where)
+            for name in ("trials.csv", "top5.csv"):
+                if not (path / name).is_file():
+                    raise ConfigError(
+                        f"sweeps item {item!r}: no {name} in {path}; allowed: a sweep directory "
+                        "(crowdexp sweep ... export_only=true writes it)"
+                    )
+            out.append((label, path))
+        if len({label for label, _ in out}) < len(out):
+            raise ConfigError(f"sweeps={self.sweeps}: a label repeats; allowed: distinct labels")
+        return out
+
+
+def collect(sweeps: list[tuple[str, Path]], results: Path) -> list[Path]:
+    """Copy each sweep's tables to ``results`` (no machine paths) and write ``summary.csv``."""
+    results.mkdir(parents=True, exist_ok=True)
+    written = []
+    for label, path in sweeps:
+        for name in ("trials", "top5"):
+            table = pd.read_csv(path / f"{name}.csv")
+            table = table.drop(columns=[c for c in ("run_dir",) if c in table.columns])
+            table.insert(0, "sweep", label)
+            table.to_csv(results / f"{label}_{name}.csv", index=False)
+            written.append(results / f"{label}_{name}.csv")
+    summary = summarise(results, [label for label, _ in sweeps])
+    summary.to_csv(results / "summary.csv", index=False)
+    return [*written, results / "summary.csv"]
+
+
+def _params(df: pd.DataFrame) -> pd.Series:
+    cols = sorted(c for c in df.columns if c.startswith("param."))
+    return df[cols].astype(str).agg("|".join, axis=1)
+
+
+def summarise(results: Path, labels: list[str]) -> pd.DataFrame:
+    """One row per (sweep, pair) of the tables in ``results``; see the module docstring."""
+    rows = []
+    first: dict[str, pd.DataFrame] = {}
+    for label in labels:
+        trials = pd.read_csv(results / f"{label}_trials.csv")
+        for pair, t in trials.groupby("pair", sort=False):
+            slot = t[t["state"].isin(SLOT_STATES)]
+            done = t[t["state"] == "COMPLETE"].sort_values(
+                ["reward", "trial"], ascending=[False, True]
+            )
+            best = done.iloc[0] if len(done) else None
+            fail = t[t["state"] == "FAIL"]
+            row = {
+                "sweep": label, "pair": pair, "trials": len(slot),
+                "complete": len(done), "pruned": int((t["state"] == "PRUNED").sum()),
+                "failed": int((fail["fail_kind"] != "over_cap").sum()),
+                "over_cap": int((fail["fail_kind"] == "over_cap").sum()),
+                "iterations_trained": int(slot["iterations"].sum()),
+                "cpu_h": slot["trial_cpu_s"].sum() / 3600,
+                "train_cpu_h": slot["train_cpu_s"].sum() / 3600,
+                "best_reward": None if best is None else best["reward"],
+                "best_reward_se": None if best is None else best.get("reward_se"),
+                "best_energy": None if best is None else best.get("energy"),
+                "best_trial": None if best is None else int(best["trial"]),
+            }  # fmt: skip
+            if pair not in first:
+                first[pair] = done
+                row["cpu_ratio"], row["first_top5_pruned"] = 1.0, 0
+            else:
+                base = rows[next(i for i, r in enumerate(rows) if r["pair"] == pair)]
+                row["cpu_ratio"] = row["cpu_h"] / base["cpu_h"] if base["cpu_h"] else math.nan
+                top = set(_params(first[pair].head(5)))
+                pruned = t[t["state"] == "PRUNED"]
+                row["first_top5_pruned"] = (
+                    int(_params(pruned).isin(top).sum()) if len(pruned) else 0
+                )
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _labels(results: Path) -> list[str]:
+    if (results / "summary.csv").is_file():
+        return list(dict.fromkeys(pd.read_csv(results / "summary.csv")["sweep"]))
+    return sorted(p.name[: -len("_top5.csv")] for p in results.glob("*_top5.csv"))
+
+
+def top5_bars(results: Path, out: Path) -> list[Path]:
+    """``top5_<pair>.png``: rank 1-5 of every sweep, reward and energy with standard errors."""
+    import numpy as np
+
+    from crowdexp.analysis.figures import LABELS, _figure, _save, _style
+
+    labels = _labels(results)
+    if not labels:
+        raise ConfigError(f"results={results}: no <label>_top5.csv there; allowed: a directory "
+                          "that crowdexp analyze sweep sweeps=... wrote")  # fmt: skip
+    top = pd.concat([pd.read_csv(results / f"{lb}_top5.csv") for lb in labels], ignore_index=True)
+    written = []
+    for pair, part in top.groupby("pair", sort=False):
+        with _style():
+            fig = _figure((11.0, 4.2))
+            axes = fig.subplots(1, 2)
+            width = 0.8 / len(labels)
+            for ax, metric in zip(axes, ("reward", "energy"), strict=True):
+                for k, label in enumerate(labels):
+                    mine = part[part["sweep"] == label].sort_values("rank")
+                    x = mine["rank"].to_numpy() + (k - (len(labels) - 1) / 2) * width
+                    se = mine.get(f"{metric}_se", pd.Series(np.nan, index=mine.index))
+                    ax.bar(x, mine[metric], width, yerr=se.fillna(0).to_numpy(), capsize=3,
+                           label=label)  # fmt: skip
+                    for xi, trial in zip(x, mine["trial"], strict=True):
+                        ax.annotate(f"#{trial}", (xi, 0), ha="center", va="bottom", fontsize=7)
+                ax.set(xlabel="rank in the sweep (trial number on the bar)",
+                       ylabel=f"final {LABELS[metric]}", xticks=range(1, 6))  # fmt: skip
+            axes[0].legend(title="pruner")
+            fig.suptitle(f"Sweep top-5 trials, {pair}: mean over the objective's window "
+                         "± standard error")  # fmt: skip
+            written += _save(fig, out, f"top5_{pair}", pdf=False)
+    return written
+
+
+def summary_markdown(results: Path) -> str:
+    """The summary table as markdown (the README quotes it)."""
+    s = pd.read_csv(results / "summary.csv")
+    head = ["sweep", "pair", "trials", "complete", "pruned", "iterations trained", "CPU h",
+            "CPU ratio", "best reward ± se (trial)", "best energy",
+            "first top-5 pruned"]  # fmt: skip
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in s.iterrows():
+        best = "-" if pd.isna(r["best_reward"]) else f"{r['best_reward']:.2f}"
+        if not pd.isna(r["best_reward"]) and not pd.isna(r.get("best_reward_se")):
+            best += f" ± {r['best_reward_se']:.2f}"
+        if not pd.isna(r["best_trial"]):
+            best += f" (#{int(r['best_trial'])})"
+        energy = "-" if pd.isna(r["best_energy"]) else f"{r['best_energy']:.1f}"
+        cells = [r["sweep"], r["pair"], r["trials"], r["complete"], r["pruned"],
+                 r["iterations_trained"], f"{r['cpu_h']:.2f}", f"{r['cpu_ratio']:.2f}", best,
+                 energy, r["first_top5_pruned"]]  # fmt: skip
+        lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def report_main(args: list[str]) -> int:
+    """``crowdexp analyze sweep [sweeps=label:dir,...] [results=...] [out=...]``."""
+    from crowdexp.command_options import parse_command
+
+    opts = parse_command(SweepReportOptions, args, "analyze sweep")
+    results = Path(opts.results)
+    out = Path(opts.out) if opts.out else results / "figures"
+    written = collect(opts.labelled(), results) if opts.sweeps else []
+    if not (results / "summary.csv").is_file():
+        raise ConfigError(f"results={results}: no summary.csv there; allowed: a directory that "
+                          "crowdexp analyze sweep sweeps=... wrote")  # fmt: skip
+    written += top5_bars(results, out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.md").write_text(summary_markdown(results))
+    for path in [*written, out / "summary.md"]:
+        print(f"wrote {path}")
+    return 0
