@@ -66,10 +66,10 @@ study-figures: ## the reduced study's figures and findings from its committed ta
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
 
 # the measured sweep: one pair, the SPEC 9.1 space, the same trials and sampler seed with and
-# without pruning, one worker on one core; about 2.4 CPU-hours in all (README: "Pruning")
+# without pruning, one worker on one core; about 2 CPU-hours in all (README: "Measured sweep")
 SWEEP_DEMO_DIR ?= outputs/sweeps/demo
 SWEEP_DEMO_RESULTS ?= results/sweep_demo
-SWEEP_DEMO_BUDGET ?= trials=30 ppo.iterations=80
+SWEEP_DEMO_BUDGET ?= trials=40 ppo.iterations=100
 SWEEP_DEMO_PRUNER ?= pruner=median pruner.n_startup_trials=5 pruner.n_warmup_steps=20
 SWEEP_DEMO_RUN := $(BIN)/crowdexp sweep name=demo pairs=polar_vel:egocentric sampler_seed=0 \
 	worker=0 n_workers=1 threads=1 $(SWEEP_DEMO_BUDGET)

@@ -1,3 +1,12 @@
+import os
+import pwd
+import shutil
+import socket
+import subprocess
+import tempfile
+from glob import glob
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -6,3 +15,54 @@ import torch
 def _one_thread():
     """Small tensors: one intra-op thread is fastest and keeps timings stable on 2 cores."""
     torch.set_num_threads(1)
+
+
+# ---------------------------------------------------------------------------------------- postgres
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    """A throwaway PostgreSQL server on 127.0.0.1 (or CROWDEXP_TEST_POSTGRES_URL)."""
+    if os.environ.get("CROWDEXP_TEST_POSTGRES_URL"):
+        yield os.environ["CROWDEXP_TEST_POSTGRES_URL"]
+        return
+    bindir = os.environ.get("CROWDEXP_PG_BIN") or next(
+        iter(sorted(glob("/usr/lib/postgresql/*/bin"), reverse=True)), ""
+    )
+    if not (Path(bindir) / "initdb").exists() or not (Path(bindir) / "pg_ctl").exists():
+        pytest.skip(
+            "no PostgreSQL server binaries (apt-get install postgresql, or CROWDEXP_PG_BIN)"
+        )
+    pytest.importorskip("psycopg2", reason="the postgres extra (psycopg2) is not installed")
+    root = Path(tempfile.mkdtemp(prefix="crowdexp-pg-"))
+    as_user: list[str] = []
+    if os.geteuid() == 0:  # initdb refuses root
+        try:
+            pw = pwd.getpwnam("postgres")
+        except KeyError:
+            shutil.rmtree(root)
+            pytest.skip("running as root and there is no user postgres to run the server")
+        os.chown(root, pw.pw_uid, pw.pw_gid)
+        as_user = ["runuser", "-u", "postgres", "--"]
+    data, port = root / "data", _free_port()
+
+    def pg(*args: str) -> None:
+        r = subprocess.run([*as_user, *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, f"{args[0]} failed: {r.stdout}{r.stderr}"
+
+    pg(f"{bindir}/initdb", "-D", str(data), "-U", "postgres", "--auth=trust", "--locale=C",
+       "-E", "UTF8")  # fmt: skip
+    pg(f"{bindir}/pg_ctl", "-D", str(data), "-l", str(root / "server.log"), "-w", "-t", "60",
+       "-o", f"-h 127.0.0.1 -p {port} -k {root}", "start")  # fmt: skip
+    try:
+        pg(f"{bindir}/createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres",
+           "crowdexp_test")  # fmt: skip
+        yield f"postgresql://postgres@127.0.0.1:{port}/crowdexp_test"
+    finally:
+        subprocess.run([*as_user, f"{bindir}/pg_ctl", "-D", str(data), "-m", "fast", "-w", "stop"],
+                       capture_output=True, timeout=120)  # fmt: skip
+        shutil.rmtree(root, ignore_errors=True)

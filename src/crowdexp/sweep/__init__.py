@@ -14,7 +14,12 @@ The code, by concern:
   (heartbeat, dead-trial detection) and which trials take a slot of the cap;
 - :mod:`~crowdexp.sweep.worker`: the worker (the cap with racing workers, one trial, the
   objective) and its process;
-- :mod:`~crowdexp.sweep.export`: ``top5.csv`` and ``best/<dynamics>-<frame>.yaml``;
+- :mod:`~crowdexp.sweep.pruning`: ``pruner=none|median|hyperband``, the running objective a
+  trial reports after each iteration, PRUNED trials;
+- :mod:`~crowdexp.sweep.export`: ``top5.csv``, ``trials.csv`` and
+  ``best/<dynamics>-<frame>.yaml``;
+- :mod:`~crowdexp.sweep.report`: ``crowdexp analyze sweep``, sweeps side by side (the measured
+  sweep with and without pruning) and their SPEC 9.1 bars;
 - :mod:`~crowdexp.sweep.main`: :class:`SweepOptions`, the command line and :func:`sweep_main`.
 """
 

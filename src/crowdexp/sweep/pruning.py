@@ -121,11 +121,12 @@ class Reporter:
 
     After iteration ``done`` it reports the mean episode reward over the last ``rows`` iterations
     so far (non-finite rewards left out, as in the objective) at step ``done``, and raises
-    :class:`optuna.TrialPruned` when the study's pruner says so. ``last`` is the last report.
+    :class:`optuna.TrialPruned` when the study's pruner says so, before the last of the
+    ``iterations`` (a trial trained in full completes). ``last`` is the last report.
     """
 
-    def __init__(self, trial, rows: int):
-        self.trial, self.rewards = trial, deque(maxlen=rows)
+    def __init__(self, trial, rows: int, iterations: int):
+        self.trial, self.rewards, self.iterations = trial, deque(maxlen=rows), iterations
         self.last: tuple[int, float] | None = None
 
     def __call__(self, done: int, row: dict) -> None:
@@ -138,5 +139,5 @@ class Reporter:
         value = statistics.fmean(finite)
         self.trial.report(value, step=done)
         self.last = (done, value)
-        if self.trial.should_prune():
+        if done < self.iterations and self.trial.should_prune():
             raise optuna.TrialPruned(f"pruned after iteration {done} (running reward {value:.4g})")

@@ -232,7 +232,7 @@ class Worker:
             OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
             if self.opts.pruner != "none":
                 rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
-                reporter = pruning.Reporter(trial, rows)
+                reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
             summary = train(cfg, on_iteration=reporter)
             result = objective_from_metrics(run_dir / "metrics.csv")
             result["eval_reward"] = summary.get("sampled", {}).get("reward")
@@ -282,8 +282,8 @@ class Worker:
 
         step, value = reporter.last
         marker = {"state": "PRUNED", "study": study.study_name, "trial": trial.number,
-                  "pruner": self.pruner_record(), "iterations_done": step,
-                  "iterations": self.iterations(), "running_reward": value, **result}  # fmt: skip
+                  "pruner": self.pruner_record(), **result, "iterations_done": step,
+                  "iterations": self.iterations(), "running_reward": value}  # fmt: skip
         (run_dir / "pruned.json").write_text(dumps(marker, indent=2, default=str) + "\n")
         try:
             trial.set_user_attr("pruned_at", step)
