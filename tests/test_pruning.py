@@ -218,16 +218,21 @@ def test_sweep_demo_chain_on_a_tiny_budget(tmp_path, monkeypatch, capsys):
     )
 
 
-def test_a_study_refuses_another_pruner(tmp_path, capsys):
-    args = ["sweep", "pairs=polar_vel:egocentric", "trials=1", f"dir={tmp_path}",
-            "ppo.iterations=1", *TINY, "pruner=median"]  # fmt: skip
+def test_hyperband_prunes_and_a_study_refuses_another_pruner(tmp_path, capsys):
+    args = ["sweep", "pairs=polar_vel:egocentric", "trials=4", f"dir={tmp_path}", "worker=0",
+            "ppo.iterations=4", *TINY, "pruner=hyperband", "pruner.reduction_factor=2"]  # fmt: skip
     assert main(args) == 0
-    assert main([*args, "pruner.n_warmup_steps=5"]) == 2
-    assert "started with pruner median (n_startup_trials=5, n_warmup_steps=0" in (
+    trials = trials_of(open_storage("", tmp_path))
+    check_pruned_study(trials, cap=4)
+    assert [t.state for t in trials].count(TrialState.PRUNED) >= 1
+    assert main([*args, "pruner.min_resource=2"]) == 2
+    assert "started with pruner hyperband (min_resource=1, max_resource=4, reduction_factor=2" in (
         capsys.readouterr().err
     )
-    assert main([*args[:-1], "pruner=none"]) == 2
+    assert main([*args[:-2], "pruner=median"]) == 2
+    assert main([*args[:-2]]) == 2  # pruner=none
     assert main(args) == 0  # the same pruner again: nothing to train, exported
+    assert len(trials_of(open_storage("", tmp_path))) == 4
 
 
 # ------------------------------------------------------------------ a killed worker, pruning on
