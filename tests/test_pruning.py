@@ -162,6 +162,23 @@ def test_bad_pruner_options_are_one_line(args, words, tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []  # nothing written
 
 
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["sweeps=[nocolon]"], ["nocolon", "label:dir"]),
+        (["sweeps=[a:{tmp}]"], ["no trials.csv", "export_only=true"]),
+        (["sweeps=[a/b:{tmp}]"], ["sweeps label", "a/b"]),
+        (["results={tmp}"], ["no summary.csv"]),
+    ],
+)
+def test_bad_analyze_sweep_input_is_one_line(args, words, tmp_path, capsys):
+    assert main(["analyze", "sweep", *(a.format(tmp=tmp_path) for a in args)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
+    for w in words:
+        assert w in err, err
+
+
 # -------------------------------------------------------------- the measured-sweep chain, tiny
 def make_commands(target: str, **variables: str) -> list[list[str]]:
     """The command lines of a make target as make would run them (BIN/crowdexp ...)."""

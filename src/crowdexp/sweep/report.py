@@ -33,7 +33,7 @@ SLOT_STATES = ("COMPLETE", "PRUNED")  # the trials Optuna's cap (MaxTrialsCallba
 class SweepReportOptions:
     """Options of ``crowdexp analyze sweep``."""
 
-    sweeps: list[str] = field(default_factory=list)  # label:sweep_dir,...; empty: tables only
+    sweeps: list[str] = field(default_factory=list)  # [label:sweep_dir,...]; empty: tables only
     results: str = "results/sweep_demo"  # tables are written (sweeps=) and read here
     out: str = ""  # figures and summary.md; empty: <results>/figures
 
