@@ -283,7 +283,7 @@ class Worker:
         step, value = reporter.last
         marker = {"state": "PRUNED", "study": study.study_name, "trial": trial.number,
                   "pruner": self.pruner_record(), **result, "iterations_done": step,
-                  "iterations": self.iterations(), "running_reward": value}  # fmt: skip
+                  "iterations": reporter.iterations, "running_reward": value}  # fmt: skip
         (run_dir / "pruned.json").write_text(dumps(marker, indent=2, default=str) + "\n")
         try:
             trial.set_user_attr("pruned_at", step)
@@ -295,7 +295,7 @@ class Worker:
                   "(heartbeat too old?)", flush=True)  # fmt: skip
             return
         print(f"[{study.study_name}] trial {trial.number}: pruned after iteration {step}/"
-              f"{self.iterations()}, running reward {value:.3f} ({time.time() - t0:.0f} s; "
+              f"{reporter.iterations}, running reward {value:.3f} ({time.time() - t0:.0f} s; "
               f"worker {self.label()})", flush=True)  # fmt: skip
 
     def _fail(self, study, trial, kind: str, reason: str) -> None:
