@@ -24,11 +24,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture
+def postgres_url(_postgres_server):
+    """A fresh database of a throwaway PostgreSQL server for one test (or, as it is, the
+    database of CROWDEXP_TEST_POSTGRES_URL)."""
+    return _postgres_server()
+
+
 @pytest.fixture(scope="session")
-def postgres_url():
-    """A throwaway PostgreSQL server on 127.0.0.1 (or CROWDEXP_TEST_POSTGRES_URL)."""
+def _postgres_server():
+    """A throwaway PostgreSQL server on 127.0.0.1 for the session: a function that creates a
+    new database and returns its URL."""
     if os.environ.get("CROWDEXP_TEST_POSTGRES_URL"):
-        yield os.environ["CROWDEXP_TEST_POSTGRES_URL"]
+        yield lambda: os.environ["CROWDEXP_TEST_POSTGRES_URL"]
         return
     bindir = os.environ.get("CROWDEXP_PG_BIN") or next(
         iter(sorted(glob("/usr/lib/postgresql/*/bin"), reverse=True)), ""
@@ -58,10 +66,16 @@ def postgres_url():
        "-E", "UTF8")  # fmt: skip
     pg(f"{bindir}/pg_ctl", "-D", str(data), "-l", str(root / "server.log"), "-w", "-t", "60",
        "-o", f"-h 127.0.0.1 -p {port} -k {root}", "start")  # fmt: skip
+    made = []
+
+    def new_database() -> str:
+        name = f"crowdexp_test_{len(made)}"
+        pg(f"{bindir}/createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", name)
+        made.append(name)
+        return f"postgresql://postgres@127.0.0.1:{port}/{name}"
+
     try:
-        pg(f"{bindir}/createdb", "-h", "127.0.0.1", "-p", str(port), "-U", "postgres",
-           "crowdexp_test")  # fmt: skip
-        yield f"postgresql://postgres@127.0.0.1:{port}/crowdexp_test"
+        yield new_database
     finally:
         subprocess.run([*as_user, f"{bindir}/pg_ctl", "-D", str(data), "-m", "fast", "-w", "stop"],
                        capture_output=True, timeout=120)  # fmt: skip
