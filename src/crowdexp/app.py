@@ -141,16 +141,31 @@ def precheck(overrides: list[str], facts: dict) -> None:
                 "configs that differ in what they train (or distinct seeds)"
             )
         seen[run_dir] = run_overrides
-        check_start(cfg, run_dir)
+        check_start(cfg, run_dir, create=False)  # nothing is written before every job passes
 
 
 def _hydra_dir(job: list[str], multirun: bool, derived: Path, out_root: Path) -> Path | None:
+    """The directory Hydra will give this job (checked: not empty, inside its sweep directory);
+    None where Hydra alone can resolve it (an interpolated ``hydra.sweep.subdir``)."""
+    from crowdexp.validation import check_path, check_under
+
     values = {o.split("=", 1)[0]: o.split("=", 1)[1] for o in job if o.startswith("hydra.")}
+    for key in ("hydra.run.dir", "hydra.sweep.dir", "hydra.sweep.subdir"):
+        if key in values and "${" not in values[key]:
+            check_path(key, values[key])
     if not multirun:
         return Path(values.get("hydra.run.dir", derived))
-    if "hydra.sweep.subdir" in values:
-        return None  # a user's own subdirectory rule: Hydra resolves it per job
     base = Path(values.get("hydra.sweep.dir", out_root))
+    if "hydra.sweep.subdir" in values:
+        sub = values["hydra.sweep.subdir"]
+        if Path(sub).is_absolute() or ".." in Path(sub).parts:
+            raise ConfigError(
+                f"hydra.sweep.subdir={sub!r} leaves hydra.sweep.dir; allowed: a relative path "
+                "inside it (no '..', not absolute)"
+            )
+        if "${" in sub:
+            return None  # a user's own subdirectory rule: Hydra resolves it per job
+        return check_under("hydra.sweep.subdir", base, base / sub)
     try:
         return base / derived.relative_to(out_root)
     except ValueError:  # run_dir set: every job in the same place, refused by the check
@@ -217,10 +232,7 @@ def _task(cfg) -> dict | None:
 
 def train_main(argv: list[str]) -> int:
     """``crowdexp train ARGS``: check, then hand the command line to Hydra."""
-    import hydra
-
-    from crowdexp.compose import normalise, store
-    from crowdexp.paths import conf_dir
+    from crowdexp.compose import normalise
 
     flags, overrides, facts = split_argv(argv)
     overrides = normalise(seeds_to_sweep(overrides, facts))  # Hydra composes what was checked
@@ -228,7 +240,33 @@ def train_main(argv: list[str]) -> int:
         flags.append("--multirun")
     if not facts["help"]:
         precheck(overrides, facts)
+    if facts["multirun"] and (facts["help"] or facts["cfg"]):
+        return _each_job(flags, overrides, facts)  # Hydra takes --cfg/--help with one job only
+    return _hydra(flags, overrides)
+
+
+def _each_job(flags: list[str], overrides: list[str], facts: dict) -> int:
+    """``--cfg``/``--help`` of a multirun: each job's config in turn (``--help``: the first)."""
+    single = [f for f in flags if f not in ("-m", "--multirun")]
+    jobs = job_overrides(overrides)
+    shown = jobs[:1] if facts["help"] else jobs[:MAX_CHECKED_JOBS]
+    for k, job in enumerate(shown):
+        if facts["cfg"]:
+            print(f"# job {k} of {len(jobs)}: {' '.join(job)}", flush=True)
+        code = _hydra(single, job)
+        if code:
+            return code
+    if len(shown) < len(jobs) and facts["cfg"]:
+        print(f"# ... and {len(jobs) - len(shown)} more jobs")
+    return 0
+
+
+def _hydra(flags: list[str], overrides: list[str]) -> int:
+    import hydra
     from hydra.core.global_hydra import GlobalHydra
+
+    from crowdexp.compose import store
+    from crowdexp.paths import conf_dir
 
     store()
     _register_resolvers()

@@ -77,6 +77,7 @@ class RunLock:
         me = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(),
               "start": process_start(os.getpid()), "since": time.time(),
               "what": self.what}  # fmt: skip
+        self._check_kind()
         for _ in range(3):
             try:
                 fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
@@ -111,8 +112,18 @@ class RunLock:
             return self
         raise RunLocked(f"{self.path.parent}: could not take its lock {self.path}; retry")
 
+    def _check_kind(self) -> None:
+        """The lock path, if present, must be a plain file (a directory or a device there is
+        not a lock: ConfigError, instead of failing on unlink)."""
+        if (self.path.exists() or self.path.is_symlink()) and not self.path.is_file():
+            raise ConfigError(
+                f"{self.path} is not a lock file (a directory, a link or a device); allowed: a "
+                "run directory whose .lock is a file or absent (remove it)"
+            )
+
     def check(self) -> None:
         """RunLocked if another live process holds the lock now (nothing is written)."""
+        self._check_kind()
         holder = self._read() if self.path.exists() else None
         if holder is not None and not self._mine(holder) and holder_alive(holder):
             raise RunLocked(

@@ -32,7 +32,16 @@ from crowdexp.rl.ppo import (
     make_optimizer,
     ppo_update,
 )
-from crowdexp.rundir import check_run_dir, load_checkpoint, load_state, read_summary, save_npz
+from crowdexp.rundir import (
+    check_identity,
+    check_run_dir,
+    load_checkpoint,
+    load_state,
+    read_metrics_rows,
+    read_summary,
+    run_identity,
+    save_npz,
+)
 from crowdexp.runtime import configure
 from crowdexp.sim.record import record_episode
 
@@ -105,11 +114,10 @@ class MetricsLog:
     def __init__(self, path: Path, start_iteration: int):
         self.path = path
         self.fields: list[str] | None = None
-        if path.exists():
-            with path.open() as f:
-                rows = list(csv.DictReader(f))
-            keep = [r for r in rows if int(r["iteration"]) < start_iteration]
-            self.fields = list(rows[0].keys()) if rows else None
+        if path.exists():  # checked (rundir.read_metrics_rows); a torn last row is dropped
+            header, rows = read_metrics_rows(path, drop_torn_tail=True)
+            keep = [r for r in rows if float(r["iteration"]) < start_iteration]
+            self.fields = header if rows else None
             tmp = path.with_suffix(".tmp")
             with tmp.open("w", newline="") as f:
                 if self.fields:
@@ -130,12 +138,15 @@ class MetricsLog:
 
 
 def _save_checkpoint(
-    path: Path, model, optimizer, iteration: int, elapsed: float, cpu_elapsed: float | None
-) -> None:
+    path: Path, model, optimizer, iteration: int, elapsed: float, cpu_elapsed: float | None,
+    identity: dict | None = None,
+) -> None:  # fmt: skip
+    """``identity``: :func:`crowdexp.rundir.run_identity`, checked when the run resumes."""
     tmp = path.with_suffix(".tmp")
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict()}
     times = {"elapsed": elapsed, "cpu_elapsed": cpu_elapsed}
-    torch.save({**state, "iteration": iteration, **times}, tmp)
+    extra = {"identity": identity} if identity is not None else {}
+    torch.save({**state, "iteration": iteration, **times, **extra}, tmp)
     os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
 
 
@@ -171,17 +182,28 @@ def train(cfg: RunConfig) -> dict:
         return _train(cfg, run_dir)
 
 
-def check_start(cfg: RunConfig, run_dir: Path) -> None:
+def check_start(cfg: RunConfig, run_dir: Path, create: bool = True) -> None:
     """Everything that can refuse a run before it writes: the directory rules of
-    :func:`crowdexp.rundir.check_run_dir`, a live lock, the files a resumed run reads; then the
-    directory is created. ConfigError (one line) otherwise."""
+    :func:`crowdexp.rundir.check_run_dir` (a new or empty directory, or this run's own), a live
+    lock, the threads this machine has, and every file a resumed run reads (checked readers);
+    then, if ``create``, the directory is created. ConfigError (one line) otherwise.
+    ``crowdexp train`` checks every job with ``create=False`` before Hydra writes anything."""
     RunLock(run_dir).check()
     check_run_dir(cfg, run_dir)
+    cores = os.cpu_count() or 1
+    if cfg.threads > cores:
+        raise ConfigError(
+            f"threads={cfg.threads} exceeds the {cores} cores of this machine; allowed: 1..{cores}"
+        )
     if cfg.resume:
         if (run_dir / "summary.json").exists():
             read_summary(run_dir / "summary.json")
         if (run_dir / "checkpoint.pt").exists():
             load_checkpoint(run_dir / "checkpoint.pt", "cpu")
+        if (run_dir / "metrics.csv").exists():
+            read_metrics_rows(run_dir / "metrics.csv", drop_torn_tail=True)
+    if not create:
+        return
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -206,9 +228,11 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
     # wall and CPU seconds of training so far; the CPU time (this process, all its threads) is
     # what a run costs on a shared machine; None when resumed from a checkpoint without it
     start, elapsed, cpu_elapsed = 0, 0.0, 0.0
+    identity = run_identity(cfg)
     ckpt_path = run_dir / "checkpoint.pt"
     if cfg.resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path, env.device)
+        check_identity(cfg, ckpt, ckpt_path)  # the run it was trained as, not config.yaml alone
         load_state(model, ckpt["model"], ckpt_path)
         load_state(optimizer, ckpt["optimizer"], ckpt_path)
         start, elapsed = ckpt["iteration"], ckpt["elapsed"]
@@ -259,7 +283,7 @@ def _train(cfg: RunConfig, run_dir: Path) -> dict:
             if k != "iteration" and isinstance(v, float) and math.isfinite(v):
                 writer.add_scalar(k if "/" in k else f"episode/{k}", v, it)
         if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
-            _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed, cpu_elapsed)
+            _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed, cpu_elapsed, identity)
             saved = it + 1
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start

@@ -190,6 +190,8 @@ def check_value(key: str, text: str, field_type: Any) -> None:
             return
         allowed = rule.allowed() if (rule := RULES.get(key)) else "a value"
         raise ConfigError(f"{key}={text!r}: a value is required here; allowed: {allowed}")
+    if key in ("run_dir", "out_root"):
+        check_path(key, text.strip().strip("'\""))
     rule = RULES.get(key)
     if rule is not None:
         parse_number(key, text, rule)
@@ -235,7 +237,7 @@ def check_writable_dir(key: str, path: str | Path) -> Path:
 
     Nothing is created: the nearest existing ancestor must be a writable directory.
     """
-    p = Path(path)
+    p = check_path(key, path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{key}={str(path)!r} is not a directory; allowed: a directory path")
     probe = p
@@ -250,6 +252,45 @@ def check_writable_dir(key: str, path: str | Path) -> Path:
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ConfigError(f"{key}={str(path)!r}: {probe} is not writable; allowed: a writable path")
     return p
+
+
+NAME_MAX, PATH_MAX = 255, 4000  # bytes of one path component and of a whole path (Linux)
+SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
+
+
+def check_path(key: str, path: str | Path) -> Path:
+    """A path the file system can hold: not empty, components of at most 255 bytes, at most
+    4000 bytes in all, no NUL, not under /proc, /sys or /dev, no symlink loop."""
+    text = str(path)
+    allowed = "a path of names up to 255 bytes, not under /proc, /sys or /dev"
+    if not text.strip():
+        raise ConfigError(f"{key}={text!r} is empty; allowed: {allowed}")
+    if "\0" in text or len(text.encode(errors="replace")) > PATH_MAX:
+        raise ConfigError(f"{key}={text[:60]!r}... is too long or not a path; allowed: {allowed}")
+    long = [c for c in Path(text).parts if len(c.encode(errors="replace")) > NAME_MAX]
+    if long:
+        raise ConfigError(
+            f"{key}={text[:60]!r}: the name {long[0][:20]!r}... has {len(long[0])} characters; "
+            f"allowed: {allowed}"
+        )
+    p = Path(text).expanduser()
+    try:
+        resolved = p.resolve(strict=False)
+    except (OSError, RuntimeError) as e:  # a symlink loop
+        raise ConfigError(f"{key}={text!r} cannot be resolved ({e}); allowed: {allowed}") from None
+    if any(resolved == Path(r) or Path(r) in resolved.parents for r in SYSTEM_ROOTS):
+        raise ConfigError(f"{key}={text!r} is a system directory; allowed: {allowed}")
+    return p
+
+
+def check_under(key: str, root: Path, path: Path) -> Path:
+    """``path`` resolved must lie inside ``root`` resolved (``..`` and symlinks followed)."""
+    if not inside(root, path):
+        raise ConfigError(
+            f"{key}={str(path)!r} leaves {str(root)!r}; allowed: a path inside {str(root)!r} "
+            "(no '..' out of it, no symlink out of it)"
+        )
+    return path
 
 
 def inside(root: Path, path: Path) -> bool:

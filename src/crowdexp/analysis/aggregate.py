@@ -20,7 +20,6 @@ choices) or of the collision study (``reward.c_c``).
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Iterable
@@ -28,9 +27,9 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pandas as pd
-import yaml
 
 from crowdexp.registry import options
+from crowdexp.rundir import read_config_dict, read_metrics, read_summary
 from crowdexp.sim.reward import RewardConfig
 from crowdexp.train import METRICS
 
@@ -94,7 +93,7 @@ def _flat(prefix: str, section: dict | None) -> dict:
 def run_choices(run_dir: str | Path) -> dict:
     """Identity and configuration columns of one run directory (from its ``config.yaml``)."""
     run_dir = Path(run_dir)
-    cfg = yaml.safe_load((run_dir / "config.yaml").read_text()) or {}
+    cfg = read_config_dict(run_dir / "config.yaml")  # checked: one line naming any damage
     scenario = cfg.get("scenario") or {}
     trial = _TRIAL.fullmatch(run_dir.name)
     out = {
@@ -127,10 +126,7 @@ def load_run(run_dir: str | Path) -> pd.DataFrame:
     """One run as rows = iterations: its configuration columns, then every metrics.csv column.
     A run without logged iterations gives an empty frame."""
     run_dir = Path(run_dir)
-    try:
-        metrics = pd.read_csv(run_dir / "metrics.csv")
-    except pd.errors.EmptyDataError:
-        metrics = pd.DataFrame()
+    metrics = read_metrics(run_dir / "metrics.csv")  # checked; empty file: no iterations
     choices = run_choices(run_dir)
     config = pd.DataFrame({k: [v] * len(metrics) for k, v in choices.items()})
     return pd.concat([config, metrics.reset_index(drop=True)], axis=1)
@@ -159,7 +155,7 @@ def _evaluation(run_dir: str) -> dict:
     path = Path(run_dir) / "summary.json"
     if not path.is_file():
         return {}
-    summary = json.loads(path.read_text())
+    summary = read_summary(path)  # checked: one line naming any damage
     out = {"train_time_s": summary.get("train_time_s")}
     for key, prefix in (("sampled", "eval_sampled_"), ("mean_action", "eval_mean_")):
         out.update({prefix + m: v for m, v in (summary.get(key) or {}).items()})

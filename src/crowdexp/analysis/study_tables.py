@@ -10,11 +10,13 @@ so nothing finished is trained twice, even on a fresh machine without ``outputs/
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import pandas as pd
+
+from crowdexp.errors import ConfigError
+from crowdexp.rundir import read_summary
 
 MODES = ("mean_action", "sampled")
 METRICS = ("reward", "energy", "efficiency", "success_rate", "contacts_per_agent", "time_to_goal",
@@ -43,7 +45,14 @@ def final_row(spec, summary: dict) -> dict:
 
 def curves_of(spec) -> pd.DataFrame:
     """The training curves of one run (``metrics.csv``), the compact columns only."""
-    df = pd.read_csv(Path(spec.run_dir) / "metrics.csv", usecols=list(CURVE_COLUMNS))
+    from crowdexp.rundir import read_metrics
+
+    path = Path(spec.run_dir) / "metrics.csv"
+    df = read_metrics(path)  # checked: one line naming any damage
+    missing = [c for c in CURVE_COLUMNS if c not in df.columns]
+    if missing and len(df):
+        raise ConfigError(f"{path} is damaged: no column {missing[0]}")
+    df = df.reindex(columns=list(CURVE_COLUMNS))
     df = df.astype({c: "float32" for c in CURVE_COLUMNS if c != "iteration"})
     df.insert(0, "run", spec.name)
     return df
@@ -78,7 +87,7 @@ class StudyTables:
             summary_path = Path(spec.run_dir) / "summary.json"
             if spec.name in known or not summary_path.exists():
                 continue
-            rows.append(final_row(spec, json.loads(summary_path.read_text())))
+            rows.append(final_row(spec, read_summary(summary_path)))
             curves.append(curves_of(spec))
         if not rows:
             return 0
