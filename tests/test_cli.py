@@ -135,16 +135,17 @@ def _rows(run: Path) -> list[dict]:
 
 
 def test_resume_continues_without_losing_or_duplicating(tmp_path):
-    base = compose_run([*TINY, "ppo.iterations=4", "checkpoint_every=2", f"run_dir={tmp_path}"])
+    run = tmp_path / "run"  # its own directory: a run is never written beside other files
+    base = compose_run([*TINY, "ppo.iterations=4", "checkpoint_every=2", f"run_dir={run}"])
     full = compose_run([*TINY, "ppo.iterations=4", f"run_dir={tmp_path / 'ref'}"])
     train(full)
     # an interrupted run: 3 iterations logged, checkpoint after 2
-    part = compose_run([*TINY, "ppo.iterations=3", "checkpoint_every=2", f"run_dir={tmp_path}"])
+    part = compose_run([*TINY, "ppo.iterations=3", "checkpoint_every=2", f"run_dir={run}"])
     train(part)
-    (tmp_path / "summary.json").unlink()
+    (run / "summary.json").unlink()
     base.resume = True
     train(base)
-    rows, ref = _rows(tmp_path), _rows(tmp_path / "ref")
+    rows, ref = _rows(run), _rows(tmp_path / "ref")
     assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
     # seeds derive from (seed, iteration): the resumed run equals the uninterrupted one
     for a, b in zip(rows, ref, strict=True):
@@ -152,7 +153,7 @@ def test_resume_continues_without_losing_or_duplicating(tmp_path):
     # CPU seconds accumulate across the resume like the wall time: positive, increasing
     cpu = [float(r["cpu_time"]) for r in rows]
     assert 0 < cpu[0] < cpu[1] < cpu[2] < cpu[3]
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((run / "summary.json").read_text())
     assert summary["train_cpu_s"] == pytest.approx(cpu[3])
 
 

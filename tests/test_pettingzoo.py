@@ -13,7 +13,7 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from crowdexp.errors import ConfigError
 from crowdexp.pettingzoo import crowd_v0
-from crowdexp.pettingzoo.env import ACTION_BOUND, CrowdParallelEnv
+from crowdexp.pettingzoo.env import ACTION_BOUND, ActionError, CrowdParallelEnv
 from crowdexp.sim.dynamics import make_dynamics
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import perception_names
@@ -116,8 +116,11 @@ def test_agents_leave_once_done_and_the_rest_are_truncated():
     assert term == {"agent_0": True, "agent_1": False}
     assert rew["agent_0"] > 9.0  # the goal reward c_g = 10 (minus small penalties)
     assert env.agents == ["agent_1"]
+    with pytest.raises(ActionError, match="'agent_0' is done"):
+        env.step(go)  # actions must cover exactly the live agents
+    go = {"agent_1": go["agent_1"]}
     for _ in range(2):
-        obs, _, term, trunc, _ = env.step(go)  # agent_0's action is ignored
+        obs, _, term, trunc, _ = env.step(go)
         assert set(obs) == {"agent_1"} and not trunc["agent_1"]
     obs, _, term, trunc, _ = env.step(go)  # decision 5 = max_steps
     assert term == {"agent_1": False} and trunc == {"agent_1": True}
@@ -127,11 +130,28 @@ def test_agents_leave_once_done_and_the_rest_are_truncated():
     assert env.agents == env.possible_agents
 
 
-def test_unknown_agent_id_raises():
+def test_bad_actions_raise_action_error_naming_the_agent():
     env = _small()
     env.reset(seed=0)
-    with pytest.raises(KeyError):
-        env.step({"agent_99": np.zeros(2, np.float32)})
+    ok = {a: np.zeros(2, np.float32) for a in env.agents}
+    bad = [
+        ({**ok, "agent_99": np.zeros(2, np.float32)}, "unknown agent 'agent_99'"),
+        ({k: v for k, v in ok.items() if k != "agent_2"}, "no action for 'agent_2'"),
+        ({**ok, "agent_1": np.zeros(3, np.float32)}, r"'agent_1' has shape \(3,\)"),
+        ({**ok, "agent_1": np.zeros((1, 2), np.float32)}, r"'agent_1' has shape \(1, 2\)"),
+        ({**ok, "agent_0": np.array([np.nan, 0.0])}, "'agent_0' is not finite"),
+        ({**ok, "agent_0": np.array([np.inf, 0.0])}, "'agent_0' is not finite"),
+        ({**ok, "agent_0": "go"}, "'agent_0' is not numeric"),
+        ([np.zeros(2)] * 4, "must be a dict"),
+    ]
+    for actions, words in bad:
+        with pytest.raises(ActionError, match=words):
+            env.step(actions)
+    assert env.env.state.t == 0  # nothing was stepped
+    env.step(ok)
+    for steps in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="max_steps"):
+            CrowdParallelEnv("circle6", max_steps=steps)
 
 
 def test_spaces_and_state():

@@ -55,8 +55,8 @@ class BenchOptions:
     quick: bool = False  # a small table: B in 1, 64; fewer blocks and steps
 
     RULES: ClassVar = {
-        "batches": Int(ge=1),
-        "threads": Int(ge=1, le=1024),
+        "batches": Int(ge=1, le=65_536),
+        "threads": Int(ge=1, le=256),
         "blocks": Int(ge=1, le=10_000),
         "steps": Int(ge=1, le=200),
         "iterations": Int(ge=1, le=10_000),

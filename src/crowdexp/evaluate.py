@@ -30,7 +30,7 @@ class EvaluateOptions:
     episodes: int = 4  # evaluation episodes per action mode (sampled, mean action)
     trajectory: bool = False  # record one mean-action episode into RUN_DIR/trajectory.npz
 
-    RULES: ClassVar = {"episodes": Int(ge=1, le=1_000_000)}
+    RULES: ClassVar = {"episodes": Int(ge=1, le=10_000)}
 
     def validate(self) -> None:
         from crowdexp.command_options import check_rules

@@ -79,7 +79,7 @@ class StudyOptions:
         "seeds": Int(ge=1, le=10_000),
         "seed": Int(ge=0, le=SEED_MAX),
         "n_jobs": Int(ge=1, le=4096, also=(-1,)),
-        "episodes": Int(ge=1, le=1_000_000),
+        "episodes": Int(ge=1, le=10_000),
     }
 
     def validate(self) -> None:

@@ -96,57 +96,62 @@ def Float(**kw) -> Rule:  # noqa: N802
 
 
 SEED_MAX = 2**31 - 1
+# Upper bounds: counts and sizes any machine can meet (memory beyond them: check_memory).
+# Reward scales stay <= 1e6 and v_0 <= 10 m/s so that every term stays finite in float32:
+# |v - v_0|^c_e <= 12^10 = 6.2e10, times 1e6, summed over 10^5 decisions, is < 1e22 << 3.4e38.
+SCALE_MAX = 1e6
+COUNT_MAX = 1_000_000
 RULES: dict[str, Rule] = {
     # run
     "seed": Int(ge=0, le=SEED_MAX),
     "seeds": Int(ge=1, le=10_000),
     "n_jobs": Int(ge=1, le=4096, also=(-1,)),
-    "threads": Int(ge=1, le=1024),
-    "max_steps": Int(ge=1, le=1_000_000),
-    "checkpoint_every": Int(ge=1),
-    "eval_episodes": Int(ge=0, le=1_000_000),
-    "log_every": Int(ge=1),
-    # scenario (upper sizes: see estimate_bytes and check_scenario_fits)
-    "scenario.n_agents": Int(ge=1),
-    "scenario.radius": Float(gt=0),
-    "scenario.noise": Float(ge=0),
-    "scenario.pillars": Int(ge=0),
-    "scenario.half_size": Float(gt=0),
+    "threads": Int(ge=1, le=256),  # and at most this machine's cores (crowdexp.train)
+    "max_steps": Int(ge=1, le=100_000),
+    "checkpoint_every": Int(ge=1, le=COUNT_MAX),
+    "eval_episodes": Int(ge=0, le=10_000),
+    "log_every": Int(ge=1, le=COUNT_MAX),
+    # scenario (sizes beyond these bounds: see estimate_bytes and check_scenario_fits)
+    "scenario.n_agents": Int(ge=1, le=COUNT_MAX),
+    "scenario.radius": Float(gt=0, le=1000),
+    "scenario.noise": Float(ge=0, le=1000),
+    "scenario.pillars": Int(ge=0, le=100_000),
+    "scenario.half_size": Float(gt=0, le=1000),
     "scenario.world_half": Float(gt=0, le=1000),
     # perception
-    "perception.k_neighbours": Int(ge=1),
-    "perception.sight_radius": Float(gt=0),
-    "perception.n_rays": Int(ge=1),
+    "perception.k_neighbours": Int(ge=1, le=1000),
+    "perception.sight_radius": Float(gt=0, le=10_000),
+    "perception.n_rays": Int(ge=1, le=4096),
     "perception.half_angle": Float(gt=0, le=180),
-    "perception.max_dist": Float(gt=0),
-    "perception.stack": Int(ge=1),
-    # reward (SPEC section 6); |v - v_0|^c_e stays finite for c_e <= 10
-    "reward.c_g": Float(ge=0),
-    "reward.c_p": Float(ge=0),
-    "reward.c_v": Float(ge=0),
+    "perception.max_dist": Float(gt=0, le=10_000),
+    "perception.stack": Int(ge=1, le=64),
+    # reward (SPEC section 6): scales bounded so every term stays finite (above)
+    "reward.c_g": Float(ge=0, le=SCALE_MAX),
+    "reward.c_p": Float(ge=0, le=SCALE_MAX),
+    "reward.c_v": Float(ge=0, le=SCALE_MAX),
     "reward.c_e": Float(gt=0, le=10),
-    "reward.c_c": Float(ge=0),
-    "reward.c_t": Float(ge=0),
-    "reward.v_0": Float(ge=0),
-    "reward.e_s": Float(ge=0),
-    "reward.e_w": Float(ge=0),
+    "reward.c_c": Float(ge=0, le=SCALE_MAX),
+    "reward.c_t": Float(ge=0, le=SCALE_MAX),
+    "reward.v_0": Float(ge=0, le=10),
+    "reward.e_s": Float(ge=0, le=SCALE_MAX),
+    "reward.e_w": Float(ge=0, le=SCALE_MAX),
     # model
     "model.log_std_init": Float(ge=-20, le=5),
     # ppo
     "ppo.lr": Float(gt=0, le=1),
     "ppo.gamma": Float(gt=0, le=1),
     "ppo.gae_lambda": Float(ge=0, le=1),
-    "ppo.clip_coef": Float(gt=0),
+    "ppo.clip_coef": Float(gt=0, le=10),
     "ppo.target_kl": Float(gt=0, inf_ok=True),  # .inf disables the early stop
-    "ppo.ent_coef": Float(ge=0),
+    "ppo.ent_coef": Float(ge=0, le=SCALE_MAX),
     "ppo.ent_decay": Float(gt=0, le=1),
-    "ppo.ent_decay_every": Int(ge=1),
-    "ppo.vf_coef": Float(ge=0),
+    "ppo.ent_decay_every": Int(ge=1, le=COUNT_MAX),
+    "ppo.vf_coef": Float(ge=0, le=SCALE_MAX),
     "ppo.max_grad_norm": Float(gt=0, inf_ok=True),  # inf: no clipping
     "ppo.epochs": Int(ge=1, le=10_000),
-    "ppo.minibatch_size": Int(ge=1),
-    "ppo.iterations": Int(ge=1),
-    "ppo.num_envs": Int(ge=1),
+    "ppo.minibatch_size": Int(ge=1, le=100_000_000),
+    "ppo.iterations": Int(ge=1, le=COUNT_MAX),
+    "ppo.num_envs": Int(ge=1, le=65_536),
 }
 LAYER_KEYS = ("proprio_layers", "neighbour_layers", "common_layers", "ray_layers")
 MAX_WIDTH = 65_536

@@ -21,6 +21,7 @@ outside the box is accepted and squashed as SPEC 3 says, exactly like the batche
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -33,6 +34,12 @@ from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.reward import RewardConfig
 from crowdexp.sim.scenarios import Scenario, make_scenario
 from crowdexp.sim.world import T_MAX
+
+
+class ActionError(ValueError):
+    """An action dict that :meth:`CrowdParallelEnv.step` cannot take (unknown or missing agents,
+    a wrong shape, non-finite values)."""
+
 
 ACTION_BOUND = 5.0  # the action box is [-5, 5]^2: tanh(5) = 0.99991 (see the module docstring)
 
@@ -63,8 +70,9 @@ class CrowdParallelEnv(ParallelEnv):
         render_mode: None or ``"rgb_array"`` (a picture of the scene as ``[H, W, 3]`` uint8).
 
     Actions lie in ``Box(-5, 5, (2,))`` (values outside are accepted and squashed, not clipped);
-    actions missing from the dict passed to :meth:`step` count as zero; ids that are not in
-    ``possible_agents`` raise ``KeyError``. Actions of agents already done are ignored.
+    the dict passed to :meth:`step` must hold one finite action of shape ``(2,)`` for each live
+    agent (``env.agents``) and nothing else, else :class:`ActionError` (a ValueError) names
+    the agent and what is wrong. ``max_steps`` >= 1.
     """
 
     metadata = {
@@ -87,6 +95,8 @@ class CrowdParallelEnv(ParallelEnv):
     ):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ConfigError(f"render_mode={render_mode!r} is not known; allowed: 'rgb_array'")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ConfigError(f"max_steps={max_steps!r}; allowed: an integer >= 1")
         if isinstance(scenario, str):
             scenario = make_scenario(scenario)
         self.env = CrowdEnv(
@@ -135,12 +145,8 @@ class CrowdParallelEnv(ParallelEnv):
         """
         if not self.agents:
             return {}, {}, {}, {}, {}
-        act = torch.zeros(1, self.env.num_agents, 2)
-        live, live_set = self.agents, set(self.agents)
-        for agent, a in actions.items():
-            i = self._index[agent]  # KeyError for an unknown id
-            if agent in live_set:
-                act[0, i] = torch.as_tensor(np.asarray(a, dtype=np.float32))
+        live = self.agents
+        act = torch.as_tensor(self._actions(actions))
         obs, reward, done, info = self.env.step(act)
         idx = [self._index[a] for a in live]
         reward = reward[0, idx].tolist()
@@ -154,6 +160,46 @@ class CrowdParallelEnv(ParallelEnv):
         observations = self._split(obs, live)
         self.agents = [a for a in live if not (terminations[a] or truncations[a])]
         return observations, rewards, terminations, truncations, infos
+
+    def _actions(self, actions: dict[str, Any]) -> np.ndarray:
+        """``[1, N, 2]`` float32 from an action dict that covers exactly the live agents, each
+        a finite array of shape ``(2,)``; :class:`ActionError` (a ValueError) otherwise."""
+        if not isinstance(actions, Mapping):
+            raise ActionError(f"step: actions must be a dict {{agent: action}}, got "
+                              f"{type(actions).__name__}")  # fmt: skip
+        live = set(self.agents)
+        unknown = [a for a in actions if a not in self._index]
+        if unknown:
+            raise ActionError(
+                f"step: unknown agent {unknown[0]!r}; agents are {self.possible_agents[0]!r} .. "
+                f"{self.possible_agents[-1]!r}"
+            )
+        extra = [a for a in actions if a not in live]
+        missing = [a for a in self.agents if a not in actions]
+        if extra or missing:
+            what = f"{extra[0]!r} is done" if extra else f"no action for {missing[0]!r}"
+            raise ActionError(
+                f"step: actions must cover exactly env.agents (the {len(live)} live agents): "
+                f"{what}{f' (and {len(missing) - 1} more missing)' if len(missing) > 1 else ''}"
+            )
+        out = np.zeros((1, self.env.num_agents, 2), dtype=np.float32)
+        for agent, a in actions.items():
+            try:
+                x = np.asarray(a, dtype=np.float32)
+            except (TypeError, ValueError):
+                raise ActionError(
+                    f"step: action of {agent!r} is not numeric ({type(a).__name__}); allowed: "
+                    "a float array of shape (2,)"
+                ) from None
+            if x.shape != (2,):
+                raise ActionError(
+                    f"step: action of {agent!r} has shape {x.shape}; allowed: shape (2,) "
+                    "(action_space(agent))"
+                )
+            if not np.isfinite(x).all():
+                raise ActionError(f"step: action of {agent!r} is not finite ({x.tolist()})")
+            out[0, self._index[agent]] = x
+        return out
 
     def render(self) -> np.ndarray | None:
         """``[H, W, 3]`` uint8 picture of the scene (render_mode ``"rgb_array"``), else None."""
