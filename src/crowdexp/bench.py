@@ -75,7 +75,7 @@ class BenchOptions:
         from crowdexp.command_options import check_list, check_rules
         from crowdexp.registry import options
         from crowdexp.sim.scenarios import preset_names
-        from crowdexp.validation import check_writable_dir, memory_limit, sim_bytes
+        from crowdexp.validation import check_writable_dir, memory_limit
 
         check_rules(self)
         check_choice("bench: what", self.what, WHATS)
@@ -93,14 +93,25 @@ class BenchOptions:
             check_choice("bench: scenarios item", s, preset_names())
         for p in self.perceptions:
             check_choice("bench: perceptions item", p, [PHYSICS, *options("perception")])
-        need = max(sim_bytes(max(self.batches), make_scenario(s).n_agents, k=10, rays=84)
-                   for s in self.scenarios)  # fmt: skip
+        need = max(_sim_need(max(self.batches), make_scenario(s), p)
+                   for s in self.scenarios for p in self.perceptions)  # fmt: skip
         if need > memory_limit(self.device):
             raise ConfigError(
                 f"bench: batches={self.batches} needs about {need / 1e9:.1f} GB; allowed: at most "
                 f"{memory_limit(self.device) / 1e9:.1f} GB (90 % of {self.device} memory)"
             )
         check_writable_dir("out", self.out)
+
+
+def _sim_need(batch: int, scenario, perception: str) -> float:
+    """:func:`crowdexp.validation.sim_bytes` of one bench cell (the perception's defaults)."""
+    from crowdexp.registry import option
+    from crowdexp.validation import sim_bytes
+
+    seen = option("perception", perception).default() if perception != PHYSICS else None
+    return sim_bytes(batch, scenario.n_agents, getattr(scenario, "n_pillars", 0) or 0,
+                     k=getattr(seen, "k_neighbours", 0), rays=getattr(seen, "n_rays", 0),
+                     ray_agents=perception == "rays")  # fmt: skip
 
 
 def sim_throughput(scenario: str, batch: int, perception: str, dynamics: str, device: str,

@@ -358,18 +358,40 @@ def check_scenario_fits(cfg) -> None:
 GB = 1e9
 
 
-def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
-              segments: int = 40) -> float:  # fmt: skip
-    """Rough peak bytes of one simulator step and reset (float32 with temporaries).
+# Calibrated on peak RSS over the RSS after imports (one CPU thread, 5 steps after a reset;
+# tests/test_memory_estimate.py): a fixed first-use cost, a cost per agent, and per pair or
+# per neighbour where the dense [B, N, N + P] searches or the cell lists run.
+SIM_OVERHEAD = 32e6  # allocator pools and first-use buffers of torch (measured 29-38 MB)
+AGENT_BYTES = 2_000  # state, physics through cell lists, rewards (measured 1.75-1.85 kB)
+PAIR_BYTES = 64  # per agent pair of a dense search (16 float32 temporaries)
+KNN_GRID_BYTES = 400  # per agent and neighbour through cell lists (measured ~3.8 kB at K = 10)
+RAY_BYTES = 100  # per agent and ray
+RAY_PAIR_BYTES = 60  # per agent and disc (or wall) a ray fan is tested against
 
-    Pairwise agent-agent/pillar terms ``[B, N, N + P]`` (about 16 live temporaries), rays
-    ``[B, N, R, S + P + N]`` (about 8), layout sampling ``[B, N + P, N + P]`` (about 4).
+
+def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
+              segments: int = 4, ray_agents: bool = True) -> float:  # fmt: skip
+    """Peak bytes of a simulator reset and step (float32, temporaries included), within a
+    factor of two of the measured peak from 12 to 10,000 agents (tests/test_memory_estimate).
+
+    Dense searches (``[B, N, N + P]``) run below :data:`crowdexp.sim.spatial.PAIRS_GRID_MIN`
+    (contacts, layouts) and :data:`~crowdexp.sim.spatial.KNN_GRID_MIN` agents (K nearest);
+    above them cell lists cost per agent (and per neighbour). ``rays``: rays per agent (one
+    decision), cast at the agents' discs (``ray_agents``, perception ``rays``) or at pillars and
+    walls only (``hybrid``).
     """
-    n, p = agents, pillars
-    pair = batch * n * (n + p + k) * 4 * 16
-    ray = batch * n * rays * (segments + p + n) * 4 * 8
-    layout = batch * (n + p) ** 2 * 4 * 4
-    return float(pair + ray + layout)
+    from crowdexp.sim.spatial import KNN_GRID_MIN, PAIRS_GRID_MIN
+
+    a, m = batch * agents, agents + pillars
+    total = SIM_OVERHEAD + a * AGENT_BYTES
+    if agents < PAIRS_GRID_MIN:
+        total += a * m * PAIR_BYTES + batch * m * m * 16  # contacts, layout sampling
+    if k:
+        total += a * m * PAIR_BYTES if agents < KNN_GRID_MIN else a * k * KNN_GRID_BYTES
+    if rays:
+        discs = m if ray_agents else pillars
+        total += a * rays * RAY_BYTES + a * (discs + segments) * RAY_PAIR_BYTES
+    return float(total)
 
 
 def estimate_bytes(cfg) -> dict[str, float]:
@@ -377,14 +399,17 @@ def estimate_bytes(cfg) -> dict[str, float]:
     s, p, m, ppo = cfg.scenario, cfg.perception, cfg.model, cfg.ppo
     pillars = getattr(s, "pillars", 0)
     k = getattr(p, "k_neighbours", 0)
-    r = getattr(p, "n_rays", 0) * getattr(p, "stack", 1)
+    rays = getattr(p, "n_rays", 0)
+    r = rays * getattr(p, "stack", 1)
     obs = 8 + 5 * k + r  # floats per agent and step: self, neighbours (+ mask), rays
     samples = cfg.max_steps * ppo.num_envs * s.n_agents
     width = max(max(getattr(m, name)) for name in LAYER_KEYS)
     depth = sum(len(getattr(m, name)) for name in LAYER_KEYS)
     minibatch = min(ppo.minibatch_size, samples)
     return {
-        "sim": sim_bytes(ppo.num_envs, s.n_agents, pillars, k, r),
+        "sim": sim_bytes(
+            ppo.num_envs, s.n_agents, pillars, k, rays, ray_agents=p.kind == "rays"
+        ),  # fmt: skip
         "rollout": samples * (obs + 16) * 4.0 * 2,  # the buffer and its flattened live copy
         # activations, kept for backward: [minibatch, K + 1, width] per layer
         "update": minibatch * (k + 1) * width * depth * 4.0 * 3,

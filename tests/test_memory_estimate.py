@@ -1,0 +1,88 @@
+"""The memory estimate of the simulator (:func:`crowdexp.validation.sim_bytes`) against the
+measured peak: within a factor of two from 12 to 10,000 agents, so that nothing that fits is
+refused (``crowdexp bench scenarios=crowd10000 perceptions=agents`` runs).
+
+Measured in a fresh process: the peak RSS (``resource.getrusage``) of a reset and 5 steps, less
+the RSS after the imports. ``python tests/test_memory_estimate.py`` prints the whole table.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+PROBE = r"""
+import json, resource, sys
+import torch
+from crowdexp.sim.env import CrowdEnv
+from crowdexp.sim.scenarios import make_scenario
+torch.set_num_threads(1)
+def rss():
+    with open("/proc/self/status") as f:
+        return next(int(x.split()[1]) * 1024 for x in f if x.startswith("VmRSS"))
+base, out = rss(), []
+for cell in json.loads(sys.argv[1]):  # smallest first: each peak is the process's peak so far
+    scenario, batch, perception = cell
+    env = CrowdEnv(make_scenario(scenario), "polar_vel", batch,
+                   perception="agents" if perception == "physics" else perception)
+    if perception == "physics":
+        env.observer.observe = lambda s: {}
+    env.reset(0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        env.step(torch.randn(batch, env.num_agents, 2, generator=g))
+    out.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base)
+    del env
+print(json.dumps(out))
+"""
+TABLE = [("circle12", 64, "agents"), ("circle12", 1024, "agents"), ("crossway50", 256, "rays"),
+         ("crowd1000", 16, "agents"), ("crowd1000", 1, "rays"), ("crowd1000", 4, "hybrid"),
+         ("crowd10000", 1, "physics"), ("crowd10000", 1, "agents"),
+         ("crowd10000", 4, "agents")]  # fmt: skip
+
+
+def measured(*cells) -> list[float]:
+    """Peak RSS over the RSS after imports, per cell, in one fresh process (give the cells in
+    increasing size: ru_maxrss is the peak so far)."""
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    argv = [sys.executable, "-c", PROBE, json.dumps(cells)]
+    out = subprocess.run(argv, capture_output=True, text=True, env=env, check=True, timeout=300)
+    return [float(x) for x in json.loads(out.stdout.splitlines()[-1])]
+
+
+def estimated(scenario: str, batch: int, perception: str) -> float:
+    from crowdexp.bench import _sim_need
+    from crowdexp.sim.scenarios import make_scenario
+
+    return _sim_need(batch, make_scenario(scenario), perception)
+
+
+def test_the_estimate_is_within_a_factor_of_two_of_the_peak():
+    cells = [("circle12", 64, "agents"), ("crowd10000", 1, "agents")]
+    for cell, peak in zip(cells, measured(*cells), strict=True):
+        ratio = estimated(*cell) / peak
+        assert 0.5 <= ratio <= 2.0, (cell, ratio, peak)
+
+
+def test_bench_of_ten_thousand_agents_is_not_refused():
+    from crowdexp.bench import BenchOptions
+    from crowdexp.command_options import parse_command
+
+    opts = parse_command(BenchOptions, ["scenarios=crowd10000", "perceptions=agents"], "bench")
+    # validate() passed: not refused (it was: "needs about 277.9 GB"); the default batches up
+    # to 256 environments of 10,000 agents need about 15 GB (measured at 4: 0.28 GB)
+    assert estimated("crowd10000", max(opts.batches), "agents") < 20e9
+
+
+if __name__ == "__main__":
+    print("| scenario | envs | perception | measured MB | estimated MB | ratio |")
+    print("|---|---|---|---|---|---|")
+    for cell in TABLE:  # one process per cell: each its own peak
+        m, e = measured(cell)[0], estimated(*cell)
+        print(
+            f"| {cell[0]} | {cell[1]} | {cell[2]} | {m / 1e6:.1f} | {e / 1e6:.1f} | {e / m:.2f} |"
+        )
