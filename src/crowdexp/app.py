@@ -238,8 +238,9 @@ def train_main(argv: list[str]) -> int:
     overrides = normalise(seeds_to_sweep(overrides, facts))  # Hydra composes what was checked
     if facts["multirun"] and not any(f in ("-m", "--multirun") for f in flags):
         flags.append("--multirun")
-    if not facts["help"]:
-        precheck(overrides, facts)
+    # every job is composed and validated (also for --cfg and --help: a bad value is one line);
+    # its directory is checked unless nothing will run
+    precheck(overrides, {**facts, "cfg": facts["cfg"] or facts["help"]})
     if facts["multirun"] and (facts["help"] or facts["cfg"]):
         return _each_job(flags, overrides, facts)  # Hydra takes --cfg/--help with one job only
     return _hydra(flags, overrides)
