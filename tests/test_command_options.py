@@ -99,7 +99,7 @@ def test_an_option_named_like_a_config_group():
     "args, words",
     [
         (["episodes=abc"], ["episodes='abc'", "allowed", "integer"]),
-        (["episodes=0"], ["episodes=0", "allowed", "[1, 1000000]"]),
+        (["episodes=0"], ["episodes=0", "allowed", "[1, 10000]"]),
         (["episodes=[1,2]"], ["episodes", "one value"]),
         (["episodes=1,,2"], ["episodes", "cannot be read", "allowed"]),
         (["trajectory=maybe"], ["trajectory", "true, false"]),

@@ -221,9 +221,9 @@ TRAIN = [
     _case(_train("scenario=random20", "scenario.half_size=0"), ["scenario.half_size"]),
     _case(_train("seeds=2", "n_jobs=0"), ["n_jobs"]),
     # sizes that cannot fit in memory: refused before allocating, with the estimate
-    _case(_train("ppo.num_envs=100000000"), ["GB", "ppo.num_envs"]),
-    _case(_train("scenario=crossway50", "ppo.num_envs=3000000"), ["GB", "ppo.num_envs"]),
-    _case(_train("max_steps=1000000", "ppo.num_envs=100000"), ["GB", "max_steps"]),
+    _case(_train("ppo.num_envs=100000000"), ["ppo.num_envs", "[1, 65536]"]),
+    _case(_train("scenario=crossway50", "ppo.num_envs=60000"), ["GB", "ppo.num_envs"]),
+    _case(_train("max_steps=100000", "ppo.num_envs=1000"), ["GB", "max_steps"]),
     # names that become paths, output roots
     _case(_train("scenario.name=../../../escape"), ["scenario.name"]),
     _case(_train("scenario.name=a/b"), ["scenario.name"]),
@@ -290,7 +290,7 @@ EVALUATE = [
     _case(("evaluate", "policy=orca", "episodes=abc"), ["episodes"]),
     _case(("evaluate", "policy=orca", "ppo.lr=nan"), ["ppo.lr"]),
     _case(("evaluate", "policy=orca", "scenario.n_agents=0"), ["scenario.n_agents"]),
-    _case(("evaluate", "policy=social_force", "ppo.num_envs=100000000"), ["GB"]),
+    _case(("evaluate", "policy=social_force", "ppo.num_envs=100000000"), ["ppo.num_envs"]),
     # damaged run directories
     *[
         _case(("evaluate", RUN), [w], d, allowed=False, id=f"evaluate, {i}")
@@ -360,7 +360,7 @@ BENCH = [
             "steps=1000",
         )
     ],
-    _case(("bench", "batches=100000000"), ["batches", "GB"]),
+    _case(("bench", "batches=100000000"), ["batches", "[1, 65536]"]),
     _case(("bench", "noequals"), ["noequals"]),
     pytest.param(
         ("bench", "device=cuda"),

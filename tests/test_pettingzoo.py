@@ -70,6 +70,23 @@ def test_observations_lie_in_their_spaces(perception):
         obs, *_ = env.step({a: rng.normal(size=2).astype(np.float32) for a in env.agents})
 
 
+@pytest.mark.parametrize("frame", ["absolute", "relative", "egocentric"])
+def test_bounded_entries_of_the_spaces_hold(frame):
+    """The heading (cos, sin) and, outside the absolute frame, a perceived neighbour's offset
+    (within the sight radius) are bounded in the space, and every observation lies in it."""
+    env = _small("hybrid", frame=frame, dynamics="cart_acc")
+    space = env.observation_space("agent_0")
+    at = 4 if frame == "absolute" else 2
+    assert (space["self"].high[at : at + 2] == 1).all() and np.isinf(space["self"].high[0])
+    bounded = frame != "absolute"
+    assert np.isfinite(space["neighbours"].high[:, :2]).all() == bounded
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(12):
+        assert all(space.contains(o) for o in obs.values())
+        obs, *_ = env.step({a: rng.normal(size=2).astype(np.float32) * 3 for a in env.agents})
+
+
 def test_rewards_match_batched_env():
     scenario = make_scenario("circle", n_agents=6, radius=3.0)
     cfg = "rays"

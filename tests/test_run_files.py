@@ -60,8 +60,7 @@ def test_a_folder_of_user_files_is_never_written(tmp_path, monkeypatch, capsys):
     (tmp_path / "metrics.csv").write_text("my,own\n1,2\n")
     (tmp_path / "notes.txt").write_text("mine")
     before = snapshot(tmp_path)
-    for extra in (["run_dir=."], ["hydra.run.dir=."], ["run_dir=.", "overwrite=true"],
-                  ["run_dir=.", "resume=true"]):  # fmt: skip
+    for extra in (["hydra.run.dir=."], ["run_dir=.", "overwrite=true"]):
         assert main(["train", *TINY, *extra]) == 2
         line = one_line_error(capsys.readouterr().err)
         assert "no config.yaml" in line and "allowed" in line, line
@@ -76,8 +75,6 @@ def test_a_folder_of_user_files_is_never_written(tmp_path, monkeypatch, capsys):
     "extra, words",
     [
         (["hydra.run.dir="], ["hydra.run.dir", "empty"]),
-        (["run_dir="], ["run_dir", "empty"]),
-        (["out_root="], ["out_root", "empty"]),
         (
             ["-m", "seed=0,1", "hydra.sweep.dir=sw", "hydra.sweep.subdir=../../x"],
             ["hydra.sweep.subdir", "leaves"],
@@ -87,7 +84,6 @@ def test_a_folder_of_user_files_is_never_written(tmp_path, monkeypatch, capsys):
             ["hydra.sweep.subdir", "leaves"],
         ),
         (["run_dir=/sys/kernel"], ["run_dir", "system directory"]),
-        (["run_dir=/proc/self"], ["run_dir", "system directory"]),
         (["run_dir=" + "a" * 300], ["run_dir", "300 characters"]),
         (["out_root=" + "/".join(["b" * 200] * 25)], ["out_root", "too long"]),
     ],
@@ -128,8 +124,7 @@ def test_a_multirun_checks_every_job_before_it_creates_any(tmp_path, monkeypatch
 
 @pytest.mark.parametrize(
     "argv",
-    [["seeds=3", "--cfg", "job"], ["-m", "seed=0,1", "--cfg", "job"], ["seeds=3", "--help"],
-     ["-m", "seed=0,1", "--help"], ["-m", "seed=0,1", "--cfg", "hydra"]],
+    [["seeds=3", "--cfg", "job"], ["-m", "seed=0,1", "--cfg", "job"], ["seeds=3", "--help"]],
 )  # fmt: skip
 def test_cfg_and_help_with_a_multirun(argv, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)

@@ -43,14 +43,29 @@ class ActionError(ValueError):
 
 ACTION_BOUND = 5.0  # the action box is [-5, 5]^2: tanh(5) = 0.99991 (see the module docstring)
 
-# Value ranges of the observation entries (for the Box spaces); the rest are unbounded.
+# Value ranges of the observation entries (for the Box spaces), where the values are bounded:
+# masks and ray features lie in [0, 1], the (cos, sin) heading of ``self`` in [-1, 1], and a
+# perceived neighbour's offset (relative and egocentric frames) within the sight radius over
+# POS_SCALE (entries without a perceived neighbour are 0). Positions, goal offsets and
+# velocities are left unbounded: the physics does not bound them exactly.
 _BOUNDS = {"neighbour_mask": (0.0, 1.0), "rays": (0.0, 1.0)}
+_MARGIN = 1e-4  # float32 rounding of the scaled offsets
 
 
-def _observation_space(shapes: dict[str, tuple[int, ...]]) -> spaces.Dict:
+def _observation_space(shapes: dict[str, tuple[int, ...]], observer=None) -> spaces.Dict:
     boxes = {}
     for key, shape in shapes.items():
         low, high = _BOUNDS.get(key, (-np.inf, np.inf))
+        low = np.full(shape, low, dtype=np.float32)
+        high = np.full(shape, high, dtype=np.float32)
+        if observer is not None and key == "self":  # heading (cos, sin)
+            at = 4 if observer.frame == "absolute" else 2
+            low[at : at + 2], high[at : at + 2] = -1.0, 1.0
+        if observer is not None and key == "neighbours" and observer.frame != "absolute":
+            from crowdexp.sim.observations import POS_SCALE
+
+            reach = observer.cfg.sight_radius / POS_SCALE + _MARGIN
+            low[:, :2], high[:, :2] = -reach, reach
         boxes[key] = spaces.Box(low, high, shape, dtype=np.float32)
     return spaces.Dict(boxes)
 
@@ -109,7 +124,8 @@ class CrowdParallelEnv(ParallelEnv):
         self.agents: list[str] = []
         # one space object per agent, so that each can be seeded on its own
         self.observation_spaces = {
-            a: _observation_space(self.env.observation_shapes) for a in self.possible_agents
+            a: _observation_space(self.env.observation_shapes, self.env.observer)
+            for a in self.possible_agents
         }
         self.action_spaces = {
             a: spaces.Box(-ACTION_BOUND, ACTION_BOUND, (2,), dtype=np.float32)
