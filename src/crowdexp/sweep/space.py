@@ -336,7 +336,52 @@ def build_space(space_args: dict[str, str] | list[str], run_overrides: list[str]
     out.fixed = {n: fixed[n] for n in params if n in fixed}
     out.searched = {n: p.distribution() for n, p in params.items()
                     if n not in fixed and n not in pinned}  # fmt: skip
+    check_points(out)
     return out, rest
+
+
+def check_points(space: Space) -> None:
+    """Before any trial runs: every choice of each searched categorical, both ends of each
+    searched range and each fixed value pass the rule of the key it sets (crowdexp.validation)
+    and its config's own checks (``model.activation``: the known activations), without
+    composing. One-line ConfigError naming the entry, the value and what is allowed; so
+    ``space.activation=[tanh,gelu]`` is refused at once, not found when every trial fails."""
+    from crowdexp.config import RunConfig
+    from crowdexp.validation import check_value
+
+    base = RunConfig()
+    for name, p in space.params.items():
+        if name in space.fixed:
+            values = [space.fixed[name]]
+        elif name in space.searched:
+            values = list(p.choices) if p.kind == "categorical" else [p.low, p.high]
+        else:
+            continue
+        for v in values:
+            key, _, text = p.override(v).partition("=")
+            try:
+                check_value(key, text, Any)
+                group, _, leaf = key.partition(".")
+                node = getattr(base, group, None)
+                leaves = {f.name for f in dataclasses.fields(node)} if node is not None else ()
+                if dataclasses.is_dataclass(node) and leaf in leaves:
+                    changed = dataclasses.replace(node, **{leaf: _plain_value(text)})
+                    if hasattr(changed, "validate"):
+                        changed.validate()
+            except ConfigError as e:
+                raise ConfigError(f"space.{name}: the value {v!r} is refused: {e}") from None
+
+
+def _plain_value(text: str) -> Any:
+    """The value of override text: an int, a float (``1e-05``), else YAML (lists, names)."""
+    import yaml
+
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return yaml.safe_load(text)
 
 
 def _apply(params: dict[str, Param], fixed: dict[str, Any], arg: str) -> None:
