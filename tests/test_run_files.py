@@ -357,3 +357,44 @@ def _tables_only(figures):
         return {}
 
     return make
+
+
+# ------------------------------------------------------------------------- optuna journal
+JOURNAL_DAMAGE = {
+    "empty": lambda b: b"",
+    "truncated": lambda b: b[: len(b) // 2],
+    "garbage": lambda b: b.replace(b"\n", b"\nzz garbage {\n", 1),
+    "types": lambda b: b + b'{"op_code": 0, "study_name": 5}\n',
+    "nan": lambda b: b + b'{"op_code": NaN, "worker_id": "x"}\n',
+    "unknown": lambda b: b + b'{"op_code": "x"}\n',
+}
+
+
+@pytest.fixture(scope="module")
+def journal(tmp_path_factory) -> Path:
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    sweep = tmp_path_factory.mktemp("sweep")
+    storage = JournalStorage(JournalFileBackend(str(sweep / "journal.log")))
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name="default/polar_vel-egocentric", storage=storage)
+    study.optimize(lambda t: t.suggest_float("lr", 1e-5, 1e-2), n_trials=3)
+    return sweep / "journal.log"
+
+
+@pytest.mark.parametrize("how", list(JOURNAL_DAMAGE))
+def test_a_damaged_journal_is_one_line_or_set_aside(how, journal, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "journal.log").write_bytes(JOURNAL_DAMAGE[how](journal.read_bytes()))
+    code = main(["sweep", "pairs=polar_vel:egocentric", "export_only=true", f"dir={sweep}"])
+    err = capsys.readouterr().err
+    assert code in (0, 2), err[-600:]
+    if code == 2:
+        assert "journal.log" in one_line_error(err)
+    else:  # a torn record is set aside with a note, the complete ones are kept
+        assert "Traceback" not in err and "unexpected" not in err, err[-600:]
+        assert how in ("empty", "truncated", "garbage", "nan"), (how, err[-300:])

@@ -87,6 +87,10 @@ class StudyOptions:
 
         check_rules(self)
         check_choice("backend", self.backend, BACKENDS)
+        if self.results:  # the tables' directory: a plain file there is not one
+            from crowdexp.validation import check_writable_dir
+
+            check_writable_dir("results", self.results)
 
 
 @dataclass(frozen=True)

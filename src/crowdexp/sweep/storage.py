@@ -70,9 +70,17 @@ def open_storage(storage: str, sweep_dir: Path):
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             # a torn last record (a worker killed mid-write) is set aside, never fatal
-            return JournalStorage(RepairingJournalFileBackend(str(path)))
+            backend = RepairingJournalFileBackend(str(path))
         except (OSError, ValueError) as e:
             raise ConfigError(f"cannot open journal storage {path}: {first_lines(e, 1)}") from None
+        try:  # replaying the records: one that is JSON but not an Optuna record is damage
+            return JournalStorage(backend)
+        except (AssertionError, KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+            raise ConfigError(
+                f"{path} is damaged: a record cannot be replayed ({type(e).__name__}: "
+                f"{first_lines(e, 1)}); allowed: a journal written by crowdexp sweep (remove the "
+                "damaged line, or start another sweep with dir=...)"
+            ) from None
     storage = storage_url(storage)
     kwargs: dict = {}
     if storage.startswith("postgresql"):
