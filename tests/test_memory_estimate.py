@@ -78,6 +78,34 @@ def test_bench_of_ten_thousand_agents_is_not_refused():
     assert estimated("crowd10000", max(opts.batches), "agents") < 20e9
 
 
+TRAIN_PROBE = r"""
+import json, resource, sys, tempfile
+from crowdexp.compose import compose_run
+import crowdexp.train as T
+def rss():
+    with open("/proc/self/status") as f:
+        return next(int(x.split()[1]) * 1024 for x in f if x.startswith("VmRSS"))
+cfg = compose_run([*sys.argv[1:], f"run_dir={tempfile.mkdtemp()}/run", "progress=false"])
+T.finish = lambda *a, **k: {}  # training only, no final evaluation
+base = rss()
+T.train(cfg)
+print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base))
+"""
+TRAIN_TABLE = [
+    ["scenario=circle12", "ppo.iterations=2", "ppo.num_envs=8"],
+    ["scenario=crowd1000", "ppo.iterations=1", "max_steps=20"],
+    ["scenario=crowd10000", "ppo.iterations=1", "max_steps=10", "ppo.epochs=1"],
+]
+
+
+def measured_training(overrides: list[str]) -> float:
+    src = str(Path(__file__).resolve().parents[1] / "src")
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    argv = [sys.executable, "-c", TRAIN_PROBE, *overrides]
+    out = subprocess.run(argv, capture_output=True, text=True, env=env, check=True, timeout=900)
+    return float(out.stdout.splitlines()[-1])
+
+
 if __name__ == "__main__":
     print("| scenario | envs | perception | measured MB | estimated MB | ratio |")
     print("|---|---|---|---|---|---|")
@@ -86,3 +114,10 @@ if __name__ == "__main__":
         print(
             f"| {cell[0]} | {cell[1]} | {cell[2]} | {m / 1e6:.1f} | {e / 1e6:.1f} | {e / m:.2f} |"
         )
+    from crowdexp.compose import compose_run
+    from crowdexp.validation import estimate_bytes
+
+    print("\n| training | measured MB | estimated MB | ratio |\n|---|---|---|---|")
+    for overrides in TRAIN_TABLE:
+        m, e = measured_training(overrides), sum(estimate_bytes(compose_run(overrides)).values())
+        print(f"| {' '.join(overrides)} | {m / 1e6:.1f} | {e / 1e6:.1f} | {e / m:.2f} |")

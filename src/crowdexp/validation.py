@@ -395,7 +395,9 @@ def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int =
 
 
 def estimate_bytes(cfg) -> dict[str, float]:
-    """Rough peak bytes of a training run, per part: ``sim``, ``rollout``, ``update``."""
+    """Peak bytes of a training run, per part: ``sim``, ``rollout``, ``values``, ``update``;
+    within a factor of two of the measured peak RSS of training circle12 (8 environments),
+    crowd1000 and crowd10000 (tests/test_memory_estimate.py)."""
     s, p, m, ppo = cfg.scenario, cfg.perception, cfg.model, cfg.ppo
     pillars = getattr(s, "pillars", 0)
     k = getattr(p, "k_neighbours", 0)
@@ -411,6 +413,9 @@ def estimate_bytes(cfg) -> dict[str, float]:
             ppo.num_envs, s.n_agents, pillars, k, rays, ray_agents=p.kind == "rays"
         ),  # fmt: skip
         "rollout": samples * (obs + 16) * 4.0 * 2,  # the buffer and its flattened live copy
+        # the values of every visited observation in one pass (crowdexp.rl.ppo.collect_rollout):
+        # [samples, K + 1, width], two layers live at a time
+        "values": samples * (k + 1) * width * 4.0 * 2,
         # activations, kept for backward: [minibatch, K + 1, width] per layer
         "update": minibatch * (k + 1) * width * depth * 4.0 * 3,
     }
@@ -420,6 +425,8 @@ _KEYS_OF_PART = {
     "sim": "ppo.num_envs={num_envs}, scenario.n_agents={n}, scenario.pillars={pillars}",
     "rollout": "max_steps={max_steps}, ppo.num_envs={num_envs}, scenario.n_agents={n}, "
     "perception.k_neighbours={k}",
+    "values": "max_steps={max_steps}, ppo.num_envs={num_envs}, scenario.n_agents={n}, "
+    "perception.k_neighbours={k}, model widths up to {w}",
     "update": "ppo.minibatch_size={mb}, perception.k_neighbours={k}, model widths up to {w}",
 }
 
