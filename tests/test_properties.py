@@ -181,7 +181,8 @@ def check(code: int, err: str, key: str, value: str) -> None:
     assert "Traceback" not in err and "(a bug" not in err, (key, value, err[-500:])
     if code == 2:
         assert len(lines) == 1 and lines[0].startswith("error:"), (key, value, err[-500:])
-        assert key.split(".")[-1] in lines[0], (key, value, lines[0])
+        named = key.split(".")[-1] in lines[0] or (value and value[:30] in lines[0])
+        assert named, (key, value, lines[0])  # the key, or for a positional path the path
 
 
 def invoke(capsys, argv: list[str]) -> tuple[int, str, str]:
@@ -294,3 +295,33 @@ def test_the_schema_walk_finds_every_option():
     assert {"ppo.lr", "reward.e_w", "perception.n_rays", "scenario.half_size", "seed",
             "threads"} <= keys  # fmt: skip
     assert len(RUN_KEYS) >= 40 and len(COMMAND_KEYS) >= 30, (len(RUN_KEYS), len(COMMAND_KEYS))
+
+
+COMMAND_PATHS = [  # (command line before the path, the path option)
+    (["bench", "quick=true"], "out"), (["figures"], "out"), (["figures"], "tables"),
+    (["figures"], "roots"), (["analyze", "reward-model", "--no-figures"], "out_dir"),
+    (["analyze", "study"], "results"), (["analyze", "study"], "out"), (["validate", "fd"], "out"),
+    (["show", "scenario=circle6"], "out"), (["sweep", "trials=1"], "dir"),
+    (["sweep", "trials=1"], "storage"), (["run", "experiment=study_small", "dry_run=true"],
+    "results"), (["run", "experiment=study_small", "dry_run=true"], "out_root"),
+    (["evaluate", "episodes=1"], "run_dir"), (["render"], "run_dirs"),
+]  # fmt: skip
+
+
+@settings(SETTINGS, max_examples=15)
+@given(data=st.data())
+def test_every_command_refuses_hostile_paths(data, capsys):
+    prefix, key = data.draw(st.sampled_from(COMMAND_PATHS), label="option")
+    with sandbox() as root:
+        paths = [p for p in _hostile_paths(root) if p not in ("", "/dev/null")]
+        if key in ("out", "storage", "run_dir", "run_dirs") or prefix[0] == "show":
+            paths.remove(str(root / "a_file"))  # a file is what these name (or a clear error)
+        if prefix[:2] == ["analyze", "study"] and key == "out":
+            paths.remove(str(root / "a_file" / "below"))  # results= (absent here) is named first
+        value = data.draw(st.sampled_from(paths), label="path")
+        before = files(root)
+        arg = f"{key}=[{value}]" if key in ("roots", "run_dirs") else f"{key}={value}"
+        code, _, err = invoke(capsys, [*prefix, arg])
+        check(code, err, key, value)
+        assert code == 2, (prefix, key, value, "accepted a hostile path")
+        assert files(root) == before

@@ -93,7 +93,38 @@ def parse_command(schema: type[T], args: list[str], command: str,
         elif args and is_bare(args[0]):
             named.append(f"{name}={_quote(args.pop(0))}")
     checked = [_check(a, schema, hints, command) for a in args]
-    return parse_options(schema, named + checked, command)
+    return parse_options(schema, named + checked, command)  # paths: check_paths, there
+
+
+# options that name files or directories: each value is checked as a path
+# (crowdexp.validation.check_path: not too long, not under /proc, /sys or /dev, no symlink loop)
+# before the command's validate() touches the file system; URLs and empty values (defaults) pass
+PATH_OPTIONS = ("out", "out_dir", "tables", "results", "dir", "storage", "roots", "run_dir",
+                "run_dirs", "out_root", "hparams")  # fmt: skip
+
+
+def check_paths(args: list[str], names: set[str]) -> None:
+    """Every value of a :data:`PATH_OPTIONS` option among ``args`` (``key=value`` text) is a
+    path the file system can hold (called by :func:`crowdexp.compose.parse_options`)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    from crowdexp.validation import check_path
+
+    for arg in args:
+        key = arg.split("=", 1)[0].lstrip("+~")
+        if key not in PATH_OPTIONS or key not in names or "=" not in arg:
+            continue
+        try:
+            value = OverridesParser.create().parse_override(arg).value()
+        except HydraException:
+            continue  # parse_options names the grammar error
+        items = value if isinstance(value, list) else [value]
+        for item in items:
+            text = "" if item is None else str(item)
+            if "://" in text or (not text and not isinstance(value, list)):
+                continue
+            check_path(key, text)
 
 
 def _check(arg: str, schema: type, hints: dict, command: str) -> str:

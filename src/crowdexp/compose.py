@@ -328,6 +328,9 @@ def parse_options(schema: type[T], args: list[str], command: str,
         )
     overrides = named + args
     parsed = _parse(overrides)
+    from crowdexp.command_options import check_paths
+
+    check_paths(overrides, {f.name for f in dataclasses.fields(schema)})  # before validate()
     cfg = OmegaConf.structured(schema)
     check_keys(parsed, cfg)
     try:  # Hydra's own application of value overrides (+, ~, ++): options have no groups
