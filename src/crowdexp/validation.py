@@ -414,10 +414,10 @@ def estimate_bytes(cfg) -> dict[str, float]:
         ),  # fmt: skip
         "rollout": samples * (obs + 16) * 4.0 * 2,  # the buffer and its flattened live copy
         # the values of every visited observation in one pass (crowdexp.rl.ppo.collect_rollout):
-        # [samples, K + 1, width], two layers live at a time
-        "values": samples * (k + 1) * width * 4.0 * 2,
+        # [samples, K + 1, width] (the factors 1.5 and 1.25 are fitted to the measured peaks)
+        "values": samples * (k + 1) * width * 4.0 * 1.5,
         # activations, kept for backward: [minibatch, K + 1, width] per layer
-        "update": minibatch * (k + 1) * width * depth * 4.0 * 3,
+        "update": minibatch * (k + 1) * width * depth * 4.0 * 1.25,
     }
 
 
