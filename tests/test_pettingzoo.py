@@ -13,7 +13,7 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 
 from crowdexp.errors import ConfigError
 from crowdexp.pettingzoo import crowd_v0
-from crowdexp.pettingzoo.env import ACTION_BOUND, CrowdParallelEnv
+from crowdexp.pettingzoo.env import ACTION_BOUND, ActionError, CrowdParallelEnv
 from crowdexp.sim.dynamics import make_dynamics
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.observations import perception_names
@@ -70,6 +70,23 @@ def test_observations_lie_in_their_spaces(perception):
         obs, *_ = env.step({a: rng.normal(size=2).astype(np.float32) for a in env.agents})
 
 
+@pytest.mark.parametrize("frame", ["absolute", "relative", "egocentric"])
+def test_bounded_entries_of_the_spaces_hold(frame):
+    """The heading (cos, sin) and, outside the absolute frame, a perceived neighbour's offset
+    (within the sight radius) are bounded in the space, and every observation lies in it."""
+    env = _small("hybrid", frame=frame, dynamics="cart_acc")
+    space = env.observation_space("agent_0")
+    at = 4 if frame == "absolute" else 2
+    assert (space["self"].high[at : at + 2] == 1).all() and np.isinf(space["self"].high[0])
+    bounded = frame != "absolute"
+    assert np.isfinite(space["neighbours"].high[:, :2]).all() == bounded
+    obs, _ = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    for _ in range(12):
+        assert all(space.contains(o) for o in obs.values())
+        obs, *_ = env.step({a: rng.normal(size=2).astype(np.float32) * 3 for a in env.agents})
+
+
 def test_rewards_match_batched_env():
     scenario = make_scenario("circle", n_agents=6, radius=3.0)
     cfg = "rays"
@@ -116,8 +133,11 @@ def test_agents_leave_once_done_and_the_rest_are_truncated():
     assert term == {"agent_0": True, "agent_1": False}
     assert rew["agent_0"] > 9.0  # the goal reward c_g = 10 (minus small penalties)
     assert env.agents == ["agent_1"]
+    with pytest.raises(ActionError, match="'agent_0' is done"):
+        env.step(go)  # actions must cover exactly the live agents
+    go = {"agent_1": go["agent_1"]}
     for _ in range(2):
-        obs, _, term, trunc, _ = env.step(go)  # agent_0's action is ignored
+        obs, _, term, trunc, _ = env.step(go)
         assert set(obs) == {"agent_1"} and not trunc["agent_1"]
     obs, _, term, trunc, _ = env.step(go)  # decision 5 = max_steps
     assert term == {"agent_1": False} and trunc == {"agent_1": True}
@@ -127,11 +147,28 @@ def test_agents_leave_once_done_and_the_rest_are_truncated():
     assert env.agents == env.possible_agents
 
 
-def test_unknown_agent_id_raises():
+def test_bad_actions_raise_action_error_naming_the_agent():
     env = _small()
     env.reset(seed=0)
-    with pytest.raises(KeyError):
-        env.step({"agent_99": np.zeros(2, np.float32)})
+    ok = {a: np.zeros(2, np.float32) for a in env.agents}
+    bad = [
+        ({**ok, "agent_99": np.zeros(2, np.float32)}, "unknown agent 'agent_99'"),
+        ({k: v for k, v in ok.items() if k != "agent_2"}, "no action for 'agent_2'"),
+        ({**ok, "agent_1": np.zeros(3, np.float32)}, r"'agent_1' has shape \(3,\)"),
+        ({**ok, "agent_1": np.zeros((1, 2), np.float32)}, r"'agent_1' has shape \(1, 2\)"),
+        ({**ok, "agent_0": np.array([np.nan, 0.0])}, "'agent_0' is not finite"),
+        ({**ok, "agent_0": np.array([np.inf, 0.0])}, "'agent_0' is not finite"),
+        ({**ok, "agent_0": "go"}, "'agent_0' is not numeric"),
+        ([np.zeros(2)] * 4, "must be a dict"),
+    ]
+    for actions, words in bad:
+        with pytest.raises(ActionError, match=words):
+            env.step(actions)
+    assert env.env.state.t == 0  # nothing was stepped
+    env.step(ok)
+    for steps in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="max_steps"):
+            CrowdParallelEnv("circle6", max_steps=steps)
 
 
 def test_spaces_and_state():

@@ -96,57 +96,62 @@ def Float(**kw) -> Rule:  # noqa: N802
 
 
 SEED_MAX = 2**31 - 1
+# Upper bounds: counts and sizes any machine can meet (memory beyond them: check_memory).
+# Reward scales stay <= 1e6 and v_0 <= 10 m/s so that every term stays finite in float32:
+# |v - v_0|^c_e <= 12^10 = 6.2e10, times 1e6, summed over 10^5 decisions, is < 1e22 << 3.4e38.
+SCALE_MAX = 1e6
+COUNT_MAX = 1_000_000
 RULES: dict[str, Rule] = {
     # run
     "seed": Int(ge=0, le=SEED_MAX),
     "seeds": Int(ge=1, le=10_000),
     "n_jobs": Int(ge=1, le=4096, also=(-1,)),
-    "threads": Int(ge=1, le=1024),
-    "max_steps": Int(ge=1, le=1_000_000),
-    "checkpoint_every": Int(ge=1),
-    "eval_episodes": Int(ge=0, le=1_000_000),
-    "log_every": Int(ge=1),
-    # scenario (upper sizes: see estimate_bytes and check_scenario_fits)
-    "scenario.n_agents": Int(ge=1),
-    "scenario.radius": Float(gt=0),
-    "scenario.noise": Float(ge=0),
-    "scenario.pillars": Int(ge=0),
-    "scenario.half_size": Float(gt=0),
+    "threads": Int(ge=1, le=256),  # and at most this machine's cores (crowdexp.train)
+    "max_steps": Int(ge=1, le=100_000),
+    "checkpoint_every": Int(ge=1, le=COUNT_MAX),
+    "eval_episodes": Int(ge=0, le=10_000),
+    "log_every": Int(ge=1, le=COUNT_MAX),
+    # scenario (sizes beyond these bounds: see estimate_bytes and check_scenario_fits)
+    "scenario.n_agents": Int(ge=1, le=COUNT_MAX),
+    "scenario.radius": Float(gt=0, le=1000),
+    "scenario.noise": Float(ge=0, le=1000),
+    "scenario.pillars": Int(ge=0, le=100_000),
+    "scenario.half_size": Float(gt=0, le=1000),
     "scenario.world_half": Float(gt=0, le=1000),
     # perception
-    "perception.k_neighbours": Int(ge=1),
-    "perception.sight_radius": Float(gt=0),
-    "perception.n_rays": Int(ge=1),
+    "perception.k_neighbours": Int(ge=1, le=1000),
+    "perception.sight_radius": Float(gt=0, le=10_000),
+    "perception.n_rays": Int(ge=1, le=4096),
     "perception.half_angle": Float(gt=0, le=180),
-    "perception.max_dist": Float(gt=0),
-    "perception.stack": Int(ge=1),
-    # reward (SPEC section 6); |v - v_0|^c_e stays finite for c_e <= 10
-    "reward.c_g": Float(ge=0),
-    "reward.c_p": Float(ge=0),
-    "reward.c_v": Float(ge=0),
+    "perception.max_dist": Float(gt=0, le=10_000),
+    "perception.stack": Int(ge=1, le=64),
+    # reward (SPEC section 6): scales bounded so every term stays finite (above)
+    "reward.c_g": Float(ge=0, le=SCALE_MAX),
+    "reward.c_p": Float(ge=0, le=SCALE_MAX),
+    "reward.c_v": Float(ge=0, le=SCALE_MAX),
     "reward.c_e": Float(gt=0, le=10),
-    "reward.c_c": Float(ge=0),
-    "reward.c_t": Float(ge=0),
-    "reward.v_0": Float(ge=0),
-    "reward.e_s": Float(ge=0),
-    "reward.e_w": Float(ge=0),
+    "reward.c_c": Float(ge=0, le=SCALE_MAX),
+    "reward.c_t": Float(ge=0, le=SCALE_MAX),
+    "reward.v_0": Float(ge=0, le=10),
+    "reward.e_s": Float(ge=0, le=SCALE_MAX),
+    "reward.e_w": Float(ge=0, le=SCALE_MAX),
     # model
     "model.log_std_init": Float(ge=-20, le=5),
     # ppo
     "ppo.lr": Float(gt=0, le=1),
     "ppo.gamma": Float(gt=0, le=1),
     "ppo.gae_lambda": Float(ge=0, le=1),
-    "ppo.clip_coef": Float(gt=0),
+    "ppo.clip_coef": Float(gt=0, le=10),
     "ppo.target_kl": Float(gt=0, inf_ok=True),  # .inf disables the early stop
-    "ppo.ent_coef": Float(ge=0),
+    "ppo.ent_coef": Float(ge=0, le=SCALE_MAX),
     "ppo.ent_decay": Float(gt=0, le=1),
-    "ppo.ent_decay_every": Int(ge=1),
-    "ppo.vf_coef": Float(ge=0),
+    "ppo.ent_decay_every": Int(ge=1, le=COUNT_MAX),
+    "ppo.vf_coef": Float(ge=0, le=SCALE_MAX),
     "ppo.max_grad_norm": Float(gt=0, inf_ok=True),  # inf: no clipping
     "ppo.epochs": Int(ge=1, le=10_000),
-    "ppo.minibatch_size": Int(ge=1),
-    "ppo.iterations": Int(ge=1),
-    "ppo.num_envs": Int(ge=1),
+    "ppo.minibatch_size": Int(ge=1, le=100_000_000),
+    "ppo.iterations": Int(ge=1, le=COUNT_MAX),
+    "ppo.num_envs": Int(ge=1, le=65_536),
 }
 LAYER_KEYS = ("proprio_layers", "neighbour_layers", "common_layers", "ray_layers")
 MAX_WIDTH = 65_536
@@ -190,6 +195,8 @@ def check_value(key: str, text: str, field_type: Any) -> None:
             return
         allowed = rule.allowed() if (rule := RULES.get(key)) else "a value"
         raise ConfigError(f"{key}={text!r}: a value is required here; allowed: {allowed}")
+    if key in ("run_dir", "out_root"):
+        check_path(key, text.strip().strip("'\""))
     rule = RULES.get(key)
     if rule is not None:
         parse_number(key, text, rule)
@@ -235,7 +242,7 @@ def check_writable_dir(key: str, path: str | Path) -> Path:
 
     Nothing is created: the nearest existing ancestor must be a writable directory.
     """
-    p = Path(path)
+    p = check_path(key, path)
     if p.exists() and not p.is_dir():
         raise ConfigError(f"{key}={str(path)!r} is not a directory; allowed: a directory path")
     probe = p
@@ -250,6 +257,45 @@ def check_writable_dir(key: str, path: str | Path) -> Path:
     if not os.access(probe, os.W_OK | os.X_OK):
         raise ConfigError(f"{key}={str(path)!r}: {probe} is not writable; allowed: a writable path")
     return p
+
+
+NAME_MAX, PATH_MAX = 255, 4000  # bytes of one path component and of a whole path (Linux)
+SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
+
+
+def check_path(key: str, path: str | Path) -> Path:
+    """A path the file system can hold: not empty, components of at most 255 bytes, at most
+    4000 bytes in all, no NUL, not under /proc, /sys or /dev, no symlink loop."""
+    text = str(path)
+    allowed = "a path of names up to 255 bytes, not under /proc, /sys or /dev"
+    if not text.strip():
+        raise ConfigError(f"{key}={text!r} is empty; allowed: {allowed}")
+    if "\0" in text or len(text.encode(errors="replace")) > PATH_MAX:
+        raise ConfigError(f"{key}={text[:60]!r}... is too long or not a path; allowed: {allowed}")
+    long = [c for c in Path(text).parts if len(c.encode(errors="replace")) > NAME_MAX]
+    if long:
+        raise ConfigError(
+            f"{key}={text[:60]!r}: the name {long[0][:20]!r}... has {len(long[0])} characters; "
+            f"allowed: {allowed}"
+        )
+    p = Path(text).expanduser()
+    try:
+        resolved = p.resolve(strict=False)
+    except (OSError, RuntimeError) as e:  # a symlink loop
+        raise ConfigError(f"{key}={text!r} cannot be resolved ({e}); allowed: {allowed}") from None
+    if any(resolved == Path(r) or Path(r) in resolved.parents for r in SYSTEM_ROOTS):
+        raise ConfigError(f"{key}={text!r} is a system directory; allowed: {allowed}")
+    return p
+
+
+def check_under(key: str, root: Path, path: Path) -> Path:
+    """``path`` resolved must lie inside ``root`` resolved (``..`` and symlinks followed)."""
+    if not inside(root, path):
+        raise ConfigError(
+            f"{key}={str(path)!r} leaves {str(root)!r}; allowed: a path inside {str(root)!r} "
+            "(no '..' out of it, no symlink out of it)"
+        )
+    return path
 
 
 def inside(root: Path, path: Path) -> bool:
@@ -312,36 +358,66 @@ def check_scenario_fits(cfg) -> None:
 GB = 1e9
 
 
-def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
-              segments: int = 40) -> float:  # fmt: skip
-    """Rough peak bytes of one simulator step and reset (float32 with temporaries).
+# Calibrated on peak RSS over the RSS after imports (one CPU thread, 5 steps after a reset;
+# tests/test_memory_estimate.py): a fixed first-use cost, a cost per agent, and per pair or
+# per neighbour where the dense [B, N, N + P] searches or the cell lists run.
+SIM_OVERHEAD = 32e6  # allocator pools and first-use buffers of torch (measured 29-38 MB)
+AGENT_BYTES = 2_000  # state, physics through cell lists, rewards (measured 1.75-1.85 kB)
+PAIR_BYTES = 64  # per agent pair of a dense search (16 float32 temporaries)
+KNN_GRID_BYTES = 400  # per agent and neighbour through cell lists (measured ~3.8 kB at K = 10)
+RAY_BYTES = 100  # per agent and ray
+RAY_PAIR_BYTES = 60  # per agent and disc (or wall) a ray fan is tested against
 
-    Pairwise agent-agent/pillar terms ``[B, N, N + P]`` (about 16 live temporaries), rays
-    ``[B, N, R, S + P + N]`` (about 8), layout sampling ``[B, N + P, N + P]`` (about 4).
+
+def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
+              segments: int = 4, ray_agents: bool = True) -> float:  # fmt: skip
+    """Peak bytes of a simulator reset and step (float32, temporaries included), within a
+    factor of two of the measured peak from 12 to 10,000 agents (tests/test_memory_estimate).
+
+    Dense searches (``[B, N, N + P]``) run below :data:`crowdexp.sim.spatial.PAIRS_GRID_MIN`
+    (contacts, layouts) and :data:`~crowdexp.sim.spatial.KNN_GRID_MIN` agents (K nearest);
+    above them cell lists cost per agent (and per neighbour). ``rays``: rays per agent (one
+    decision), cast at the agents' discs (``ray_agents``, perception ``rays``) or at pillars and
+    walls only (``hybrid``).
     """
-    n, p = agents, pillars
-    pair = batch * n * (n + p + k) * 4 * 16
-    ray = batch * n * rays * (segments + p + n) * 4 * 8
-    layout = batch * (n + p) ** 2 * 4 * 4
-    return float(pair + ray + layout)
+    from crowdexp.sim.spatial import KNN_GRID_MIN, PAIRS_GRID_MIN
+
+    a, m = batch * agents, agents + pillars
+    total = SIM_OVERHEAD + a * AGENT_BYTES
+    if agents < PAIRS_GRID_MIN:
+        total += a * m * PAIR_BYTES + batch * m * m * 16  # contacts, layout sampling
+    if k:
+        total += a * m * PAIR_BYTES if agents < KNN_GRID_MIN else a * k * KNN_GRID_BYTES
+    if rays:
+        discs = m if ray_agents else pillars
+        total += a * rays * RAY_BYTES + a * (discs + segments) * RAY_PAIR_BYTES
+    return float(total)
 
 
 def estimate_bytes(cfg) -> dict[str, float]:
-    """Rough peak bytes of a training run, per part: ``sim``, ``rollout``, ``update``."""
+    """Peak bytes of a training run, per part: ``sim``, ``rollout``, ``values``, ``update``;
+    within a factor of two of the measured peak RSS of training circle12 (8 environments),
+    crowd1000 and crowd10000 (tests/test_memory_estimate.py)."""
     s, p, m, ppo = cfg.scenario, cfg.perception, cfg.model, cfg.ppo
     pillars = getattr(s, "pillars", 0)
     k = getattr(p, "k_neighbours", 0)
-    r = getattr(p, "n_rays", 0) * getattr(p, "stack", 1)
+    rays = getattr(p, "n_rays", 0)
+    r = rays * getattr(p, "stack", 1)
     obs = 8 + 5 * k + r  # floats per agent and step: self, neighbours (+ mask), rays
     samples = cfg.max_steps * ppo.num_envs * s.n_agents
     width = max(max(getattr(m, name)) for name in LAYER_KEYS)
     depth = sum(len(getattr(m, name)) for name in LAYER_KEYS)
     minibatch = min(ppo.minibatch_size, samples)
     return {
-        "sim": sim_bytes(ppo.num_envs, s.n_agents, pillars, k, r),
+        "sim": sim_bytes(
+            ppo.num_envs, s.n_agents, pillars, k, rays, ray_agents=p.kind == "rays"
+        ),  # fmt: skip
         "rollout": samples * (obs + 16) * 4.0 * 2,  # the buffer and its flattened live copy
+        # the values of every visited observation in one pass (crowdexp.rl.ppo.collect_rollout):
+        # [samples, K + 1, width] (the factors 1.5 and 1.25 are fitted to the measured peaks)
+        "values": samples * (k + 1) * width * 4.0 * 1.5,
         # activations, kept for backward: [minibatch, K + 1, width] per layer
-        "update": minibatch * (k + 1) * width * depth * 4.0 * 3,
+        "update": minibatch * (k + 1) * width * depth * 4.0 * 1.25,
     }
 
 
@@ -349,6 +425,8 @@ _KEYS_OF_PART = {
     "sim": "ppo.num_envs={num_envs}, scenario.n_agents={n}, scenario.pillars={pillars}",
     "rollout": "max_steps={max_steps}, ppo.num_envs={num_envs}, scenario.n_agents={n}, "
     "perception.k_neighbours={k}",
+    "values": "max_steps={max_steps}, ppo.num_envs={num_envs}, scenario.n_agents={n}, "
+    "perception.k_neighbours={k}, model widths up to {w}",
     "update": "ppo.minibatch_size={mb}, perception.k_neighbours={k}, model widths up to {w}",
 }
 
