@@ -31,7 +31,14 @@ TRAIN_TINY = ["ppo.iterations=1", "ppo.epochs=1", "ppo.minibatch_size=512", "max
 TINY = {  # per command (and sub-command): the budget appended to the README's line
     "train": TRAIN_TINY,
     "evaluate": ["episodes=1", "max_steps=10"],
-    "validate": ["densities=[1]", "widths=[1.0]", "n_agents=10"],
+    "validate": [
+        "densities=[1]",
+        "seeds=1",
+        "warmup=1",
+        "measure=2",
+        "widths=[1.0]",
+        "n_agents=10",
+    ],
     "bench": [
         "quick=true",
         "scenarios=[circle12]",

@@ -1,4 +1,5 @@
-"""Pedestrian-science validation: Weidmann, PedPy measures, RiMEA 1, Juelich, bottleneck, CLI."""
+"""Pedestrian-science validation: Weidmann, PedPy measures, the closed ring and the fd pass rule,
+RiMEA 1, Juelich, bottleneck, CLI."""
 
 import json
 import math
@@ -12,13 +13,25 @@ from crowdexp.analysis.pedestrian import (
     bottleneck_flow,
     crossing_time,
     density_speed,
+    ring_measures,
+    stationarity,
     weidmann_speed,
 )
-from crowdexp.analysis.validation import bottleneck, bottleneck_fit, fd_rmse, juelich, rimea1
+from crowdexp.analysis.validation import (
+    FD_PASS_RMSE,
+    bottleneck,
+    bottleneck_fit,
+    fd_rmse,
+    fd_summary,
+    juelich,
+    rimea1,
+    ring_episode,
+    ring_geometry,
+)
 from crowdexp.cli import main
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.validation_scenarios import Bottleneck, FlowCorridor, walker_corridor
-from crowdexp.sim.world import DT, RADIUS
+from crowdexp.sim.validation_scenarios import Bottleneck, Ring, ring_goals, walker_corridor
+from crowdexp.sim.world import DT
 
 TINY = ["ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=12",
         "eval_episodes=1", "scenario=circle6", "ppo.num_envs=1", "progress=false"]  # fmt: skip
@@ -34,16 +47,87 @@ def test_weidmann_hand_worked():
 
 
 @pytest.mark.parametrize("rho", [0.5, 1.0, 2.0, 4.0])
-def test_flow_corridor_is_filled_at_the_set_density(rho):
-    sc = FlowCorridor(rho)
-    lay = sc.sample(1, torch.Generator().manual_seed(0))
-    start = lay.start[0]
-    gaps = torch.cdist(start, start) + torch.eye(sc.n_agents) * 9
-    assert gaps.min() >= 2 * RADIUS  # nobody overlaps
-    assert (start[:, 1].abs() <= sc.width / 2 - RADIUS).all()  # inside the corridor
-    traj = {"pos": start[None].numpy(), "done": np.zeros((1, sc.n_agents), bool)}
-    dens, _, frames = density_speed(traj, [(-2, -1.5), (2, -1.5), (2, 1.5), (-2, 1.5)], (0, 0))
-    assert frames == 1 and dens == pytest.approx(rho, rel=0.1)  # PedPy classic density
+def test_ring_starts_at_the_set_density(rho):
+    ring = Ring(rho)
+    assert ring.n_agents == round(rho * ring.area)
+    lay = ring.sample(2, torch.Generator().manual_seed(0))
+    start = lay.start
+    gaps = torch.cdist(start, start) + torch.eye(ring.n_agents) * 9
+    assert gaps.min() >= Ring.CLEAR - 1e-5  # nobody overlaps
+    r = start.norm(dim=-1)
+    assert (r >= ring.lo - 1e-5).all() and (r <= ring.hi + 1e-5).all()  # inside the walls
+    assert not torch.equal(start[0], start[1])  # random
+    # PedPy classic density of the whole measurement sector, one frame
+    pieces, outer, inner = ring_geometry(ring)
+    traj = {"pos": start[:1].numpy(), "done": np.zeros((1, ring.n_agents), bool)}
+
+    def quad_area(p):  # half the cross product of the diagonals
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = p
+        return 0.5 * abs((x2 - x0) * (y3 - y1) - (y2 - y0) * (x3 - x1))
+
+    area = sum(quad_area(p) for p in pieces)
+    assert area == pytest.approx(ring.area / 6, rel=1e-4)  # 60 of 360 degrees
+    dens = [density_speed(traj, p, (0, 0))[0] for p in pieces]
+    assert np.mean(dens) == pytest.approx(rho, rel=0.2)
+
+
+def test_ring_goals_by_hand():
+    # at (5, 0): tangent (0, 1), turned inwards by asin((1.33 / 12) / 10) = 0.0110835 rad
+    goal = ring_goals(torch.tensor([[5.0, 0.0]]), 3.0)[0]
+    turn = math.asin(1.33 / 12 / 10)
+    assert goal.tolist() == pytest.approx([5 - 3 * math.sin(turn), 3 * math.cos(turn)], abs=1e-5)
+
+
+def test_ring_keeps_everyone_and_the_density():
+    ring = Ring(2.0)
+    traj = ring_episode("cfsm", ring, 36, seed=1)  # 3 s
+    pos = traj["pos"]
+    assert pos.shape == (37, ring.n_agents, 2) and not traj["done"].any()
+    r = np.linalg.norm(pos, axis=-1)
+    assert (r > ring.inner + 0.15).all() and (r < ring.outer - 0.15).all()
+    # everyone walks counter-clockwise: the angle grows
+    ang = np.unwrap(np.arctan2(pos[..., 1], pos[..., 0]), axis=0)
+    assert (ang[-1] - ang[0] > 0).all()
+    pieces, outer, inner = ring_geometry(ring)
+    m = ring_measures(traj, pieces, outer, inner, (1.0, 2.5))
+    assert m["density"] == pytest.approx(2.0, rel=0.2)
+    assert m["voronoi_density"] == pytest.approx(2.0, rel=0.2)
+    assert 0 < m["speed"] <= 1.34 and len(m["speed_series"]) == 19
+
+
+def test_stationarity_fires_on_a_trend():
+    rng = np.random.default_rng(0)
+    flat = 1.0 + 0.02 * rng.standard_normal(600)
+    assert stationarity(flat)["stationary"]
+    slowing = np.linspace(1.2, 0.8, 600)  # halves 1.1 and 0.9: 0.2 > max(0.05, 0.1)
+    st = stationarity(slowing)
+    assert not st["stationary"] and st["allowed"] == pytest.approx(0.1)
+    assert st["first_half"] == pytest.approx(1.1, abs=1e-3)
+    slow = np.r_[np.full(300, 0.10), np.full(300, 0.14)]  # 0.04 <= the 0.05 m/s floor
+    assert stationarity(slow)["stationary"]
+    assert not stationarity([])["stationary"]
+
+
+def _synthetic(offsets, stationary=True, seeds=(0, 1, 2)):
+    rows = []
+    for seed, off in zip(seeds, offsets, strict=True):
+        for rho in (0.5, 1, 2, 3, 4, 5):
+            v = float(weidmann_speed(rho))
+            err = off if rho <= 4 else 1.0  # outside 0.5-4 /m^2: not in the rule
+            rows.append({"policy": "m", "seed": seed, "set_density": rho, "density": rho,
+                         "speed": v + err, "weidmann_speed": v, "voronoi_speed": v + err,
+                         "weidmann_voronoi": v, "stationary": stationary})  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_pass_rule_on_synthetic_data():
+    s = fd_summary(_synthetic([0.1, 0.15, 0.2])).iloc[0]
+    assert s["rmse_mean"] == pytest.approx(0.15) and s["rmse_sd"] == pytest.approx(0.05)
+    assert s["verdict"] == "pass" and FD_PASS_RMSE == 0.2
+    assert fd_summary(_synthetic([0.2, 0.2, 0.2])).iloc[0]["verdict"] == "pass"  # at most
+    assert fd_summary(_synthetic([0.2, 0.25, 0.21])).iloc[0]["verdict"] == "FAIL"
+    assert fd_summary(_synthetic([0.1] * 3, stationary=False)).iloc[0]["verdict"] == "FAIL"
+    assert fd_summary(_synthetic([0.1] * 3), full_length=False).iloc[0]["verdict"] == "no verdict"
 
 
 def test_density_and_speed_of_a_hand_made_walk():
@@ -121,14 +205,17 @@ def test_a_hydra_list_of_policies(tmp_path, capsys):
     assert list(pd.read_csv(out / "rimea1.csv")["policy"]) == ["orca", "social_force"]
 
 
-def test_validate_commands(tmp_path, capsys):
+def test_validate_fd_prints_the_rule_and_writes_the_tables(tmp_path, capsys):
     out = tmp_path / "v"
-    assert main(["validate", "fd", "policy=orca", "densities=1", f"out={out}"]) == 0
+    args = ["validate", "fd", "policy=cfsm", "densities=1", "seeds=2", "warmup=1", "measure=2"]
+    assert main([*args, f"out={out}"]) == 0
     text = capsys.readouterr().out
-    assert "fd RMSE to Weidmann: orca:" in text
+    assert "fd rule (fixed in advance): pass if the RMSE" in text and "0.20 m/s" in text
+    assert "fd: cfsm: RMSE to Weidmann" in text and "over 2 seeds" in text and "no verdict" in text
     table = pd.read_csv(out / "fd.csv")
-    assert list(table["policy"]) == ["orca"] and (out / "fd.png").stat().st_size > 0
-    assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.1)
+    assert list(table["seed"]) == [0, 1] and (out / "fd.png").stat().st_size > 0
+    assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.15)
+    assert pd.read_csv(out / "fd_summary.csv")["verdict"].tolist() == ["no verdict"]
 
 
 def test_validate_a_trained_run(tmp_path, capsys):
@@ -153,7 +240,9 @@ def test_validate_a_trained_run(tmp_path, capsys):
         (["fd", "density=1"], ["unknown key", "density", "densities"]),
         (["fd", "densities=1,x"], ["densities", "'x'", "number"]),
         (["fd", "densities=[1,x]"], ["densities", "'x'", "number"]),
-        (["fd", "densities=6"], ["densities", "5.4"]),
+        (["fd", "densities=6"], ["densities", "5"]),
+        (["fd", "seeds=0"], ["seeds", "[1, 100]"]),
+        (["fd", "measure=0"], ["measure"]),
         (["fd", "densities=[]"], ["densities", "empty"]),
         (["fd", "policy=[orca,nowhere]"], ["nowhere", "orca"]),
         (["rimea1", "policy=nowhere"], ["policy", "orca", "run directory"]),

@@ -18,7 +18,7 @@ from crowdexp.rundir import load_run_config, save_npz
 from crowdexp.train import evaluate_policy, load_model, model_policy, record_trajectory
 from crowdexp.validation import Int
 
-BASELINES = ("orca", "social_force")
+BASELINES = ("orca", "social_force", "cfsm")
 
 
 @dataclass
@@ -26,7 +26,7 @@ class EvaluateOptions:
     """Options of ``crowdexp evaluate``; every other ``key=value`` is a run override."""
 
     run_dir: str = ""  # trained run directory (config.yaml, checkpoint.pt); or policy=
-    policy: str = ""  # a baseline instead of a trained run: orca | social_force
+    policy: str = ""  # a baseline instead of a trained run: orca | social_force | cfsm
     episodes: int = 4  # evaluation episodes per action mode (sampled, mean action)
     trajectory: bool = False  # record one mean-action episode into RUN_DIR/trajectory.npz
 
@@ -41,7 +41,7 @@ class EvaluateOptions:
         if bool(self.policy) == bool(self.run_dir):
             raise ConfigError(
                 "evaluate: allowed: one run directory with episodes=N trajectory=true|false "
-                "[scenario=... max_steps=...], or policy=orca|social_force with run overrides"
+                "[scenario=... max_steps=...], or policy=orca|social_force|cfsm with run overrides"
             )
 
 
@@ -94,7 +94,7 @@ def evaluate_run(
 
 def evaluate_main(args: list[str]) -> dict:
     """``crowdexp evaluate RUN_DIR [episodes=4] [trajectory=false] [scenario=... max_steps=...]``
-    or ``crowdexp evaluate policy=orca|social_force [episodes=4] [run overrides]``."""
+    or ``crowdexp evaluate policy=orca|social_force|cfsm [episodes=4] [run overrides]``."""
     from crowdexp.command_options import parse_command, split_run_overrides
 
     own, overrides = split_run_overrides(EvaluateOptions, args)

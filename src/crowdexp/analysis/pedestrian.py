@@ -105,3 +105,101 @@ def crossing_time(traj: dict, start, axis, distance: float) -> float:
         return 0.0
     frac = (distance - along[k - 1]) / max(along[k] - along[k - 1], 1e-12)
     return (k - 1 + frac) * DT
+
+
+# ----------------------------------------------------------------------- closed ring (fd)
+VORONOI_EVERY = 6  # Voronoi cells every 6th frame (2 per second): the costly part
+VORONOI_CUTOFF = 2.0  # [m] PedPy cut-off radius of the Voronoi cells
+
+
+def ring_measures(traj: dict, pieces: list[list[tuple[float, float]]],
+                  outer: list[tuple[float, float]], inner: list[tuple[float, float]],
+                  window: tuple[float, float]) -> dict:  # fmt: skip
+    """Fundamental-diagram measures of a recorded ring episode (agents circling the origin
+    counter-clockwise; nobody leaves).
+
+    ``pieces``: the measurement area as convex polygons of equal area that tile it (PedPy's
+    measurement areas must be convex; a sector of an annulus is not); ``outer`` and ``inner``:
+    the walls' polygons (the walkable area for the Voronoi cells lies between them);
+    ``window``: (start, end) [s]. Speed is the component of PedPy's individual velocity (over
+    +-0.5 s) along the ring, ``(x v_y - y v_x) / |x|``.
+
+    Returns, as means over the frames of the window: ``density`` (PedPy classic density of the
+    area: the mean over its equal pieces) and ``speed`` (mean over the agents in the area, from
+    PedPy's per-piece means weighted by the pieces' counts; frames with someone inside),
+    ``voronoi_density`` and ``voronoi_speed`` (PedPy Voronoi, mean over the pieces, every
+    ``VORONOI_EVERY``-th frame), ``frames``; and ``speed_series``, the mean speed along the ring
+    of all agents per frame of the window (an array, for :func:`stationarity`).
+    """
+    import pedpy
+
+    data = trajectory_data(traj)
+    zones = [pedpy.MeasurementArea(p) for p in pieces]
+    ind = pedpy.compute_individual_speed(
+        traj_data=data, frame_step=SPEED_FRAMES, compute_velocity=True,
+        speed_calculation=pedpy.SpeedCalculation.BORDER_SINGLE_SIDED,
+    )  # fmt: skip
+    xy = data.data[["id", "frame", "x", "y"]].merge(ind, on=["id", "frame"])
+    r = np.hypot(xy["x"], xy["y"]).clip(lower=1e-9)
+    xy["speed"] = (xy["x"] * xy["v_y"] - xy["y"] * xy["v_x"]) / r
+    along = xy[["id", "frame", "speed"]]
+    t0, t1 = (round(w * FRAME_RATE) for w in window)
+    inside = (along["frame"] >= t0) & (along["frame"] <= t1)
+    series = along[inside].groupby("frame")["speed"].mean().to_numpy()
+
+    counts, speed_sums = 0.0, 0.0  # per frame [F]: agents in the area, their summed speeds
+    for zone in zones:
+        dens = pedpy.compute_classic_density(traj_data=data, measurement_area=zone)
+        mean = pedpy.compute_mean_speed_per_frame(traj_data=data, individual_speed=along,
+                                                  measurement_area=zone)  # fmt: skip
+        both = dens.merge(mean, on="frame")
+        both = both[(both["frame"] >= t0) & (both["frame"] <= t1)]
+        n = both["density"].to_numpy() * zone.area
+        counts, speed_sums = counts + n, speed_sums + n * both["speed"].to_numpy()
+    occupied = counts > 0.5
+    area = sum(z.area for z in zones)
+
+    frames = np.arange(t0, t1 + 1, VORONOI_EVERY)
+    sub = data.data[data.data["frame"].isin(frames)][["id", "frame", "x", "y"]]
+    sub_data = pedpy.TrajectoryData(data=sub, frame_rate=FRAME_RATE)
+    cells = pedpy.compute_individual_voronoi_polygons(
+        traj_data=sub_data, walkable_area=pedpy.WalkableArea(outer, obstacles=[inner]),
+        cut_off=pedpy.Cutoff(radius=VORONOI_CUTOFF, quad_segments=3),
+    )  # fmt: skip
+    sub_speed = along[along["frame"].isin(frames)]
+    v_dens, v_speed = [], []
+    for zone in zones:
+        d, intersection = pedpy.compute_voronoi_density(individual_voronoi_data=cells,
+                                                        measurement_area=zone)  # fmt: skip
+        v = pedpy.compute_voronoi_speed(
+            traj_data=sub_data, individual_speed=sub_speed,
+            individual_voronoi_intersection=intersection, measurement_area=zone,
+        )  # fmt: skip
+        # PedPy fills the frames between the sampled ones with 0: keep the sampled ones
+        v_dens.append(d[d["frame"].isin(frames)]["density"].mean())
+        v_speed.append(v[v["frame"].isin(frames)]["speed"].mean())
+    return {
+        "density": float(counts.mean() / area),
+        "speed": float((speed_sums[occupied] / counts[occupied]).mean())
+        if occupied.any()
+        else math.nan,
+        "voronoi_density": float(np.mean(v_dens)),
+        "voronoi_speed": float(np.mean(v_speed)),
+        "frames": len(counts),
+        "speed_series": series,
+    }
+
+
+def stationarity(series, tolerance: float = 0.05, relative: float = 0.10) -> dict:
+    """Whether a speed series [m/s] is stationary: the means of its first and second half differ
+    by at most ``max(tolerance, relative * mean)``. Returns the two means, the allowed
+    difference and ``stationary`` (False for an empty series)."""
+    s = np.asarray(series, dtype=np.float64)
+    if len(s) < 2:
+        return {"first_half": math.nan, "second_half": math.nan, "allowed": math.nan,
+                "stationary": False}  # fmt: skip
+    half = len(s) // 2
+    a, b = float(s[:half].mean()), float(s[half:].mean())
+    allowed = max(tolerance, relative * abs(float(s.mean())))
+    return {"first_half": a, "second_half": b, "allowed": allowed,
+            "stationary": bool(abs(a - b) <= allowed)}  # fmt: skip

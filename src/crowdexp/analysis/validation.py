@@ -1,6 +1,7 @@
 """``crowdexp validate``: pedestrian-science checks of trained policies and of the baselines.
 
-    crowdexp validate fd policy=[orca,social_force,RUN_DIR] [densities=[0.5,1,2,3,4]]
+    crowdexp validate fd policy=[orca,social_force,cfsm,RUN_DIR] [densities=[0.5,1,2,3,4]]
+                                               # closed ring, seeds=[0,1,2], 30 s + 50 s
     crowdexp validate rimea1 policy=...        # one walker, 2 m x 40 m: 26-34 s
     crowdexp validate juelich policy=...       # 10 m at 1 m/s in 10 s, also rotated by 45 deg
     crowdexp validate bottleneck policy=... [widths=[0.8,1.0,1.2,1.6,2.0,2.4]] [n_agents=100]
@@ -8,7 +9,8 @@
 
 (Lists may also be written ``policy=orca,social_force`` or, for one item, ``policy=orca``.)
 
-A policy is ``orca``, ``social_force`` (driving ``cart_vel``, walking at 1.33 m/s when free; the
+A policy is ``orca``, ``social_force``, ``cfsm`` (the collision-free speed model; all three
+drive ``cart_vel``, walking at 1.33 m/s when free; the
 Juelich check asks them for 1 m/s; ``speed_sd=0.26`` gives the fundamental diagram's and the
 bottleneck's agents desired speeds drawn from N(1.33, sd), clipped to [0.5, 1.9]) or a trained
 run directory (its dynamics, observation model
@@ -29,21 +31,45 @@ import pandas as pd
 import torch
 
 from crowdexp.analysis.pedestrian import (
+    SPEED_FRAMES,
     bottleneck_flow,
     crossing_time,
-    density_speed,
+    ring_measures,
+    stationarity,
     weidmann_speed,
 )
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.sim.record import record_episode
-from crowdexp.sim.validation_scenarios import MAX_DENSITY, Bottleneck, FlowCorridor, walker_corridor
+from crowdexp.sim.validation_scenarios import (
+    MAX_DENSITY,
+    MAX_RING_DENSITY,
+    Bottleneck,
+    Ring,
+    polygon_segments,
+    walker_corridor,
+)
 from crowdexp.sim.world import DT
 from crowdexp.validation import SEED_MAX, Float, Int
 
 CHECKS = ("fd", "rimea1", "juelich", "bottleneck", "all")
-BASELINES = ("orca", "social_force")
-# fundamental diagram: corridor 3 m x 30 m fill, measured in x in [-2, 2] over t in [2, 8] s
-FD_WIDTH, FD_FILL, FD_AREA_X, FD_WINDOW = 3.0, 30.0, (-2.0, 2.0), (2.0, 8.0)
+BASELINES = ("orca", "social_force", "cfsm")
+# fundamental diagram: the closed ring (inner radius, width [m]), a 60 degree sector of it as
+# measurement area, warm-up and measurement [s]
+FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES, FD_SECTOR_DEG = 4.0, 3.0, 48, 60.0
+FD_WARMUP, FD_MEASURE = 30.0, 50.0
+# stationary: the mean speed of everyone in the first and second half of the measurement differ
+# by at most max(FD_STATIONARY_ABS, FD_STATIONARY_REL * mean)
+FD_STATIONARY_ABS, FD_STATIONARY_REL = 0.05, 0.10
+# the pass rule, fixed before any result: RMSE to Weidmann <= FD_PASS_RMSE over the set
+# densities in FD_RULE_RANGE, mean of the seeds, every run stationary, full-length runs
+FD_PASS_RMSE, FD_RULE_RANGE = 0.20, (0.5, 4.0)
+FD_RULE = (
+    f"pass if the RMSE of the mean speed along the ring to Weidmann's speed at the measured "
+    f"(classic) density, over the set densities {FD_RULE_RANGE[0]:g}-{FD_RULE_RANGE[1]:g} /m^2, "
+    f"is at most {FD_PASS_RMSE:.2f} m/s (mean of the seeds) and every run is stationary "
+    f"(mean speeds of the two halves of the measurement within max({FD_STATIONARY_ABS:g} m/s, "
+    f"{FD_STATIONARY_REL:.0%})); warm-up >= {FD_WARMUP:g} s, measurement >= {FD_MEASURE:g} s"
+)
 RIMEA1 = {"length": 40.0, "width": 2.0, "speed": 1.33, "range": (26.0, 34.0)}
 JUELICH = {"length": 10.0, "width": 2.0, "speed": 1.0, "expect": 10.0, "tol": 0.5}
 BOTTLENECK_STEPS = 900  # 75 s: time for the room to empty
@@ -69,11 +95,11 @@ def check_policy(spec: str) -> str:
     return spec
 
 
-def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1.33,
-                speed_sd: float = 0.0) -> dict:  # fmt: skip
-    """One episode of ``scenario`` (B = 1) driven by a baseline or a trained run's mean action;
-    returns the recorded episode (:func:`crowdexp.sim.record.record_episode`). Baselines walk
-    at ``speed`` when free, or per agent at N(speed, speed_sd) clipped to [0.5, 1.9] m/s."""
+def make_driver(spec: str, scenario, max_steps: int, seed: int, speed: float = 1.33,
+                speed_sd: float = 0.0):  # fmt: skip
+    """``(env, policy)``: a B = 1 environment of ``scenario`` and a baseline or a trained run's
+    mean action driving it. Baselines walk at ``speed`` when free, or per agent at
+    N(speed, speed_sd) clipped to [0.5, 1.9] m/s."""
     from crowdexp.baselines.evaluate import baseline_policy
     from crowdexp.sim.env import CrowdEnv
 
@@ -83,65 +109,186 @@ def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
             g = torch.Generator().manual_seed(seed + 7919)
             draw = speed + speed_sd * torch.randn(1, scenario.n_agents, 1, generator=g)
             speed = draw.clamp(0.5, 1.9)
-        policy = baseline_policy(spec, env, speed)
-    else:
-        from crowdexp.rundir import load_run_config
-        from crowdexp.train import load_model, model_policy
+        return env, baseline_policy(spec, env, speed)
+    from crowdexp.rundir import load_run_config
+    from crowdexp.train import load_model, model_policy
 
-        cfg = load_run_config(Path(spec))
-        env = CrowdEnv(
-            scenario, cfg.dynamics.kind, 1, reward=cfg.reward, perception=cfg.perception,
-            frame=cfg.frame.kind, max_steps=max_steps, seed=seed,
-        )  # fmt: skip
-        policy = model_policy(load_model(Path(spec), cfg, env), "mean")
+    cfg = load_run_config(Path(spec))
+    env = CrowdEnv(
+        scenario, cfg.dynamics.kind, 1, reward=cfg.reward, perception=cfg.perception,
+        frame=cfg.frame.kind, max_steps=max_steps, seed=seed,
+    )  # fmt: skip
+    return env, model_policy(load_model(Path(spec), cfg, env), "mean")
+
+
+def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1.33,
+                speed_sd: float = 0.0) -> dict:  # fmt: skip
+    """One episode of ``scenario`` (B = 1) driven by ``spec`` (:func:`make_driver`); returns the
+    recorded episode (:func:`crowdexp.sim.record.record_episode`)."""
+    env, policy = make_driver(spec, scenario, max_steps, seed, speed, speed_sd)
     return record_episode(env, policy, seed)
 
 
+@torch.no_grad()
+def ring_episode(spec: str, ring: Ring, steps: int, seed: int, speed_sd: float = 0.0) -> dict:
+    """``steps`` decisions of the closed ring driven by ``spec``, the goals moved ahead of every
+    agent after each (:meth:`Ring.move_goals`; the goal part of the observation is recomputed).
+    Returns pos ``[T+1, N, 2]`` and done ``[T+1, N]`` (all False). RuntimeError if an agent
+    arrives or leaves the ring (the density would no longer be the set one)."""
+    from crowdexp.sim.observations import proprioception
+
+    env, policy = make_driver(spec, ring, steps, seed, speed_sd=speed_sd)
+    obs = env.reset(seed)
+    s = env.state
+
+    def regoal(obs):
+        ring.move_goals(s)
+        obs["self"] = proprioception(env.observer.frame, s.pos, s.heading, s.vel, s.goal,
+                                     env.world_half)  # fmt: skip
+        return obs
+
+    obs = regoal(obs)
+    pos = [s.pos[0].clone()]
+    for _ in range(steps):
+        obs, _, done, _ = env.step(policy(obs))
+        obs = regoal(obs)
+        pos.append(s.pos[0].clone())
+    traj = torch.stack(pos)  # [T+1, N, 2]
+    r = traj.norm(dim=-1)
+    if bool(done.any()) or not bool(((r > ring.inner) & (r < ring.outer)).all()):
+        raise RuntimeError(f"ring: {policy_label(spec)} lost agents (arrived or left the ring)")
+    return {"pos": traj.numpy(), "done": np.zeros(traj.shape[:2], dtype=bool)}
+
+
 # ------------------------------------------------------------------------ fundamental diagram
-def fundamental_diagram(policies: list[str], densities: list[float], seed: int = 0,
-                        progress=None, speed_sd: float = 0.0) -> pd.DataFrame:  # fmt: skip
-    """Speed against density in the middle of a filled corridor, per policy and density."""
+def ring_geometry(ring: Ring) -> tuple[list, list, list]:
+    """(measurement area, outer wall polygon, inner wall polygon), polygons as lists of (x, y):
+    the area is the part of the annulus between the two wall polygons within FD_SECTOR_DEG / 2
+    of the +x axis, as the convex quadrilaterals between facing sides of the walls (equal
+    areas; PedPy wants convex measurement areas)."""
+    outer = [tuple(p) for p in polygon_segments(ring.outer, ring.sides)[:, :2].tolist()]
+    inner = [tuple(p) for p in polygon_segments(ring.inner, ring.sides)[:, :2].tolist()]
+    k = round(FD_SECTOR_DEG / 2 / (360 / ring.sides))  # sides on each side of the +x axis
+    pieces = []
+    for i in range(-k, k):
+        a, b = i % ring.sides, (i + 1) % ring.sides
+        pieces.append([inner[a], outer[a], outer[b], inner[b]])
+    return pieces, outer, inner
+
+
+def fd_run(spec: str, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
+           measure: float = FD_MEASURE) -> dict:  # fmt: skip
+    """One ring run: ``warmup`` s to forget the start, then ``measure`` s of measurement
+    (:func:`ring_measures`) and the stationarity test of the mean speed of everyone
+    (:func:`stationarity`). Returns the row of the table (one torch thread)."""
+    torch.set_num_threads(1)
+    ring = Ring(rho, FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES)
+    pieces, outer, inner = ring_geometry(ring)
+    steps = math.ceil((warmup + measure) / DT) + SPEED_FRAMES  # centred speeds to the end
+    traj = ring_episode(spec, ring, steps, seed, speed_sd)
+    m = ring_measures(traj, pieces, outer, inner, (warmup, warmup + measure))
+    st = stationarity(m.pop("speed_series"), FD_STATIONARY_ABS, FD_STATIONARY_REL)
+    return {
+        "policy": policy_label(spec), "seed": seed, "set_density": rho, "n_agents": ring.n_agents,
+        **m, "weidmann_speed": float(weidmann_speed(m["density"])),
+        "weidmann_voronoi": float(weidmann_speed(m["voronoi_density"])),
+        "speed_first_half": st["first_half"], "speed_second_half": st["second_half"],
+        "stationary_allowed": st["allowed"], "stationary": st["stationary"],
+    }  # fmt: skip
+
+
+def fundamental_diagram(policies: list[str], densities: list[float], seeds: list[int],
+                        progress=None, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
+                        measure: float = FD_MEASURE, n_jobs: int = 1) -> pd.DataFrame:  # fmt: skip
+    """Speed against density in the closed ring, one :func:`fd_run` per policy, density and seed
+    (``n_jobs`` of them at a time, in joblib worker processes when more than one)."""
+    tasks = [(spec, rho, seed) for spec in policies for rho in densities for seed in seeds]
+    if n_jobs != 1:
+        from joblib import Parallel, delayed
+
+        runs = Parallel(n_jobs=n_jobs, return_as="generator")(
+            delayed(fd_run)(spec, rho, seed, speed_sd, warmup, measure) for spec, rho, seed in tasks
+        )
+    else:
+        runs = (fd_run(spec, rho, seed, speed_sd, warmup, measure) for spec, rho, seed in tasks)
     rows = []
-    steps = math.ceil(FD_WINDOW[1] / DT) + 1
-    x0, x1 = FD_AREA_X
-    w = FD_WIDTH / 2
-    area = [(x0, -w), (x1, -w), (x1, w), (x0, w)]
-    for spec in policies:
-        for rho in densities:
-            sc = FlowCorridor(rho, FD_WIDTH, FD_FILL)
-            traj = run_episode(spec, sc, steps, seed, speed_sd=speed_sd)
-            dens, speed, frames = density_speed(traj, area, FD_WINDOW)
-            rows.append({
-                "policy": policy_label(spec), "set_density": rho, "n_agents": sc.n_agents,
-                "density": dens, "speed": speed, "weidmann_speed": float(weidmann_speed(dens)),
-                "frames": frames,
-            })  # fmt: skip
-            if progress:
-                ref = rows[-1]["weidmann_speed"]
-                progress(f"fd {policy_label(spec)} rho={rho}: density {dens:.2f}/m^2, "
-                         f"speed {speed:.2f} m/s (Weidmann {ref:.2f})")  # fmt: skip
+    for r in runs:
+        rows.append(r)
+        if progress:
+            flag = ""
+            if not r["stationary"]:
+                flag = (f"  NON-STATIONARY: {r['speed_first_half']:.2f} -> "
+                        f"{r['speed_second_half']:.2f} m/s (allowed "
+                        f"{r['stationary_allowed']:.2f})")  # fmt: skip
+            ref = r["weidmann_speed"]
+            progress(f"fd {r['policy']} rho={r['set_density']:g} seed={r['seed']}: density "
+                     f"{r['density']:.2f} (Voronoi {r['voronoi_density']:.2f}) /m^2, speed "
+                     f"{r['speed']:.2f} m/s (Weidmann {ref:.2f}){flag}")  # fmt: skip
     return pd.DataFrame(rows)
 
 
-def fd_rmse(table: pd.DataFrame) -> dict[str, float]:
-    """RMSE [m/s] of the measured speeds to Weidmann's at the measured densities, per policy."""
-    err = (table["speed"] - table["weidmann_speed"]) ** 2
+def fd_rmse(table: pd.DataFrame, speed: str = "speed", reference: str = "weidmann_speed"):
+    """RMSE [m/s] of the measured speeds to Weidmann's at the measured densities, per policy
+    (all rows of a policy together)."""
+    err = (table[speed] - table[reference]) ** 2
     return {p: float(np.sqrt(e.mean())) for p, e in err.groupby(table["policy"], sort=False)}
 
 
+def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
+    """Per policy: the RMSE to Weidmann of each seed over the set densities in FD_RULE_RANGE
+    (classic density and mean speed; and Voronoi), its mean and sd over the seeds, whether
+    every run was stationary, and the verdict of the pass rule (FD_RULE): ``pass``, ``FAIL``,
+    or ``no verdict`` when the runs were shorter than the rule asks (``full_length`` False)."""
+    lo, hi = FD_RULE_RANGE
+    part = table[(table["set_density"] >= lo) & (table["set_density"] <= hi)]
+    rows = []
+    for name, pol in part.groupby("policy", sort=False):
+        per_seed = [fd_rmse(g)[name] for _, g in pol.groupby("seed")]
+        vor = [
+            fd_rmse(g, "voronoi_speed", "weidmann_voronoi")[name] for _, g in pol.groupby("seed")
+        ]
+        mean = float(np.mean(per_seed))
+        stationary = bool(pol["stationary"].all())
+        verdict = "pass" if mean <= FD_PASS_RMSE and stationary else "FAIL"
+        rows.append({
+            "policy": name, "seeds": len(per_seed), "rmse_mean": mean,
+            "rmse_sd": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
+            "rmse_min": float(np.min(per_seed)), "rmse_max": float(np.max(per_seed)),
+            "voronoi_rmse_mean": float(np.mean(vor)),
+            "voronoi_rmse_sd": float(np.std(vor, ddof=1)) if len(vor) > 1 else 0.0,
+            "all_stationary": stationary, "verdict": verdict if full_length else "no verdict",
+        })  # fmt: skip
+    return pd.DataFrame(rows)
+
+
 def plot_fd(table: pd.DataFrame, path: Path) -> Path:
-    fig, ax = _figure()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10.0, 4.5), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, sharey=True)
     rho = np.linspace(0.2, MAX_DENSITY, 200)
-    ax.plot(rho, weidmann_speed(rho), color="black", lw=2, label="Weidmann (1993)")
-    rmse = fd_rmse(table)
-    for name, part in table.groupby("policy", sort=False):
-        ax.plot(part["density"], part["speed"], "o-", label=f"{name} (RMSE {rmse[name]:.2f})")
-    ax.set_xlabel("density [1/m$^2$] (PedPy classic, measurement area)")
-    ax.set_ylabel("mean speed [m/s]")
-    ax.set_xlim(0, MAX_DENSITY)
-    ax.set_ylim(0, 2.1)
-    ax.set_title("Fundamental diagram: 3 m corridor, unidirectional", fontsize=10)
-    ax.legend(fontsize=8)
+    summary = fd_summary(table).set_index("policy")
+    kinds = [
+        ("density", "speed", "rmse", "classic density, mean speed"),
+        ("voronoi_density", "voronoi_speed", "voronoi_rmse", "Voronoi density and speed"),
+    ]
+    for ax, (dcol, vcol, rcol, title) in zip(axes, kinds, strict=True):
+        ax.plot(rho, weidmann_speed(rho), color="black", lw=2, label="Weidmann (1993)")
+        for name, part in table.groupby("policy", sort=False):
+            g = part.groupby("set_density")
+            s = summary.loc[name]
+            label = f"{name}: RMSE {s[rcol + '_mean']:.2f} +- {s[rcol + '_sd']:.2f}"
+            ax.errorbar(g[dcol].mean(), g[vcol].mean(), xerr=g[dcol].std(), yerr=g[vcol].std(),
+                        fmt="o-", capsize=3, ms=4, label=label)  # fmt: skip
+        kind = "classic" if dcol == "density" else "Voronoi"
+        ax.set_xlabel(f"density [1/m$^2$] (PedPy {kind})")
+        ax.set_xlim(0, MAX_DENSITY)
+        ax.set_ylim(0, 2.1)
+        ax.set_title(f"closed ring, 3 m wide: {title}", fontsize=10)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("mean speed along the ring [m/s] (mean, sd over seeds)")
     return _save(fig, path)
 
 
@@ -275,17 +422,25 @@ class ValidateOptions:
     widths: list[float] = field(default_factory=lambda: [0.8, 1.0, 1.2, 1.6, 2.0, 2.4])  # [m]
     n_agents: int = 100  # bottleneck: agents in the room
     speed_sd: float = 0.0  # fd, bottleneck: sd of the baselines' desired speeds [m/s]
-    seed: int = 0  # layout seed
+    seeds: int = 3  # fd: ring runs per density, with seeds seed, seed + 1, ...
+    warmup: float = FD_WARMUP  # fd: seconds before the measurement (the rule needs >= 30)
+    measure: float = FD_MEASURE  # fd: seconds measured (the rule needs >= 50)
+    seed: int = 0  # layout seed (fd: the first of its seeds)
     out: str = "outputs/validation"  # CSV files and figures go here
     threads: int = 1  # torch threads
+    n_jobs: int = 1  # fd: ring runs at a time (worker processes, one thread each; -1: cores)
 
     RULES: ClassVar = {
-        "densities": Float(gt=0, lt=MAX_DENSITY),
+        "densities": Float(gt=0, le=MAX_RING_DENSITY),
+        "seeds": Int(ge=1, le=100),
+        "warmup": Float(ge=0, le=3600),
+        "measure": Float(ge=1, le=3600),
         "widths": Float(gt=0.4, lt=19.0),
         "n_agents": Int(ge=2),
         "speed_sd": Float(ge=0, lt=1),
-        "seed": Int(ge=0, le=SEED_MAX),
+        "seed": Int(ge=0, le=SEED_MAX - 100),
         "threads": Int(ge=1, le=1024),
+        "n_jobs": Int(ge=1, le=4096, also=(-1,)),
     }
 
     def validate(self) -> None:
@@ -317,10 +472,24 @@ def validate_main(args: list[str]) -> int:
 
     for name in chosen:
         if name == "fd":
-            table = fundamental_diagram(policies, opts.densities, seed, log, speed_sd)
-            print(f"wrote {_write(table, out / 'fd.csv')} and {plot_fd(table, out / 'fd.png')}")
-            for p, e in fd_rmse(table).items():
-                print(f"fd RMSE to Weidmann: {p}: {e:.3f} m/s")
+            print(f"fd rule (fixed in advance): {FD_RULE}")
+            seeds = list(range(seed, seed + opts.seeds))
+            table = fundamental_diagram(policies, opts.densities, seeds, log, speed_sd,
+                                        opts.warmup, opts.measure, opts.n_jobs)  # fmt: skip
+            full = opts.warmup >= FD_WARMUP and opts.measure >= FD_MEASURE
+            summary = fd_summary(table, full)
+            plot = plot_fd(table, out / "fd.png")
+            written = f"{_write(table, out / 'fd.csv')}, {_write(summary, out / 'fd_summary.csv')}"
+            print(f"wrote {written} and {plot}")
+            for r in table[~table["stationary"]].itertuples():
+                print(f"fd NON-STATIONARY: {r.policy} rho={r.set_density:g} seed={r.seed}: "
+                      f"{r.speed_first_half:.3f} -> {r.speed_second_half:.3f} m/s")  # fmt: skip
+            for r in summary.itertuples():
+                note = "" if full else " (runs shorter than the rule asks)"
+                print(f"fd: {r.policy}: RMSE to Weidmann {r.rmse_mean:.3f} +- {r.rmse_sd:.3f} m/s "
+                      f"over {r.seeds} seeds (Voronoi {r.voronoi_rmse_mean:.3f} +- "
+                      f"{r.voronoi_rmse_sd:.3f}), stationary: {r.all_stationary}: "
+                      f"{r.verdict}{note}")  # fmt: skip
         elif name in ("rimea1", "juelich"):
             table = (rimea1 if name == "rimea1" else juelich)(policies, seed, log)
             print(f"wrote {_write(table, out / f'{name}.csv')}")

@@ -1,6 +1,7 @@
-"""Classical crowd baselines: ORCA and the social force model, batched ``[B, N]`` in torch.
+"""Classical crowd baselines: ORCA, the social force model and the collision-free speed model,
+batched ``[B, N]`` in torch.
 
-Both return velocities; :func:`velocity_to_cart_vel_action` turns them into actions of the
+All return velocities; :func:`velocity_to_cart_vel_action` turns them into actions of the
 ``cart_vel`` dynamics so that a baseline can drive the simulator like a policy.
 """
 
@@ -8,10 +9,12 @@ from __future__ import annotations
 
 import torch
 
+from crowdexp.baselines.cfsm import cfsm_velocity
 from crowdexp.baselines.orca import orca_velocity, preferred_velocity
 from crowdexp.baselines.social_force import social_force_velocity
 
 __all__ = [
+    "cfsm_velocity",
     "orca_velocity",
     "preferred_velocity",
     "social_force_velocity",

@@ -1,4 +1,5 @@
-"""Classical baselines as policies inside the simulator (``crowdexp evaluate policy=orca``).
+"""Classical baselines as policies inside the simulator (``crowdexp evaluate policy=orca``):
+ORCA, social force and the collision-free speed model (``cfsm``).
 
 A baseline reads the simulator state (not the observation), computes velocities, and drives the
 agents through the ``cart_vel`` dynamics, so that it produces exactly the metrics of a trained
@@ -10,6 +11,7 @@ from __future__ import annotations
 import torch
 
 from crowdexp.baselines import (
+    cfsm_velocity,
     orca_velocity,
     preferred_velocity,
     social_force_velocity,
@@ -18,8 +20,8 @@ from crowdexp.baselines import (
 from crowdexp.errors import ConfigError
 from crowdexp.sim.world import RADIUS, V_MAX
 
-POLICIES = ("orca", "social_force")
-COMFORT_SPEED = 1.33  # preferred walking speed of both baselines [m/s]
+POLICIES = ("orca", "social_force", "cfsm")
+COMFORT_SPEED = 1.33  # preferred walking speed of the baselines [m/s]
 # ORCA plans with a radius 1 cm larger than the physical one, as RVO2 users commonly do: planning
 # with the exact radius leaves float32 round-off touching (measured on crossway50: 124 contacts
 # per agent per episode with 0.20 m, 1.8 with 0.21 m, 0 with 0.23 m but fewer arrivals).
@@ -51,7 +53,12 @@ def baseline_policy(name: str, env, speed: float | torch.Tensor = COMFORT_SPEED)
         )
         return velocity_to_cart_vel_action(v)
 
-    policies = {"orca": orca, "social_force": social_force}
+    def cfsm(obs):  # JuPedSim's default parameters (crowdexp.baselines.cfsm)
+        s = env.state
+        v = cfsm_velocity(s.pos, s.goal, s.heading, ~s.done, env.segments, s.pillars, RADIUS, speed)
+        return velocity_to_cart_vel_action(v)
+
+    policies = {"orca": orca, "social_force": social_force, "cfsm": cfsm}
     if name not in policies:
         raise ConfigError(f"policy={name!r} is not known; allowed values: {', '.join(POLICIES)}")
     return policies[name]
@@ -67,5 +74,5 @@ def evaluate_baseline(name: str, overrides: list[str], episodes: int) -> dict:
     env = build_env(cfg)
     metrics = evaluate_policy(env, baseline_policy(name, env), episodes)
     choices = {**flat_choices(cfg), "policy": name}
-    # both baselines are deterministic: the sampled and mean-action evaluations coincide
+    # the baselines are deterministic: the sampled and mean-action evaluations coincide
     return {"policy": name, "choices": choices, "sampled": metrics, "mean_action": metrics}

@@ -1,6 +1,6 @@
-"""Measurement scenarios of pedestrian science: a filled corridor (fundamental diagram), one
-walker in a corridor (RiMEA test 1, a Juelich-style speed check, optionally rotated), and a
-room emptying through a bottleneck.
+"""Measurement scenarios of pedestrian science: a closed ring at fixed density (fundamental
+diagram), one walker in a corridor (RiMEA test 1, a Juelich-style speed check, optionally
+rotated), and a room emptying through a bottleneck.
 
 Each is a :class:`~crowdexp.sim.scenarios.Scenario` (or a
 :class:`~crowdexp.sim.scenarios.FixedLayout`) with the geometry the measurement needs; the
@@ -15,55 +15,135 @@ import torch
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.scenarios import MIN_GAP, FixedLayout, Layout, Scenario, _rejection_sample
-from crowdexp.sim.world import RADIUS
+from crowdexp.sim.world import ARENA_HALF, RADIUS
 
 MAX_DENSITY = 5.4  # [1/m^2] Weidmann's jam density; a denser fill would overlap
+MAX_RING_DENSITY = 5.0  # [1/m^2] about the densest start of the default ring
 
 
-class FlowCorridor(Scenario):
-    """A straight corridor along x, ``width`` wide, filled over ``fill_length`` (centred on
-    x = 0) at ``density`` agents/m^2; everyone heads +x to a goal box at the far end.
+class Ring(Scenario):
+    """A closed annular corridor (``inner`` to ``inner + width`` m from the origin, both walls
+    regular polygons of ``sides`` free segments with their corners on the circles) holding
+    ``round(density * area)`` agents, everyone walking counter-clockwise for ever.
 
-    The fill is a staggered lattice (rows across the corridor, ``round(width sqrt(density))``
-    of them, columns spaced to give the density) with ``jitter`` m of uniform noise per axis.
+    Nobody arrives: :meth:`move_goals` puts each agent's goal ``GOAL_LEAD`` m ahead along the
+    ring after every decision (the goal region is a 0.1 m square, ``GOAL_LEAD`` m away, and a
+    decision moves an agent at most 0.17 m), so the density stays what it was set to.
+
+    Random starts: rows around the ring (``round(width sqrt(density))`` of them, each in the
+    middle of its strip of the width, at most as many as fit 2 r + 1 cm apart), each row with its
+    share of the agents (in proportion to its length)
+    evenly spaced from a random phase, and every agent moved by uniform noise as large as keeps
+    all bodies 1 cm apart (at 0.5 /m^2 about +-0.45 m along and across; at 4 /m^2 +-0.05 m along);
+    agent ids are shuffled. Uniform random placement cannot reach 4 /m^2 with bodies 2 r apart
+    (random sequential adsorption jams at about 4.1 /m^2 for r = 0.205 m). The warm-up of the
+    measurement forgets the start.
     """
 
-    name = "flow_corridor"
+    name = "ring"
+    GOAL_LEAD = 3.0  # [m] distance of the goal ahead of the agent
+    CLEAR = 2 * RADIUS + 0.01  # [m] minimum centre distance of the starts
 
     def __init__(
-        self, density: float, width: float = 3.0, fill_length: float = 30.0,
-        world_half: float = 30.0, jitter: float = 0.02,
+        self, density: float, inner: float = 4.0, width: float = 3.0, sides: int = 48,
+        world_half: float = ARENA_HALF,
     ):  # fmt: skip
         if not 0 < density < MAX_DENSITY:
             raise ConfigError(f"density={density} must lie in (0, {MAX_DENSITY}) persons/m^2")
-        if fill_length / 2 + 1 > world_half or width / 2 >= world_half:
-            raise ConfigError(f"fill_length={fill_length} does not fit a {2 * world_half} m world")
-        self.rows = max(1, round(width * math.sqrt(density)))
-        self.dy = width / self.rows
-        self.dx = 1.0 / (density * self.dy)  # one agent per dx * dy
-        if min(math.hypot(self.dx / 2, self.dy), self.dx) < 2 * RADIUS + 2 * jitter:
-            raise ConfigError(f"density={density} is too high for a corridor {width} m wide")
-        self.cols = max(1, round(fill_length / self.dx))
-        super().__init__(self.rows * self.cols, world_half)
-        self.density, self.width, self.fill_length, self.jitter = (
-            density, width, fill_length, jitter
-        )  # fmt: skip
+        outer = inner + width
+        if inner <= 1 or width <= self.CLEAR or outer + self.GOAL_LEAD >= world_half + 1:
+            raise ConfigError(f"a ring {inner}-{outer} m does not fit a {2 * world_half} m world")
+        self.inner, self.outer, self.width, self.sides = inner, outer, width, sides
+        half = math.pi / sides
+        # walkable annulus between the two polygons [m^2]
+        self.area = sides * math.sin(half) * math.cos(half) * (outer**2 - inner**2)
+        # agent centres stay RADIUS from the walls: the inner polygon's corners, the outer's sides
+        self.lo, self.hi = inner + RADIUS + 0.005, outer * math.cos(half) - RADIUS - 0.005
+        n = round(density * self.area)
+        fit = int((self.hi - self.lo) / self.CLEAR) + 1  # most rows CLEAR apart
+        rows = min(max(1, round(width * math.sqrt(density))), fit)
+        # row k at the middle of the k-th of `rows` equal strips across the ring (rows about as
+        # far apart as the agents along them), kept RADIUS clear of the walls
+        strip = width / rows
+        self.radii = [min(max(inner + (k + 0.5) * strip, self.lo), self.hi) for k in range(rows)]
+        gaps = [b - a for a, b in zip(self.radii, self.radii[1:], strict=False)] or [math.inf]
+        # radial noise: rows stay CLEAR apart (a single row: anywhere across)
+        s_r = (min(gaps) - self.CLEAR) / 2 if rows > 1 else (self.hi - self.lo) / 2
+        across = [min(s_r, r - self.lo + s_r, self.hi - r + s_r) for r in self.radii]
+        self.counts = _shares(n, self.radii)
+        # angular noise: two neighbours of a row, both at most `across` inside it, stay CLEAR
+        # apart (their chord at the smaller radius)
+        self.across, self.along = across, []
+        for r, c, s_r in zip(self.radii, self.counts, across, strict=True):
+            least = 2 * math.asin(min(1.0, self.CLEAR / (2 * (r - s_r))))  # [rad]
+            if c * least > 2 * math.pi + 1e-9:
+                raise ConfigError(
+                    f"density={density} is too high for a {width} m ring (at most about "
+                    f"{MAX_RING_DENSITY} persons/m^2)"
+                )
+            self.along.append((2 * math.pi / max(c, 1) - least) / 2 if c > 1 else math.pi)
+        super().__init__(n, world_half)
+        self.density = density
 
-    def boxes(self) -> torch.Tensor:
-        h, w = self.world_half, self.width / 2
-        return torch.tensor([[-h, w, h, h], [-h, -h, h, -w]])
+    def walls(self) -> torch.Tensor:
+        return torch.cat([polygon_segments(self.inner, self.sides),
+                          polygon_segments(self.outer, self.sides)])  # fmt: skip
 
     def sample(self, batch: int, g: torch.Generator) -> Layout:
-        col, row = torch.meshgrid(torch.arange(self.cols), torch.arange(self.rows), indexing="ij")
-        x = (col + 0.5 + 0.5 * (row % 2)) * self.dx - self.cols * self.dx / 2 - self.dx / 4
-        y = (row + 0.5) * self.dy - self.width / 2
-        lattice = torch.stack([x.flatten(), y.flatten()], -1).float()  # [N, 2]
-        noise = (torch.rand(batch, self.n_agents, 2, generator=g) * 2 - 1) * self.jitter
-        start = lattice + noise
-        goal = torch.tensor([self.world_half - 1.0, 0.0]).expand(batch, self.n_agents, 2)
-        half = torch.tensor([1.0, self.width / 2]).expand(batch, self.n_agents, 2)
-        zeros = torch.zeros(batch, self.n_agents)
-        return Layout(start, zeros, goal.clone(), half.clone(), torch.zeros(batch, 0, 2))
+        parts = []  # per row: radius, angle, radial and angular noise [B, c] each
+        for r, c, s_r, s_a in zip(self.radii, self.counts, self.across, self.along, strict=True):
+            phase = torch.rand(batch, 1, generator=g) * 2 * math.pi
+            ang = phase + 2 * math.pi * torch.arange(c) / c
+            parts.append((torch.full((batch, c), r), ang, s_r, s_a))
+        r0 = torch.cat([p[0] for p in parts], 1)
+        a0 = torch.cat([p[1] for p in parts], 1)
+        s_r = torch.cat([torch.full((c,), p[2]) for p, c in zip(parts, self.counts, strict=True)])
+        s_a = torch.cat([torch.full((c,), p[3]) for p, c in zip(parts, self.counts, strict=True)])
+        rad = (r0 + s_r * (2 * torch.rand(r0.shape, generator=g) - 1)).clamp(self.lo, self.hi)
+        ang = a0 + s_a * (2 * torch.rand(a0.shape, generator=g) - 1)
+        perm = torch.argsort(torch.rand(batch, self.n_agents, generator=g), 1)  # shuffled ids
+        rad, ang = rad.gather(1, perm), ang.gather(1, perm)
+        start = torch.stack([rad * ang.cos(), rad * ang.sin()], -1)  # [B, N, 2]
+        goal = ring_goals(start, self.GOAL_LEAD)
+        half = torch.full((batch, self.n_agents, 2), 0.05)
+        return Layout(start, ang + math.pi / 2, goal, half, torch.zeros(batch, 0, 2))
+
+    def move_goals(self, state) -> None:
+        """Put every agent's goal ``GOAL_LEAD`` m ahead of it along the ring (in place)."""
+        state.goal = ring_goals(state.pos, self.GOAL_LEAD)
+
+
+def _shares(n: int, radii: list[float]) -> list[int]:
+    """``n`` split over rows in proportion to their radii (largest remainders)."""
+    exact = [n * r / sum(radii) for r in radii]
+    counts = [math.floor(e) for e in exact]
+    for k in sorted(range(len(radii)), key=lambda k: counts[k] - exact[k])[: n - sum(counts)]:
+        counts[k] += 1
+    return counts
+
+
+def polygon_segments(radius: float, sides: int) -> torch.Tensor:
+    """A regular polygon with ``sides`` corners on the circle of ``radius`` about the origin, as
+    ``[sides, 4]`` segments (x1, y1, x2, y2), counter-clockwise."""
+    a = 2 * math.pi * torch.arange(sides + 1, dtype=torch.float64) / sides
+    pts = torch.stack([radius * a.cos(), radius * a.sin()], -1).float()
+    return torch.cat([pts[:-1], pts[1:]], 1)
+
+
+# a decision's step at the free speed, for the inward turn of the ring goals [m]
+_STEP = 1.33 / 12.0
+
+
+def ring_goals(pos: torch.Tensor, lead: float) -> torch.Tensor:
+    """Goals ``lead`` m ahead of ``pos [..., 2]`` along the counter-clockwise ring about the
+    origin: along the tangent turned inwards by ``asin(step / 2 r)`` (step: one decision at
+    1.33 m/s), so that walking one decision towards the goal ends on the circle it started on
+    (straight along the tangent would drift outwards by ``step^2 / 2 r`` per decision)."""
+    r = pos.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    radial = pos / r
+    tangent = torch.stack([-radial[..., 1], radial[..., 0]], -1)
+    turn = torch.asin((_STEP / (2 * r)).clamp(max=1.0))
+    return pos + lead * (turn.cos() * tangent - turn.sin() * radial)
 
 
 def walker_corridor(
