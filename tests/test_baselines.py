@@ -360,3 +360,28 @@ def test_cuda_matches_cpu():
         torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-6, rtol=1e-6)
         gpu32 = policy(*(a.to(dev) for a in args))
         assert torch.isfinite(gpu32).all() and (gpu32.norm(dim=-1) <= V_MAX + 1e-4).all()
+
+
+@pytest.mark.parametrize("model", ["orca", "social_force"])
+def test_large_crowds_use_cell_lists_with_the_dense_result(model, monkeypatch):
+    from crowdexp.baselines import orca as orca_module
+    from crowdexp.baselines import social_force as sf_module
+    from crowdexp.sim import spatial
+
+    g = torch.Generator().manual_seed(0)
+    n = spatial.PAIRS_GRID_MIN + 100
+    pos = torch.rand(2, n, 2, generator=g) * 30 - 15
+    vel = torch.randn(2, n, 2, generator=g) * 0.5
+    goal = torch.rand(2, n, 2, generator=g) * 30 - 15
+    live = torch.rand(2, n, generator=g) > 0.1
+    seg = torch.tensor([[-16.0, -16.0, 16.0, -16.0]])
+
+    def run():
+        if model == "orca":
+            pref = orca_module.preferred_velocity(pos, goal)
+            return orca_module.orca_velocity(pos, vel, pref, live, seg, None, 0.21, 2.0)
+        return sf_module.social_force_velocity(pos, vel, goal, live, seg, None, 0.2)
+
+    cells = run()
+    monkeypatch.setattr(spatial, "PAIRS_GRID_MIN", 10**9)  # every pair
+    assert torch.allclose(cells, run(), atol=1e-4)

@@ -166,35 +166,48 @@ def bench_ppo(opts: BenchOptions) -> list[dict]:
     return run(opts.device, opts.iterations)
 
 
+BASELINE_CASES = (("circle12", 64), ("crossway50", 64), ("crowd1000", 1))  # (scenario, B)
+
+
 def bench_baselines(opts: BenchOptions) -> list[dict]:
-    """ORCA and social force driving the simulator (cart_vel): agent-decisions/s at B=64."""
-    from crowdexp.baselines.evaluate import baseline_policy
+    """ORCA, social force and the collision-free speed model driving the simulator (cart_vel):
+    agent-decisions per second of wall time and per CPU second (this process), with the
+    simulator step and for the policy alone, at B=64 (circle12, crossway50) and B=1
+    (crowd1000)."""
+    from crowdexp.baselines.evaluate import POLICIES, baseline_policy
 
     rows = []
-    batch = 64
-    for scenario in ("circle12", "crossway50"):
-        for name in ("orca", "social_force"):
+    for scenario, batch in BASELINE_CASES:
+        for name in POLICIES:
             env = CrowdEnv(make_scenario(scenario), "cart_vel", batch, device=opts.device)
             policy = baseline_policy(name, env)
             obs = env.reset(0)
             for _ in range(3):  # warm-up
                 obs = env.step(policy(obs))[0]
-            rates, policy_rates = [], []
+            rates, policy_rates, cpu_rates, cpu_policy_rates = [], [], [], []
             for _ in range(opts.blocks):
-                t_policy, t0 = 0.0, time.perf_counter()
+                t_policy, c_policy = 0.0, 0.0
+                t0, c0 = time.perf_counter(), time.process_time()
                 for _ in range(opts.steps):
-                    tp = time.perf_counter()
+                    tp, cp = time.perf_counter(), time.process_time()
                     action = policy(obs)
                     t_policy += time.perf_counter() - tp
+                    c_policy += time.process_time() - cp
                     obs = env.step(action)[0]
                 n = batch * env.num_agents * opts.steps
                 rates.append(n / (time.perf_counter() - t0))
+                cpu_rates.append(n / max(time.process_time() - c0, 1e-9))
                 policy_rates.append(n / t_policy)
-            rate, alone = round(statistics.median(rates)), round(statistics.median(policy_rates))
-            row = {"scenario": scenario, "policy": name, "B": batch, "agent_decisions_per_s": rate,
-                   "policy_only_agent_decisions_per_s": alone}  # fmt: skip
-            print(f"{scenario:11s} {name:13s} B={batch} {rate:>10,} agent-decisions/s "
-                  f"(policy alone {alone:,})")  # fmt: skip
+                cpu_policy_rates.append(n / max(c_policy, 1e-9))
+            med = [round(statistics.median(r)) for r in
+                   (rates, policy_rates, cpu_rates, cpu_policy_rates)]  # fmt: skip
+            row = {"scenario": scenario, "policy": name, "B": batch,
+                   "agent_decisions_per_s": med[0], "policy_only_agent_decisions_per_s": med[1],
+                   "agent_decisions_per_cpu_s": med[2],
+                   "policy_only_agent_decisions_per_cpu_s": med[3]}  # fmt: skip
+            print(f"{scenario:11s} {name:13s} B={batch:<3d} {med[0]:>10,} agent-decisions/s "
+                  f"(policy alone {med[1]:,}); per CPU s {med[2]:,} (policy alone "
+                  f"{med[3]:,})")  # fmt: skip
             rows.append(row)
     return rows
 

@@ -10,7 +10,7 @@
     crowdexp show scenario=crossway50 [perception=rays agent=0]
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
     crowdexp analyze study [results=results/study_small]    # figures from committed tables
-    crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,RUN_DIR
+    crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,cfsm,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
 `crowdexp <command> --help` lists the options of a command; a list option is key=[a,b] (quote

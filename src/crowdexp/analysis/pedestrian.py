@@ -108,7 +108,7 @@ def crossing_time(traj: dict, start, axis, distance: float) -> float:
 
 
 # ----------------------------------------------------------------------- closed ring (fd)
-VORONOI_EVERY = 6  # Voronoi cells every 6th frame (2 per second): the costly part
+VORONOI_EVERY = 12  # Voronoi cells every 12th frame (1 per second): the costly part
 VORONOI_CUTOFF = 2.0  # [m] PedPy cut-off radius of the Voronoi cells
 
 

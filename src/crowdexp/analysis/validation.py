@@ -55,7 +55,7 @@ CHECKS = ("fd", "rimea1", "juelich", "bottleneck", "all")
 BASELINES = ("orca", "social_force", "cfsm")
 # fundamental diagram: the closed ring (inner radius, width [m]), a 60 degree sector of it as
 # measurement area, warm-up and measurement [s]
-FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES, FD_SECTOR_DEG = 4.0, 3.0, 48, 60.0
+FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES, FD_SECTOR_DEG = 2.5, 3.0, 48, 60.0
 FD_WARMUP, FD_MEASURE = 30.0, 50.0
 # stationary: the mean speed of everyone in the first and second half of the measurement differ
 # by at most max(FD_STATIONARY_ABS, FD_STATIONARY_REL * mean)
@@ -199,9 +199,11 @@ def fd_run(spec: str, rho: float, seed: int, speed_sd: float = 0.0, warmup: floa
 
 def fundamental_diagram(policies: list[str], densities: list[float], seeds: list[int],
                         progress=None, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
-                        measure: float = FD_MEASURE, n_jobs: int = 1) -> pd.DataFrame:  # fmt: skip
+                        measure: float = FD_MEASURE, n_jobs: int = 1,
+                        partial: Path | None = None) -> pd.DataFrame:  # fmt: skip
     """Speed against density in the closed ring, one :func:`fd_run` per policy, density and seed
-    (``n_jobs`` of them at a time, in joblib worker processes when more than one)."""
+    (``n_jobs`` of them at a time, in joblib worker processes when more than one); the rows so
+    far are rewritten to the CSV file ``partial`` after each run, if given."""
     tasks = [(spec, rho, seed) for spec in policies for rho in densities for seed in seeds]
     if n_jobs != 1:
         from joblib import Parallel, delayed
@@ -214,6 +216,8 @@ def fundamental_diagram(policies: list[str], densities: list[float], seeds: list
     rows = []
     for r in runs:
         rows.append(r)
+        if partial is not None:
+            _write(pd.DataFrame(rows), partial)
         if progress:
             flag = ""
             if not r["stationary"]:
@@ -475,7 +479,9 @@ def validate_main(args: list[str]) -> int:
             print(f"fd rule (fixed in advance): {FD_RULE}")
             seeds = list(range(seed, seed + opts.seeds))
             table = fundamental_diagram(policies, opts.densities, seeds, log, speed_sd,
-                                        opts.warmup, opts.measure, opts.n_jobs)  # fmt: skip
+                                        opts.warmup, opts.measure, opts.n_jobs,
+                                        out / "fd_partial.csv")  # fmt: skip
+            (out / "fd_partial.csv").unlink()
             full = opts.warmup >= FD_WARMUP and opts.measure >= FD_MEASURE
             summary = fd_summary(table, full)
             plot = plot_fd(table, out / "fd.png")

@@ -44,7 +44,11 @@ does rotating every preferred velocity by a tiny common angle (0.01 rad suffices
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+from crowdexp.sim import spatial
 
 RVO_EPSILON = 1e-5  # RVO2's threshold for (almost) parallel lines
 
@@ -357,7 +361,14 @@ def orca_velocity(
 
     # agents: nearest live neighbours, reciprocal
     k = min(max_neighbours, n - 1)
-    if k > 0:
+    if k > 0 and n >= spatial.PAIRS_GRID_MIN:  # large crowds: the simulator's cell lists
+        d_sel, idx = _grid_neighbours(pos, live, k, neighbour_dist)  # [B, N, k]
+        d_sel = torch.where(d_sel < neighbour_dist**2, d_sel, float("inf"))
+        idx = idx.clamp(0, n - 1)  # empty slots: any index, masked by d_sel = inf
+        rows = torch.arange(b, device=device)[:, None, None] * n + idx
+        rel_sel = pos.reshape(-1, 2)[rows] - pos[:, :, None, :]
+        vel_j = vel.reshape(-1, 2)[rows]
+    elif k > 0:
         rel = pos[:, None, :, :] - pos[:, :, None, :]  # [B, N(i), N(j), 2] p_j - p_i
         dist_sq = _dot(rel, rel)
         eye = torch.eye(n, dtype=torch.bool, device=device)
@@ -370,6 +381,7 @@ def orca_velocity(
         )
         rel_sel = _gather(rel, idx)
         vel_j = _gather(vel[:, None, :, :].expand(b, n, n, 2), idx)
+    if k > 0:
         p, d = _orca_lines(
             rel_sel, vel_ - vel_j, vel_, 2 * radius, 1.0 / time_horizon, 1.0 / dt, 0.5
         )
@@ -413,3 +425,19 @@ def orca_velocity(
     speed = result.norm(dim=-1, keepdim=True)
     result = result * (max_speed / speed.clamp_min(1e-30)).clamp(max=1.0)
     return torch.where(live[..., None], result.reshape(b, n, 2), 0.0)
+
+
+def _grid_neighbours(pos: torch.Tensor, live: torch.Tensor, k: int, reach: float):
+    """The ``k`` nearest other live agents within ``reach`` from the cell lists
+    (:func:`crowdexp.sim.spatial.knn`): squared distances (inf for empty slots) and indices
+    ``[B, N, k]``, as the dense top-k gives them (up to the order of ties)."""
+    b, n, _ = pos.shape
+    points = pos.masked_fill(~live[..., None], math.nan)
+    seen = points.reshape(-1, 2)
+    seen = seen[seen[:, 0].isfinite()]
+    density = 1e-3
+    if seen.shape[0] > 1:
+        span = (seen.amax(0) - seen.amin(0)).clamp_min(1.0).tolist()
+        density = seen.shape[0] / (b * span[0] * span[1])
+    cell = spatial.knn_cell(k, density, reach)
+    return spatial.knn(points, pos, torch.arange(n, device=pos.device), k, reach, cell)

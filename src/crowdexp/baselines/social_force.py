@@ -14,9 +14,11 @@ Each agent i feels, as an acceleration [m/s^2]:
   ``B_wall`` the decay range.
 
 The velocity is integrated explicitly over one decision, ``v <- v + f dt``, and clipped to
-``max_speed``. There are no contact (body/friction) forces; ``anisotropy`` (Helbing's lambda, 1 =
-isotropic, the default) weights agent repulsion by ``lambda + (1 - lambda) (1 + cos phi) / 2``,
-phi the angle between the goal direction and the direction to the other agent.
+``max_speed``. From ``spatial.PAIRS_GRID_MIN`` agents on, the agent pairs come from cell lists
+(within ``GRID_CUTOFF``) instead of all pairs. There are no contact (body/friction) forces;
+``anisotropy`` (Helbing's lambda, 1 = isotropic, the default) weights agent repulsion by
+``lambda + (1 - lambda) (1 + cos phi) / 2``, phi the angle between the goal direction and the
+direction to the other agent.
 
 Defaults, chosen on the circle swap (12 agents, radius 4 m and 6 m, +-0.5 m noise, 16
 environments each, with a disc-projection integrator): ``A=10, B=0.2, tau=0.3`` reach every goal
@@ -33,6 +35,12 @@ from __future__ import annotations
 import torch
 
 from crowdexp.baselines.orca import preferred_velocity
+from crowdexp.sim import spatial
+
+# Large crowds (from spatial.PAIRS_GRID_MIN agents on) find the agent pairs with the simulator's
+# cell lists, within this distance [m]: the repulsion there is A exp((2 r - 3) / B) = 2e-5 m/s^2
+# at the defaults (A = 10, B = 0.2), below float32's resolution of the goal term.
+GRID_CUTOFF = 3.0
 
 
 def _exp_repulsion(
@@ -103,11 +111,16 @@ def social_force_velocity(
     pillar_radius = radius if pillar_radius is None else pillar_radius
     force = (preferred_velocity(pos, goal, desired_speed, slow_radius) - vel) / relaxation_time
 
-    # agents
-    away = pos[:, :, None, :] - pos[:, None, :, :]  # [B, N(i), N(j), 2] p_i - p_j
-    eye = torch.eye(n, dtype=torch.bool, device=pos.device)
-    mask = live[:, :, None] & live[:, None, :] & ~eye
-    dist = away.norm(dim=-1)  # [B, N, N]
+    # agents: every pair [B, N(i), N(j)], or the cell lists' candidates [B, N(i), L]
+    if n >= spatial.PAIRS_GRID_MIN:
+        others, mask = _grid_candidates(pos, live, GRID_CUTOFF)
+        away = pos[:, :, None, :] - others
+        mask = mask & live[:, :, None]
+    else:
+        away = pos[:, :, None, :] - pos[:, None, :, :]  # [B, N(i), N(j), 2] p_i - p_j
+        eye = torch.eye(n, dtype=torch.bool, device=pos.device)
+        mask = live[:, :, None] & live[:, None, :] & ~eye
+    dist = away.norm(dim=-1)
     weight = mask.to(pos.dtype)
     if anisotropy < 1.0:  # w = lambda + (1 - lambda) (1 + cos phi) / 2, phi: e_i vs direction to j
         e = goal - pos
@@ -134,3 +147,15 @@ def social_force_velocity(
     speed = new_vel.norm(dim=-1, keepdim=True)
     new_vel = new_vel * (max_speed / speed.clamp_min(1e-12)).clamp(max=1.0)
     return torch.where(live[..., None], new_vel, 0.0)
+
+
+def _grid_candidates(pos: torch.Tensor, live: torch.Tensor, cutoff: float):
+    """Other live agents within ``cutoff`` from the cell lists: positions ``[B, N, L, 2]`` and
+    validity ``[B, N, L]``."""
+    b, n, _ = pos.shape
+    cells = spatial.build_grid(torch.where(live[..., None], pos, torch.nan), cutoff, pos)
+    idx, ok = spatial.near_points(cells, pos, 1)  # [B * N, L] flat indices b * N + j
+    others = pos.reshape(-1, 2)[idx].view(b, n, -1, 2)
+    own = torch.arange(b * n, device=pos.device)[:, None]
+    near = (others - pos[:, :, None, :]).norm(dim=-1) <= cutoff
+    return others, ok.view(b, n, -1) & (idx != own).view(b, n, -1) & near

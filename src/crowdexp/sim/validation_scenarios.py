@@ -45,7 +45,7 @@ class Ring(Scenario):
     CLEAR = 2 * RADIUS + 0.01  # [m] minimum centre distance of the starts
 
     def __init__(
-        self, density: float, inner: float = 4.0, width: float = 3.0, sides: int = 48,
+        self, density: float, inner: float = 2.5, width: float = 3.0, sides: int = 48,
         world_half: float = ARENA_HALF,
     ):  # fmt: skip
         if not 0 < density < MAX_DENSITY:
