@@ -289,7 +289,9 @@ def plot_fd(table: pd.DataFrame, path: Path) -> Path:
         kind = "classic" if dcol == "density" else "Voronoi"
         ax.set_xlabel(f"density [1/m$^2$] (PedPy {kind})")
         ax.set_xlim(0, MAX_DENSITY)
-        ax.set_ylim(0, 2.1)
+        low = float(table[["speed", "voronoi_speed"]].min().min())
+        ax.set_ylim(min(0.0, low - 0.1), 2.1)  # a policy walking backwards has speeds < 0
+        ax.axhline(0, color="grey", lw=0.5)
         ax.set_title(f"closed ring, 3 m wide: {title}", fontsize=10)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("mean speed along the ring [m/s] (mean, sd over seeds)")

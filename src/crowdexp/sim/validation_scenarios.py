@@ -32,12 +32,13 @@ class Ring(Scenario):
 
     Random starts: rows around the ring (``round(width sqrt(density))`` of them, each in the
     middle of its strip of the width, at most as many as fit 2 r + 1 cm apart), each row with its
-    share of the agents (in proportion to its length)
-    evenly spaced from a random phase, and every agent moved by uniform noise as large as keeps
-    all bodies 1 cm apart (at 0.5 /m^2 about +-0.45 m along and across; at 4 /m^2 +-0.05 m along);
-    agent ids are shuffled. Uniform random placement cannot reach 4 /m^2 with bodies 2 r apart
-    (random sequential adsorption jams at about 4.1 /m^2 for r = 0.205 m). The warm-up of the
-    measurement forgets the start.
+    share of the agents (in proportion to its length) evenly spaced from a random phase, and
+    every agent moved by uniform noise as large as keeps all bodies 1 cm apart (at 0.5 /m^2
+    about +-0.45 m along and +-0.5 m across, at 4 /m^2 +-0.05 m); agent ids are shuffled.
+    Uniform random placement cannot reach 4 /m^2 with bodies 2 r apart (random sequential
+    adsorption jams at about 4.1 /m^2 for r = 0.205 m). The measurement's warm-up lets the crowd
+    leave the start's arrangement; a model may keep a structure from it, which the spread over
+    seeds shows.
     """
 
     name = "ring"
