@@ -35,7 +35,7 @@ bench: ## simulator throughput table -> results/bench/sim_cpu.csv
 bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench/ppo_cpu.csv
 	$(BIN)/crowdexp bench what=ppo out=results/bench
 
-bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
+bench-baselines: ## ORCA, social force, cfsm throughput (crowd1000 too) -> results/bench/baselines_cpu.csv
 	$(BIN)/crowdexp bench what=baselines out=results/bench
 
 bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu.csv

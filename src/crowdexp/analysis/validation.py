@@ -1,7 +1,7 @@
 """``crowdexp validate``: pedestrian-science checks of trained policies and of the baselines.
 
     crowdexp validate fd policy=[orca,social_force,cfsm,RUN_DIR] [densities=[0.5,1,2,3,4]]
-                                               # closed ring, seeds=[0,1,2], 30 s + 50 s
+                                               # closed ring, seeds=3, 30 s + 50 s, n_jobs=1
     crowdexp validate rimea1 policy=...        # one walker, 2 m x 40 m: 26-34 s
     crowdexp validate juelich policy=...       # 10 m at 1 m/s in 10 s, also rotated by 45 deg
     crowdexp validate bottleneck policy=... [widths=[0.8,1.0,1.2,1.6,2.0,2.4]] [n_agents=100]
