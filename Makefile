@@ -35,15 +35,14 @@ bench: ## simulator throughput table -> results/bench/sim_cpu.csv
 bench-ppo: ## circle12 training throughput vs the learner bound -> results/bench/ppo_cpu.csv
 	$(BIN)/crowdexp bench what=ppo out=results/bench
 
-bench-baselines: ## ORCA and social force throughput -> results/bench/baselines_cpu.csv
+bench-baselines: ## ORCA, social force, cfsm throughput (crowd1000 too) -> results/bench/baselines_cpu.csv
 	$(BIN)/crowdexp bench what=baselines out=results/bench
 
 bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu.csv
 	$(BIN)/crowdexp bench scenarios=crowd1000,crowd10000 batches=1 perceptions=physics,agents out=results/bench/crowds
 
 validate: ## pedestrian-science checks of the baselines and the demo policy -> results/validation/
-	$(BIN)/crowdexp validate all policy=orca,social_force,outputs/demo/circle6 out=results/validation
-	$(BIN)/crowdexp validate fd policy=orca,social_force speed_sd=0.26 out=results/validation/speed_sd
+	$(BIN)/crowdexp validate all policy=orca,social_force,cfsm,outputs/demo/circle6 n_jobs=3 out=results/validation
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests
