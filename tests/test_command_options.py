@@ -112,3 +112,13 @@ def test_bad_values_name_the_key_the_value_and_what_is_allowed(args, words):
     assert "\n" not in message
     for w in words:
         assert w in message, (w, message)
+
+
+def test_a_comma_list_keeps_items_as_typed():
+    @dataclasses.dataclass
+    class Listing:
+        items: list[str] = dataclasses.field(default_factory=list)
+
+    typed = ["none:outputs/a", "median:b/c", "x@y", "null", "true"]
+    assert parse_command(Listing, ["items=" + ",".join(typed)], "t").items == typed
+    assert parse_command(Listing, [f"items=[{','.join(typed[:3])}]"], "t").items == typed[:3]

@@ -148,8 +148,8 @@ def _check(arg: str, schema: type, hints: dict, command: str) -> str:
         return arg
     is_list = key in names and _is_list(hints.get(key))
     if is_list and not isinstance(o.value(), list):
-        if o.is_sweep_override():
-            items = list(o.sweep_string_iterator())
+        if o.is_sweep_override():  # the items as given (sweep_string_iterator escapes ':')
+            items = [_as_typed(v) for v in o.sweep_iterator()]
         elif raw.strip() == "":
             items = []
         elif o.value() is None:
@@ -173,6 +173,15 @@ def _check(arg: str, schema: type, hints: dict, command: str) -> str:
         else:
             _check_text(key, raw.strip(), rule)
     return arg if o.type == OverrideType.CHANGE else arg.lstrip("+")
+
+
+def _as_typed(value: Any) -> str:
+    """A parsed item of a comma list as the user typed it (``true`` stays ``true``)."""
+    from hydra.core.override_parser.types import Transformer
+
+    if isinstance(value, bool):
+        return str(value).lower()
+    return value if isinstance(value, str) else Transformer.str(value)
 
 
 def _check_text(key: str, item: Any, rule) -> None:
