@@ -2,8 +2,10 @@
 measured peak: within a factor of two from 12 to 10,000 agents, so that nothing that fits is
 refused (``crowdexp bench scenarios=crowd10000 perceptions=agents`` runs).
 
-Measured in a fresh process: the peak RSS (``resource.getrusage``) of a reset and 5 steps, less
-the RSS after the imports. ``python tests/test_memory_estimate.py`` prints the whole table.
+Measured in a fresh process: the peak RSS (``VmHWM`` of ``/proc/self/status``, the high-water
+mark that ``resource.getrusage``'s ``ru_maxrss`` also reports, but not inherited from the
+parent as ``ru_maxrss`` is across ``fork`` + ``exec``) of a reset and 5 steps, less the RSS
+after the imports. ``python tests/test_memory_estimate.py`` prints the whole table.
 """
 
 from __future__ import annotations
@@ -15,14 +17,14 @@ import sys
 from pathlib import Path
 
 PROBE = r"""
-import json, resource, sys
+import json, sys
 import torch
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import make_scenario
 torch.set_num_threads(1)
-def rss():
+def rss(field="VmRSS"):
     with open("/proc/self/status") as f:
-        return next(int(x.split()[1]) * 1024 for x in f if x.startswith("VmRSS"))
+        return next(int(x.split()[1]) * 1024 for x in f if x.startswith(field))
 base, out = rss(), []
 for cell in json.loads(sys.argv[1]):  # smallest first: each peak is the process's peak so far
     scenario, batch, perception = cell
@@ -34,7 +36,7 @@ for cell in json.loads(sys.argv[1]):  # smallest first: each peak is the process
     g = torch.Generator().manual_seed(0)
     for _ in range(5):
         env.step(torch.randn(batch, env.num_agents, 2, generator=g))
-    out.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base)
+    out.append(rss("VmHWM") - base)
     del env
 print(json.dumps(out))
 """
@@ -44,11 +46,18 @@ TABLE = [("circle12", 64, "agents"), ("circle12", 1024, "agents"), ("crossway50"
          ("crowd10000", 4, "agents")]  # fmt: skip
 
 
+def _clean_env(src: str) -> dict[str, str]:
+    """The environment of a fresh shell (nothing an earlier test set), ``src`` importable."""
+    keep = ("PATH", "HOME", "LANG", "TMPDIR")
+    path = src + os.pathsep + os.environ.get("PYTHONPATH", "")
+    return {**{k: os.environ[k] for k in keep if k in os.environ}, "PYTHONPATH": path}
+
+
 def measured(*cells) -> list[float]:
     """Peak RSS over the RSS after imports, per cell, in one fresh process (give the cells in
-    increasing size: ru_maxrss is the peak so far)."""
+    increasing size: VmHWM is the peak so far)."""
     src = str(Path(__file__).resolve().parents[1] / "src")
-    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    env = _clean_env(src)
     argv = [sys.executable, "-c", PROBE, json.dumps(cells)]
     out = subprocess.run(argv, capture_output=True, text=True, env=env, check=True, timeout=300)
     return [float(x) for x in json.loads(out.stdout.splitlines()[-1])]
@@ -79,17 +88,17 @@ def test_bench_of_ten_thousand_agents_is_not_refused():
 
 
 TRAIN_PROBE = r"""
-import json, resource, sys, tempfile
+import json, sys, tempfile
 from crowdexp.compose import compose_run
 import crowdexp.train as T
-def rss():
+def rss(field="VmRSS"):
     with open("/proc/self/status") as f:
-        return next(int(x.split()[1]) * 1024 for x in f if x.startswith("VmRSS"))
+        return next(int(x.split()[1]) * 1024 for x in f if x.startswith(field))
 cfg = compose_run([*sys.argv[1:], f"run_dir={tempfile.mkdtemp()}/run", "progress=false"])
 T.finish = lambda *a, **k: {}  # training only, no final evaluation
 base = rss()
 T.train(cfg)
-print(json.dumps(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - base))
+print(json.dumps(rss("VmHWM") - base))
 """
 TRAIN_TABLE = [
     ["scenario=circle12", "ppo.iterations=2", "ppo.num_envs=8"],
