@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign study-figures sweep-demo sweep-demo-figures clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-figures clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -63,6 +63,9 @@ study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/st
 
 campaign: ## the circle12 study at the real budget (42 runs, ~26 CPU-hours; resumable; JOBS=2) -> results/study_circle12/
 	$(BIN)/crowdexp run experiment=study_circle12 n_jobs=$(or $(JOBS),1)
+
+campaign-figures: ## the campaign's figures and findings, beside the reduced study's -> results/study_circle12/figures/
+	$(BIN)/crowdexp analyze study results=results/study_circle12 compare=results/study_small
 
 study-figures: ## the reduced study's figures and findings from its committed tables alone
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
