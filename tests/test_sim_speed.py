@@ -267,3 +267,13 @@ def test_vectorised_plans_match_stepwise_dynamics(name):
         torch.testing.assert_close(outs[0][key], outs[1][key], atol=2e-4, rtol=1e-4, msg=key)
     assert outs[0]["vel"].shape == s.vel.shape and SUBSTEPS == 10
     assert start.vel is vel and after.t == s.t + 1  # the state given is not changed
+
+
+def test_env_state_is_one_object_for_the_episode():
+    # callers (record_episode, the baselines, pictures) hold env.state across steps
+    env = CrowdEnv(make_scenario("circle6"), "cart_vel")
+    env.reset(0)
+    held = env.state
+    pos0 = held.pos.clone()
+    env.step(torch.ones(1, 6, 2))
+    assert env.state is held and held.t == 1 and not torch.equal(held.pos, pos0)

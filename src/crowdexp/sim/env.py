@@ -157,13 +157,14 @@ class CrowdEnv:
         ``t`` and ``episode_over``.
         """
         self._check_action(action)
-        s0, rw = self.state, self.reward
+        s, rw = self.state, self.reward
+        live0 = ~s.done
+        dist0 = (s.goal - s.pos).norm(dim=-1)
         world = World(self.dynamics, self.segments, rw.e_s, rw.e_w, self.max_contact_rounds)
-        s, m = advance(s0, self.dynamics.command(action), world)
-        self.state = s
-        live0 = ~s0.done
+        after, m = advance(s, self.dynamics.command(action), world)
+        vars(s).update(vars(after))  # env.state stays one object for the episode: callers hold it
         arrived = (s.done & live0).to(s.pos.dtype)
-        progress = (s0.goal - s0.pos).norm(dim=-1) - (s.goal - s.pos).norm(dim=-1)
+        progress = dist0 - (s.goal - s.pos).norm(dim=-1)
         mean_speed = m.path / m.walked.clamp_min(H)  # speed after physics, over the decision
         outcome = Outcome(arrived, progress, mean_speed, m.contacts, m.energy, live0, s)
         reward, terms = rw(outcome)
