@@ -147,7 +147,7 @@ def stub_training(monkeypatch):
 
     runs = []
 
-    def fake(cfg, run_dir):
+    def fake(cfg, run_dir, on_iteration=None):
         runs.append((cfg, Path(run_dir)))
         return {"run_dir": str(run_dir), "sampled": {}}
 
