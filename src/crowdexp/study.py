@@ -447,7 +447,7 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
             print(r.name, " ".join(r.overrides))
         print(f"[{opts.experiment}] {len(runs)} runs under {root}")
         if tables:
-            print(f"[{opts.experiment}] {_progress(tables, runs)}")
+            _print_progress(opts, tables, runs)
         return 0
     recorded = tables.recorded() if tables else set()
     done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists() or r.name in recorded]
@@ -457,7 +457,7 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
     if tables:
         tables.record([r for r in done if r.name not in recorded])
-        print(f"[{opts.experiment}] {_progress(tables, runs)}", flush=True)
+        _print_progress(opts, tables, runs)
     todo = list({r.run_dir: r for r in runs if r not in done}.values())  # duplicates train once
     todo.sort(key=lambda r: int(dict(r.cell)["seed"]))  # every cell's first seed first
     on_done = None
@@ -468,7 +468,7 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
 
         def on_done(res: dict) -> None:
             tables.record(by_dir[res["run_dir"]])
-            print(f"[{opts.experiment}] {_progress(tables, runs)}", flush=True)
+            _print_progress(opts, tables, runs)
 
     tasks = [delayed(train_one)(r) for r in todo]
     results = run_tasks(opts.experiment, tasks, len(todo) + len(done), opts, on_done)
@@ -490,12 +490,14 @@ def _results_tables(opts: StudyOptions, preset: dict):
     return StudyTables(Path(path))
 
 
-def _progress(tables, runs: list[RunSpec]) -> str:
+def _print_progress(opts: StudyOptions, tables, runs: list[RunSpec]) -> None:
+    """One line: the preset's runs recorded in its tables, CPU hours spent and left."""
     from crowdexp.analysis.study_tables import progress
 
     names = {r.name for r in runs}
     final = tables.final()
-    return progress(final[final["run"].isin(names)] if len(final) else final, len(names))
+    mine = final[final["run"].isin(names)] if len(final) else final
+    print(f"[{opts.experiment}] {progress(mine, len(names))}", flush=True)
 
 
 def _trained_otherwise(spec: RunSpec) -> bool:
