@@ -15,11 +15,14 @@ install: ## create .venv and install crowdexp with its test, postgres and dask e
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[test,postgres,dask]'
 
-test: ## run the whole test suite (the CI command)
-	$(BIN)/pytest -q
+# pytest-xdist: one test process per core (TEST_WORKERS=0 runs them in this process)
+TEST_WORKERS ?= 2
 
-test-fast: ## skip the slow tests (learning, sweeps)
-	$(BIN)/pytest -q -m "not slow"
+test: ## run the whole test suite (the CI command), TEST_WORKERS processes
+	$(BIN)/pytest -q -n $(TEST_WORKERS)
+
+test-fast: ## skip the slow tests (learning, sweeps), TEST_WORKERS processes
+	$(BIN)/pytest -q -n $(TEST_WORKERS) -m "not slow"
 
 lint: ## ruff lint and format check
 	$(BIN)/ruff check src tests
@@ -71,10 +74,10 @@ study-figures: ## the reduced study's figures and findings from its committed ta
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
 
 # the measured sweep: one pair, the SPEC 9.1 space, the same trials and sampler seed with and
-# without pruning, one worker on one core; about 2 CPU-hours in all (README: "Measured sweep")
+# without pruning, one worker on one core; about 1 CPU-hour in all (README: "Measured sweep")
 SWEEP_DEMO_DIR ?= outputs/sweeps/demo
 SWEEP_DEMO_RESULTS ?= results/sweep_demo
-SWEEP_DEMO_BUDGET ?= trials=40 ppo.iterations=100
+SWEEP_DEMO_BUDGET ?= trials=30 ppo.iterations=60
 SWEEP_DEMO_PRUNER ?= pruner=median pruner.n_startup_trials=5 pruner.n_warmup_steps=20
 SWEEP_DEMO_RUN := $(BIN)/crowdexp sweep name=demo pairs=polar_vel:egocentric sampler_seed=0 \
 	worker=0 n_workers=1 threads=1 $(SWEEP_DEMO_BUDGET)
