@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-figures clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -74,7 +74,8 @@ study-figures: ## the reduced study's figures and findings from its committed ta
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures
 
 # the measured sweep: one pair, the SPEC 9.1 space, the same trials and sampler seed with and
-# without pruning, one worker on one core; about 1 CPU-hour in all (README: "Measured sweep")
+# without pruning, each one worker on one core, the two side by side (make -j2); about 2
+# CPU-hours in all (README: "Measured sweep")
 SWEEP_DEMO_DIR ?= outputs/sweeps/demo
 SWEEP_DEMO_RESULTS ?= results/sweep_demo
 SWEEP_DEMO_BUDGET ?= trials=30 ppo.iterations=60
@@ -82,11 +83,13 @@ SWEEP_DEMO_PRUNER ?= pruner=median pruner.n_startup_trials=5 pruner.n_warmup_ste
 SWEEP_DEMO_RUN := $(BIN)/crowdexp sweep name=demo pairs=polar_vel:egocentric sampler_seed=0 \
 	worker=0 n_workers=1 threads=1 $(SWEEP_DEMO_BUDGET)
 
-sweep-demo: ## sweep with and without pruning (hours; resumable) -> results/sweep_demo/
-	$(SWEEP_DEMO_RUN) dir=$(SWEEP_DEMO_DIR)-none pruner=none
-	$(SWEEP_DEMO_RUN) dir=$(SWEEP_DEMO_DIR)-median $(SWEEP_DEMO_PRUNER)
+sweep-demo: ## sweep with and without pruning, side by side (~1 CPU-hour each; resumable) -> results/sweep_demo/
+	$(MAKE) -j2 sweep-demo-none sweep-demo-median
 	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS) \
 		'sweeps=[none:$(SWEEP_DEMO_DIR)-none,median:$(SWEEP_DEMO_DIR)-median]'
+
+sweep-demo-none sweep-demo-median: sweep-demo-%: # one of the two sweeps of sweep-demo
+	$(SWEEP_DEMO_RUN) dir=$(SWEEP_DEMO_DIR)-$* $(if $(filter none,$*),pruner=none,$(SWEEP_DEMO_PRUNER))
 
 sweep-demo-figures: ## the sweep demo's top-5 bars and summary from its committed tables
 	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS)
