@@ -9,12 +9,12 @@ import pytest
 
 from crowdexp.cli import OPTIONS, main
 from crowdexp.command_options import parse_command
+from crowdexp.commands.bench import BenchOptions
 from crowdexp.commands.evaluate import EvaluateOptions
 from crowdexp.commands.figures import RenderOptions
+from crowdexp.commands.run import StudyOptions
 from crowdexp.commands.validate import ValidateOptions
 from crowdexp.errors import ConfigError
-from crowdexp.experiments.bench import BenchOptions
-from crowdexp.experiments.study import StudyOptions
 
 
 def _schema(command: str):

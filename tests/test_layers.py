@@ -8,7 +8,7 @@ lazy ones inside functions, and ``importlib.import_module("...")`` with a litera
   management (``crowdexp/runs/``) and the experiments (``crowdexp/experiments/``) live above
   both.
 - The library (everything but ``crowdexp/commands/`` and ``crowdexp/cli.py``) does not import
-  the command-line edge.
+  the command-line edge, and defines no command's options class or entry point.
 - The registry (``crowdexp/registry.py``), which ``sim/`` and ``rl/`` may import, imports
   nothing of crowdexp but its errors.
 """
@@ -135,11 +135,43 @@ def test_the_registry_is_a_leaf():
     }
 
 
+EDGE = ("crowdexp.commands", "crowdexp.cli")
+
+
+def library_modules() -> dict[str, Path]:
+    """Every module of the package but the command-line edge (``commands/``, ``cli.py``)."""
+    out = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        module = module_name(path)
+        if not any(module == e or module.startswith(e + ".") for e in EDGE):
+            out[module] = path
+    return out
+
+
 def test_the_library_does_not_import_the_command_line_edge():
     """Commands (crowdexp.commands, crowdexp.cli) call the library, never the other way round."""
-    edge = ("crowdexp.commands", "crowdexp.cli")
-    found = set()
+    modules = library_modules()
     for sub in ("sim", "rl", "analysis", "baselines", "viz", "runs", "experiments", "pettingzoo"):
-        assert list((PACKAGE / sub).rglob("*.py")), sub
-        found |= violations(sub, edge)
+        assert any(m.startswith(f"crowdexp.{sub}.") for m in modules), sub
+    assert {"crowdexp.experiments.bench", "crowdexp.experiments.study",
+            "crowdexp.experiments.sweep.worker", "crowdexp.config"} <= set(modules)  # fmt: skip
+    found = set()
+    for module, path in modules.items():
+        names = imported_names(path.read_text(), module, path.name == "__init__.py")
+        found.update((module, name) for name in _hits(names, EDGE))
     assert sorted(found) == []
+
+
+def test_options_classes_and_entry_points_live_in_the_edge():
+    """No library module defines a command's options (a class ``*Options``) or entry point (a
+    function ``*_main``); ``crowdexp.app`` (``crowdexp train``, a Hydra application) aside."""
+    found = []
+    for module, path in library_modules().items():
+        if module == "crowdexp.app":
+            continue
+        for node in ast.parse(path.read_text()).body:
+            options = isinstance(node, ast.ClassDef) and node.name.endswith("Options")
+            main = isinstance(node, ast.FunctionDef) and node.name.endswith("_main")
+            if options or main:
+                found.append(f"{module}.{node.name}")
+    assert found == []

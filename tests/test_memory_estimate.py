@@ -79,7 +79,7 @@ def test_the_estimate_is_within_a_factor_of_two_of_the_peak():
 
 def test_bench_of_ten_thousand_agents_is_not_refused():
     from crowdexp.command_options import parse_command
-    from crowdexp.experiments.bench import BenchOptions
+    from crowdexp.commands.bench import BenchOptions
 
     opts = parse_command(BenchOptions, ["scenarios=crowd10000", "perceptions=agents"], "bench")
     # validate() passed: not refused (it was: "needs about 277.9 GB"); the default batches up

@@ -82,13 +82,13 @@ RULES = run_rules()
 
 def _command_schemas() -> dict[str, tuple[list[str], type, dict]]:
     from crowdexp.commands.analyze import RewardModelOptions
+    from crowdexp.commands.bench import BenchOptions
     from crowdexp.commands.evaluate import EvaluateOptions
     from crowdexp.commands.figures import RenderOptions
+    from crowdexp.commands.run import StudyOptions
     from crowdexp.commands.show import ShowOptions
+    from crowdexp.commands.sweep import SweepOptions
     from crowdexp.commands.validate import ValidateOptions
-    from crowdexp.experiments.bench import BenchOptions
-    from crowdexp.experiments.study import StudyOptions
-    from crowdexp.experiments.sweep.main import SweepOptions
 
     return {  # command line before the generated option, schema, its rules
         "evaluate": (["evaluate", "policy=orca"], EvaluateOptions, rules(EvaluateOptions)),

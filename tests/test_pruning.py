@@ -15,8 +15,9 @@ import pytest
 from optuna.trial import TrialState
 
 from crowdexp.cli import main
+from crowdexp.commands.sweep import parse
 from crowdexp.compose import compose_run
-from crowdexp.experiments.sweep import objective_from_metrics, open_storage, parse
+from crowdexp.experiments.sweep import objective_from_metrics, open_storage
 from crowdexp.experiments.sweep.pruning import Reporter, make_pruner, window_rows
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.train import train

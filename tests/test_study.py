@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 from crowdexp.cli import main
 from crowdexp.compose import group_options
 from crowdexp.errors import ConfigError
-from crowdexp.experiments.study import StudyOptions, expand, load_preset
+from crowdexp.experiments.study import expand, load_preset
 
 TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1", "eval_episodes=1",
         "ppo.minibatch_size=512"]  # fmt: skip
@@ -22,8 +22,8 @@ SMALL_GRID = ["scenario=circle6", "perception=agents", "frame=egocentric",
 
 
 def runs_of(name: str, *args: str, **opts):
-    o = StudyOptions(experiment=name, hparams=opts.pop("hparams", "reference"), **opts)
-    return expand(o, load_preset(name), list(args))
+    hparams = opts.pop("hparams", "reference")
+    return expand(load_preset(name), list(args), experiment=name, hparams=hparams, **opts)
 
 
 @pytest.mark.slow  # composes every run of every preset (~900 configs)

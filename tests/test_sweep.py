@@ -17,6 +17,7 @@ from omegaconf import OmegaConf
 from optuna.trial import TrialState
 
 from crowdexp.cli import main
+from crowdexp.commands.sweep import SweepOptions, parse
 from crowdexp.compose import compose_run
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import (
@@ -24,12 +25,10 @@ from crowdexp.experiments.sweep import (
     HOST,
     PID_NS,
     SPACE,
-    SweepOptions,
     build_space,
     fail_dead_trials,
     objective_from_metrics,
     open_storage,
-    parse,
     process_start,
     takes_slot,
 )

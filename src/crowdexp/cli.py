@@ -43,7 +43,7 @@ OPTIONS = {
                  "Re-evaluate a trained run (or a baseline: policy=orca) as JSON, optionally in "
                  "another crowd (scenario=..., scenario.n_agents=..., max_steps=...). "
                  + RUN_OVERRIDES),
-    "bench": ("crowdexp.experiments.bench", "BenchOptions", (),
+    "bench": ("crowdexp.commands.bench", "BenchOptions", (),
               "Simulator (what=sim), training (ppo) and baseline throughput, as CSV files."),
     "show": ("crowdexp.commands.show", "ShowOptions", (),
              "Reset one environment of a run config and draw it (with agent=: what it "
@@ -63,7 +63,7 @@ OPTIONS = {
                       "the SPEC 9.1 top-5 bars, drawn from the tables."),
     "validate": ("crowdexp.commands.validate", "ValidateOptions", ("check",),
                  "Pedestrian-science checks of baselines and trained runs."),
-    "run": ("crowdexp.experiments.study", "StudyOptions", (),
+    "run": ("crowdexp.commands.run", "StudyOptions", (),
             "The study presets of conf/experiment through joblib. An axis key restricts the "
             "preset's grids (dynamics=polar_vel,cart_vel); " + RUN_OVERRIDES.lower()),
 }  # fmt: skip
@@ -105,7 +105,7 @@ def cmd_evaluate(args: list[str]) -> int:
 
 
 def cmd_bench(args: list[str]) -> int:
-    from crowdexp.experiments.bench import bench_main
+    from crowdexp.commands.bench import bench_main
 
     return bench_main(args)
 
@@ -151,13 +151,13 @@ def cmd_validate(args: list[str]) -> int:
 
 
 def cmd_sweep(args: list[str]) -> int:
-    from crowdexp.experiments.sweep import sweep_main
+    from crowdexp.commands.sweep import sweep_main
 
     return sweep_main(args)
 
 
 def cmd_run(args: list[str]) -> int:
-    from crowdexp.experiments.study import run_main
+    from crowdexp.commands.run import run_main
 
     return run_main(args)
 
@@ -177,7 +177,9 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         return 2
     command, rest = argv[0], argv[1:]
-    if helps := _helps(command, rest):  # train (Hydra's --help) and sweep are not in OPTIONS
+    # train (Hydra's --help) and sweep (crowdexp.commands.sweep.sweep_main prints its options
+    # below its hand-laid HELP text) answer --help themselves: they are not in OPTIONS
+    if helps := _helps(command, rest):
         print("\n\n".join(command_help(c) for c in helps))
         return 0
     handler = globals().get(f"cmd_{command}")

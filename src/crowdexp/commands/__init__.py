@@ -1,5 +1,4 @@
 """The command-line edge: each command's options (a dataclass of contracts) and entry point,
 one module per command (``crowdexp <command>``; :mod:`crowdexp.cli` dispatches). The library
 modules they call expose plain functions. ``crowdexp train`` is a Hydra application
-(:mod:`crowdexp.app`); ``bench``, ``run`` and ``sweep`` keep their options beside the experiment
-code in :mod:`crowdexp.experiments`, whose functions take them."""
+(:mod:`crowdexp.app`)."""

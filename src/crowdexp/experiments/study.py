@@ -1,4 +1,5 @@
-"""``crowdexp run experiment=<preset>``: the study presets of SPEC section 9, run through joblib.
+"""The study presets of SPEC section 9, run through joblib (``crowdexp run experiment=<preset>``,
+:mod:`crowdexp.commands.run`).
 
 A preset is a grid description in ``conf/experiment/<name>.yaml``, loaded with OmegaConf (it is
 not a Hydra patch of the run config: a grid is not one run). Its keys:
@@ -19,9 +20,9 @@ the preset's and the grid's overrides, the cell's axis values, the command line'
 ``seed=<k>``, and ``resume=true``: a study's runs are resumable by design (a finished run is
 returned as it is, a partial one continues). On the command line an axis key restricts or
 replaces that axis (Hydra's sweep spelling: ``dynamics=polar_vel,cart_vel``), ``grids=`` picks
-grids, ``seeds=`` the seed count (:class:`StudyOptions`), and any other ``key=value``
-(``ppo.iterations=3``) is a run override of every run: quick runs of any preset need no other
-file.
+grids, ``seeds=`` the seed count (:class:`crowdexp.commands.run.StudyOptions`), and any other
+``key=value`` (``ppo.iterations=3``) is a run override of every run: quick runs of any preset
+need no other file.
 
 Runs go through ``joblib.Parallel``: local processes (``loky``) by default, a Dask cluster with
 ``backend=dask scheduler=tcp://host:8786`` (joblib's dask backend on a ``distributed.Client``;
@@ -46,7 +47,6 @@ from pathlib import Path
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.experiments.sweep import best_overrides
 from crowdexp.jsonio import dumps
-from crowdexp.params import N_JOBS, SEED, param
 
 KINDS = ("train", "evaluate")
 BACKENDS = ("loky", "threading", "dask")
@@ -55,39 +55,17 @@ PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides
 CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
 
 
-@dataclass
-class StudyOptions:
-    """Options of ``crowdexp run``; every other ``key=value`` is a run override (of every run),
-    or restricts an axis of the preset's grids."""
+@dataclass(frozen=True)
+class Backend:
+    """Where a study's runs go: a joblib backend (``loky``, ``threading`` or ``dask``, one of
+    :data:`BACKENDS`), the Dask scheduler's address (``tcp://host:8786``; empty: a local
+    cluster) and ``n_jobs`` (parallel runs of loky/threading, -1: one per core; dask: its local
+    workers). One value, because these three always travel together, from the command line to
+    :func:`joblib_backend`."""
 
-    experiment: str = param("", "preset: conf/experiment/<name>.yaml")
-    grids: list[str] = param(factory=list, doc="grids of the preset to run; empty: all")
-    seeds: int | None = param(None, "seeds per grid cell; null: the preset's", ge=1, le=10_000)
-    seed: int = param(0, "first seed", **SEED)
-    hparams: str = param("", "sweep directory (best/*.yaml); reference: none; empty: the preset's")
-    backend: str = param("loky", "joblib backend: loky (local processes) | threading | dask")
-    scheduler: str = param("", "dask scheduler address (tcp://host:8786); empty: a local cluster")
-    n_jobs: int = param(
-        -1,
-        "parallel runs for loky/threading (-1: one per core); dask: its workers",
-        **N_JOBS,
-    )
-    out_root: str = param("", "empty: the preset's")
-    dry_run: bool = param(False, "list the runs without running them")
-    episodes: int | None = param(
-        None, "evaluate presets: episodes per action mode; null: the preset's", ge=1, le=10_000
-    )
-    source: str = param("", "evaluate presets: trained runs to evaluate; empty: the preset's")
-    results: str = param(
-        "", "train presets: the tables of finished runs; empty: the preset's (if any)"
-    )
-
-    def validate(self) -> None:
-        check_choice("backend", self.backend, BACKENDS)
-        if self.results:  # the tables' directory: a plain file there is not one
-            from crowdexp.paths import check_writable_dir
-
-            check_writable_dir("results", self.results)
+    backend: str
+    scheduler: str
+    n_jobs: int
 
 
 @dataclass(frozen=True)
@@ -192,23 +170,33 @@ def _pair(overrides: list[str], default: tuple[str, str]) -> tuple[str, str]:
     return dynamics, frame
 
 
-def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[RunSpec]:
-    """Every run of the preset's (chosen) grids, seeds as separate runs."""
+def expand(preset: dict, run_overrides: list[str], *, experiment: str,
+           grids: list[str] | None = None, seeds: int | None = None, seed: int = 0,
+           hparams: str = "", out_root: str = "") -> list[RunSpec]:  # fmt: skip
+    """Every run of the preset's (chosen) grids, seeds as separate runs.
+
+    ``preset``: :func:`load_preset` of ``experiment``; ``run_overrides``: the command line's
+    (an axis key restricts that axis); ``grids``: the grids to run (None or empty: all);
+    ``seeds``: runs per cell (None: the preset's or the grid's), seeds ``seed``, ``seed + 1``,
+    ...; ``hparams``: a sweep directory, ``reference``, or empty (the preset's); ``out_root``:
+    empty: the preset's. Each run's directory is ``<out_root>/<experiment>/<name>``.
+    """
     from crowdexp.compose import compose_run
 
+    chosen = grids
     grids = {str(k): dict(v or {}) for k, v in (preset.get("grids") or {}).items()}
-    if opts.grids:
-        for g in opts.grids:
+    if chosen:
+        for g in chosen:
             if g not in grids:
                 raise ConfigError(f"grids={g!r} is not known; allowed values: {', '.join(grids)}")
-        grids = {g: grids[g] for g in opts.grids}
+        grids = {g: grids[g] for g in chosen}
     axis_args = [o for o in run_overrides if _is_axis_override(o, grids)]
     plain = [o for o in run_overrides if o not in axis_args]  # checked when composed below
     replaced = dict(_key_values(o) for o in axis_args)
-    hparams = _hparams_dir(opts, preset)
+    hparams = _hparams_dir(preset, hparams)
     default_pair = _pair([], _default_pair())
-    n_seeds = opts.seeds if opts.seeds is not None else int(preset.get("seeds", 1))
-    out = out_root(opts, preset)
+    n_seeds = seeds if seeds is not None else int(preset.get("seeds", 1))
+    out = runs_root(preset, out_root)
     base = [str(o) for o in preset.get("overrides") or []]
     runs, missing = [], set()
     for gname, grid in grids.items():
@@ -217,7 +205,7 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
             if key in axes:
                 axes[key] = [_canonical(v, axes[key]) for v in values]
         grid_overrides = [*base, *[str(o) for o in grid.get("overrides") or []]]
-        grid_seeds = int(grid.get("seeds", n_seeds)) if opts.seeds is None else n_seeds
+        grid_seeds = int(grid.get("seeds", n_seeds)) if seeds is None else n_seeds
         for values in itertools.product(*axes.values()):
             cell = list(zip(axes, values, strict=True))
             cell_overrides = [*grid_overrides, *[f"{k}={v}" for k, v in cell], *plain]
@@ -227,11 +215,11 @@ def expand(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> list[R
                 missing.add(f"{pair[0]}-{pair[1]}")
             parts = [gname, *[_dir_part(k, v) for k, v in cell]]
             for k in range(grid_seeds):
-                seed = opts.seed + k
-                name = "/".join([*parts, f"seed{seed}"])
-                overrides = (*(best or []), *cell_overrides, f"seed={seed}")
-                coords = (("grid", gname), *cell, ("seed", str(seed)))
-                runs.append(RunSpec(name, str(out / opts.experiment / name), overrides, coords))
+                run_seed = seed + k
+                name = "/".join([*parts, f"seed{run_seed}"])
+                overrides = (*(best or []), *cell_overrides, f"seed={run_seed}")
+                coords = (("grid", gname), *cell, ("seed", str(run_seed)))
+                runs.append(RunSpec(name, str(out / experiment / name), overrides, coords))
     if missing:
         print(f"note: no sweep result in {hparams} for {', '.join(sorted(missing))}: "
               "reference hyperparameters for those pairs", flush=True)  # fmt: skip
@@ -271,8 +259,9 @@ def _share_duplicates(runs: list[RunSpec]) -> list[RunSpec]:
     return out
 
 
-def out_root(opts: StudyOptions, preset: dict) -> Path:
-    return Path(opts.out_root or preset.get("out_root", "outputs/experiments")).resolve()
+def runs_root(preset: dict, out_root: str = "") -> Path:
+    """The absolute directory above the preset's runs: ``out_root``, else the preset's."""
+    return Path(out_root or preset.get("out_root", "outputs/experiments")).resolve()
 
 
 def _default_pair() -> tuple[str, str]:
@@ -282,16 +271,18 @@ def _default_pair() -> tuple[str, str]:
     return cfg.dynamics.kind, cfg.frame.kind
 
 
-def _hparams_dir(opts: StudyOptions, preset: dict) -> Path | None:
-    if opts.hparams == "reference":
+def _hparams_dir(preset: dict, hparams: str) -> Path | None:
+    """The sweep directory of the best hyperparameters (``hparams``, else the preset's), or None:
+    the reference ones."""
+    if hparams == "reference":
         return None
-    path = Path(opts.hparams or preset.get("hparams") or "")
+    path = Path(hparams or preset.get("hparams") or "")
     if not str(path) or str(path) == ".":
         return None
     if not (path / "best").is_dir():
-        if opts.hparams:
+        if hparams:
             raise ConfigError(
-                f"hparams={opts.hparams}: no best/ in that sweep directory; allowed: a sweep "
+                f"hparams={hparams}: no best/ in that sweep directory; allowed: a sweep "
                 "directory with best/*.yaml, or reference"
             )
         print(f"note: no sweep results in {path}: reference hyperparameters", flush=True)
@@ -342,39 +333,40 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
 
 
 @contextmanager
-def joblib_backend(opts: StudyOptions):
+def joblib_backend(where: Backend):
     """Yield ``n_jobs`` inside the chosen joblib backend (a Dask client for ``dask``)."""
     import joblib
 
-    if opts.backend != "dask":
-        with joblib.parallel_config(backend=opts.backend):
-            yield opts.n_jobs
+    if where.backend != "dask":
+        with joblib.parallel_config(backend=where.backend):
+            yield where.n_jobs
         return
     from distributed import Client
 
     try:
-        if opts.scheduler:
-            client = Client(opts.scheduler, timeout="10s")
+        if where.scheduler:
+            client = Client(where.scheduler, timeout="10s")
         else:
-            n = opts.n_jobs if opts.n_jobs > 0 else os.cpu_count() or 1
+            n = where.n_jobs if where.n_jobs > 0 else os.cpu_count() or 1
             client = Client(n_workers=n, threads_per_worker=1, dashboard_address=None)
     except (OSError, TimeoutError) as e:
-        raise ConfigError(f"cannot reach the dask scheduler {opts.scheduler!r}: {e}") from None
+        raise ConfigError(f"cannot reach the dask scheduler {where.scheduler!r}: {e}") from None
     with client, joblib.parallel_config(backend="dask"):
         yield -1
 
 
-def run_tasks(label: str, tasks: list, total: int, opts: StudyOptions, on_done=None) -> list[dict]:
-    """Run ``delayed`` tasks in parallel, printing runs done / total and an ETA; `on_done` is
-    called (in this process) with the status of each task that finished well."""
+def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None) -> list[dict]:
+    """Run joblib ``delayed`` tasks (each returns a status dict: name, status, seconds or error)
+    in parallel, printing runs done / total and an ETA; `on_done` is called (in this process)
+    with the status of each task that finished well. Returns the statuses, in finishing order."""
     from joblib import Parallel
 
     skipped, results, t0 = total - len(tasks), [], time.time()
     print(f"[{label}] {total} runs: {skipped} finished already, {len(tasks)} to run "
-          f"({opts.backend})", flush=True)  # fmt: skip
+          f"({where.backend})", flush=True)  # fmt: skip
     if not tasks:
         return results
-    with joblib_backend(opts) as n_jobs:
+    with joblib_backend(where) as n_jobs:
         parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
         for res in parallel(tasks):
             results.append(res)
@@ -432,19 +424,27 @@ def index_runs(path: Path, runs: list[RunSpec]) -> int:
     return len(rows)
 
 
-# ------------------------------------------------------------------------------------------ main
-def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int:
+# ------------------------------------------------------------------------------------------ runs
+def run_train(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
+              grids: list[str] | None = None, seeds: int | None = None, seed: int = 0,
+              hparams: str = "", out_root: str = "", results: str = "",
+              dry_run: bool = False) -> int:  # fmt: skip
+    """Train every run of a ``kind: train`` preset that is not finished (nor recorded in its
+    tables: ``results``, else the preset's), through ``where``; ``runs.csv`` indexes the
+    finished ones. The other arguments as :func:`expand`'s; ``dry_run``: list the runs only.
+    Returns the exit status: 1 if a run failed, else 0."""
     from joblib import delayed
 
-    runs = expand(opts, preset, ["progress=false", *run_overrides])
-    root = out_root(opts, preset) / opts.experiment
-    tables = _results_tables(opts, preset)
-    if opts.dry_run or not runs:
+    runs = expand(preset, ["progress=false", *run_overrides], experiment=experiment, grids=grids,
+                  seeds=seeds, seed=seed, hparams=hparams, out_root=out_root)  # fmt: skip
+    root = runs_root(preset, out_root) / experiment
+    tables = _results_tables(preset, results)
+    if dry_run or not runs:
         for r in runs:
             print(r.name, " ".join(r.overrides))
-        print(f"[{opts.experiment}] {len(runs)} runs under {root}")
+        print(f"[{experiment}] {len(runs)} runs under {root}")
         if tables:
-            _print_progress(opts, tables, runs)
+            _print_progress(experiment, tables, runs)
         return 0
     recorded = tables.recorded() if tables else set()
     done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists() or r.name in recorded]
@@ -454,7 +454,7 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
     if tables:
         tables.record([r for r in done if r.name not in recorded])
-        _print_progress(opts, tables, runs)
+        _print_progress(experiment, tables, runs)
     todo = list({r.run_dir: r for r in runs if r not in done}.values())  # duplicates train once
     todo.sort(key=lambda r: int(dict(r.cell)["seed"]))  # every cell's first seed first
     on_done = None
@@ -465,21 +465,21 @@ def run_train(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int
 
         def on_done(res: dict) -> None:
             tables.record(by_dir[res["run_dir"]])
-            _print_progress(opts, tables, runs)
+            _print_progress(experiment, tables, runs)
 
     tasks = [delayed(train_one)(r) for r in todo]
-    results = run_tasks(opts.experiment, tasks, len(todo) + len(done), opts, on_done)
+    statuses = run_tasks(experiment, tasks, len(todo) + len(done), where, on_done)
     n = index_runs(root / "runs.csv", runs)
-    failed = [r for r in results if r["status"] != "done"]
-    print(f"[{opts.experiment}] {n}/{len(runs)} runs finished; index {root / 'runs.csv'}")
+    failed = [r for r in statuses if r["status"] != "done"]
+    print(f"[{experiment}] {n}/{len(runs)} runs finished; index {root / 'runs.csv'}")
     for r in failed:
         print(f"failed: {r['name']}: {r['error']}")
     return 1 if failed else 0
 
 
-def _results_tables(opts: StudyOptions, preset: dict):
+def _results_tables(preset: dict, results: str):
     """The committed tables of a preset with ``results:`` (or ``results=``), else None."""
-    path = opts.results or str(preset.get("results") or "")
+    path = results or str(preset.get("results") or "")
     if not path:
         return None
     from crowdexp.analysis.study_tables import StudyTables
@@ -487,14 +487,14 @@ def _results_tables(opts: StudyOptions, preset: dict):
     return StudyTables(Path(path))
 
 
-def _print_progress(opts: StudyOptions, tables, runs: list[RunSpec]) -> None:
+def _print_progress(experiment: str, tables, runs: list[RunSpec]) -> None:
     """One line: the preset's runs recorded in its tables, CPU hours spent and left."""
     from crowdexp.analysis.study_tables import progress
 
     names = {r.name for r in runs}
     final = tables.final()
     mine = final[final["run"].isin(names)] if len(final) else final
-    print(f"[{opts.experiment}] {progress(mine, len(names))}", flush=True)
+    print(f"[{experiment}] {progress(mine, len(names))}", flush=True)
 
 
 def _trained_otherwise(spec: RunSpec) -> bool:
@@ -506,24 +506,29 @@ def _trained_otherwise(spec: RunSpec) -> bool:
     return [str(o) for o in OmegaConf.load(path).get("overrides", [])] != list(spec.overrides)
 
 
-def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> int:
-    """Evaluate every trained run under the source with sampled and mean actions; CSV."""
+def run_evaluate(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
+                 out_root: str = "", source: str = "", episodes: int | None = None,
+                 dry_run: bool = False) -> int:  # fmt: skip
+    """Evaluate every trained run under the source with sampled and mean actions, through
+    ``where``, into ``<out_root>/<experiment>/<experiment>.csv``. ``run_overrides``: filters
+    (:data:`CHOICE_KEYS`); ``source``, ``episodes`` (per action mode) and ``out_root``: empty or
+    None: the preset's. Returns the exit status: 1 if a run failed, else 0."""
     from joblib import delayed
 
     filters = {}
     for o in run_overrides:
         key, values = _key_values(o)
         if key not in CHOICE_KEYS:
-            raise ConfigError(f"{opts.experiment} evaluates trained runs; {key}= is not an "
+            raise ConfigError(f"{experiment} evaluates trained runs; {key}= is not an "
                               f"option; allowed filters: {', '.join(CHOICE_KEYS)}")  # fmt: skip
         filters[key] = set(values)
-    root = out_root(opts, preset)
-    source = opts.source or str(preset.get("source", ""))
+    root = runs_root(preset, out_root)
+    source = source or str(preset.get("source", ""))
     src = Path(source) if "/" in source or not source else root / source
     if not source or not src.is_dir():
         raise ConfigError(f"no trained runs at {src}; train them first (or give source=<dir>)")
-    episodes = opts.episodes if opts.episodes is not None else int(preset.get("episodes", 16))
-    out = root / opts.experiment
+    episodes = episodes if episodes is not None else int(preset.get("episodes", 16))
+    out = root / experiment
     items = []
     for summary_path in sorted(src.rglob("summary.json")):
         run_dir = summary_path.parent
@@ -534,14 +539,14 @@ def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> 
             continue
         name = str(run_dir.relative_to(src))
         items.append((name, run_dir.resolve(), out / "evals" / name / "eval.json"))
-    if opts.dry_run:
+    if dry_run:
         for name, _, _ in items:
             print(name)
-        print(f"[{opts.experiment}] {len(items)} runs from {src}")
+        print(f"[{experiment}] {len(items)} runs from {src}")
         return 0
     todo = [delayed(evaluate_one)(str(d), episodes, str(p), n) for n, d, p in items
             if not p.exists()]  # fmt: skip
-    results = run_tasks(opts.experiment, todo, len(items), opts)
+    statuses = run_tasks(experiment, todo, len(items), where)
     rows = []
     for name, _, path in items:
         if not path.exists():
@@ -550,25 +555,10 @@ def run_evaluate(opts: StudyOptions, preset: dict, run_overrides: list[str]) -> 
         for mode in ("sampled", "mean_action"):
             row = {"run": name, **e.get("choices", {}), "mode": mode, "episodes": e.get("episodes")}
             rows.append({**row, **_metrics("", e.get(mode, {}))})
-    table = out / f"{opts.experiment}.csv"
+    table = out / f"{experiment}.csv"
     _write_csv(table, rows)
-    failed = [r for r in results if r["status"] != "done"]
-    print(f"[{opts.experiment}] {len(rows) // 2}/{len(items)} runs evaluated; table {table}")
+    failed = [r for r in statuses if r["status"] != "done"]
+    print(f"[{experiment}] {len(rows) // 2}/{len(items)} runs evaluated; table {table}")
     for r in failed:
         print(f"failed: {r['name']}: {r['error']}")
     return 1 if failed else 0
-
-
-def run_main(args: list[str]) -> int:
-    """``crowdexp run experiment=<preset> [grids=[...]] [seeds=N] [backend=dask ...]
-    [run overrides]``."""
-    from crowdexp.command_options import parse_command, split_run_overrides
-    from crowdexp.paths import check_writable_dir
-
-    own, rest = split_run_overrides(StudyOptions, args)
-    opts = parse_command(StudyOptions, own, "run")
-    preset = load_preset(opts.experiment)
-    check_writable_dir("out_root", out_root(opts, preset))
-    if preset.get("kind", "train") == "evaluate":
-        return run_evaluate(opts, preset, rest)
-    return run_train(opts, preset, rest)

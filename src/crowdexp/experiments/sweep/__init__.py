@@ -1,4 +1,4 @@
-"""``crowdexp sweep``: the hyperparameter search of SPEC section 9.1, driving Optuna directly.
+"""The hyperparameter search of SPEC section 9.1 (``crowdexp sweep``), driving Optuna directly.
 
 One Optuna study per (dynamics, frame) pair, named ``<name>/<dynamics>-<frame>``, each capped at
 ``trials`` trials (150 by default); every trial trains one run on circle12_r4 with agent
@@ -13,26 +13,23 @@ The code, by concern:
 - ``storage``: storage URLs and the journal file, the studies, liveness
   (heartbeat, dead-trial detection) and which trials take a slot of the cap;
 - ``worker``: the worker (the cap with racing workers, one trial, the
-  objective) and its process;
+  objective), the sweep settings it needs (:class:`SweepSettings`) and its process;
 - ``pruning``: ``pruner=none|median|hyperband``, the running objective a
   trial reports after each iteration, PRUNED trials;
 - ``export``: ``top5.csv``, ``trials.csv`` and
   ``best/<dynamics>-<frame>.yaml``;
 - ``report``: ``crowdexp analyze sweep``, sweeps side by side (the measured
   sweep with and without pruning) and their SPEC 9.1 bars;
-- ``main``: :class:`SweepOptions`, the command line and :func:`sweep_main`.
+- ``checks``: the pairs, the run overrides and one trial's config, checked before anything
+  is written.
+
+The command line (``SweepOptions``, ``sweep_main``) is :mod:`crowdexp.commands.sweep`.
 """
 
 from __future__ import annotations
 
+from crowdexp.experiments.sweep.checks import check_run_overrides, check_trial, parse_pairs
 from crowdexp.experiments.sweep.export import TOP, best_overrides, export
-from crowdexp.experiments.sweep.main import (
-    SweepOptions,
-    check_run_overrides,
-    parse,
-    parse_pairs,
-    sweep_main,
-)
 from crowdexp.experiments.sweep.space import (
     DEFAULT,
     FORBIDDEN,
@@ -60,6 +57,7 @@ from crowdexp.experiments.sweep.storage import (
 from crowdexp.experiments.sweep.worker import (
     BASE_OVERRIDES,
     WINDOW,
+    SweepSettings,
     Worker,
     objective_from_metrics,
     trial_overrides,
@@ -67,11 +65,11 @@ from crowdexp.experiments.sweep.worker import (
 
 __all__ = [
     "BASE_OVERRIDES", "DEFAULT", "FORBIDDEN", "HOST", "NO_SLOT", "PID_NS",
-    "SPACE", "TOP", "WINDOW", "Heartbeat", "Param", "Space", "SweepOptions",
-    "Worker", "best_overrides", "build_space", "check_run_overrides", "death_reason",
-    "every_pair", "export", "fail_dead_trials", "layers", "load_space", "objective_from_metrics",
-    "open_storage", "parse", "parse_pairs", "process_start", "storage_label",
-    "storage_url", "study_name", "sweep_main", "takes_slot", "trial_overrides",
+    "SPACE", "TOP", "WINDOW", "Heartbeat", "Param", "Space", "SweepSettings",
+    "Worker", "best_overrides", "build_space", "check_run_overrides", "check_trial",
+    "death_reason", "every_pair", "export", "fail_dead_trials", "layers", "load_space",
+    "objective_from_metrics", "open_storage", "parse_pairs", "process_start", "storage_label",
+    "storage_url", "study_name", "takes_slot", "trial_overrides",
 ]  # fmt: skip
 
 

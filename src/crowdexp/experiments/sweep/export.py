@@ -12,12 +12,8 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from crowdexp.experiments.sweep.storage import every_pair, study_name
-
-if TYPE_CHECKING:
-    from crowdexp.experiments.sweep.main import SweepOptions
 
 TOP = 5  # rows per pair in top5.csv
 
@@ -26,18 +22,18 @@ TRIAL_ATTRS = ("reward_se", "energy", "energy_se", "success_rate", "iterations",
                "train_time_s", "train_cpu_s", "trial_cpu_s", "fail_kind")  # fmt: skip
 
 
-def export(storage, opts: SweepOptions) -> tuple[Path, list[Path]]:
-    """Write ``top5.csv``, ``trials.csv`` and ``best/<dynamics>-<frame>.yaml`` for every study
-    of the sweep."""
+def export(storage, sweep_dir: Path, sweep_name: str) -> tuple[Path, list[Path]]:
+    """Write ``top5.csv``, ``trials.csv`` and ``best/<dynamics>-<frame>.yaml`` under
+    ``sweep_dir`` for every study of the sweep ``sweep_name`` in ``storage`` (an Optuna storage);
+    returns the path of ``top5.csv`` and the ``best/`` files written."""
     import optuna
     from omegaconf import OmegaConf
     from optuna.trial import TrialState
 
-    sweep_dir = opts.sweep_dir()
     names = set(optuna.get_all_study_names(storage))
     rows, every, best_files = [], [], []
     for pair in every_pair():
-        name = study_name(opts.name, pair)
+        name = study_name(sweep_name, pair)
         if name not in names:
             continue
         study = optuna.load_study(study_name=name, storage=storage)

@@ -40,7 +40,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from crowdexp.config import RUNTIME_KEYS
 from crowdexp.errors import ConfigError, first_lines
@@ -56,9 +56,6 @@ from crowdexp.experiments.sweep.storage import (
     takes_slot,
 )
 from crowdexp.runs.lock import process_start
-
-if TYPE_CHECKING:
-    from crowdexp.experiments.sweep.main import SweepOptions
 
 BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
 WINDOW = 0.05  # objective: mean episode reward over this fraction of the last iterations
@@ -89,18 +86,37 @@ def trial_overrides(pair: tuple[str, str], overrides: list[str], hparams: list[s
             *overrides, *hparams]  # fmt: skip
 
 
+@dataclass(frozen=True)
+class SweepSettings:
+    """What a worker needs of a sweep's options (``crowdexp sweep``'s, resolved), one value
+    because it travels whole: from the command line to every :class:`Worker`, pickled into
+    worker processes."""
+
+    name: str  # sweep name: its studies are <name>/<dynamics>-<frame>
+    dir: Path  # absolute sweep directory: trial run directories, journal.log by default
+    storage: str  # Optuna storage URL or journal file path; empty: <dir>/journal.log
+    pairs: list[tuple[str, str]]  # the (dynamics, frame) pairs, one study each, in order
+    trials: int  # trial cap per study
+    sampler_seed: int  # TPE seed, mixed with the worker label and the study's trial count
+    worker: int  # index of the first worker here (seed, first pair); -1: host and pid
+    heartbeat: float  # seconds between heartbeats of a running trial
+    stale_after: float  # a RUNNING trial without a heartbeat this long has died [s]
+    pruner: str  # none | median | hyperband (crowdexp.experiments.sweep.pruning)
+    pruner_params: dict[str, int]  # the pruner's options given, Optuna's names
+
+
 @dataclass
 class Worker:
     """One sweep worker: runs trials of its pairs until every study is at its cap."""
 
-    opts: SweepOptions
+    sweep: SweepSettings
     space: Space
     overrides: list[str]  # run overrides passed through to every trial
     index: int = 0  # local worker index (first pair to work on)
     _iterations: int | None = dataclasses.field(default=None, init=False, repr=False)
 
     def label(self) -> str:
-        return f"{HOST}:{os.getpid()}" if self.opts.worker < 0 else str(self.opts.worker)
+        return f"{HOST}:{os.getpid()}" if self.sweep.worker < 0 else str(self.sweep.worker)
 
     def trial_overrides(self, pair: tuple[str, str], hparams: list[str]) -> list[str]:
         return trial_overrides(pair, self.overrides, hparams)
@@ -108,14 +124,14 @@ class Worker:
     def open_study(self, storage, pair: tuple[str, str]):
         import optuna
 
-        name = study_name(self.opts.name, pair)
+        name = study_name(self.sweep.name, pair)
         probe = optuna.create_study(
             study_name=name, storage=storage, direction="maximize", load_if_exists=True
         )
         n = len(probe.get_trials(deepcopy=False))
-        key = f"{self.opts.sampler_seed}:{self.label()}:{n}:{pair}"
+        key = f"{self.sweep.sampler_seed}:{self.label()}:{n}:{pair}"
         seed = int.from_bytes(hashlib.sha256(key.encode()).digest()[:4], "little")
-        pruner = pruning.make_pruner(self.opts.pruner, self.opts.pruner_params, self.iterations())
+        pruner = pruning.make_pruner(self.sweep.pruner, self.sweep.pruner_params, self.iterations())
         study = optuna.load_study(study_name=name, storage=storage, pruner=pruner,
                                   sampler=optuna.samplers.TPESampler(seed=seed))  # fmt: skip
         self._check_consistent(study)
@@ -126,17 +142,17 @@ class Worker:
         if self._iterations is None:
             from crowdexp.compose import compose, to_run_config
 
-            pair = self.opts.pair_list()[0]
+            pair = self.sweep.pairs[0]
             base = trial_overrides(pair, self.overrides, list(self.space.pinned))
             self._iterations = to_run_config(compose(base)).ppo.iterations
         return self._iterations
 
     def pruner_record(self) -> dict[str, Any] | None:
         """The pruner and all its parameters, as the study records it (None: no pruner)."""
-        if self.opts.pruner == "none":
+        if self.sweep.pruner == "none":
             return None
-        params = pruning.resolved(self.opts.pruner, self.opts.pruner_params, self.iterations())
-        return {"kind": self.opts.pruner, **params}
+        params = pruning.resolved(self.sweep.pruner, self.sweep.pruner_params, self.iterations())
+        return {"kind": self.sweep.pruner, **params}
 
     def _check_consistent(self, study) -> None:
         # how a trial runs (crowdexp.config.RUNTIME_KEYS) is left out of the shared record
@@ -183,9 +199,9 @@ class Worker:
 
         ran = 0
         while True:
-            fail_dead_trials(study, self.opts.stale_after)
+            fail_dead_trials(study, self.sweep.stale_after)
             trials = study.get_trials(deepcopy=False)
-            if sum(takes_slot(t) for t in trials) >= self.opts.trials:
+            if sum(takes_slot(t) for t in trials) >= self.sweep.trials:
                 return ran
             trial = study.ask()
             process = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(),
@@ -194,14 +210,14 @@ class Worker:
                 trial.set_user_attr("process", process)
                 trial.set_user_attr("worker", self.label())
                 ahead = [t for t in study.get_trials(deepcopy=False) if t.number < trial.number]
-                if sum(takes_slot(t) for t in ahead) >= self.opts.trials:
+                if sum(takes_slot(t) for t in ahead) >= self.sweep.trials:
                     trial.set_user_attr("fail_kind", "over_cap")
                     study.tell(trial, state=TrialState.FAIL)
                     time.sleep(random.random() * 0.2)
                     continue
             except UpdateFinishedTrialError:
                 continue  # closed by another worker meanwhile (it looked dead): next one
-            with Heartbeat(study._storage, trial._trial_id, self.opts.heartbeat):
+            with Heartbeat(study._storage, trial._trial_id, self.sweep.heartbeat):
                 self.run_trial(study, trial, pair)
             ran += 1
 
@@ -216,7 +232,7 @@ class Worker:
 
         t0, c0 = time.time(), time.process_time()
         reporter = None
-        run_dir = self.opts.sweep_dir() / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
+        run_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
         try:
             hparams = self.space.hparams(self.space.suggest(trial))
             overrides = self.trial_overrides(pair, hparams)
@@ -231,7 +247,7 @@ class Worker:
             )
             run_dir.mkdir(parents=True, exist_ok=True)
             OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
-            if self.opts.pruner != "none":
+            if self.sweep.pruner != "none":
                 rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
                 reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
             summary = train(cfg, on_iteration=reporter)
@@ -269,7 +285,7 @@ class Worker:
         print(
             f"[{study.study_name}] trial {trial.number}: reward {result['reward']:.3f} "
             f"energy {result['energy']:.2f} ({time.time() - t0:.0f} s; "
-            f"{done}/{self.opts.trials} complete; worker {self.label()})",
+            f"{done}/{self.sweep.trials} complete; worker {self.label()})",
             flush=True,
         )
 
@@ -315,10 +331,10 @@ class Worker:
         import optuna
 
         optuna.logging.set_verbosity(optuna.logging.WARNING)
-        pairs = self.opts.pair_list()
-        start = self.index if self.opts.worker < 0 else self.opts.worker + self.index
+        pairs = self.sweep.pairs
+        start = self.index if self.sweep.worker < 0 else self.sweep.worker + self.index
         order = [pairs[(start + k) % len(pairs)] for k in range(len(pairs))]
-        storage = open_storage(self.opts.storage, self.opts.sweep_dir())
+        storage = open_storage(self.sweep.storage, self.sweep.dir)
         previous = _stop_on_sigterm()
         try:
             return sum(self.fill(self.open_study(storage, p), p) for p in order)
@@ -357,11 +373,11 @@ def _restore_sigterm(previous) -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _worker_process(opts: SweepOptions, space: Space, overrides: list[str], index: int) -> None:
+def _worker_process(sweep: SweepSettings, space: Space, overrides: list[str], index: int) -> None:
     import sys
 
     try:
-        Worker(opts, space, overrides, index).run()
+        Worker(sweep, space, overrides, index).run()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)

@@ -1,4 +1,5 @@
-"""``crowdexp sweep``: its options, how a command line is read, and the entry point.
+"""``crowdexp sweep``: its options, how a command line is read, and the entry point (the sweep
+itself: :mod:`crowdexp.experiments.sweep`).
 
 A command line holds three kinds of ``key=value`` arguments, all in Hydra's override grammar:
 
@@ -15,18 +16,18 @@ A command line holds three kinds of ``key=value`` arguments, all in Hydra's over
 from __future__ import annotations
 
 import dataclasses
-import fnmatch
 import multiprocessing
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.errors import ConfigError, check_choice
+from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import pruning
+from crowdexp.experiments.sweep.checks import check_run_overrides, check_trial, parse_pairs
 from crowdexp.experiments.sweep.export import export
-from crowdexp.experiments.sweep.space import FORBIDDEN, Space, build_space, space_path
-from crowdexp.experiments.sweep.storage import every_pair, open_storage, storage_label
-from crowdexp.experiments.sweep.worker import Worker, _worker_process, trial_overrides
+from crowdexp.experiments.sweep.space import Space, build_space, space_path
+from crowdexp.experiments.sweep.storage import open_storage, storage_label
+from crowdexp.experiments.sweep.worker import SweepSettings, Worker, _worker_process
 from crowdexp.params import SEED, check_name, param
 from crowdexp.paths import check_writable_dir
 
@@ -92,6 +93,15 @@ class SweepOptions:
     def pair_list(self) -> list[tuple[str, str]]:
         return parse_pairs(self.pairs)
 
+    def settings(self) -> SweepSettings:
+        """What the workers need of these options (the directory and the pairs resolved)."""
+        return SweepSettings(
+            name=self.name, dir=self.sweep_dir(), storage=self.storage, pairs=self.pair_list(),
+            trials=self.trials, sampler_seed=self.sampler_seed, worker=self.worker,
+            heartbeat=self.heartbeat, stale_after=self.stale_after, pruner=self.pruner,
+            pruner_params=dict(self.pruner_params),
+        )  # fmt: skip
+
     def validate(self) -> None:
         """One-line ConfigError on a bad option (called by ``parse_options``)."""
         check_name("name", self.name)
@@ -104,34 +114,6 @@ class SweepOptions:
         self.pair_list()
         space_path(self.space)
         pruning.check_params(self.pruner, self.pruner_params)
-
-
-# ----------------------------------------------------------------------------------------- pairs
-def parse_pairs(items: list[str] | str) -> list[tuple[str, str]]:
-    """``["polar_vel:egocentric", "cart_vel:*"]`` (or the comma string) -> [(dynamics, frame),
-    ...] in a fixed order; empty or ``all``: every pair."""
-    from crowdexp.registry import options
-
-    every = every_pair()
-    if isinstance(items, str):
-        items = [items]
-    items = [s.strip() for item in items for s in str(item).split(",") if s.strip()]
-    if items in ([], ["all"]):
-        return every
-    chosen = []
-    for item in items:
-        if item.count(":") != 1:
-            raise ConfigError(
-                f"pairs item {item!r} is not dynamics:frame; allowed: e.g. polar_vel:egocentric, "
-                "cart_vel:*, or all"
-            )
-        d, f = item.split(":")
-        if d != "*":
-            check_choice("pairs dynamics", d, options("dynamics"))
-        if f != "*":
-            check_choice("pairs frame", f, options("frame"))
-        chosen += [p for p in every if fnmatch.fnmatch(p[0], d) and fnmatch.fnmatch(p[1], f)]
-    return [p for p in every if p in chosen]
 
 
 # --------------------------------------------------------------------------------------- parsing
@@ -159,44 +141,6 @@ def _option_arg(arg: str, key: str) -> str:
         items = [s.strip() for s in _unquote(text.strip()).split(",") if s.strip()]
         return f"{head}=[{','.join(_quote(s) for s in items)}]"
     return arg
-
-
-def check_run_overrides(overrides: list[str]) -> list[str]:
-    """Run overrides the sweep passes on: none of the keys it sets itself, Hydra's grammar."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
-    parser = OverridesParser.create()
-    for o in overrides:
-        key = o.split("=", 1)[0].lstrip("+~")
-        if key.split(".")[0] in FORBIDDEN:
-            raise ConfigError(
-                f"{o}: the sweep sets {key} itself; allowed: {FORBIDDEN[key.split('.')[0]]}"
-            )
-        try:
-            parser.parse_override(o)
-        except HydraException as e:
-            first = " ".join(str(e).split())[:200]
-            raise ConfigError(f"override {o!r}: {first}; allowed: Hydra's key=value") from None
-    return list(overrides)
-
-
-def check_trial(opts: SweepOptions, space: Space, overrides: list[str]) -> None:
-    """Compose and validate one trial's config (first pair, a corner of the space), so that a
-    bad run override or space entry fails here, in one line, before anything is written."""
-    import optuna
-
-    from crowdexp.compose import compose, to_run_config
-
-    pair = opts.pair_list()[0]
-    probe = space.hparams(space.suggest(optuna.trial.FixedTrial(space.corner())))
-    try:
-        cfg = to_run_config(compose(trial_overrides(pair, overrides, probe)))
-    except ConfigError as e:
-        # the run overrides alone (and the pinned keys): their own error, else the space's
-        to_run_config(compose(trial_overrides(pair, overrides, list(space.pinned))))
-        raise ConfigError(f"search space (space={space.source}): {e}") from None
-    pruning.resolved(opts.pruner, opts.pruner_params, cfg.ppo.iterations)  # e.g. min_resource
 
 
 def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
@@ -227,7 +171,7 @@ def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
             **pruning.parse_params(opts.pruner, pruner_args),
         }
     space, rest = build_space(space_args, check_run_overrides(run_args), opts.space)
-    check_trial(opts, space, rest)
+    check_trial(opts.pair_list()[0], space, rest, opts.pruner, opts.pruner_params)
     return opts, space, rest
 
 
@@ -248,7 +192,8 @@ def sweep_main(args: list[str]) -> int:
     storage = open_storage(opts.storage, opts.sweep_dir())  # fails fast, one line
     pairs = opts.pair_list()
     if not opts.export_only and opts.trials > 0:
-        worker = Worker(opts, space, overrides)
+        settings = opts.settings()
+        worker = Worker(settings, space, overrides)
         for pair in pairs:  # fail fast on a study started with other overrides or space
             worker.open_study(storage, pair)
         print(f"sweep {opts.name}: {len(pairs)} studies x {opts.trials} trials, storage "
@@ -258,7 +203,7 @@ def sweep_main(args: list[str]) -> int:
             worker.run()
         else:
             ctx = multiprocessing.get_context("spawn")
-            procs = [ctx.Process(target=_worker_process, args=(opts, space, overrides, k))
+            procs = [ctx.Process(target=_worker_process, args=(settings, space, overrides, k))
                      for k in range(opts.n_workers)]  # fmt: skip
             for p in procs:
                 p.start()
@@ -273,6 +218,6 @@ def sweep_main(args: list[str]) -> int:
             if bad:
                 print(f"error: {len(bad)} worker(s) failed (exit codes {bad})", flush=True)
                 return 1
-    table, best = export(storage, opts)
+    table, best = export(storage, opts.sweep_dir(), opts.name)
     print(f"top trials: {table}; best hyperparameters: {len(best)} file(s) in {table.parent}/best")
     return 0
