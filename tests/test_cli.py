@@ -248,6 +248,13 @@ def test_evaluate_a_run_directory(tmp_path, capsys):
     assert main(["evaluate", str(run), "episodes=1", "trajectory=true"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["choices"]["scenario"] == "circle6" and "mean_action" in out
+    # the same episodes repeat the training's own final evaluation, sampled actions included
+    # (they once drew from torch's unseeded global generator: no two evaluations agreed)
+    summary = json.loads((run / "summary.json").read_text())
+    assert main(["evaluate", str(run), "episodes=1"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    for mode in ("sampled", "mean_action"):
+        assert again[mode] == out[mode] == summary[mode], mode
 
 
 def test_library_use_without_hydra(tmp_path):

@@ -14,11 +14,12 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
+from crowdexp.analysis.final_values import tail_rows
 from crowdexp.cli import main
 from crowdexp.commands.sweep import parse
 from crowdexp.compose import compose_run
 from crowdexp.experiments.sweep import objective_from_metrics, open_storage
-from crowdexp.experiments.sweep.pruning import Reporter, make_pruner, window_rows
+from crowdexp.experiments.sweep.pruning import Reporter, make_pruner
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.train import train
 
@@ -100,7 +101,7 @@ class FakeTrial:
 def test_the_running_value_ends_at_the_objective(tmp_path):
     # 40 iterations, reward = iteration: window ceil(0.05 * 40) = 2 rows, so the reports are
     # 0 (one row), then mean(k-2, k-1): 0.5, 1.5, ..., and 38.5 after iteration 40: the objective
-    rows = window_rows(40, 0.05)
+    rows = tail_rows(40)
     trial = FakeTrial(prune_at=40)  # the last iteration: trained in full, never pruned
     reporter = Reporter(trial, rows, 40)
     lines = ["iteration,reward,energy,success_rate"]
@@ -182,11 +183,13 @@ def test_bad_analyze_sweep_input_is_one_line(args, words, tmp_path, capsys):
 
 # -------------------------------------------------------------- the measured-sweep chain, tiny
 def make_commands(target: str, **variables: str) -> list[list[str]]:
-    """The command lines of a make target as make would run them (BIN/crowdexp ...)."""
+    """The command lines of a make target as make would run them (BIN/crowdexp ...); a recursive
+    ``make`` line is left out, the lines of that make follow it."""
     cmd = ["make", "-s", "-n", "-C", str(REPO), target, "BIN=BIN",
            *(f"{k}={v}" for k, v in variables.items())]  # fmt: skip
     text = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     lines = [shlex.split(line) for line in text.replace("\\\n", " ").splitlines() if line.strip()]
+    lines = [line for line in lines if line[0] != "make"]
     assert all(line[0] == "BIN/crowdexp" for line in lines), lines
     return [line[1:] for line in lines]
 
@@ -199,7 +202,9 @@ def test_sweep_demo_chain_on_a_tiny_budget(tmp_path, monkeypatch, capsys):
                  "SWEEP_DEMO_RESULTS": f"{tmp_path}/results",
                  "SWEEP_DEMO_PRUNER": "pruner=median pruner.n_startup_trials=1"}  # fmt: skip
     commands = make_commands("sweep-demo", **variables)
-    assert len(commands) == 3 and "pruner=none" in commands[0]
+    # the two sweeps side by side (make -j2: either may print first), then the report
+    assert len(commands) == 3 and sorted("pruner=none" in c for c in commands[:2]) == [0, 1]
+    assert commands[2][:2] == ["analyze", "sweep"]
     for args in commands:
         assert main(args) == 0, args
     none = trials_of(open_storage("", tmp_path / "sweeps" / "demo-none"))

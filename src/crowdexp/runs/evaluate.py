@@ -13,7 +13,7 @@ from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.errors import ConfigError
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.rundir import load_run_config, save_npz
-from crowdexp.runs.train import evaluate_policy, load_model, model_policy, record_trajectory
+from crowdexp.runs.train import evaluate_model, load_model, model_policy, record_trajectory
 
 BASELINES = ("orca", "social_force", "cfsm")
 
@@ -54,8 +54,7 @@ def evaluate_run(
     out = {
         "run_dir": str(run_dir),
         "choices": {**flat_choices(cfg), "trained_in": trained_in},
-        "sampled": evaluate_policy(env, model_policy(model, "sampled"), episodes),
-        "mean_action": evaluate_policy(env, model_policy(model, "mean"), episodes),
+        **evaluate_model(env, model, episodes),
     }
     if trajectory:
         path = run_dir / "trajectory.npz"

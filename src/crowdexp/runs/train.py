@@ -89,6 +89,18 @@ def _nanmean(values: list[float]) -> float:
     return sum(ok) / len(ok) if ok else math.nan
 
 
+def evaluate_model(env, model: ActorCritic, episodes: int) -> dict[str, dict[str, float]]:
+    """A trained model's final evaluation on the unseen seeds ``EVAL_SEED + k``, in both action
+    modes: ``{"sampled": metrics, "mean_action": metrics}``. The sampled actions draw from a
+    generator seeded with ``EVAL_SEED``, so the same model, environment and ``episodes`` give the
+    same numbers (``crowdexp evaluate RUN_DIR`` repeats the training's own evaluation)."""
+    gen = torch.Generator(device=env.device).manual_seed(EVAL_SEED)
+    return {
+        "sampled": evaluate_policy(env, model_policy(model, "sampled", gen), episodes),
+        "mean_action": evaluate_policy(env, model_policy(model, "mean"), episodes),
+    }
+
+
 def model_policy(model: ActorCritic, mode: str, generator: torch.Generator | None = None):
     """``obs -> action`` for a trained model: ``sampled`` (Gaussian) or ``mean`` action."""
 
@@ -318,15 +330,13 @@ def finish(
     cfg: RunConfig, run_dir: Path, env, model, elapsed: float, cpu_elapsed: float | None = None
 ) -> dict:
     """Final evaluation (sampled and mean action), ``summary.json`` and ``trajectory.npz``."""
-    gen = torch.Generator(device=env.device).manual_seed(EVAL_SEED)
     summary = {
         "run_dir": str(run_dir),
         "choices": flat_choices(cfg),
         "iterations": cfg.ppo.iterations,
         "train_time_s": elapsed,
         "train_cpu_s": cpu_elapsed,
-        "sampled": evaluate_policy(env, model_policy(model, "sampled", gen), cfg.eval_episodes),
-        "mean_action": evaluate_policy(env, model_policy(model, "mean"), cfg.eval_episodes),
+        **evaluate_model(env, model, cfg.eval_episodes),
         "config": asdict(cfg),
     }
     save_npz(run_dir / "trajectory.npz", record_trajectory(env, model_policy(model, "mean")))

@@ -56,7 +56,6 @@ from crowdexp.experiments.sweep.storage import (
 )
 from crowdexp.experiments.sweep.worker import (
     BASE_OVERRIDES,
-    WINDOW,
     SweepSettings,
     Worker,
     objective_from_metrics,
@@ -65,7 +64,7 @@ from crowdexp.experiments.sweep.worker import (
 
 __all__ = [
     "BASE_OVERRIDES", "DEFAULT", "FORBIDDEN", "HOST", "NO_SLOT", "PID_NS",
-    "SPACE", "TOP", "WINDOW", "Heartbeat", "Param", "Space", "SweepSettings",
+    "SPACE", "TOP", "Heartbeat", "Param", "Space", "SweepSettings",
     "Worker", "best_overrides", "build_space", "check_run_overrides", "check_trial",
     "death_reason", "every_pair", "export", "fail_dead_trials", "layers", "load_space",
     "objective_from_metrics", "open_storage", "parse_pairs", "process_start", "storage_label",

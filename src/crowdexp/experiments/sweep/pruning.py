@@ -111,11 +111,6 @@ def make_pruner(kind: str, params: dict[str, Any], iterations: int):
     return optuna.pruners.NopPruner()
 
 
-def window_rows(iterations: int, window: float) -> int:
-    """Rows of ``metrics.csv`` the objective averages: ``ceil(window x iterations)``, >= 1."""
-    return max(1, math.ceil(window * iterations))
-
-
 class Reporter:
     """``train``'s ``on_iteration`` hook of a trial: reports the objective's running value.
 

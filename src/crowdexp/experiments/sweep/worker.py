@@ -5,7 +5,8 @@ Every trial trains one run on circle12_r4 with agent perception and the default 
 trial's hyperparameters (:mod:`crowdexp.experiments.sweep.space`).
 
 Objective: the mean training episode reward over the last 5% of iterations of ``metrics.csv``
-(at least one iteration; :func:`objective_from_metrics`): the reward "at the end of training",
+(at least one iteration; :func:`objective_from_metrics`), the ``tail.reward`` of a run's final
+values (:mod:`crowdexp.analysis.final_values`, one definition): the reward "at the end of training",
 free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run. With a
 pruner (:mod:`crowdexp.experiments.sweep.pruning`) a trial reports the running value of the same
 mean after every iteration and may end early as PRUNED: its run directory then holds ``pruned.json``
@@ -42,6 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from crowdexp.analysis.final_values import tail_rows
 from crowdexp.config import RUNTIME_KEYS
 from crowdexp.errors import ConfigError, first_lines
 from crowdexp.experiments.sweep import pruning
@@ -58,19 +60,17 @@ from crowdexp.experiments.sweep.storage import (
 from crowdexp.runs.lock import process_start
 
 BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
-WINDOW = 0.05  # objective: mean episode reward over this fraction of the last iterations
 
 
-def objective_from_metrics(
-    path: Path, window: float = WINDOW, n: int | None = None
-) -> dict[str, Any]:
+def objective_from_metrics(path: Path, n: int | None = None) -> dict[str, Any]:
     """Mean (and standard error) of reward, energy, success over the last iterations: the last
-    ``n`` rows, by default ``ceil(window x rows)``."""
+    ``n`` rows, by default the tail of the final values
+    (:func:`~crowdexp.analysis.final_values.tail_rows`: ``ceil(5 % x rows)``, >= 1)."""
     with path.open() as f:
         rows = list(csv.DictReader(f))
     if not rows:
         raise RuntimeError(f"{path} has no iterations")
-    n = n or max(1, math.ceil(window * len(rows)))
+    n = n or tail_rows(len(rows))
     out: dict[str, Any] = {"window": n}
     for key in ("reward", "energy", "success_rate"):
         values = [float(r[key]) for r in rows[-n:] if r.get(key) not in (None, "", "nan")]
@@ -248,7 +248,7 @@ class Worker:
             run_dir.mkdir(parents=True, exist_ok=True)
             OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
             if self.sweep.pruner != "none":
-                rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
+                rows = tail_rows(cfg.ppo.iterations)
                 reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
             summary = train(cfg, on_iteration=reporter)
             result = objective_from_metrics(run_dir / "metrics.csv")
@@ -263,7 +263,7 @@ class Worker:
             for k, v in result.items():
                 trial.set_user_attr(k, v if v is None or math.isfinite(v) else None)
         except optuna.TrialPruned:
-            rows = pruning.window_rows(cfg.ppo.iterations, WINDOW)
+            rows = tail_rows(cfg.ppo.iterations)
             result = objective_from_metrics(run_dir / "metrics.csv", n=rows)
             result.update(_times(run_dir / "metrics.csv"), trial_cpu_s=time.process_time() - c0)
             result["iterations"] = reporter.last[0]
