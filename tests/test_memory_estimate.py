@@ -64,10 +64,10 @@ def measured(*cells) -> list[float]:
 
 
 def estimated(scenario: str, batch: int, perception: str) -> float:
-    from crowdexp.experiments.bench import _sim_need
+    from crowdexp.experiments.bench import sim_need
     from crowdexp.sim.scenarios import make_scenario
 
-    return _sim_need(batch, make_scenario(scenario), perception)
+    return sim_need(batch, make_scenario(scenario), perception)
 
 
 def test_the_estimate_is_within_a_factor_of_two_of_the_peak():

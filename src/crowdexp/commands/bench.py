@@ -16,9 +16,9 @@ from crowdexp.experiments.bench import (
     PERCEPTIONS,
     PHYSICS,
     SCENARIOS,
-    _sim_need,
     bench_baselines,
     bench_sim,
+    sim_need,
     write,
 )
 from crowdexp.params import param
@@ -84,7 +84,7 @@ class BenchOptions:
             check_choice("bench: scenarios item", s, preset_names())
         for p in self.perceptions:
             check_choice("bench: perceptions item", p, [PHYSICS, *options("perception")])
-        need = max(_sim_need(max(self.batches), make_scenario(s), p)
+        need = max(sim_need(max(self.batches), make_scenario(s), p)
                    for s in self.scenarios for p in self.perceptions)  # fmt: skip
         if need > memory_limit(self.device):
             raise ConfigError(

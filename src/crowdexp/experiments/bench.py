@@ -30,7 +30,7 @@ SCENARIOS = ("circle12", "crossway50", "corridor50")
 PERCEPTIONS = (PHYSICS, "agents", "rays", "hybrid")
 
 
-def _sim_need(batch: int, scenario, perception: str) -> float:
+def sim_need(batch: int, scenario, perception: str) -> float:
     """:func:`crowdexp.memory.sim_bytes` of one bench cell (the perception's defaults)."""
     from crowdexp.memory import sim_bytes
     from crowdexp.registry import option
