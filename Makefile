@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -93,6 +93,9 @@ sweep-demo-none sweep-demo-median: sweep-demo-%: # one of the two sweeps of swee
 
 sweep-demo-figures: ## the sweep demo's top-5 bars and summary from its committed tables
 	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS)
+
+hashes: ## seeded fingerprints of the simulator and of training (compare two commits: a redesign moves none)
+	$(BIN)/python tests/hashes.py
 
 clean: ## remove caches (keeps outputs/)
 	rm -rf .pytest_cache .ruff_cache .hypothesis
