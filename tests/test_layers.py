@@ -88,10 +88,6 @@ def violations(subpackage: str, forbidden: tuple[str, ...], exempt=frozenset()) 
     return out
 
 
-def all_violations() -> set:
-    return violations("sim", SIM_FORBIDDEN) | violations("rl", RL_FORBIDDEN)
-
-
 def test_the_walk_sees_lazy_relative_and_dynamic_imports():
     source = """
 import os

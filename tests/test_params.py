@@ -16,7 +16,6 @@ from crowdexp.params import (
     check_fields,
     check_override,
     contracts,
-    docs,
     param,
     rules,
 )
@@ -43,7 +42,7 @@ def test_contract_is_read_from_the_field():
     assert (c["count"].kind, c["count"].rule) == ("int", Rule("int", ge=1, le=10, also=(-1,)))
     assert (c["widths"].kind, c["widths"].item, c["widths"].rule.kind) == ("list", "int", "int")
     assert c["limit"].optional and c["limit"].rule.inf_ok
-    assert docs(Toy)["count"] == "how many"
+    assert contracts(Toy)["count"].doc == "how many"
     assert rules(Toy) == {"count": c["count"].rule, "widths": c["widths"].rule,
                           "limit": c["limit"].rule,
                           "inner.rate": Rule("float", gt=0, le=1)}  # fmt: skip
@@ -111,7 +110,7 @@ def test_a_subclass_inherits_its_parents_contracts():
         rate: float = 0.25  # a new default only: the parent's rule and doc stay
 
     assert contracts(NewDefault)["rate"].rule == Rule("float", gt=0, le=1)
-    assert docs(NewDefault)["rate"] == "a rate"
+    assert contracts(NewDefault)["rate"].doc == "a rate"
     with pytest.raises(ConfigError, match="rate=0.0 is out of range"):
         check_fields(NewDefault(rate=0.0))
 
@@ -121,15 +120,15 @@ def test_every_run_field_has_a_doc():
     from crowdexp.config import CHOICE_GROUPS
     from crowdexp.registry import options
 
-    missing = [k for k in contracts(RunConfig) if k not in docs(RunConfig)
+    missing = [k for k, c in contracts(RunConfig).items() if not c.doc
                and k not in ("scenario", "perception", "frame", "dynamics", "reward", "model",
                              "ppo")]  # fmt: skip
     for group in (*CHOICE_GROUPS,):
         for opt in options(group).values():
-            missing += [f"{group}.{k}" for k in contracts(opt.config) if k not in docs(opt.config)
-                        and k != "kind"]  # fmt: skip
+            missing += [f"{group}.{k}" for k, c in contracts(opt.config).items()
+                        if not c.doc and k != "kind"]  # fmt: skip
     for cls, prefix in ((RunConfig().model.__class__, "model"), (RunConfig().ppo.__class__, "ppo")):
-        missing += [f"{prefix}.{k}" for k in contracts(cls) if k not in docs(cls)]
+        missing += [f"{prefix}.{k}" for k, c in contracts(cls).items() if not c.doc]
     assert missing == []
 
 

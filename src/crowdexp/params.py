@@ -114,10 +114,6 @@ def Int(**kw) -> Rule:  # noqa: N802 - reads like a type
     return Rule("int", **kw)
 
 
-def Float(**kw) -> Rule:  # noqa: N802
-    return Rule("float", **kw)
-
-
 # ------------------------------------------------------------------------------ declaring
 def param(default: Any = MISSING, doc: str = "", *, factory: Callable | None = None,
           ge=None, gt=None, le=None, lt=None, inf_ok: bool = False, also: tuple = (),
@@ -269,11 +265,6 @@ def _inherited(cls: type, name: str):
             if f is not None and f.metadata:
                 return f.metadata
     return {}
-
-
-def docs(cls: type) -> dict[str, str]:
-    """``{field: its one-line doc}`` (for ``--help``)."""
-    return {name: c.doc for name, c in contracts(cls).items() if c.doc}
 
 
 def rules(cls: type, prefix: str = "") -> dict[str, Rule]:
