@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -122,15 +121,19 @@ def test_a_new_reward_terms_metric_flows_through_by_name(tmp_path):
 
 
 def test_the_committed_tables_without_tail_columns_still_read_and_grow(tmp_path):
-    committed = ROOT / "results" / "study_circle12" / "final.csv"
-    old = pd.read_csv(committed)
-    assert not any(c.startswith("tail.") for c in old.columns)  # written by the older code
+    # the committed campaign table's first rows were written by the older code, without the tail
+    # (and the reward totals); later rows have them, so those rows, with the columns the older code
+    # wrote, are the older file, as it was committed
+    committed = pd.read_csv(ROOT / "results" / "study_circle12" / "final.csv")
+    older = committed.get("tail.reward", pd.Series(math.nan, index=committed.index)).isna()
+    old = committed[older].dropna(axis=1, how="all").reset_index(drop=True)
+    assert len(old) >= 6 and not any(c.startswith("tail.") for c in old.columns)
     shown = as_metrics(old)  # the default: the evaluation, mean action
     assert shown["energy"].tolist() == old["mean_action.energy"].tolist()
     assert as_metrics(old, "tail")["energy"].isna().all()  # no tail there: NaN, not an error
     results = tmp_path / "study"
     results.mkdir()
-    shutil.copy(committed, results / "final.csv")
+    old.to_csv(results / "final.csv", index=False, float_format="%.6g")
     tables = StudyTables(results)
     assert tables.record([spec_of(write_run(tmp_path / "run"), "pairs/new/seed0")]) == 1
     grown = tables.final()
