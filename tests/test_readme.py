@@ -205,3 +205,22 @@ def test_the_pettingzoo_keywords_the_readme_and_docstring_name_are_the_construct
     doc = " ".join(crowd_v0.__doc__.split())
     named = re.search(r"\((``scenario``.*?)\)\.", doc)
     assert set(re.findall(r"``(\w+)``", named.group(1))) == taken
+
+
+def test_the_readme_campaign_progress_is_the_committed_tables():
+    """The hand-updated progress line of the circle12 campaign says what the committed table
+    holds: the runs committed, and the CPU hours spent and left as `progress` computes them."""
+    import pandas as pd
+
+    from crowdexp.analysis.study_tables import progress
+
+    final = pd.read_csv(ROOT / "results" / "study_circle12" / "final.csv")
+    text = " ".join(README.read_text().split())
+    said = re.search(r"Progress \(updated as runs land\): \*\*(\d+)/(\d+) runs committed\*\*"
+                     r".*?([\d.]+) CPU hours spent.*?about ([\d.]+) CPU hours left", text)  # fmt: skip
+    assert said, "README has no campaign progress line"
+    done, total, spent, left = said.groups()
+    assert (int(done), int(total)) == (final["run"].nunique(), 42)
+    computed = re.search(r"; ([\d.]+) CPU hours spent, about ([\d.]+) left", progress(final, 42))
+    assert float(spent) == float(computed.group(1)), (spent, computed.group(0))
+    assert round(float(left)) == round(float(computed.group(2))), (left, computed.group(0))
