@@ -216,8 +216,11 @@ def test_the_readme_campaign_progress_is_the_committed_tables():
 
     final = pd.read_csv(ROOT / "results" / "study_circle12" / "final.csv")
     text = " ".join(README.read_text().split())
-    said = re.search(r"Progress \(updated as runs land\): \*\*(\d+)/(\d+) runs committed\*\*"
-                     r".*?([\d.]+) CPU hours spent.*?about ([\d.]+) CPU hours left", text)  # fmt: skip
+    said = re.search(
+        r"Progress \(updated as runs land\): \*\*(\d+)/(\d+) runs committed\*\*"
+        r".*?([\d.]+) CPU hours spent.*?about ([\d.]+) CPU hours left",
+        text,
+    )
     assert said, "README has no campaign progress line"
     done, total, spent, left = said.groups()
     assert (int(done), int(total)) == (final["run"].nunique(), 42)

@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -212,6 +213,15 @@ def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
             "grids=pairs,collision", "dynamics=polar_vel", "frame=egocentric,absolute",
             "reward.c_c=0,0.05", "n_jobs=1", *TINY]  # fmt: skip
     assert main(["run", *args]) == 0
+    # each trained run printed its progress line (at its first and every 100th iteration)
+    lines = re.findall(r"^\[circle12\S*/agents-\w+-polar_vel seed 0\] it 1/1 reward .* ETA",
+                       capsys.readouterr().out, re.M)  # fmt: skip
+    assert len(lines) == 3, lines
+    # how a run prints is no part of what it trains; a training override is, and is reported
+    assert main(["run", *args, "progress=false"]) == 0
+    assert "other overrides" not in capsys.readouterr().out
+    assert main(["run", *args, "ppo.lr=0.002"]) == 0  # the preset has 1e-3
+    assert "note: 3 finished runs were trained with other overrides" in capsys.readouterr().out
     final = pd.read_csv(results / "final.csv")
     # pairs: 2 frames; collision: 2 values, of which c_c=0.05 is the pairs' egocentric run
     assert sorted(final["run"]) == [

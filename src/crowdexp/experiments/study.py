@@ -425,6 +425,12 @@ def index_runs(path: Path, runs: list[RunSpec]) -> int:
 
 
 # ------------------------------------------------------------------------------------------ runs
+# each run of a study prints a progress line (cell, seed, iteration, reward, success, ETA) at its
+# first iteration and every 100th, so that the log of a long study shows where its parallel runs
+# are; progress=false or log_every=N after it override this (how a run prints is no part of it)
+RUN_PROGRESS = "log_every=100"
+
+
 def run_train(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
               grids: list[str] | None = None, seeds: int | None = None, seed: int = 0,
               hparams: str = "", out_root: str = "", results: str = "",
@@ -435,7 +441,7 @@ def run_train(preset: dict, run_overrides: list[str], *, experiment: str, where:
     Returns the exit status: 1 if a run failed, else 0."""
     from joblib import delayed
 
-    runs = expand(preset, ["progress=false", *run_overrides], experiment=experiment, grids=grids,
+    runs = expand(preset, [RUN_PROGRESS, *run_overrides], experiment=experiment, grids=grids,
                   seeds=seeds, seed=seed, hparams=hparams, out_root=out_root)  # fmt: skip
     root = runs_root(preset, out_root) / experiment
     tables = _results_tables(preset, results)
@@ -448,7 +454,7 @@ def run_train(preset: dict, run_overrides: list[str], *, experiment: str, where:
         return 0
     recorded = tables.recorded() if tables else set()
     done = [r for r in runs if (Path(r.run_dir) / "summary.json").exists() or r.name in recorded]
-    stale = sum(_trained_otherwise(r) for r in done)
+    stale = sum(_trained_otherwise(r) for r in {r.run_dir: r for r in done}.values())
     if stale:
         print(f"note: {stale} finished runs were trained with other overrides; they are kept "
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
@@ -498,12 +504,22 @@ def _print_progress(experiment: str, tables, runs: list[RunSpec]) -> None:
 
 
 def _trained_otherwise(spec: RunSpec) -> bool:
-    from omegaconf import OmegaConf
+    """The run directory holds a run of another config than ``spec``'s: another fingerprint
+    (what it trains, :func:`crowdexp.config.fingerprint`), seed or number of iterations. How it
+    was told to run or print (:data:`crowdexp.config.RUNTIME_KEYS`) and which grid's overrides
+    said it (a run that several grids share) do not count."""
+    from crowdexp.config import fingerprint
+    from crowdexp.runs.rundir import load_run_config
 
-    path = Path(spec.run_dir) / "overrides.yaml"
-    if not path.exists():
+    if not (Path(spec.run_dir) / "config.yaml").exists():
         return False
-    return [str(o) for o in OmegaConf.load(path).get("overrides", [])] != list(spec.overrides)
+    try:
+        trained = load_run_config(Path(spec.run_dir))
+    except ConfigError:
+        return True
+    mine = spec.config()
+    return (fingerprint(trained), trained.seed, trained.ppo.iterations) != (
+        fingerprint(mine), mine.seed, mine.ppo.iterations)  # fmt: skip
 
 
 def run_evaluate(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
