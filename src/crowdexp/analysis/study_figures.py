@@ -352,31 +352,63 @@ def _p(p) -> str:
 
 
 def compare_figure(a: Analysis, out: Path) -> list[Path]:
-    """``compare.png``: each matched cell, this study (y) against the other (x)."""
-    m = a.compared
+    """``compare.png``: each matched cell, this study (y) against the other (x). Colour: the
+    cell's dynamics (or the first choice that varies), marker: its frame (or the second); any
+    further choice that varies is written beside the point; filled: converged in both."""
+    from matplotlib.lines import Line2D
+
+    m = a.compared.reset_index(drop=True)
     metrics = ["efficiency", "reward", "success_rate"]
+    varying = [c for c in ("dynamics", "frame", *sc.CELL) if c in m and m[c].nunique() > 1]
+    varying = list(dict.fromkeys(varying))
+    hue, shape, rest = (varying + [None, None])[0], (varying + [None, None])[1], varying[2:]
+    hues = _sorted_choices(m, hue)
+    shapes = _sorted_choices(m, shape)
+    colours = dict(zip(hues, sns.color_palette(PALETTE, max(len(hues), 1)), strict=False))
+    markers = dict(zip(shapes, "osD^vP*X", strict=False))
+    both = m["converged"].eq("yes") & m["converged.compared"].eq("yes")
     with _style():
-        fig = _figure((13.0, 4.2))
+        fig = _figure((13.0, 4.4))
         axes = fig.subplots(1, 3)
         for ax, metric in zip(axes, metrics, strict=True):
-            for conv_ok, face in ((True, None), (False, "none")):
-                ok = m["converged"].eq("yes") & m["converged.compared"].eq("yes")
-                part = m[ok if conv_ok else ~ok]
-                colour = sns.color_palette(PALETTE, 1)[0]
-                ax.errorbar(part[f"{metric}.compared"], part[metric], fmt="o",
-                            xerr=part[f"{metric}.se.compared"].fillna(0),
-                            yerr=part[f"{metric}.se"].fillna(0), capsize=2, color=colour,
-                            markerfacecolor=face, label="both converged" if conv_ok else
-                            "not converged in one")  # fmt: skip
+            for i, r in m.iterrows():
+                colour = colours[r[hue]] if hue else colours[None]
+                ax.errorbar(r[f"{metric}.compared"], r[metric],
+                            xerr=np.nan_to_num(r[f"{metric}.se.compared"]),
+                            yerr=np.nan_to_num(r[f"{metric}.se"]), capsize=2, color=colour,
+                            marker=markers[r[shape]] if shape else "o", linestyle="none",
+                            markerfacecolor=colour if both[i] else "none")  # fmt: skip
+                if rest:
+                    ax.annotate("/".join(str(r[c]) for c in rest), (r[f"{metric}.compared"],
+                                r[metric]), xytext=(3, 3), textcoords="offset points",
+                                fontsize=6, color="0.3")  # fmt: skip
             lo = np.nanmin([m[metric].min(), m[f"{metric}.compared"].min()])
             hi = np.nanmax([m[metric].max(), m[f"{metric}.compared"].max()])
             ax.plot([lo, hi], [lo, hi], color="0.5", linewidth=0.8)
             ax.set_xlabel(f"{METRIC_LABELS[metric]} ({a.compared_name})")
             ax.set_ylabel(f"{METRIC_LABELS[metric]} ({a.name})")
-        axes[0].legend(fontsize="small")
+        handles = [Line2D([], [], color=colours[h], marker="o", linestyle="none", label=str(h))
+                   for h in hues if hue]  # fmt: skip
+        handles += [Line2D([], [], color="0.3", marker=markers[k], linestyle="none",
+                           markerfacecolor="none", label=str(k))
+                    for k in shapes if shape]  # fmt: skip
+        handles += [
+            Line2D(
+                [], [], color="0.3", marker="o", linestyle="none", label=label, markerfacecolor=face
+            )
+            for label, face in (("converged in both", "0.3"), ("not in one", "none"))
+        ]
+        fig.legend(handles=handles, loc="outside right center", frameon=False, fontsize="small")
         fig.suptitle(f"{a.name} against {a.compared_name}: {len(m)} cells with the same choices; "
                      f"{VALUE_LABELS[PRIMARY]}")  # fmt: skip
         return _save(fig, out, "compare")
+
+
+def _sorted_choices(m: pd.DataFrame, key: str | None) -> list:
+    """The values of ``key`` in ``m``, in the order of the study's tables (None: ``[None]``)."""
+    if key is None:
+        return [None]
+    return list(sort_cells(m[[key]].drop_duplicates(), [key])[key])
 
 
 # -------------------------------------------------------------------------------- the files
