@@ -359,11 +359,11 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
 
     m = a.compared.reset_index(drop=True)
     metrics = ["efficiency", "reward", "success_rate"]
-    varying = [c for c in ("dynamics", "frame", *sc.CELL) if c in m and m[c].nunique() > 1]
-    varying = list(dict.fromkeys(varying))
-    hue, shape, rest = (varying + [None, None])[0], (varying + [None, None])[1], varying[2:]
-    hues = _sorted_choices(m, hue)
-    shapes = _sorted_choices(m, shape)
+    keys = dict.fromkeys(("dynamics", "frame", *sc.CELL))  # in this order, each once
+    varying = [c for c in keys if c in m and m[c].nunique() > 1]
+    hue, shape = (varying + [None, None])[:2]
+    rest = varying[2:]
+    hues, shapes = ([*dict.fromkeys(sort_cells(m, [k])[k])] if k else [None] for k in (hue, shape))
     colours = dict(zip(hues, sns.color_palette(PALETTE, max(len(hues), 1)), strict=False))
     markers = dict(zip(shapes, "osD^vP*X", strict=False))
     both = m["converged"].eq("yes") & m["converged.compared"].eq("yes")
@@ -372,7 +372,7 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
         axes = fig.subplots(1, 3)
         for ax, metric in zip(axes, metrics, strict=True):
             for i, r in m.iterrows():
-                colour = colours[r[hue]] if hue else colours[None]
+                colour = colours[r[hue] if hue else None]
                 ax.errorbar(r[f"{metric}.compared"], r[metric],
                             xerr=np.nan_to_num(r[f"{metric}.se.compared"]),
                             yerr=np.nan_to_num(r[f"{metric}.se"]), capsize=2, color=colour,
@@ -402,13 +402,6 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
         fig.suptitle(f"{a.name} against {a.compared_name}: {len(m)} cells with the same choices; "
                      f"{VALUE_LABELS[PRIMARY]}")  # fmt: skip
         return _save(fig, out, "compare")
-
-
-def _sorted_choices(m: pd.DataFrame, key: str | None) -> list:
-    """The values of ``key`` in ``m``, in the order of the study's tables (None: ``[None]``)."""
-    if key is None:
-        return [None]
-    return list(sort_cells(m[[key]].drop_duplicates(), [key])[key])
 
 
 # -------------------------------------------------------------------------------- the files
