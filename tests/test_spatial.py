@@ -1,12 +1,15 @@
 """Cell lists give the same K nearest neighbours and contact pairs as the dense searches."""
 
+import math
+
 import pytest
 import torch
 
 from crowdexp.sim import spatial
 from crowdexp.sim.env import CrowdEnv
-from crowdexp.sim.observations import nearest_neighbours
+from crowdexp.sim.observations import nearest_neighbours, ray_pairs
 from crowdexp.sim.physics import _dense_pairs, find_candidates
+from crowdexp.sim.rays import cast_rays
 from crowdexp.sim.scenarios import _too_close, make_scenario
 from crowdexp.sim.world import RADIUS
 
@@ -113,6 +116,43 @@ def test_large_crowd_steps_like_the_dense_path(dense):
     d = torch.cdist(p2[0], p2[0]) + torch.eye(600) * 9
     assert d.min() >= 2 * RADIUS - OVERLAP_TOL
     assert (p2.abs() <= 12 - RADIUS + OVERLAP_TOL).all()
+
+
+@pytest.mark.parametrize("half_angle", [90.0, 120.0])  # culled, and the brute force
+def test_ray_pairs_give_the_dense_rays(half_angle):
+    # rays that hit agents and pillars: the (agent, disc) pairs of the cell lists give the
+    # distances of the dense [B, N, M] mask, done agents unseen and oneself never hit
+    pos, heading, vel, live, pil = _crowd(2, 700, 14.0)
+    n = pos.shape[1]
+    centres = torch.cat([pos, pil], 1)
+    seen = torch.cat([live, torch.ones(2, pil.shape[1], dtype=torch.bool)], 1)
+    valid = seen[:, None].expand(-1, n, -1).clone()
+    valid[:, torch.arange(n), torch.arange(n)] = False
+    pairs = ray_pairs(centres, n, seen, 4.0 + RADIUS)
+    args = (pos, heading, 21, math.radians(half_angle), 4.0, torch.zeros(0, 4), centres, RADIUS)
+    dense = cast_rays(*args, valid)
+    cells = cast_rays(*args, None, pairs)
+    assert (dense < 4.0).float().mean() > 0.2  # many rays hit a disc
+    assert torch.equal(dense < 4.0, cells < 4.0)  # the same rays hit
+    # the same arithmetic per (ray, disc); only where a vectorised complex product and its
+    # scalar remainder round apart (the last agents of a row) may the last bit differ
+    assert torch.allclose(dense, cells, rtol=0, atol=1e-6)
+    assert (dense != cells).float().mean() < 1e-3
+
+
+def test_rays_of_a_large_crowd_step_like_the_dense_path(dense):
+    sc = make_scenario("random", n_agents=600, half_size=11.0, world_half=12.0, pillars=4)
+    rays = {}
+    for flag in (True, False):
+        dense(flag)
+        env = CrowdEnv(sc, "cart_vel", num_envs=2, perception="rays")
+        obs = env.reset(3)
+        g = torch.Generator().manual_seed(1)
+        for _ in range(4):
+            obs, *_ = env.step(torch.randn(2, 600, 2, generator=g) * 3)
+        rays[flag] = obs["rays"]
+    assert torch.allclose(rays[True], rays[False], rtol=0, atol=1e-5)
+    assert (rays[True] != rays[False]).float().mean() < 1e-3
 
 
 @pytest.mark.parametrize("name", ["crowd1000", "crowd10000"])

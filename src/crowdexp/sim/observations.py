@@ -262,6 +262,22 @@ def _grid_nearest(pos, live, pillars, k: int, sight_radius: float):
     return spatial.knn(points, pos, own, k, sight_radius, cell)
 
 
+def ray_pairs(
+    centres: torch.Tensor, n: int, seen: torch.Tensor, reach: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(agent, disc) pairs for :func:`crowdexp.sim.rays.cast_rays` from cell lists: every seen
+    disc of ``centres [B, M, 2]`` (the ``n`` agents first, then pillars; ``seen [B, M]``) closer
+    than ``reach`` to an agent, never the agent itself. Returns flat agent indices ``b * n + i``
+    ``[P]`` and flat disc indices ``b * M + j`` ``[P]``."""
+    m = centres.shape[1]
+    # a little beyond reach, so that rounding never drops a pair the dense mask would keep
+    i, j = spatial.close_pairs(centres, reach * (1 + 1e-4))
+    origin, disc = torch.cat([i, j]), torch.cat([j, i])  # both directions
+    keep = ((origin % m) < n) & seen.reshape(-1).index_select(0, disc)
+    origin, disc = origin[keep], disc[keep]
+    return origin // m * n + origin % m, disc
+
+
 class Observer:
     """Builds observations for one :class:`~crowdexp.sim.env.CrowdEnv` in reference frame
     ``frame`` with a :class:`Perception` model; keeps the ray history."""
@@ -285,12 +301,16 @@ class Observer:
         """Ray features of this decision ``[B, N, R * 2]``."""
         n_rays, half_angle, max_dist, _ = self.ray_params
         live = ~s.done
+        pairs = None
         if self.perception.rays_hit_agents:  # agents and pillars, never oneself or done agents
             centres = torch.cat([s.pos, s.pillars], 1)
             n = live.shape[1]
             seen = torch.cat([live, torch.ones_like(s.pillars[..., 0], dtype=torch.bool)], 1)
-            valid = seen[:, None].expand(-1, n, -1).clone()
-            valid[:, torch.arange(n), torch.arange(n)] = False
+            if n >= spatial.PAIRS_GRID_MIN:  # cell lists: the discs in reach, not [B, N, M]
+                valid, pairs = None, ray_pairs(centres, n, seen, max_dist + RADIUS)
+            else:
+                valid = seen[:, None].expand(-1, n, -1).clone()
+                valid[:, torch.arange(n), torch.arange(n)] = False
         else:  # walls and pillars only
             centres = s.pillars
             valid = torch.ones(
@@ -298,7 +318,7 @@ class Observer:
             )
         dist = cast_rays(
             s.pos, s.heading, n_rays, math.radians(half_angle), max_dist,
-            self.env.segments, centres, RADIUS, valid,
+            self.env.segments, centres, RADIUS, valid, pairs,
         )  # fmt: skip
         return ray_features(dist, max_dist).flatten(-2)
 

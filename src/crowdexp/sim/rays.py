@@ -11,7 +11,8 @@ Speed: the brute-force tests (:func:`ray_segment_distance`, :func:`ray_disc_dist
 for an agent only if it is valid, within range and not behind it, and only the rays whose angle
 falls within the obstacle's angular extent (plus a margin) are tested against it; the hits are
 reduced per ray with ``scatter_reduce(amin)``. For fans wider than +-90 degrees, or one ray, it
-falls back to the brute force.
+falls back to the brute force. For large crowds the candidate discs come as (agent, disc) pairs
+from cell lists (:func:`ray_disc_distance_pairs`), so no ``[B, N, M]`` tensor is built.
 """
 
 from __future__ import annotations
@@ -128,6 +129,7 @@ def cast_rays(
     centres: Tensor | None,
     radius: float,
     valid: Tensor | None,
+    pairs: tuple[Tensor, Tensor] | None = None,
 ) -> Tensor:
     """Cast a fan of rays from every agent against walls and (optionally) discs.
 
@@ -140,6 +142,9 @@ def cast_rays(
         radius: disc radius.
         valid: ``[B, N, M]`` bool disc mask; None means every disc counts (including an agent's
             own disc, which would then read 0 -- pass a mask when centres include the agents).
+        pairs: for large crowds, instead of ``valid``: the candidate (agent, disc) pairs as flat
+            indices ``([P] b * N + n, [P] b * M + m)``, holding at least every valid pair closer
+            than ``max_dist + radius`` (see :func:`ray_disc_distance_pairs`).
     Returns:
         ``[B, N, R]`` distance to the nearest hit, at most ``max_dist``.
     """
@@ -149,17 +154,26 @@ def cast_rays(
         dist = ray_segment_distance_culled(origins, heading, dirs, half_angle, segments, max_dist)
     else:
         dist = ray_segment_distance(origins, dirs, segments, max_dist)
-    if centres is not None:
-        if valid is None:
-            valid = origins.new_ones((*origins.shape[:2], centres.shape[-2]), dtype=torch.bool)
-        if culled:
-            disc = ray_disc_distance_culled(
-                origins, heading, dirs, half_angle, centres, radius, valid, max_dist
-            )
-        else:
-            disc = ray_disc_distance(origins, dirs, centres, radius, valid, max_dist)
-        dist = torch.minimum(dist, disc)
-    return dist
+    if centres is None:
+        return dist
+    m = centres.shape[-2]
+    if pairs is not None and not culled:  # a fan wider than +-90 degrees: brute force, pair mask
+        valid = origins.new_zeros((*origins.shape[:2], m), dtype=torch.bool)
+        valid.view(-1)[pairs[0] * m + pairs[1] % m] = True
+        pairs = None
+    elif valid is None and pairs is None:
+        valid = origins.new_ones((*origins.shape[:2], m), dtype=torch.bool)
+    if pairs is not None:
+        disc = ray_disc_distance_pairs(
+            origins, heading, dirs, half_angle, centres, radius, *pairs, max_dist
+        )
+    elif culled:
+        disc = ray_disc_distance_culled(
+            origins, heading, dirs, half_angle, centres, radius, valid, max_dist
+        )
+    else:
+        disc = ray_disc_distance(origins, dirs, centres, radius, valid, max_dist)
+    return torch.minimum(dist, disc)
 
 
 def _candidate_rays(
@@ -214,23 +228,75 @@ def ray_disc_distance_culled(
 
     Shapes as :func:`ray_disc_distance`; heading ``[B, N]``. Returns ``[B, N, R]``.
     """
-    b, n, n_rays = dirs.shape[:3]
     m = centres.shape[-2]
     if m == 0:
         return dirs.new_full(dirs.shape[:-1], max_dist)
-    r2 = radius * radius
     rel = _complex(centres)[:, None] - _complex(origins)[:, :, None]  # [B, N, M]
     d2 = (rel * rel.conj()).real
-    inside = ((d2 < r2) & valid).any(-1)  # [B, N]
+    inside = ((d2 < radius * radius) & valid).any(-1)  # [B, N]
     head = torch.polar(torch.ones_like(heading), heading)  # [B, N]
     ahead = (rel * head.conj()[..., None]).real  # centre's distance along the heading
-    keep = valid & (d2 < (max_dist + radius) ** 2) & (d2 >= r2) & (ahead > -radius)
+    keep = valid & _in_reach(d2, ahead, radius, max_dist)
     pick = keep.view(-1).nonzero().squeeze(1)  # [I] flat (b, n, m)
     agent = pick // m  # b * N + n
-    q = rel.view(-1).index_select(0, pick)  # [I] centre relative to the origin
+    q, q2 = rel.view(-1).index_select(0, pick), d2.view(-1).index_select(0, pick)
+    return _disc_hits(dirs, head, half_angle, radius, max_dist, agent, q, q2, inside)
+
+
+def ray_disc_distance_pairs(
+    origins: Tensor,
+    heading: Tensor,
+    dirs: Tensor,
+    half_angle: float,
+    centres: Tensor,
+    radius: float,
+    agent: Tensor,
+    disc: Tensor,
+    max_dist: float,
+) -> Tensor:
+    """:func:`ray_disc_distance_culled` for the candidate (agent, disc) pairs of a large crowd,
+    without the ``[B, N, M]`` tensors: only the pairs listed are tested, with the same arithmetic
+    and the same culling, so any list that holds every valid pair closer than ``max_dist + radius``
+    gives the dense answer.
+
+    agent ``[P]`` flat agent indices ``b * N + n``, disc ``[P]`` flat disc indices ``b * M + m``
+    (from :func:`crowdexp.sim.spatial.close_pairs`); other shapes as :func:`ray_disc_distance`.
+    Returns ``[B, N, R]``.
+    """
+    b, n = heading.shape
+    rel = _complex(centres).view(-1).index_select(0, disc) - _complex(origins).view(
+        -1
+    ).index_select(0, agent)  # [P]
+    d2 = (rel * rel.conj()).real
+    inside = torch.zeros(b * n, dtype=torch.bool, device=dirs.device)
+    inside = inside.index_fill_(0, agent[d2 < radius * radius], True).view(b, n)
+    head = torch.polar(torch.ones_like(heading), heading)  # [B, N]
+    ahead = (rel * head.view(-1).index_select(0, agent).conj()).real
+    keep = _in_reach(d2, ahead, radius, max_dist).nonzero().squeeze(1)
+    q, q2 = rel.index_select(0, keep), d2.index_select(0, keep)
+    return _disc_hits(
+        dirs, head, half_angle, radius, max_dist, agent.index_select(0, keep), q, q2, inside
+    )
+
+
+def _in_reach(d2: Tensor, ahead: Tensor, radius: float, max_dist: float) -> Tensor:
+    """Discs a fan within +-pi / 2 may hit: in range, not around the origin, not behind it."""
+    return (d2 < (max_dist + radius) ** 2) & (d2 >= radius * radius) & (ahead > -radius)
+
+
+def _disc_hits(
+    dirs: Tensor, head: Tensor, half_angle: float, radius: float, max_dist: float,
+    agent: Tensor, q: Tensor, d2: Tensor, inside: Tensor,
+) -> Tensor:  # fmt: skip
+    """The nearest hit of every ray of ``dirs [B, N, R, 2]`` on the kept discs: agent ``[I]``
+    flat agent index, q ``[I]`` complex disc centre relative to the origin, d2 ``[I]`` its squared
+    distance; head ``[B, N]`` exp(i heading), inside ``[B, N]`` origins within a disc (read 0).
+    Returns ``[B, N, R]``."""
+    b, n, n_rays = dirs.shape[:3]
+    r2 = radius * radius
     centre = torch.angle(_rotate_into(q, head.view(-1).index_select(0, agent)))
     # the disc spans asin(r / |q|) either side of its centre as seen from the origin
-    half_width = (d2.view(-1).index_select(0, pick).rsqrt() * radius).clamp_max_(1).asin_()
+    half_width = (d2.rsqrt() * radius).clamp_max_(1).asin_()
     win, ray = _candidate_rays(centre, half_width, half_angle, n_rays)
     slot = agent.index_select(0, win) * n_rays + ray  # flat (b, n, ray)
     # as in ray_disc_distance: b + i e = conj(d) q, t = b - sqrt(r^2 - e^2)

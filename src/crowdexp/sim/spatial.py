@@ -1,5 +1,8 @@
 """Cell lists (spatial hashing) for large crowds: close pairs and K nearest neighbours.
 
+Used for contacts (:mod:`crowdexp.sim.physics`), start sampling, the K nearest neighbours and
+the discs that rays may hit (:mod:`crowdexp.sim.observations`).
+
 The dense searches compare every agent with every other, ``[B, N, N]``: fastest for small N
 but quadratic (10,000 agents would need 10^8 distances per decision). Here points are sorted by
 the cell of a square grid they fall in; the points near a query are the runs of the sorted
@@ -20,9 +23,10 @@ import torch
 
 # From this many agents per environment on, the cell-list searches beat the dense [B, N, N]
 # ones (one CPU thread, B = 1, 0.45 agents/m^2; dense vs cells: K nearest 1.05 vs 1.23 ms at 300
-# agents, 1.85 vs 1.57 at 400; contact pairs 0.62 vs 0.63 ms at 500, 1.11 vs 0.85 at 700).
+# agents, 1.85 vs 1.57 at 400; contact pairs 0.62 vs 0.63 ms at 500, 1.11 vs 0.85 at 700; rays
+# that hit agents, 21 over +-90 degrees, 4 m: 5.7 vs 6.3 ms at 350, 10.2 vs 7.3 at 500).
 KNN_GRID_MIN = 350
-PAIRS_GRID_MIN = 500
+PAIRS_GRID_MIN = 500  # contact pairs, and the discs rays may hit
 PAD = 3  # empty cells around each environment's grid: the widest block (7 x 7) never wraps
 
 
