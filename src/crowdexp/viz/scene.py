@@ -19,6 +19,7 @@ from matplotlib.animation import PillowWriter
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PatchCollection
+from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
@@ -86,15 +87,16 @@ def draw_goals(
     drawn once, in green; an agent's own region takes the agent's colour."""
     n = len(_np(goal).reshape(-1, 2))
     colours = agent_colours(n) if colours is None else colours
-    h = arena_half
-    for (gx, gy), (hx, hy), i, c in zip(*_goal_regions(goal, goal_half), strict=True):
-        x0, y0 = max(gx - hx, -h), max(gy - hy, -h)
-        x1, y1 = min(gx + hx, h), min(gy + hy, h)
-        colour = "tab:green" if c > 1 else colours[i]
-        ax.add_patch(
-            Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=colour, alpha=0.35,
-                      edgecolor=colour, lw=1.0, zorder=1)
-        )  # fmt: skip
+    centre, half, first, count = _goal_regions(goal, goal_half)
+    lo = np.maximum(centre - half, -arena_half)
+    hi = np.minimum(centre + half, arena_half)
+    shared = to_rgba("tab:green")
+    face = [shared if c > 1 else colours[i] for i, c in zip(first, count, strict=True)]
+    squares = [Rectangle(a, *(b - a)) for a, b in zip(lo, hi, strict=True)]
+    # one collection, not one patch per region: 10,000 patches take a minute to draw
+    ax.add_collection(
+        PatchCollection(squares, facecolor=face, edgecolor=face, alpha=0.35, lw=1.0, zorder=1)
+    )
 
 
 def draw_agents(ax: Axes, pos, heading, done=None, colours: np.ndarray | None = None) -> list:
