@@ -65,6 +65,10 @@ def test_kill_9_of_training_then_resume_is_bit_identical_and_the_lock_guards(tmp
     assert main(["train", *TINY, *iters, f"run_dir={ref}"]) == 0
     proc = _cli("train", *TINY, *iters, f"run_dir={run}", cwd=tmp_path)
     _wait(lambda: (run / "checkpoint.pt").exists() and len(_rows(run)) >= 3, proc)
+    # frozen mid-run, so that it cannot finish its 40 tiny iterations while the second writer
+    # composes its config (on a loaded machine that took longer than the rest of the run)
+    os.killpg(proc.pid, signal.SIGSTOP)
+    assert proc.poll() is None
     # a second writer while the first is alive: one line naming the holder's pid, exit 2
     capsys.readouterr()
     assert main(["train", *TINY, *iters, f"run_dir={run}", "resume=true"]) == 2
