@@ -264,9 +264,8 @@ def ray_disc_distance_pairs(
     Returns ``[B, N, R]``.
     """
     b, n = heading.shape
-    rel = _complex(centres).view(-1).index_select(0, disc) - _complex(origins).view(
-        -1
-    ).index_select(0, agent)  # [P]
+    centre = _complex(centres).view(-1).index_select(0, disc)  # [P]
+    rel = centre - _complex(origins).view(-1).index_select(0, agent)  # [P]
     d2 = (rel * rel.conj()).real
     inside = torch.zeros(b * n, dtype=torch.bool, device=dirs.device)
     inside = inside.index_fill_(0, agent[d2 < radius * radius], True).view(b, n)
