@@ -17,10 +17,11 @@ RECIPE = [
 
 
 @pytest.mark.slow
-# A guard against a hang, not a speed test: 2-5 min on 2 cores, 15 min once on a loaded machine.
-# The thread method, because a signal can land on a frame without a line number, and pytest 9.2
-# then crashes formatting the Timeout (INTERNALERROR, the rest of the run lost); a timed-out
-# thread kills only its xdist worker, which xdist reports as this test's failure and replaces.
+# A guard against a hang, not a speed test: 5-7 min beside two training processes, over 15 min
+# once at low priority beside them. The thread method, because a signal can land on a frame
+# without a line number, and pytest 9.2 then crashes formatting the Timeout (INTERNALERROR, the
+# rest of the run lost); the thread method ends only its xdist worker, which xdist reports as
+# this test's failure and replaces.
 @pytest.mark.timeout(1800, method="thread")
 def test_ppo_learns_small_circle(tmp_path):
     cfg = compose_run([*RECIPE, f"run_dir={tmp_path}"])
