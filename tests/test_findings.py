@@ -169,6 +169,51 @@ def test_distinct_runs_paired_once_and_rankings_flag_unconverged_cells():
     assert all("[" in line for line in summary_lines(text)[1:])
 
 
+def test_seed_to_seed_table_hand_worked():
+    # egocentric: seeds listed 2, 0, 1 with energy / bound 1.25, 1.10, 1.30 -> in seed order
+    # 1.10 / 1.30 / 1.25, spread 0.2; absolute: 1.5, 1.6 -> 0.1; relative: one run, no row;
+    # c_c = 0 (egocentric): 1.0, 1.05 -> 0.05 but reward -1, -4 under other coefficients
+    rows = [
+        row("pairs/polar_vel/egocentric/seed2", "pairs", 2, eff=1.25, reward=-6.0, success=0.5),
+        row("pairs/polar_vel/egocentric/seed0", "pairs", 0, eff=1.10, reward=-5.0),
+        row("pairs/polar_vel/egocentric/seed1", "pairs", 1, eff=1.30, reward=-8.0),
+        row("pairs/polar_vel/absolute/seed0", "pairs", 0, eff=1.5, reward=-9.0, frame="absolute"),
+        row("pairs/polar_vel/absolute/seed1", "pairs", 1, eff=1.6, reward=-9.5, frame="absolute"),
+        row("pairs/polar_vel/relative/seed0", "pairs", 0, eff=9.0, reward=-90.0, frame="relative"),
+        row("collision/reward.c_c=0/seed0", "collision", 0, eff=1.0, reward=-1.0,
+            **{"reward.c_c": 0.0}),
+        row("collision/reward.c_c=0/seed1", "collision", 1, eff=1.05, reward=-40.0,
+            **{"reward.c_c": 0.0}),
+    ]  # fmt: skip
+    a = analyse("synthetic", pd.DataFrame(rows), pd.concat([curve(r["run"]) for r in rows]))
+    t = a.seeds.set_index(["frame", "reward.c_c"])
+    assert len(t) == 3 and ("relative", 0.05) not in t.index  # a cell of one run has no row
+    ego = t.loc[("egocentric", 0.05)]
+    assert ego["seeds"] == "0 1 2" and ego["efficiency.values"] == [1.10, 1.30, 1.25]
+    assert ego["efficiency.spread"] == pytest.approx(0.2)
+    assert ego["reward.values"] == [-5.0, -8.0, -6.0] and ego["reward.spread"] == 3.0
+    assert ego["success_rate.spread"] == 0.5
+    assert t.loc[("absolute", 0.05), "efficiency.spread"] == pytest.approx(0.1)
+    text = render(a)
+    section = text.split("## Seed to seed", 1)[1].split("\n## ", 1)[0]
+    assert "| 0, 1, 2 | 1.1 / 1.3 / 1.25 (0.2) | -5 / -8 / -6 (3) | 1 / 1 / 0.5 (0.5) |" in section
+    sentence = next(s for s in summary_lines(text) if s.startswith("- Seed to seed"))
+    # energy spreads 0.2, 0.1, 0.05: 0.05-0.2, median 0.1; reward only where c_c = 0.05, c_e = 1
+    # (2 cells: 3 and 0.5), not the c_c = 0 cell's 39; success 0.5, 0, 0
+    assert "the 3 cells with two or more runs" in sentence
+    assert "energy / bound by 0.05-0.2 (median 0.1)" in sentence
+    assert "reward (the 2 cells with reward.c_c=0.05, reward.c_e=1) by 0.5-3 (median 1.8)" in (
+        sentence
+    )
+    assert "success by 0-0.5 (median 0)" in sentence
+    # contacts are 1.0 in every run: spread 0 everywhere, so no widest cell for them
+    ego_id = a.seeds.loc[(a.seeds["frame"] == "egocentric") & (a.seeds["reward.c_c"] == 0.05), "id"]
+    assert sentence.endswith(
+        "contacts / agent by 0-0 (median 0); the widest: "
+        f"egocentric/0.05 [{ego_id.iloc[0]}] in energy / bound and reward and success."
+    )
+
+
 def test_one_run_cells_and_a_comparison_matched_by_choices(tmp_path, capsys):
     # a study with one run per cell (no spread) beside another whose grids are named otherwise
     full = write_study(tmp_path / "full", [
@@ -207,9 +252,10 @@ def test_one_run_cells_and_a_comparison_matched_by_choices(tmp_path, capsys):
     section = text.split("## Grid perception", 1)[1].split("\n## ", 1)[0]
     assert "| agents |" in section and "| rays |" in section
     assert "## Compared with small" in text and "[X1]" in text
+    assert "## Seed to seed" not in text  # no cell has two runs
     for name in ("pairs.png", "perception.png", "curves_pairs.png", "choices_circle12.png",
                  "mean_vs_sampling.png", "compare.png", "cells.csv", "rankings.csv",
-                 "choices.csv", "contrasts.csv", "mean_vs_sampling.csv"):  # fmt: skip
+                 "choices.csv", "contrasts.csv", "mean_vs_sampling.csv", "seeds.csv"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     conv = pd.read_csv(out / "convergence.csv")
     assert len(conv) == 2 and conv["converged"].all()
@@ -228,3 +274,21 @@ def test_committed_study_small_findings_are_generated_and_quoted_in_the_readme()
     readme = (ROOT / "README.md").read_text()
     for line in summary_lines(text):
         assert line in readme, line
+
+
+def test_committed_campaign_findings_are_generated_and_its_seed_sentence_quoted():
+    """The campaign's findings.md is what its committed tables give (beside the reduced study),
+    and the README quotes its seed-to-seed sentence as generated (wrapped, so whitespace aside)."""
+    results = ROOT / "results" / "study_circle12"
+    small = ROOT / "results" / "study_small"
+    other = ("study_small", pd.read_csv(small / "final.csv"),
+             pd.read_parquet(small / "curves.parquet"))  # fmt: skip
+    final = pd.read_csv(results / "final.csv")
+    text = render(analyse("study_circle12", final, pd.read_parquet(results / "curves.parquet"),
+                          other))  # fmt: skip
+    assert (results / "figures" / "findings.md").read_text() == text
+    readme = " ".join((ROOT / "README.md").read_text().split())
+    seeds = [line[2:] for line in summary_lines(text) if line.startswith("- Seed to seed")]
+    assert seeds or final.groupby(list(sc.CELL)).size().max() < 2
+    for sentence in seeds:
+        assert sentence in readme, sentence

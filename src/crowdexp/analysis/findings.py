@@ -3,8 +3,8 @@
 :func:`analyse` computes every table once (:mod:`crowdexp.analysis.study_cells`), and
 :func:`render` writes them as Markdown with a summary whose every sentence names its row ids:
 ``R`` rankings, ``S`` the per-scenario choices (SPEC 9.2), ``C`` contrasts, ``M`` mean action
-against sampling, ``X`` the comparison with another study. The figures
-(:mod:`crowdexp.analysis.study_figures`) draw the same tables.
+against sampling, ``V`` the seed-to-seed table, ``X`` the comparison with another study. The
+figures (:mod:`crowdexp.analysis.study_figures`) draw the same tables.
 """
 
 from __future__ import annotations
@@ -53,6 +53,7 @@ class Analysis:
     choices: pd.DataFrame
     contrasts: pd.DataFrame
     mean_vs_sampling: pd.DataFrame
+    seeds: pd.DataFrame  # cells of two or more runs, seed by seed
     compared: pd.DataFrame | None = None  # cells matched with another study
     compared_name: str = ""
     compared_rankings: list[tuple[list[dict], list[dict]]] = field(default_factory=list)
@@ -75,7 +76,8 @@ def analyse(name: str, final: pd.DataFrame, curves: pd.DataFrame, other=None) ->
             for r in sc.ranking(part[part["scenario"] == scenario], mine, own):
                 grids[-1].rankings.append({"scenario": scenario, **r})
     analysis = Analysis(name, final, runs, sc.cell_summary(runs), grids, sc.choices(runs),
-                        sc.contrasts(runs), sc.mean_vs_sampling(runs))  # fmt: skip
+                        sc.contrasts(runs), sc.mean_vs_sampling(runs),
+                        sc.seed_spread(runs))  # fmt: skip
     _number(analysis)
     if other is not None:
         other_name, other_final, other_curves = other
@@ -105,7 +107,8 @@ def _compared_rankings(a: Analysis, other_runs, other_cells):
 
 
 def _number(a: Analysis) -> None:
-    """Row ids: R<k> rankings, S<k> choices, C<k> contrasts, M<k> mean against sampling."""
+    """Row ids: R<k> rankings, S<k> choices, C<k> contrasts, M<k> mean against sampling,
+    V<k> the seed-to-seed table."""
     k = 1
     for g in a.grids:
         for r in g.rankings:
@@ -115,6 +118,7 @@ def _number(a: Analysis) -> None:
     if len(a.contrasts):
         a.contrasts.insert(0, "id", [f"C{i + 1}" for i in range(len(a.contrasts))])
     a.mean_vs_sampling.insert(0, "id", [f"M{i + 1}" for i in range(len(a.mean_vs_sampling))])
+    a.seeds.insert(0, "id", [f"V{i + 1}" for i in range(len(a.seeds))])
 
 
 # ------------------------------------------------------------------------------------ text
@@ -439,6 +443,78 @@ def compare_section(a: Analysis) -> tuple[list[str], list[str]]:
     return lines, sentences
 
 
+def _seed_labels(cells: pd.DataFrame) -> list[str]:
+    return [c for c in sc.CELL[1:] if cells[c].nunique() > 1] or ["perception", "frame", "dynamics"]
+
+
+def _spread(v: float) -> str:
+    return f"{v:.0f}" if abs(v) >= 100 else num(v, 2)
+
+
+def _by_seed(r: pd.Series, metric: str) -> str:
+    """``1.055 / 1.052 (0.0031)``: the values in seed order, then their spread."""
+    values = " / ".join(num(v, 4) for v in r[f"{metric}.values"])
+    return f"{values} ({_spread(r[f'{metric}.spread'])})"
+
+
+def _comparable(part: pd.DataFrame, metric: str) -> tuple[pd.DataFrame, str]:
+    """The cells whose spreads of `metric` compare: all of them, or for reward, where the
+    reward coefficients differ, the cells of the most frequent coefficients (and the words
+    that say so)."""
+    coefficients = part[sc.REWARD_AXES].map(sc._text).agg(", ".join, axis=1)
+    if metric != "reward" or coefficients.nunique() == 1:
+        return part, ""
+    common = coefficients.value_counts(sort=True).index[0]
+    pool = part[coefficients == common]
+    named = ", ".join(f"{c}={v}" for c, v in zip(sc.REWARD_AXES, common.split(", "), strict=True))
+    return pool, f" (the {len(pool)} cells with {named})"
+
+
+def seeds_section(a: Analysis) -> tuple[list[str], list[str]]:
+    """Every cell of two or more runs, seed by seed, and the spread of its seeds; per scenario,
+    the summary's sentence: the range and median of the spreads, and the widest cell."""
+    t = a.seeds
+    if t.empty:
+        return [], []
+    lines = [
+        "Each cell of two or more runs: every seed's final numbers (mean action), in seed order, "
+        "and in brackets their spread (largest - smallest). Two cells whose difference is within "
+        "the spread of their seeds are not ranked by one seed each.",
+        "",
+    ]
+    sentences = []
+    for scenario, part in t.groupby("scenario", sort=False):
+        labels = _seed_labels(part)
+        head = ["id", *labels, "seeds", *(LABELS[m] for m in sc.SEEDED)]
+        rows = [
+            [r["id"], *(sc._text(r[c]) for c in labels), r["seeds"].replace(" ", ", "),
+             *(_by_seed(r, m) for m in sc.SEEDED)]
+            for _, r in part.iterrows()
+        ]  # fmt: skip
+        lines += [f"### {scenario}", "", markdown(head, rows), ""]
+        spans, widest = [], {}
+        for m in sc.SEEDED:
+            pool, where = _comparable(part, m)
+            s = pool[f"{m}.spread"]
+            spans.append(f"{LABELS[m]}{where} by {_spread(s.min())}-{_spread(s.max())} "
+                         f"(median {_spread(s.median())})")  # fmt: skip
+            if s.max() > 0:  # no widest cell where every cell's seeds agree
+                w = pool.loc[s.idxmax()]
+                widest.setdefault(f"{sc._label(w, labels)} [{w['id']}]", []).append(LABELS[m])
+        if len(widest) == 1 and len(next(iter(widest.values()))) == len(sc.SEEDED):
+            wide = f"; the widest in all {len(sc.SEEDED)}: {next(iter(widest))}"
+        elif widest:
+            wide = "; the widest: " + ", ".join(f"{cell} in {' and '.join(ms)}"
+                                                for cell, ms in widest.items())  # fmt: skip
+        else:
+            wide = ""
+        sentences.append(
+            f"Seed to seed on {scenario} (mean action, the {len(part)} cells with two or more "
+            f"runs), the seeds of a cell differ in " + ", ".join(spans) + f"{wide}."
+        )
+    return lines, sentences
+
+
 def _best_text(r: dict) -> str:
     if r["best"] is None:
         return r["note"]
@@ -509,6 +585,10 @@ def render(a: Analysis) -> str:
     if cmp_lines:
         body += [f"## Compared with {a.compared_name}", "", *cmp_lines]
         summary += cmp_sentences
+    seed_lines, seed_sentences = seeds_section(a)
+    if seed_lines:
+        body += ["## Seed to seed", "", *seed_lines]
+        summary += seed_sentences
     body += ["## Convergence", "", *conv_lines]
     head = [
         f"# Findings of {a.name}",

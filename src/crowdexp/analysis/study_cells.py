@@ -12,6 +12,7 @@
 - :func:`choices`: per scenario, SPEC 9.2's form: each choice averaged over the others (over the
   slices of the other choices that hold every choice of the axis), plus the best combination;
 - :func:`mean_vs_sampling`: the paired test of the two action modes over the distinct runs;
+- :func:`seed_spread`: each cell of two or more runs, seed by seed, and how far its seeds differ;
 - :func:`compare_studies`: two studies side by side, cells matched by their choices.
 """
 
@@ -33,6 +34,7 @@ SHOWN = ["reward", "efficiency", "success_rate", "contacts_per_agent", "energy",
 BETTER = {"reward": "high", "efficiency": "low"}  # the two rankings
 REWARD_AXES = ["reward.c_c", "reward.c_e"]  # rewards under different coefficients do not compare
 ARRIVE = 0.95  # energy / bound ranks only cells whose mean success rate reaches this
+SEEDED = ["efficiency", "reward", "success_rate", "contacts_per_agent"]  # seed-to-seed table
 
 
 def distinct_runs(final: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
@@ -258,6 +260,32 @@ def mean_vs_sampling(runs: pd.DataFrame) -> pd.DataFrame:
             test = paired(part[f"mean_action.{m}"], part[f"sampled.{m}"])
             rows.append({"runs": name, "metric": m, **test})
     return pd.DataFrame(rows)
+
+
+def seed_spread(runs: pd.DataFrame, mode: str = PRIMARY) -> pd.DataFrame:
+    """One row per cell of two or more distinct runs: its choices, ``n``, ``seeds`` (ascending,
+    space-separated) and, per metric of :data:`SEEDED`, ``<metric>.values`` (the runs' values in
+    seed order, a list) and ``<metric>.spread`` (largest minus smallest)."""
+    rows = []
+    for keys, group in runs.groupby(CELL, sort=False, dropna=False):
+        if len(group) < 2:
+            continue
+        group = group.sort_values("seed", kind="stable")
+        row = dict(zip(CELL, keys, strict=True))
+        row["n"] = len(group)
+        row["seeds"] = " ".join(str(int(s)) for s in group["seed"])
+        for m in SEEDED:
+            v = group[f"{mode}.{m}"].astype(float)
+            row[f"{m}.values"] = list(v)
+            row[f"{m}.spread"] = float(v.max() - v.min())
+        row["runs"] = list(group["run"])
+        rows.append(row)
+    spread = [c for m in SEEDED for c in (f"{m}.values", f"{m}.spread")]
+    table = pd.DataFrame(rows, columns=[*CELL, "n", "seeds", *spread, "runs"])
+    first = {s: i for i, s in enumerate(dict.fromkeys(runs["scenario"]))}
+    return table.sort_values("scenario", key=lambda c: c.map(first), kind="stable").reset_index(
+        drop=True
+    )
 
 
 def compare_studies(cells: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:

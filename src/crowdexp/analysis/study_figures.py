@@ -15,7 +15,7 @@
 - ``compare.png`` (with ``compare=``): the matched cells of both studies against each other;
 - ``findings.md`` and its tables as CSV: ``convergence.csv`` (one row per distinct run with
   ``converged``), ``cells.csv``, ``rankings.csv``, ``choices.csv``, ``contrasts.csv``,
-  ``mean_vs_sampling.csv`` (and ``compare.csv``).
+  ``mean_vs_sampling.csv``, ``seeds.csv`` (and ``compare.csv``).
 
 No training and no ``outputs/`` are needed; a study with only a few runs (cells of one run,
 no spread) gets the same files, with missing standard errors and tests said to be missing.
@@ -406,7 +406,7 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
 
 # -------------------------------------------------------------------------------- the files
 def _csv(df: pd.DataFrame, path: Path) -> Path:
-    df = df.drop(columns=[c for c in ("runs",) if c in df and df[c].map(type).eq(list).any()])
+    df = df.drop(columns=[c for c in df if df[c].map(type).eq(list).any()])  # runs, values
     df.to_csv(path, index=False, float_format="%.6g")
     return path
 
@@ -445,6 +445,7 @@ def study_figures(results: Path, out: Path, compare: Path | None = None) -> list
         "choices.csv": a.choices,
         "contrasts.csv": a.contrasts,
         "mean_vs_sampling.csv": a.mean_vs_sampling,
+        "seeds.csv": a.seeds,
     }  # fmt: skip
     if a.compared is not None:
         tables["compare.csv"] = a.compared
