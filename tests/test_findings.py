@@ -214,6 +214,28 @@ def test_seed_to_seed_table_hand_worked():
     )
 
 
+def test_seed_spreads_of_two_studies_over_the_seeds_both_ran():
+    # agents: seeds 0, 1, 2 here (1.0, 1.1, 1.5), 0, 1 there (1.0, 1.3): over seeds 0 and 1 the
+    # spreads are 0.1 and 0.3 (seed 2 is not compared); rays: one common seed, no row
+    def study(cells):
+        rows = [row(f"perception/{p}/seed{k}", "perception", k, eff=e, perception=p)
+                for p, effs in cells.items() for k, e in effs.items()]  # fmt: skip
+        return pd.DataFrame(rows), pd.concat([curve(r["run"]) for r in rows])
+
+    full = study({"agents": {0: 1.0, 1: 1.1, 2: 1.5}, "rays": {0: 1.2, 1: 1.25}})
+    small = study({"agents": {0: 1.0, 1: 1.3}, "rays": {0: 1.2}, "hybrid": {0: 1.0, 1: 2.0}})
+    a = analyse("full", *full, other=("small", *small))
+    t = a.compared_seeds
+    assert list(t["perception"]) == ["agents"] and t["seeds"].iloc[0] == "0 1"
+    assert t["spread"].iloc[0] == pytest.approx(0.1) and t["spread.compared"].iloc[0] == pytest.approx(0.3)
+    sentence = next(s for s in summary_lines(render(a)) if "matched cells, energy" in s)
+    assert sentence == (
+        "- Seed to seed, matched cells, energy / bound over the seeds both studies ran: in the 1 "
+        "cell with two or more, a cell's seeds differ by 0.1-0.1 (median 0.1) in full and by "
+        "0.3-0.3 (median 0.3) in small; less in full in 1 of the 1 [X3]."
+    )
+
+
 def test_one_run_cells_and_a_comparison_matched_by_choices(tmp_path, capsys):
     # a study with one run per cell (no spread) beside another whose grids are named otherwise
     full = write_study(tmp_path / "full", [
@@ -255,7 +277,8 @@ def test_one_run_cells_and_a_comparison_matched_by_choices(tmp_path, capsys):
     assert "## Seed to seed" not in text  # no cell has two runs
     for name in ("pairs.png", "perception.png", "curves_pairs.png", "choices_circle12.png",
                  "mean_vs_sampling.png", "compare.png", "cells.csv", "rankings.csv",
-                 "choices.csv", "contrasts.csv", "mean_vs_sampling.csv", "seeds.csv"):  # fmt: skip
+                 "choices.csv", "contrasts.csv", "mean_vs_sampling.csv", "seeds.csv",
+                 "compare_seeds.csv"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     conv = pd.read_csv(out / "convergence.csv")
     assert len(conv) == 2 and conv["converged"].all()

@@ -57,6 +57,7 @@ class Analysis:
     compared: pd.DataFrame | None = None  # cells matched with another study
     compared_name: str = ""
     compared_rankings: list[tuple[list[dict], list[dict]]] = field(default_factory=list)
+    compared_seeds: pd.DataFrame | None = None  # matched cells' seed spreads, the same seeds
 
 
 def analyse(name: str, final: pd.DataFrame, curves: pd.DataFrame, other=None) -> Analysis:
@@ -87,6 +88,7 @@ def analyse(name: str, final: pd.DataFrame, curves: pd.DataFrame, other=None) ->
         analysis.compared_name = other_name
         if len(analysis.compared):
             analysis.compared_rankings = _compared_rankings(analysis, other_runs, other_cells)
+            analysis.compared_seeds = sc.compare_seed_spread(runs, other_runs)
     return analysis
 
 
@@ -440,7 +442,33 @@ def compare_section(a: Analysis) -> tuple[list[str], list[str]]:
             sentences.append(s)
         lines += [markdown(["id", "scenario", "ranked by", f"best ({a.name})", f"best ({other})"],
                            rank_rows), ""]  # fmt: skip
-    return lines, sentences
+    seed_lines, seed_sentence = _compared_seeds(a, f"X{k}")
+    return lines + seed_lines, sentences + seed_sentence
+
+
+def _compared_seeds(a: Analysis, rid: str) -> tuple[list[str], list[str]]:
+    """The matched cells' seed-to-seed spreads of energy / bound over the seeds both studies
+    ran, side by side, and the sentence that compares them."""
+    t, other = a.compared_seeds, a.compared_name
+    if t is None or t.empty:
+        return [], []
+    labels = [c for c in sc.CELL if t[c].nunique() > 1] or ["scenario"]
+    rows = [[*(sc._text(r[c]) for c in labels), r["seeds"].replace(" ", ", "), num(r["spread"], 2),
+             num(r["spread.compared"], 2)] for _, r in t.iterrows()]  # fmt: skip
+    lines = [f"{rid}: seed to seed, the matched cells with two or more seeds in both studies: the "
+             f"spread (largest - smallest) of energy / bound over the seeds both ran.", "",
+             markdown([*labels, "seeds", f"spread ({a.name})", f"spread ({other})"], rows),
+             ""]  # fmt: skip
+    mine, theirs = t["spread"], t["spread.compared"]
+    less = int((mine < theirs).sum())
+    cells = f"{len(t)} cell" + ("" if len(t) == 1 else "s")
+    sentence = (f"Seed to seed, matched cells, energy / bound over the seeds both studies ran: in "
+                f"the {cells} with two or more, a cell's seeds differ by "
+                f"{num(mine.min(), 2)}-{num(mine.max(), 2)} (median {num(mine.median(), 2)}) in "
+                f"{a.name} and by {num(theirs.min(), 2)}-{num(theirs.max(), 2)} (median "
+                f"{num(theirs.median(), 2)}) in {other}; less in {a.name} in {less} of the "
+                f"{len(t)} [{rid}].")  # fmt: skip
+    return lines, [sentence]
 
 
 def _seed_labels(cells: pd.DataFrame) -> list[str]:

@@ -13,7 +13,8 @@
   slices of the other choices that hold every choice of the axis), plus the best combination;
 - :func:`mean_vs_sampling`: the paired test of the two action modes over the distinct runs;
 - :func:`seed_spread`: each cell of two or more runs, seed by seed, and how far its seeds differ;
-- :func:`compare_studies`: two studies side by side, cells matched by their choices.
+- :func:`compare_studies`: two studies side by side, cells matched by their choices;
+  :func:`compare_seed_spread`: the spread of a matched cell's seeds in each, over the same seeds.
 """
 
 from __future__ import annotations
@@ -298,3 +299,30 @@ def compare_studies(cells: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
         df["_key"] = df[CELL].map(_text).agg("|".join, axis=1)
     merged = a.merge(b.drop(columns=CELL), on="_key", suffixes=("", ".compared"))
     return merged.drop(columns="_key")
+
+
+def compare_seed_spread(
+    runs: pd.DataFrame, other: pd.DataFrame, metric: str = "efficiency", mode: str = PRIMARY
+) -> pd.DataFrame:
+    """Per cell in both studies (same choices) with two or more seeds in common: ``seeds`` (the
+    common ones, ascending), ``spread`` and ``spread.compared``: largest minus smallest value of
+    `metric` over those seeds in this study and in `other` (both distinct-run tables)."""
+    other_keys = _cell_keys(other)
+    rows = []
+    for key, mine in runs.groupby(_cell_keys(runs), sort=False):
+        theirs = other[other_keys == key]
+        common = sorted(set(mine["seed"].astype(int)) & set(theirs["seed"].astype(int)))
+        if len(common) < 2:
+            continue
+        row = {c: mine[c].iloc[0] for c in CELL}
+        row["seeds"] = " ".join(map(str, common))
+        for name, df in (("spread", mine), ("spread.compared", theirs)):
+            v = df.loc[df["seed"].astype(int).isin(common), f"{mode}.{metric}"].astype(float)
+            row[name] = float(v.max() - v.min())
+        rows.append(row)
+    return pd.DataFrame(rows, columns=[*CELL, "seeds", "spread", "spread.compared"])
+
+
+def _cell_keys(df: pd.DataFrame) -> pd.Series:
+    """One text key per row from its choices (float choices read from two CSV files match)."""
+    return df[CELL].map(_text).agg("|".join, axis=1)

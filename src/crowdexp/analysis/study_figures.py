@@ -15,7 +15,7 @@
 - ``compare.png`` (with ``compare=``): the matched cells of both studies against each other;
 - ``findings.md`` and its tables as CSV: ``convergence.csv`` (one row per distinct run with
   ``converged``), ``cells.csv``, ``rankings.csv``, ``choices.csv``, ``contrasts.csv``,
-  ``mean_vs_sampling.csv``, ``seeds.csv`` (and ``compare.csv``).
+  ``mean_vs_sampling.csv``, ``seeds.csv`` (and ``compare.csv``, ``compare_seeds.csv``).
 
 No training and no ``outputs/`` are needed; a study with only a few runs (cells of one run,
 no spread) gets the same files, with missing standard errors and tests said to be missing.
@@ -449,6 +449,8 @@ def study_figures(results: Path, out: Path, compare: Path | None = None) -> list
     }  # fmt: skip
     if a.compared is not None:
         tables["compare.csv"] = a.compared
+        if a.compared_seeds is not None:
+            tables["compare_seeds.csv"] = a.compared_seeds
         if len(a.compared):
             written += compare_figure(a, out)
     for name, df in tables.items():
