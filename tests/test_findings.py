@@ -227,7 +227,8 @@ def test_seed_spreads_of_two_studies_over_the_seeds_both_ran():
     a = analyse("full", *full, other=("small", *small))
     t = a.compared_seeds
     assert list(t["perception"]) == ["agents"] and t["seeds"].iloc[0] == "0 1"
-    assert t["spread"].iloc[0] == pytest.approx(0.1) and t["spread.compared"].iloc[0] == pytest.approx(0.3)
+    assert t["spread"].iloc[0] == pytest.approx(0.1)
+    assert t["spread.compared"].iloc[0] == pytest.approx(0.3)
     sentence = next(s for s in summary_lines(render(a)) if "matched cells, energy" in s)
     assert sentence == (
         "- Seed to seed, matched cells, energy / bound over the seeds both studies ran: in the 1 "
