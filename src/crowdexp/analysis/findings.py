@@ -101,8 +101,7 @@ def _compared_rankings(a: Analysis, other_runs, other_cells):
         labels = [c for c in sc.AXES if keys[c].nunique() > 1] or ["perception"]
         sides = []
         for runs, cells in ((a.runs, a.cells), (other_runs, other_cells)):
-            k = cells[sc.CELL].map(sc._text).agg("|".join, axis=1)
-            mine = cells[k.isin(keys.map(sc._text).agg("|".join, axis=1))]
+            mine = cells[sc.cell_keys(cells).isin(sc.cell_keys(keys))]
             sides.append(sc.ranking(runs, mine.reset_index(drop=True), labels))
         out.append((scenario, labels, *sides))
     return out

@@ -295,8 +295,8 @@ def compare_studies(cells: pd.DataFrame, other: pd.DataFrame) -> pd.DataFrame:
     keep = [*CELL, *_metric_columns(), "n", "converged"]
     a = cells[keep].copy()
     b = other[keep].copy()
-    for df in (a, b):  # float choices from two CSV files: match on their text
-        df["_key"] = df[CELL].map(_text).agg("|".join, axis=1)
+    for df in (a, b):
+        df["_key"] = cell_keys(df)
     merged = a.merge(b.drop(columns=CELL), on="_key", suffixes=("", ".compared"))
     return merged.drop(columns="_key")
 
@@ -307,9 +307,9 @@ def compare_seed_spread(
     """Per cell in both studies (same choices) with two or more seeds in common: ``seeds`` (the
     common ones, ascending), ``spread`` and ``spread.compared``: largest minus smallest value of
     `metric` over those seeds in this study and in `other` (both distinct-run tables)."""
-    other_keys = _cell_keys(other)
+    other_keys = cell_keys(other)
     rows = []
-    for key, mine in runs.groupby(_cell_keys(runs), sort=False):
+    for key, mine in runs.groupby(cell_keys(runs), sort=False):
         theirs = other[other_keys == key]
         common = sorted(set(mine["seed"].astype(int)) & set(theirs["seed"].astype(int)))
         if len(common) < 2:
@@ -323,6 +323,6 @@ def compare_seed_spread(
     return pd.DataFrame(rows, columns=[*CELL, "seeds", "spread", "spread.compared"])
 
 
-def _cell_keys(df: pd.DataFrame) -> pd.Series:
+def cell_keys(df: pd.DataFrame) -> pd.Series:
     """One text key per row from its choices (float choices read from two CSV files match)."""
     return df[CELL].map(_text).agg("|".join, axis=1)
