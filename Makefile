@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures hashes clean
+.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -56,10 +56,40 @@ cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training thr
 reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/reward_model_*
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
 
-figures: ## every figure that the existing runs allow -> results/figures/, and the study's
+# `make figures` rewrites every committed figure, table and findings file under results/ that is
+# drawn from committed tables, from those tables alone (no training, no simulation; the scene
+# pictures only reset an environment): the reward model, the scene pictures, the reduced study,
+# the circle12 campaign (beside the reduced study), both sweep demos, the tuning campaign (once
+# results/sweep_circle12_r4/trials.csv is committed) and the validation figures. A minute or two;
+# on a clean checkout the tree is clean afterwards, byte for byte (tests/test_make_figures.py).
+# Not part of it, as they need trained runs or simulations (each made by):
+#   results/figures/demo_circle6_trajectory.png   the circle6 training of README "Does it learn?"
+#       (run_dir=outputs/demo/circle6), then `crowdexp render outputs/demo/circle6`: its
+#       trajectory.png
+#   results/figures/main_circle12_trajectory.png  `crowdexp train` (the main job), then
+#       `crowdexp render RUN_DIR`: its trajectory.png
+#   results/train/circle12_reference_summary.json the main job's summary.json
+#   results/validation/*.csv                      make validate (it draws the figures as well)
+#   results/bench/                                make bench, bench-ppo, bench-baselines, bench-crowds
+#   results/study_small/, results/study_circle12/ tables: make study, make campaign
+#   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (README: "Measured sweep")
+#   results/sweep_circle12_r4/trials.csv          make sweep-campaign
+figures: ## every figure, table and findings file under results/ drawn from committed tables
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
-	$(BIN)/crowdexp figures out=results/figures tables=results/tables
-	$(MAKE) study-figures
+	$(BIN)/crowdexp show overview=true out=results/figures/scenarios.png
+	$(BIN)/crowdexp show scenario=crossway50 perception=rays agent=0 \
+		out=results/figures/scene_crossway50_rays.png
+	$(BIN)/crowdexp show scenario=random20 perception=agents agent=0 \
+		out=results/figures/scene_random20_agents.png
+	$(MAKE) study-figures campaign-figures validation-figures sweep-demo-figures
+	$(MAKE) sweep-demo-figures SWEEP_DEMO_RESULTS=results/sweep_demo_small
+	$(if $(wildcard results/sweep_circle12_r4/trials.csv),$(MAKE) sweep-campaign-figures)
+
+run-figures: ## tables and every figure that the run directories under outputs/ allow -> outputs/
+	$(BIN)/crowdexp figures out=outputs/figures tables=outputs/tables
+
+validation-figures: ## fd.png and bottleneck.png from the committed results/validation/*.csv
+	$(BIN)/crowdexp analyze validation results=results/validation
 
 study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/study_small/
 	$(BIN)/crowdexp run experiment=study_small n_jobs=2
@@ -93,6 +123,15 @@ sweep-demo-none sweep-demo-median: sweep-demo-%: # one of the two sweeps of swee
 
 sweep-demo-figures: ## the sweep demo's top-5 bars and summary from its committed tables
 	$(BIN)/crowdexp analyze sweep results=$(SWEEP_DEMO_RESULTS)
+
+# the tuning campaign (issue 38): SPEC 9.1 at the real budget on the four egocentric pairs,
+# 20 trials each (conf/sweep_preset/circle12_r4_egocentric.yaml); resumable, also on a fresh
+# machine from the committed results/sweep_circle12_r4/; JOBS worker processes (default 1)
+sweep-campaign: ## the tuning campaign (80 trials, ~30-45 CPU-hours; resumable; JOBS=2) -> results/sweep_circle12_r4/
+	$(BIN)/crowdexp sweep preset=circle12_r4_egocentric n_workers=$(or $(JOBS),1)
+
+sweep-campaign-figures: ## the tuning campaign's top-5 bars, best/, progress and summary from its committed tables
+	$(BIN)/crowdexp analyze sweep results=results/sweep_circle12_r4 trials=20
 
 hashes: ## seeded fingerprints of the simulator and of training (compare two commits: a redesign moves none)
 	$(BIN)/python tests/hashes.py

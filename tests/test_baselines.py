@@ -1,4 +1,6 @@
-"""ORCA and social-force baselines, driven by a tiny integrator defined here (no simulator)."""
+"""ORCA and social-force baselines, driven by a tiny integrator defined here (no simulator); the
+three baselines as registered policies: their parameters (defaults, contracts, the command
+line's ``policy.<param>=``) and their velocities in the simulator against explicit calls."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crowdexp.baselines import (
+    cfsm_velocity,
     orca_velocity,
     preferred_velocity,
     social_force_velocity,
@@ -427,3 +430,240 @@ def test_large_crowds_use_cell_lists_with_the_dense_result(model, monkeypatch):
     cells = run()
     monkeypatch.setattr(spatial, "PAIRS_GRID_MIN", 10**9)  # every pair
     assert torch.allclose(cells, run(), atol=1e-4)
+
+
+# ----------------------------------------------------------- the registered policies' parameters
+# the documented defaults (README "Baselines", the models' docstrings); a changed default fails
+DOCUMENTED = {
+    "orca": dict(desired_speed=1.33, slow_radius=0.5, safety_margin=0.01, max_speed=2.0,
+                 time_horizon=2.0, time_horizon_obst=0.5, neighbour_dist=5.0, max_neighbours=10,
+                 max_segments=6, max_pillars=6),
+    "social_force": dict(desired_speed=1.33, relaxation_time=0.3, agent_strength=10.0,
+                         agent_range=0.2, wall_strength=10.0, wall_range=0.15, anisotropy=1.0,
+                         slow_radius=0.5, max_speed=2.0),
+    "cfsm": dict(desired_speed=1.33, time_gap=1.0, agent_length=0.3, neighbour_strength=8.0,
+                 neighbour_range=0.1, wall_strength=5.0, wall_range=0.02, cutoff=3.0),
+}  # fmt: skip
+PARAMS = [(name, key) for name in DOCUMENTED for key in DOCUMENTED[name]]
+
+
+def _explicit_velocity(name: str, env, speed=1.33) -> torch.Tensor:
+    """The velocity functions called with every documented value written out, ``[B, N, 2]``."""
+    s, seg, live = env.state, env.segments, ~env.state.done
+    if name == "orca":
+        pref = preferred_velocity(s.pos, s.goal, speed, 0.5)
+        return orca_velocity(s.pos, s.vel, pref, live, seg, s.pillars, 0.2 + 0.01, 2.0, 2.0, 0.5,
+                             1.0 / 12.0, 5.0, 10, max_segments=6, max_pillars=6,
+                             pillar_radius=0.2)  # fmt: skip
+    if name == "social_force":
+        return social_force_velocity(s.pos, s.vel, s.goal, live, seg, s.pillars, 0.2, speed, 0.3,
+                                     10.0, 0.2, 10.0, 0.15, 1.0 / 12.0, 2.0, anisotropy=1.0,
+                                     slow_radius=0.5)  # fmt: skip
+    return cfsm_velocity(s.pos, s.goal, s.heading, live, seg, s.pillars, 0.2, speed, 1.0, 8.0,
+                         0.1, 5.0, 0.02, 3.0, length=0.3)  # fmt: skip
+
+
+def test_the_policy_defaults_are_the_documented_values():
+    from crowdexp.baselines.evaluate import policy_config, policy_names
+    from crowdexp.registry import parameters
+    from crowdexp.sim.reward import RewardConfig
+    from crowdexp.sim.world import COMFORT_SPEED
+
+    assert policy_names() == ("orca", "social_force", "cfsm")
+    for name, values in DOCUMENTED.items():
+        assert parameters(policy_config(name)) == values, name
+    assert COMFORT_SPEED == RewardConfig().v_0 == 1.33  # one comfort speed
+
+
+@pytest.mark.parametrize("scenario, b", [("crossway50", 1), ("circle12", 2), ("random20", 2)])
+@pytest.mark.parametrize("name", list(DOCUMENTED))
+def test_policy_velocities_are_the_explicit_calls(name, scenario, b):
+    """Bit for bit on recorded states (walls: crossway50; pillars: random20), and the policy's
+    action is that velocity as a cart_vel action; the velocity functions' own defaults too."""
+    from crowdexp.baselines.evaluate import baseline_policy, policy_config
+    from crowdexp.sim.env import CrowdEnv
+    from crowdexp.sim.scenarios import make_scenario
+
+    env = CrowdEnv(make_scenario(scenario), "cart_vel", b)
+    policy = baseline_policy(policy_config(name), env)
+    obs = env.reset(0)
+    for t in range(21):
+        action = policy(obs)
+        if t % 10 == 0:
+            v = _explicit_velocity(name, env)
+            assert torch.equal(policy.velocity(env.state), v)
+            assert torch.equal(action, velocity_to_cart_vel_action(v, 2.0))
+            s, live = env.state, ~env.state.done
+            if name == "social_force":  # its function's defaults are the documented values
+                own = social_force_velocity(s.pos, s.vel, s.goal, live, env.segments, s.pillars,
+                                            0.2)  # fmt: skip
+                assert torch.equal(own, v)
+            if name == "cfsm":
+                own = cfsm_velocity(s.pos, s.goal, s.heading, live, env.segments, s.pillars, 0.2,
+                                    length=0.3)  # fmt: skip
+                assert torch.equal(own, v)
+        obs = env.step(action)[0]
+
+
+@pytest.mark.parametrize("name", list(DOCUMENTED))
+def test_a_per_agent_speed_replaces_the_desired_speed(name):
+    from crowdexp.baselines.evaluate import baseline_policy, policy_config
+    from crowdexp.sim.env import CrowdEnv
+    from crowdexp.sim.scenarios import make_scenario
+
+    env = CrowdEnv(make_scenario("circle12"), "cart_vel", 2)
+    speed = torch.linspace(0.6, 1.8, 24).view(2, 12, 1)
+    policy = baseline_policy(policy_config(name), env, speed)
+    obs = env.reset(0)
+    for _ in range(5):
+        obs = env.step(policy(obs))[0]
+    assert torch.equal(policy.velocity(env.state), _explicit_velocity(name, env, speed))
+
+
+def test_every_policy_parameter_has_a_doc_and_a_rule():
+    from crowdexp.baselines.evaluate import policy_config, policy_names
+    from crowdexp.params import check_fields, contracts
+
+    for name in policy_names():
+        cfg = policy_config(name)
+        check_fields(cfg)  # the defaults keep the contracts
+        for key, c in contracts(type(cfg)).items():
+            assert c.doc, (name, key)
+            assert key == "kind" or c.rule is not None, (name, key)
+
+
+def _one_line_error(capsys, args: list[str]) -> str:
+    from crowdexp.cli import main
+
+    assert main(args) == 2, args
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and len(err.splitlines()) == 1, err
+    return err
+
+
+def _bad_values(name: str, key: str) -> list[str]:
+    """Values the contract of ``policy.<key>`` of ``name`` refuses: below and above its range,
+    text, a fraction for an integer."""
+    from crowdexp.baselines.evaluate import policy_config
+    from crowdexp.params import contracts
+
+    c = contracts(type(policy_config(name)))[key]
+    low = c.rule.ge - 1 if c.rule.ge is not None else c.rule.gt
+    bad = [low, c.rule.le + 1, "abc"]
+    return bad + (["2.5"] if c.kind == "int" else [])
+
+
+@pytest.mark.parametrize("name, key", PARAMS)
+def test_bad_policy_values_are_one_line_naming_the_key_and_the_range(name, key, capsys):
+    from crowdexp.baselines.evaluate import policy_config
+    from crowdexp.params import contracts
+
+    allowed = contracts(type(policy_config(name)))[key].allowed()
+    for value in _bad_values(name, key):
+        err = _one_line_error(capsys, ["evaluate", f"policy={name}", f"policy.{key}={value}"])
+        assert f"policy.{key}=" in err and allowed in err, err
+
+
+@pytest.mark.parametrize("name", list(DOCUMENTED))
+def test_unknown_policy_keys_are_one_line_naming_the_allowed_keys(name, capsys):
+    other = {"orca": "time_gap", "social_force": "max_neighbours", "cfsm": "anisotropy"}[name]
+    for key in ("nope", "kind", other):
+        err = _one_line_error(capsys, ["evaluate", f"policy={name}", f"policy.{key}=1"])
+        assert f"'policy.{key}'" in err and "policy.desired_speed" in err, err
+        assert all(f"policy.{k}" in err for k in DOCUMENTED[name]), err
+
+
+def test_several_policies_take_only_the_parameters_they_share(capsys):
+    from crowdexp.command_options import baseline_configs
+
+    err = _one_line_error(capsys, ["validate", "fd", "policy=orca,social_force,cfsm",
+                                   "policy.time_gap=0.8"])  # fmt: skip
+    assert "'policy.time_gap'" in err and "orca, social_force" in err
+    assert err.endswith("allowed keys (the parameters of every policy of "
+                        "policy=[orca,social_force,cfsm]): policy.desired_speed")  # fmt: skip
+    cfgs = baseline_configs(["orca", "social_force"], ["policy.slow_radius=0.4"], "validate")
+    assert [c.slow_radius for c in cfgs.values()] == [0.4, 0.4]
+    # RiMEA 1 and Juelich prescribe the walker's speed
+    err = _one_line_error(capsys, ["validate", "rimea1", "policy=cfsm",
+                                   "policy.desired_speed=1.0"])  # fmt: skip
+    assert "policy.desired_speed" in err and "fd and bottleneck" in err
+    err = _one_line_error(capsys, ["evaluate", "policy=cfsm", "policy.time_gap=0.8,0.9"])
+    assert "policy.time_gap" in err and "one value" in err
+
+
+def test_a_run_directory_takes_no_policy_parameters(tmp_path, capsys):
+    err = _one_line_error(capsys, ["evaluate", str(tmp_path), "policy.time_gap=1"])
+    assert "'policy.time_gap=1'" in err and "policy=orca|social_force|cfsm" in err
+
+
+def test_the_help_lists_every_policy_parameter(capsys):
+    from crowdexp.baselines.evaluate import policy_config
+    from crowdexp.cli import main
+    from crowdexp.params import contracts
+
+    for command in ("evaluate", "validate"):
+        assert main([command, "--help"]) == 0
+        out = capsys.readouterr().out
+        for name, key in PARAMS:
+            c = contracts(type(policy_config(name)))[key]
+            line = f"policy.{key}={DOCUMENTED[name][key]}"
+            assert line in out and f"{c.doc} [{c.allowed()}]" in out, (command, line)
+
+
+def test_evaluate_policy_param_from_the_command_line(capsys):
+    """The default is the old result (measured before the parameters were options: cfsm,
+    circle12, 2 episodes); ``policy.time_gap=0.8`` changes it; the JSON names the values."""
+    import json
+
+    from crowdexp.cli import main
+
+    def evaluate(*extra):
+        args = ["evaluate", "policy=cfsm", *extra, "scenario=circle12", "episodes=2"]
+        assert main(args) == 0
+        return json.loads(capsys.readouterr().out)
+
+    default = evaluate()
+    same, other = evaluate("policy.time_gap=1.0"), evaluate("policy.time_gap=0.8")
+    m = default["sampled"]
+    assert m["energy"] == pytest.approx(45.61445426940918, rel=1e-6)
+    assert m["time_to_goal"] == pytest.approx(11.525867938995361, rel=1e-6)
+    assert m["efficiency"] == pytest.approx(1.2018597722053528, rel=1e-6)
+    assert same["sampled"] == m and other["sampled"] != m
+    assert default["choices"]["policy.time_gap"] == 1.0
+    assert other["choices"]["policy.time_gap"] == 0.8
+
+
+def test_one_list_of_baseline_names(capsys):
+    """A policy registered in the group is known to evaluate, validate and the bench alike."""
+    import json
+    from dataclasses import dataclass
+
+    from crowdexp.analysis.validation import check_policy, policy_label
+    from crowdexp.baselines.evaluate import BaselinePolicy, policy_names
+    from crowdexp.cli import main
+    from crowdexp.commands.validate import ValidateOptions
+    from crowdexp.params import param
+    from crowdexp.registry import register, unregister
+
+    @dataclass
+    class StandConfig:
+        kind: str = param("stand", "the registered baseline")
+        desired_speed: float = param(0.0, "unused", ge=0, le=2)
+
+    class Stand(BaselinePolicy):
+        def velocity(self, s):
+            return torch.zeros_like(s.pos)
+
+    register("policy", "stand", StandConfig)(Stand)
+    try:
+        assert policy_names() == ("orca", "social_force", "cfsm", "stand")
+        assert ValidateOptions().policy == list(policy_names())
+        assert check_policy("stand") == "stand" and policy_label("stand") == "stand"
+        args = ["evaluate", "policy=stand", "scenario=circle6", "episodes=1", "max_steps=5"]
+        assert main(args) == 0
+        assert json.loads(capsys.readouterr().out)["sampled"]["success_rate"] == 0.0
+        err = _one_line_error(capsys, ["evaluate", "policy=boids"])
+        assert "cfsm, orca, social_force, stand" in err
+    finally:
+        unregister("policy", "stand")
+    assert policy_names() == ("orca", "social_force", "cfsm")

@@ -4,21 +4,23 @@ import json
 
 import pytest
 
-from crowdexp.baselines.evaluate import baseline_policy, evaluate_baseline
+from crowdexp.baselines.evaluate import baseline_policy, evaluate_baseline, policy_config
 from crowdexp.cli import main
-from crowdexp.config import DynamicsConfig, RunConfig, build_env
+from crowdexp.config import DynamicsConfig, RunConfig, build_env, with_values
 from crowdexp.runs.train import evaluate_policy
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import FixedLayout
 
 
 def _evaluate(policy, scenario, episodes=1, num_envs=2):
-    return evaluate_baseline(policy, [f"scenario={scenario}", f"ppo.num_envs={num_envs}"], episodes)
+    run = with_values(RunConfig(), {"scenario": scenario, "dynamics": "cart_vel",
+                                    "ppo.num_envs": num_envs})  # fmt: skip
+    return evaluate_baseline(policy_config(policy), run, episodes)
 
 
 def test_orca_head_on_pair_passes_without_contact():
     env = CrowdEnv(FixedLayout([(-3.0, 0.0), (3.0, 0.0)], [(3.0, 0.0), (-3.0, 0.0)]), "cart_vel")
-    m = evaluate_policy(env, baseline_policy("orca", env), episodes=1)
+    m = evaluate_policy(env, baseline_policy(policy_config("orca"), env), episodes=1)
     assert m["success_rate"] == 1.0 and m["contacts_per_agent"] == 0.0
 
 
@@ -43,8 +45,8 @@ def test_social_force_circle12_everyone_arrives():
 @pytest.mark.parametrize("policy", ["orca", "social_force"])
 def test_baselines_are_deterministic(policy):
     env = build_env(RunConfig(dynamics=DynamicsConfig("cart_vel")), num_envs=2)
-    a = evaluate_policy(env, baseline_policy(policy, env), episodes=1)
-    b = evaluate_policy(env, baseline_policy(policy, env), episodes=1)
+    a = evaluate_policy(env, baseline_policy(policy_config(policy), env), episodes=1)
+    b = evaluate_policy(env, baseline_policy(policy_config(policy), env), episodes=1)
     assert a == b
 
 
@@ -65,4 +67,4 @@ def test_unknown_policy_is_one_line(capsys):
 def test_baseline_refuses_other_dynamics():
     env = build_env(RunConfig())  # polar_vel
     with pytest.raises(ValueError, match="cart_vel"):
-        baseline_policy("orca", env)
+        baseline_policy(policy_config("orca"), env)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from crowdexp.baselines.cfsm import AGENT_LENGTH, cfsm_velocity, headway_speed
-from crowdexp.baselines.evaluate import baseline_policy
+from crowdexp.baselines.evaluate import baseline_policy, policy_config
 from crowdexp.runs.train import evaluate_policy
 from crowdexp.sim.dynamics import radial_tanh
 from crowdexp.sim.env import CrowdEnv
@@ -94,7 +94,7 @@ def test_cfsm_policy_uses_the_paper_length():
     # (1 - 0.3) / 1 s = 0.7 m/s (0.6 m/s with l = 0.4 m); the leader v0 = 1.33 m/s
     env = CrowdEnv(FixedLayout([(-3.0, 0.0), (-2.0, 0.0)], [(6.0, 0.0), (6.0, 0.0)]), "cart_vel")
     obs = env.reset(0)
-    v = V_MAX * radial_tanh(baseline_policy("cfsm", env)(obs))[0]
+    v = V_MAX * radial_tanh(baseline_policy(policy_config("cfsm"), env)(obs))[0]
     assert v[0].tolist() == pytest.approx([0.7, 0.0], abs=1e-5)
     assert v[1].tolist() == pytest.approx([V0, 0.0], abs=1e-5)
 
@@ -122,6 +122,6 @@ def test_cell_lists_give_the_dense_velocities():
 def test_cfsm_policy_head_on_pair_and_determinism():
     env = CrowdEnv(FixedLayout([(-3.0, 0.05), (3.0, -0.05)], [(3.0, 0.0), (-3.0, 0.0)]),
                    "cart_vel", max_steps=120)  # fmt: skip
-    a = evaluate_policy(env, baseline_policy("cfsm", env), episodes=1)
-    b = evaluate_policy(env, baseline_policy("cfsm", env), episodes=1)
+    a = evaluate_policy(env, baseline_policy(policy_config("cfsm"), env), episodes=1)
+    b = evaluate_policy(env, baseline_policy(policy_config("cfsm"), env), episodes=1)
     assert a == b and a["success_rate"] == 1.0

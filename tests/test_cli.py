@@ -1,6 +1,7 @@
 """The real command line, with tiny budgets: smoke runs, resume, config errors."""
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from crowdexp.cli import main
 from crowdexp.compose import compose_run, group_options
 from crowdexp.config import CHOICE_GROUPS, GROUPS, RunConfig
 from crowdexp.errors import ConfigError
+from crowdexp.paths import conf_dir
 from crowdexp.registry import option, options
 from crowdexp.runs.train import train
 from crowdexp.sim.observations import RaysConfig
@@ -38,7 +40,37 @@ def test_plus_and_plain_group_overrides_agree():
     assert a == b
     assert a.dynamics.kind == "cart_acc" and a.reward.c_e == 2.0 and a.perception.kind == "rays"
     c = compose_run(["scenario=crossway50"])
-    assert c.scenario.n_agents == 50 and c.ppo.num_envs == 1  # the preset sets its env count
+    assert c.scenario.n_agents == 50 and c.ppo.num_envs == 1  # its reference count (SPEC 8)
+
+
+def test_the_python_api_and_the_command_line_train_the_same_run_from_the_same_words(tmp_path):
+    from crowdexp.runs.identity import fingerprint
+    from crowdexp.sim.scenarios import REFERENCE_ENVS, preset, preset_names
+
+    for name in preset_names():  # scenario presets hold scenario keys only; envs: one table
+        text = (Path(conf_dir()) / "scenario" / f"{name}.yaml").read_text()
+        assert "ppo" not in text and "num_envs" not in text, name
+        api, cli = RunConfig(scenario=preset(name)), compose_run([f"scenario={name}"])
+        assert api == cli and api.ppo.num_envs == REFERENCE_ENVS[name], name
+    assert compose_run(["scenario=circle6", "ppo.num_envs=1"]).ppo.num_envs == 1  # given: kept
+    # trained from both routes: the same metrics and parameters
+    tiny = dict(iterations=2, epochs=1, minibatch_size=512)
+    api = RunConfig(scenario=preset("circle6"), max_steps=20, eval_episodes=1, progress=False,
+                    ppo=dataclasses.replace(RunConfig().ppo, **tiny, num_envs=None))  # fmt: skip
+    api.run_dir = str(tmp_path / "api")
+    cli = compose_run(["scenario=circle6", "max_steps=20", "eval_episodes=1", "progress=false",
+                       "ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512",
+                       f"run_dir={tmp_path / 'cli'}"])  # fmt: skip
+    assert api.ppo.num_envs == cli.ppo.num_envs == 4 and fingerprint(api) == fingerprint(cli)
+    a, b = train(api), train(cli)
+    assert a["sampled"] == b["sampled"]
+    rows = [(tmp_path / d / "metrics.csv").read_text().splitlines() for d in ("api", "cli")]
+    assert len(rows[0]) == len(rows[1]) == 3  # a header and 2 iterations
+    columns = rows[0][0].split(",")
+    keep = [i for i, c in enumerate(columns) if "time" not in c and not c.endswith("_s")]
+    assert [[r.split(",")[i] for i in keep] for r in rows[0]] == [
+        [r.split(",")[i] for i in keep] for r in rows[1]
+    ]
 
 
 def test_every_group_option_composes_and_the_registry_feeds_hydra():
@@ -218,6 +250,22 @@ def test_multirun_launches_jobs_through_joblib(tmp_path):
     assert {r.parent.name.rsplit("-", 1)[1] for r in runs} == {"polar_vel", "cart_vel"}
 
 
+def test_a_glob_of_a_group_runs_the_options_it_matches(tmp_path, capsys):
+    """Hydra's glob() sweep syntax: expanded from the group's options (it needs Hydra's config
+    loader otherwise, and failed as 'ConfigLoader is not set'); a glob of no option, or of a key
+    that is no group, is one line."""
+    args = ["-m", "dynamics=glob(cart_*)", "n_jobs=1", *TINY]
+    assert main(["train", *args, f"hydra.sweep.dir={tmp_path}"]) == 0
+    ran = {r.parent.name.rsplit("-", 1)[1] for r in _run_dirs(tmp_path)}
+    assert ran == {"cart_vel", "cart_acc"}
+    capsys.readouterr()
+    for bad, words in (("dynamics=glob(nope*)", "matches no dynamics option"),
+                       ("seed=glob(*)", "glob() picks options of a config group")):  # fmt: skip
+        assert main(["train", "-m", bad, *TINY]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and words in err
+
+
 def test_seeds_run_in_parallel_directories(tmp_path):
     assert main(["train", "seeds=2", "n_jobs=2", f"out_root={tmp_path}", *TINY]) == 0
     assert sorted(p.name.split("-")[0] for p in _run_dirs(tmp_path)) == ["seed0", "seed1"]
@@ -272,3 +320,44 @@ def test_every_command_runs_torch_with_one_thread_like_train(capsys):
     args = ["evaluate", "policy=orca", "scenario=circle6", "max_steps=3", "episodes=1"]
     assert main(args) == 0
     assert torch.get_num_threads() == 1
+
+
+def test_every_command_is_one_record_and_its_entry_point_exists():
+    import importlib
+
+    from crowdexp.cli import COMMANDS, NAMES, OPTIONS, top_help
+
+    assert len({c.name for c in COMMANDS}) == len(COMMANDS)
+    for c in COMMANDS:
+        assert callable(getattr(importlib.import_module(c.module), c.function)), c.name
+        assert c.options is None or dataclasses.is_dataclass(c.schema()), c.name
+        assert f"  {c.name} " in top_help()  # the command list comes from the records
+    assert set(NAMES) == {c.name.split()[0] for c in COMMANDS}
+    assert set(OPTIONS) == {c.name for c in COMMANDS} - {"train"}  # train's help: Hydra's
+
+
+def test_a_preset_with_a_yaml_syntax_error_is_one_line_naming_the_file(
+    tmp_path, capsys, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    conf = tmp_path / "my_conf" / "scenario"
+    conf.mkdir(parents=True)
+    (conf / "ring8.yaml").write_text("# @package _global_\ndefaults:\n  - circle@scenario\n"
+                                     "  - _self_\nscenario:\n  n_agents: [8\n")  # fmt: skip
+    code = main(["train", "--config-dir", str(tmp_path / "my_conf"), *TINY, "scenario=ring8"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and "unexpected" not in err
+    assert "ring8.yaml" in err and "line" in err
+
+
+def test_a_hydra_launcher_choice_is_taken_and_a_wrong_one_refused(tmp_path, capsys):
+    """hydra/launcher=basic (any installed launcher) replaces the default joblib launcher, whose
+    n_jobs binding goes with it; an unknown launcher is one line before anything runs."""
+    assert main(["train", "-m", "seed=0,1", "hydra/launcher=basic", "--cfg", "job"]) == 0
+    args = ["-m", "seed=0,1", "hydra/launcher=basic", *TINY, f"hydra.sweep.dir={tmp_path}"]
+    assert main(["train", *args]) == 0
+    assert sorted(p.name.split("-")[0] for p in _run_dirs(tmp_path)) == ["seed0", "seed1"]
+    capsys.readouterr()
+    assert main(["train", "-m", "seed=0,1", "hydra/launcher=nope", *TINY]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "hydra/launcher/nope" in err

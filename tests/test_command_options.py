@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib
 
 import pytest
 
@@ -18,8 +17,7 @@ from crowdexp.errors import ConfigError
 
 
 def _schema(command: str):
-    module, cls, _, _ = OPTIONS[command]
-    return getattr(importlib.import_module(module), cls)
+    return OPTIONS[command].schema()
 
 
 @pytest.mark.parametrize("flag", ["--help", "-h"])
@@ -58,7 +56,12 @@ def test_every_number_of_every_command_has_a_rule(command):
         args += [a for x in args for a in typing.get_args(x)]
         if any(a in (int, float) for a in args) and hints[f.name] is not bool:
             numeric.append(f.name)
-    assert sorted(set(numeric) - set(rules)) == []
+    elsewhere = RULED_ELSEWHERE.get(command, set())
+    assert sorted(set(numeric) - set(rules) - elsewhere) == []
+
+
+# options whose numbers are ruled by a table of their own, not by one field contract
+RULED_ELSEWHERE = {"sweep": {"pruner_params"}}  # per pruner: experiments.sweep.pruning.PARAMS
 
 
 def test_a_hydra_list_and_its_other_spellings_agree():

@@ -46,6 +46,7 @@ def write_run(run_dir: Path, scenario="circle12", perception="agents", frame="eg
     cfg.perception.kind, cfg.frame.kind, cfg.dynamics.kind = perception, frame, dynamics
     cfg.seed = seed
     cfg.reward.c_e, cfg.reward.c_c, cfg.ppo.lr = c_e, c_c, lr
+    cfg.ppo.iterations = ITERATIONS  # as planned as logged: a finished run
     run_dir.mkdir(parents=True)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
     rng = np.random.default_rng(zlib.crc32(str(run_dir.relative_to(run_dir.parents[2])).encode()))

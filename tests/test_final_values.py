@@ -41,6 +41,7 @@ def write_run(run_dir: Path, evaluated: bool = True, extra: str | None = None) -
     :data:`EVALUATED` (sampled: reward - 1). ``extra``: a reward term of the user's own, logged
     and evaluated as ``total_<extra>`` = 2 x iteration (evaluated: 7.0)."""
     cfg = RunConfig()
+    cfg.ppo.iterations = ITERATIONS  # planned as logged and evaluated: a finished run
     run_dir.mkdir(parents=True)
     OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")
     it = np.arange(ITERATIONS, dtype=float)

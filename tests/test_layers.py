@@ -171,3 +171,96 @@ def test_options_classes_and_entry_points_live_in_the_edge():
             if options or main:
                 found.append(f"{module}.{node.name}")
     assert found == []
+
+
+# --------------------------------------------------------------------- composition at the edge
+# The command line composes a run config once, here; below it only typed configs travel
+# (crowdexp.config.RunConfig, the options dataclasses, crowdexp.config.Setting), and a variant
+# is crowdexp.config.with_values, never a parse of override text.
+COMMAND_LINE = ("crowdexp.commands", "crowdexp.compose", "crowdexp.command_options",
+                "crowdexp.app", "crowdexp.cli")  # fmt: skip
+COMPOSING = ("hydra", "crowdexp.compose")
+# modules below the edge that still compose or read key=value text, each with its reason
+COMPOSING_EXEMPT: dict[str, str] = {}
+SPLITS = ("split", "rsplit", "partition", "rpartition")
+
+
+def in_command_line(module: str) -> bool:
+    return any(module == e or module.startswith(e + ".") for e in COMMAND_LINE)
+
+
+def text_splits(source: str) -> list[str]:
+    """Every call that splits text at ``=`` (``s.split("=", 1)``, ``s.partition("=")``,
+    ``s.rsplit(sep="=")``), as ``line <n>: <call>``."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)):
+            continue
+        if node.func.attr not in SPLITS:
+            continue
+        seps = [*node.args[:1], *(k.value for k in node.keywords if k.arg == "sep")]
+        if any(isinstance(s, ast.Constant) and s.value == "=" for s in seps):
+            found.append((node.lineno, f"line {node.lineno}: {ast.unparse(node)}"))
+    return [text for _, text in sorted(found)]
+
+
+def test_the_split_detector_sees_every_spelling():
+    source = """
+key, _, value = arg.partition("=")
+head = arg.split("=", 1)[0]
+tail = arg.rsplit(sep="=")
+parts = key.split(".")
+text = "a=b"
+"""
+    assert [hit.split(":")[0] for hit in text_splits(source)] == ["line 2", "line 3", "line 4"]
+
+
+def below_the_command_line() -> dict[str, Path]:
+    modules = {m: p for m, p in library_modules().items() if not in_command_line(m)}
+    assert {"crowdexp.experiments.study", "crowdexp.runs.evaluate", "crowdexp.config",
+            "crowdexp.experiments.sweep.worker"} <= set(modules)  # fmt: skip
+    assert not any(in_command_line(m) for m in modules)
+    return modules
+
+
+def test_only_the_command_line_composes_or_reads_override_text():
+    """Below the edge (COMMAND_LINE) no module imports Hydra or crowdexp.compose, nor splits
+    ``key=value`` text by hand; the exemptions are named, with their reasons, above."""
+    found = []
+    for module, path in below_the_command_line().items():
+        if module in COMPOSING_EXEMPT:
+            continue
+        source = path.read_text()
+        names = imported_names(source, module, path.name == "__init__.py")
+        found += [f"{module} imports {name}" for name in _hits(names, COMPOSING)]
+        found += [f"{module} {hit}" for hit in text_splits(source)]
+    assert found == []
+
+
+def test_the_exemptions_are_still_needed():
+    """An exemption that no longer composes nor splits text goes from the list."""
+    modules = library_modules()
+    for module, reason in COMPOSING_EXEMPT.items():
+        assert reason and module in modules, module
+        source = modules[module].read_text()
+        names = imported_names(source, module)
+        assert _hits(names, COMPOSING) or text_splits(source), module
+
+
+def test_the_command_line_modules_import_each_other_one_way():
+    """compose (the one parser) imports none of the command-line modules that build on it:
+    command_options, commands/, app, cli; so the arrows of the edge go one way, with no circle."""
+    path = PACKAGE / "compose.py"
+    names = imported_names(path.read_text(), "crowdexp.compose")
+    above = ("crowdexp.command_options", "crowdexp.commands", "crowdexp.app", "crowdexp.cli")
+    assert _hits(names, above) == []
+
+
+def test_run_identity_lives_in_runs():
+    """What names a run (its fingerprint, its directory, the keys that only say how it runs) is
+    run management's, in crowdexp.runs.identity, not the config module's."""
+    import crowdexp.config as config
+    import crowdexp.runs.identity as identity
+
+    for name in ("fingerprint", "run_directory", "RUNTIME_KEYS", "EXTENDABLE_KEYS"):
+        assert hasattr(identity, name) and not hasattr(config, name), name

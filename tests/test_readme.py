@@ -36,7 +36,7 @@ TINY = {  # per command (and sub-command): the budget appended to the README's l
         "seeds=1",
         "warmup=1",
         "measure=2",
-        "widths=[1.0]",
+        "widths=[1.0,1.2]",  # a flow fit needs 2 widths
         "n_agents=10",
     ],
     "bench": [

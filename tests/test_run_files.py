@@ -398,3 +398,28 @@ def test_a_damaged_journal_is_one_line_or_set_aside(how, journal, tmp_path, monk
     else:  # a torn record is set aside with a note, the complete ones are kept
         assert "Traceback" not in err and "unexpected" not in err, err[-600:]
         assert how in ("empty", "truncated", "garbage", "nan"), (how, err[-300:])
+
+
+def test_an_interrupted_extension_is_not_tabled_as_finished(run):
+    """The run files are checked against each other: an extension of a finished run
+    (resume=true, a larger ppo.iterations) that stopped before its final evaluation leaves the
+    shorter run's summary.json behind; it is not that run's final evaluation."""
+    import yaml
+
+    from crowdexp.analysis.aggregate import collect, final_table
+
+    (done,) = final_table(collect([run.parent])).to_dict("records")
+    assert done["finished"] and done["iterations"] == 2 and np.isfinite(done["mean_action.reward"])
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    cfg["ppo"]["iterations"] = 4  # what train writes when the extension starts
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    lines = (run / "metrics.csv").read_text().splitlines()
+    last = lines[-1].split(",")
+    last[0] = "2"  # the extension's first iteration, logged before the interruption
+    (run / "metrics.csv").write_text("\n".join([*lines, ",".join(last)]) + "\n")
+    (row,) = final_table(collect([run.parent])).to_dict("records")
+    assert not row["finished"] and row["iterations"] == 3
+    assert np.isnan(row["mean_action.reward"]) and np.isnan(row["train_cpu_s"])
+    cfg["ppo"]["iterations"] = 3  # planned 3, logged 3, but the summary evaluated 2
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert not final_table(collect([run.parent])).iloc[0]["finished"]

@@ -12,9 +12,10 @@ import pytest
 from omegaconf import OmegaConf
 
 from crowdexp.cli import main
+from crowdexp.commands.run import read_study
 from crowdexp.compose import group_options
 from crowdexp.errors import ConfigError
-from crowdexp.experiments.study import expand, load_preset
+from crowdexp.experiments.study import expand, load_preset, runs_root
 
 TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1", "eval_episodes=1",
         "ppo.minibatch_size=512"]  # fmt: skip
@@ -22,9 +23,12 @@ SMALL_GRID = ["scenario=circle6", "perception=agents", "frame=egocentric",
               "dynamics=polar_vel,cart_vel", "seeds=1"]  # fmt: skip
 
 
-def runs_of(name: str, *args: str, **opts):
-    hparams = opts.pop("hparams", "reference")
-    return expand(load_preset(name), list(args), experiment=name, hparams=hparams, **opts)
+def runs_of(
+    name: str, *args: str, hparams: str = "reference", grids=None, out_root: str = "", **opts
+):
+    preset = load_preset(name)
+    study = read_study(preset, name, list(args), grids=grids, hparams=hparams)
+    return expand(study, out_root=runs_root(preset, out_root), **opts)
 
 
 @pytest.mark.slow  # composes every run of every preset (~900 configs)

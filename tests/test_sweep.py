@@ -17,15 +17,16 @@ from omegaconf import OmegaConf
 from optuna.trial import TrialState
 
 from crowdexp.cli import main
-from crowdexp.commands.sweep import SweepOptions, parse
+from crowdexp.commands.run import best_settings
+from crowdexp.commands.sweep import SweepOptions, parse, read_space
 from crowdexp.compose import compose_run
+from crowdexp.config import values_of
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import (
     BASE_OVERRIDES,
     HOST,
     PID_NS,
     SPACE,
-    build_space,
     fail_dead_trials,
     objective_from_metrics,
     open_storage,
@@ -74,9 +75,27 @@ def check_finished_sweep(storage, sweep_dir: Path, cap: int, n_pairs: int) -> di
     return over
 
 
+def wait_for_trials(proc, sweep_dir: Path, seconds: float, enough) -> tuple[object, list]:
+    """Poll the journal of a sweep running in ``proc`` until ``enough(done, running)`` (its
+    COMPLETE trials, and its RUNNING ones whose process is recorded) or ``seconds`` pass; returns
+    the storage and the running trials."""
+    storage, deadline, running = None, time.time() + seconds, []
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        if not (sweep_dir / "journal.log").exists():
+            continue
+        storage = storage or open_storage("", sweep_dir)
+        trials = sum(studies(storage).values(), [])
+        done = [t for t in trials if t.state == TrialState.COMPLETE]
+        running = [t for t in trials if t.state == TrialState.RUNNING and "process" in t.user_attrs]
+        if enough(done, running):
+            break
+    return storage, running
+
+
 # ---------------------------------------------------------------------------------- search space
 def test_search_space_is_the_spec_one_and_maps_to_overrides():
-    space, rest = build_space({}, [])
+    space, rest = read_space({}, [])
     assert rest == [] and set(space.searched) == set(SPACE)
     d = space.searched
     assert (d["lr"].low, d["lr"].high, d["lr"].log) == (1e-5, 1e-2, True)
@@ -91,7 +110,7 @@ def test_search_space_is_the_spec_one_and_maps_to_overrides():
               "proprio_layers": "32x32x32", "neighbour_layers": "128x128",
               "common_layers": "64x64"}  # fmt: skip
     trial = optuna.trial.FixedTrial(params)
-    cfg = compose_run([*BASE_OVERRIDES, *space.hparams(space.suggest(trial))])
+    cfg = compose_run([*BASE_OVERRIDES, *space.hparams_text(space.suggest(trial))])
     assert cfg.scenario.name == "circle12_r4" and cfg.perception.kind == "agents"
     assert cfg.ppo.lr == 3e-4 and cfg.ppo.gamma == pytest.approx(0.99)  # gamma = 1 - 0.01
     assert cfg.ppo.epochs == 17 and cfg.ppo.ent_coef == 0.0
@@ -101,7 +120,7 @@ def test_search_space_is_the_spec_one_and_maps_to_overrides():
 
 
 def test_space_options_change_ranges_fix_and_pin():
-    space, rest = build_space(
+    space, rest = read_space(
         {"lr": "[1e-4,1e-3]", "activation": "tanh", "common_layers": "[64x64,256x256]"},
         ["ppo.epochs=1", "max_steps=10"],
     )
@@ -109,17 +128,20 @@ def test_space_options_change_ranges_fix_and_pin():
         1e-4, 1e-3, True
     )  # fmt: skip
     assert "activation" not in space.searched and space.fixed == {"activation": "tanh"}
-    assert "epochs" not in space.searched and space.pinned == ["ppo.epochs=1"]
+    assert "epochs" not in space.searched and space.pinned_keys() == {"ppo.epochs"}
     assert rest == ["max_steps=10"]
-    hp = space.hparams({"lr": 2e-4, "common_layers": "256x256"})
+    hp = space.hparams_text({"lr": 2e-4, "common_layers": "256x256"})
     assert hp == ["ppo.lr=0.0002", "model.activation=tanh", "model.common_layers=[256,256]",
                   "ppo.epochs=1"]  # fmt: skip
+    values = space.hparams({"lr": 2e-4, "common_layers": "256x256"})  # the same, as values
+    assert values == {"ppo.lr": 2e-4, "model.activation": "tanh",
+                      "model.common_layers": [256, 256], "ppo.epochs": 1}  # fmt: skip
     with pytest.raises(ConfigError, match="allowed keys"):
-        build_space({"lrr": "1"}, [])
+        read_space({"lrr": "1"}, [])
 
 
 def test_space_options_in_hydra_grammar_drop_add_and_set_fields():
-    space, rest = build_space(
+    space, rest = read_space(
         ["~space.lr", "+space.vf_coef={key:ppo.vf_coef,kind:float,low:0.1,high:1.0}",
          "space.epochs.high=20", "space.one_minus_gamma.log=false"],
         ["ppo.lr=1e-3"],
@@ -129,11 +151,12 @@ def test_space_options_in_hydra_grammar_drop_add_and_set_fields():
     assert list(space.searched)[-1] == "vf_coef" and (vf.low, vf.high, vf.log) == (0.1, 1.0, False)
     assert (space.searched["epochs"].low, space.searched["epochs"].high) == (15, 20)
     assert not space.searched["one_minus_gamma"].log
-    assert space.hparams({"vf_coef": 0.5}) == ["ppo.vf_coef=0.5"]
+    assert space.hparams_text({"vf_coef": 0.5}) == ["ppo.vf_coef=0.5"]
+    assert space.hparams({"vf_coef": 0.5}) == {"ppo.vf_coef": 0.5}
     with pytest.raises(ConfigError, match="in the space already"):
-        build_space(["+space.lr={key:ppo.lr,kind:float,low:0.1,high:1.0}"], [])
+        read_space(["+space.lr={key:ppo.lr,kind:float,low:0.1,high:1.0}"], [])
     with pytest.raises(ConfigError, match="allowed fields"):
-        build_space(["space.lr.lowest=0.1"], [])
+        read_space(["space.lr.lowest=0.1"], [])
 
 
 def test_pairs_as_a_list_or_a_comma_string_and_literal_paths(tmp_path):
@@ -155,8 +178,8 @@ def test_a_space_file_of_your_own_is_what_the_sweep_searches(tmp_path, monkeypat
         "lr: {key: ppo.lr, kind: float, low: 1.0e-4, high: 2.0e-4, log: true}\n"
         "vf_coef: {key: ppo.vf_coef, kind: categorical, choices: [0.25, 0.75]}\n"
     )
-    assert list(build_space({}, [], "mine")[0].searched) == ["lr", "vf_coef"]
-    assert list(build_space({}, [], str(mine))[0].searched) == ["lr", "vf_coef"]  # by path
+    assert list(read_space({}, [], "mine")[0].searched) == ["lr", "vf_coef"]
+    assert list(read_space({}, [], str(mine))[0].searched) == ["lr", "vf_coef"]  # by path
     d = tmp_path / "sweep"
     args = ["sweep", "pairs=polar_vel:egocentric", "trials=2", "space=mine", f"dir={d}", *TINY]
     assert main(args) == 0
@@ -168,6 +191,11 @@ def test_a_space_file_of_your_own_is_what_the_sweep_searches(tmp_path, monkeypat
         cfg = OmegaConf.load(Path(t.user_attrs["run_dir"]) / "config.yaml")
         assert 1e-4 <= cfg.ppo.lr <= 2e-4 and cfg.ppo.vf_coef in (0.25, 0.75)
         assert cfg.model.activation == compose_run([]).model.activation  # searched no more
+    # the best trial's hyperparameters as typed values and as overrides, which read the same
+    best = OmegaConf.to_container(OmegaConf.load(d / "best" / "polar_vel-egocentric.yaml"))
+    assert set(best["values"]) == {"ppo.lr", "ppo.vf_coef"}
+    from_text = best_settings({"overrides": best["overrides"]})
+    assert values_of(best_settings(best)) == values_of(from_text)
     # an edited file is another space: the study started with the old one refuses it
     mine.write_text("lr: {key: ppo.lr, kind: float, low: 1.0e-4, high: 3.0e-4, log: true}\n")
     assert main(args) == 2
@@ -301,17 +329,9 @@ def test_killed_worker_restarts_without_losing_or_repeating_trials(tmp_path):
     args = sweep_cmd("pairs=polar_vel:egocentric", "trials=4", f"dir={d}", "worker=0", *budget)
     log = (tmp_path / "first.log").open("w")
     proc = subprocess.Popen(args, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
-    storage, deadline, running = None, time.time() + 180, []
-    while time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-        if not (d / "journal.log").exists():
-            continue
-        storage = storage or open_storage("", d)
-        trials = sum(studies(storage).values(), [])
-        done = [t for t in trials if t.state == TrialState.COMPLETE]
-        running = [t for t in trials if t.state == TrialState.RUNNING and "process" in t.user_attrs]
-        if done and running:
-            break
+    storage, running = wait_for_trials(
+        proc, d, 180, lambda done, running: bool(done and running)
+    )  # fmt: skip
     assert running and proc.poll() is None, (tmp_path / "first.log").read_text()
     os.kill(proc.pid, signal.SIGKILL)  # mid-trial
     proc.wait()
@@ -349,3 +369,28 @@ def test_two_workers_on_a_postgres_server(postgres_url, tmp_path):
     over = check_finished_sweep(storage, d, cap=3, n_pairs=2)
     assert all(n <= 1 for n in over.values())
     assert all(name.startswith("pg/") for name in optuna.get_all_study_names(storage))
+
+
+def test_sigterm_of_a_sweep_with_two_workers_stops_both_and_marks_their_trials(tmp_path):
+    """kill -TERM of the command (a scheduler's stop) reaches its worker processes: no worker is
+    left training as an orphan, and their running trials are FAIL (interrupted), so the same
+    command continues without them."""
+    d = tmp_path / "sweep"
+    budget = ["ppo.iterations=400", "ppo.epochs=1", "max_steps=20", "ppo.num_envs=1",
+              "eval_episodes=1"]  # fmt: skip
+    args = sweep_cmd("pairs=polar_vel:egocentric,cart_vel:egocentric", "trials=2", f"dir={d}",
+                     "n_workers=2", *budget)  # fmt: skip
+    log = (tmp_path / "log").open("w")
+    proc = subprocess.Popen(args, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
+    storage, running = wait_for_trials(proc, d, 240, lambda done, running: len(running) == 2)
+    assert len(running) == 2 and proc.poll() is None, (tmp_path / "log").read_text()
+    pids = [t.user_attrs["process"]["pid"] for t in running]
+    os.kill(proc.pid, signal.SIGTERM)
+    assert proc.wait(timeout=120) == 128 + signal.SIGTERM
+    for pid in pids:  # the workers are gone too
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    after = sum(studies(storage).values(), [])  # trial 0 of each of the two studies
+    stopped = [t for t in after if t.user_attrs.get("fail_kind") == "interrupted"]
+    assert len(stopped) == 2 and all(t.state == TrialState.FAIL for t in stopped)
+    assert "stopped by signal" in (tmp_path / "log").read_text()

@@ -216,6 +216,33 @@ def test_validate_fd_prints_the_rule_and_writes_the_tables(tmp_path, capsys):
     assert list(table["seed"]) == [0, 1] and (out / "fd.png").stat().st_size > 0
     assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.15)
     assert pd.read_csv(out / "fd_summary.csv")["verdict"].tolist() == ["no verdict"]
+    # the figure is drawn from the table as written: redrawn from it alone, the same bytes
+    again = tmp_path / "again"
+    assert main(["analyze", "validation", f"results={out}", f"out={again}"]) == 0
+    assert capsys.readouterr().out.strip() == f"wrote {again / 'fd.png'}"
+    assert (again / "fd.png").read_bytes() == (out / "fd.png").read_bytes()
+
+
+def test_validation_figures_from_the_tables_alone(tmp_path, capsys):
+    out = tmp_path / "v"
+    args = ["validate", "bottleneck", "policy=orca", "widths=1.0,1.6", "n_agents=10"]
+    assert main([*args, f"out={out}"]) == 0
+    made = (out / "bottleneck.png").read_bytes()
+    (out / "bottleneck.png").unlink()
+    assert main(["analyze", "validation", f"results={out}"]) == 0  # out: beside the tables
+    assert (out / "bottleneck.png").read_bytes() == made and not (out / "fd.png").exists()
+    capsys.readouterr()
+    assert main(["analyze", "validation", f"results={tmp_path / 'none'}"]) == 2
+    assert "no fd.csv or bottleneck.csv" in capsys.readouterr().err
+
+
+def test_validate_fd_takes_a_parameter_every_policy_has(tmp_path, capsys):
+    base = ["validate", "fd", "policy=orca,cfsm", "densities=1", "seeds=1", "warmup=1", "measure=2"]
+    assert main([*base, f"out={tmp_path / 'a'}"]) == 0
+    assert main([*base, "policy.desired_speed=0.8", f"out={tmp_path / 'b'}"]) == 0
+    a, b = (pd.read_csv(tmp_path / d / "fd.csv") for d in "ab")
+    assert list(b["policy"]) == ["orca", "cfsm"]
+    assert (b["speed"] < 0.85).all() and (b["speed"] < a["speed"] - 0.15).all()  # 1.20, 0.93
 
 
 def test_validate_a_trained_run(tmp_path, capsys):
@@ -247,6 +274,8 @@ def test_validate_a_trained_run(tmp_path, capsys):
         (["fd", "policy=[orca,nowhere]"], ["nowhere", "orca"]),
         (["rimea1", "policy=nowhere"], ["policy", "orca", "run directory"]),
         (["bottleneck", "n_agents=1"], ["n_agents", ">= 2"]),
+        (["bottleneck", "widths=[0.8]"], ["widths", "at least 2 distinct widths"]),
+        (["all", "widths=[1.2,1.2]"], ["widths", "at least 2 distinct widths"]),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, words, capsys):

@@ -132,6 +132,41 @@ def test_scenario_overview(tmp_path):
     assert path.stat().st_size > 20_000 and _is_png(path)
 
 
+def test_show_overview_draws_the_scenario_overview(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "ov.png"
+    assert show_main(["overview=true", f"out={out}"]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    assert out.read_bytes() == scenario_overview(tmp_path / "again.png").read_bytes()
+    monkeypatch.chdir(tmp_path)
+    assert show_main(["overview=true"]) == 0
+    assert (tmp_path / "outputs/figures/scenarios.png").is_file()
+    for args, word in ((["scenario=circle6"], "scenario=circle6"), (["agent=1"], "agent")):
+        with pytest.raises(ConfigError, match=word):
+            show_main(["overview=true", *args])
+
+
+@pytest.mark.parametrize("suffix", ["png", "pdf", "svg"])
+def test_figure_files_carry_no_stamps_and_repeat_byte_for_byte(suffix, tmp_path, monkeypatch):
+    """No library version, no time, no random SVG ids: the same figure, the same bytes (the
+    second file is written at another time: SOURCE_DATE_EPOCH, the time matplotlib stamps)."""
+    from crowdexp.viz.files import save_figure
+    from crowdexp.viz.scene import _new_figure
+
+    def draw(path):
+        fig = _new_figure((3.0, 2.0))
+        ax = fig.add_subplot()
+        ax.plot([0, 1], [1, 0], label="a line")
+        ax.legend()
+        return save_figure(fig, path, dpi=40)
+
+    first = draw(tmp_path / "sub" / f"a.{suffix}").read_bytes()
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "86400")  # 2 January 1970
+    second = draw(tmp_path / f"b.{suffix}").read_bytes()
+    assert first == second
+    for stamp in (b"Matplotlib v", b"matplotlib.org", b"CreationDate", b"<dc:date>"):
+        assert stamp not in first, stamp
+
+
 def test_show_main_writes_the_png(tmp_path, capsys):
     out = tmp_path / "cw.png"
     args = ["scenario=circle12", "perception=rays", "agent=2", "seed=1", f"out={out}"]

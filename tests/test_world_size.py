@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from crowdexp.baselines.evaluate import baseline_policy
+from crowdexp.baselines.evaluate import baseline_policy, policy_config
 from crowdexp.compose import compose_run
 from crowdexp.config import build_env
 from crowdexp.errors import ConfigError
@@ -84,7 +84,7 @@ def test_rays_see_free_walls_and_baselines_avoid_them(tmp_path):
     rays = obs["rays"][0, 0].view(4, 21, 2)[0]
     # the middle ray (along +x) hits the wall at 3 m of 4: feature 1 - 3/4 = 0.25
     assert rays[10, 0].item() == 1.0 and rays[10, 1].item() == pytest.approx(0.25, abs=1e-5)
-    policy = baseline_policy("orca", env)
+    policy = baseline_policy(policy_config("orca"), env)
     traj = record_episode(env, policy, seed=0)
     assert float(traj["world_half"]) == 12.0 and traj["walls"].shape == (1, 4)
     # nobody crosses the wall: the path stays left of x = 3 - r while |y| < 1

@@ -7,9 +7,10 @@ directory), ``--config-dir DIR`` (a user's own config groups, e.g. ``DIR/scenari
 Each run directory keeps Hydra's ``.hydra/`` (config, overrides).
 
 Run directories (documented in the README): ``hydra.run.dir`` defaults to
-:func:`crowdexp.config.run_directory`, ``<out_root>/<scenario>/<perception>-<frame>-<dynamics>/
-seed<k>-<fingerprint>``, and a multirun job's subdirectory to the same path below
-``hydra.sweep.dir`` (default ``out_root``): runs of different configs never share a directory.
+:func:`crowdexp.runs.identity.run_directory`,
+``<out_root>/<scenario>/<perception>-<frame>-<dynamics>/seed<k>-<fingerprint>``, and a
+multirun job's subdirectory to the same path below ``hydra.sweep.dir`` (default ``out_root``):
+runs of different configs never share a directory.
 
 Before Hydra starts, every job's config and run directory are checked with the one-line errors
 of :mod:`crowdexp.compose` (exit status 2): nothing is written for a command that would fail.
@@ -97,29 +98,49 @@ def seeds_to_sweep(overrides: list[str], facts: dict) -> list[str]:
     return [*rest, sweep, "seeds=1"]
 
 
-def job_overrides(overrides: list[str]) -> list[list[str]]:
-    """Each multirun job's overrides (the cartesian product of the comma lists)."""
+def job_overrides(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> list[list[str]]:
+    """Each multirun job's overrides (the cartesian product of the comma lists; a group's
+    ``glob(...)`` expands to the group's options it matches)."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import Glob
+
+    from crowdexp.compose import group_options
+    from crowdexp.config import GROUPS
 
     parsed = OverridesParser.create().parse_overrides(overrides)
     axes = []
     for text, o in zip(overrides, parsed, strict=True):
-        if o.is_sweep_override():
-            key = text.split("=", 1)[0]
-            axes.append([f"{key}={v}" for v in o.sweep_string_iterator()])
-        else:
+        if not o.is_sweep_override():
             axes.append([text])
+            continue
+        key = text.split("=", 1)[0]
+        if isinstance(o.value(), Glob):  # Hydra expands it with its config loader: not here
+            group = key.lstrip("+~")
+            if group not in GROUPS:
+                raise ConfigError(
+                    f"{text}: glob() picks options of a config group; allowed groups: "
+                    f"{', '.join(GROUPS)} (for other keys, a comma list: key=a,b)"
+                )
+            names = group_options(group, config_dirs)
+            values = o.value().filter(names)
+            if not values:
+                raise ConfigError(
+                    f"{text} matches no {group} option; allowed values: {', '.join(names)}"
+                )
+        else:
+            values = list(o.sweep_string_iterator())
+        axes.append([f"{key}={v}" for v in values])
     return [list(job) for job in itertools.product(*axes)]
 
 
 def precheck(overrides: list[str], facts: dict) -> None:
     """Compose and validate every job, and check its run directory, before Hydra starts."""
-    from crowdexp.compose import compose_run
-    from crowdexp.config import run_directory
+    from crowdexp.compose import check_hydra_choices, compose_run
+    from crowdexp.runs.identity import run_directory
     from crowdexp.runs.train import check_start
 
     dirs = tuple(facts["config_dirs"])
-    jobs = job_overrides(overrides) if facts["multirun"] else [overrides]
+    jobs = job_overrides(overrides, dirs) if facts["multirun"] else [overrides]
     if not facts["multirun"]:
         from crowdexp.compose import _parse
 
@@ -127,10 +148,11 @@ def precheck(overrides: list[str], facts: dict) -> None:
             raise ConfigError(
                 "a comma list (key=a,b) needs -m/--multirun: crowdexp train -m key=a,b"
             )
+    check_hydra_choices([o for o in overrides if o.startswith("hydra/")], dirs)
     _PRECHECKED["all"] = len(jobs) <= MAX_CHECKED_JOBS
     seen: dict[Path, list[str]] = {}
     for job in jobs[:MAX_CHECKED_JOBS]:
-        run_overrides = [o for o in job if not o.startswith("hydra.")]
+        run_overrides = [o for o in job if not o.startswith(("hydra.", "hydra/"))]
         cfg = compose_run(run_overrides, dirs)
         if facts["cfg"]:
             continue
@@ -203,7 +225,8 @@ def _plain(root) -> dict:
 
 
 def _derived(root) -> Path:
-    from crowdexp.config import run_config_from_dict, run_directory
+    from crowdexp.config import run_config_from_dict
+    from crowdexp.runs.identity import run_directory
 
     return run_directory(run_config_from_dict(_plain(root)))
 
@@ -251,7 +274,7 @@ def train_main(argv: list[str]) -> int:
 def _each_job(flags: list[str], overrides: list[str], facts: dict) -> int:
     """``--cfg``/``--help`` of a multirun: each job's config in turn (``--help``: the first)."""
     single = [f for f in flags if f not in ("-m", "--multirun")]
-    jobs = job_overrides(overrides)
+    jobs = job_overrides(overrides, tuple(facts["config_dirs"]))
     shown = jobs[:1] if facts["help"] else jobs[:MAX_CHECKED_JOBS]
     for k, job in enumerate(shown):
         if facts["cfg"]:

@@ -4,13 +4,14 @@
     crowdexp evaluate RUN_DIR [episodes=8] [trajectory=true]   # or: evaluate policy=orca ...
     crowdexp sweep [pairs=polar_vel:egocentric] [trials=150] [storage=postgresql://...]
     crowdexp run experiment=all_scenarios|exponent|collision|mean_vs_sampling [seeds=2]
-    crowdexp figures [roots=outputs] [out=results/figures]
+    crowdexp figures [roots=outputs] [out=outputs/figures]
     crowdexp render RUN_DIR
     crowdexp bench [what=sim|ppo|baselines|all] [quick=true]
-    crowdexp show scenario=crossway50 [perception=rays agent=0]
+    crowdexp show scenario=crossway50 [perception=rays agent=0]    # or: show overview=true
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
     crowdexp analyze study [results=results/study_small]    # figures from committed tables
     crowdexp analyze sweep [sweeps=none:DIR,median:DIR] [results=results/sweep_demo]
+    crowdexp analyze validation [results=results/validation]  # figures from its tables
     crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,cfsm,RUN_DIR
 
 Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see conf/).
@@ -23,177 +24,168 @@ training run that diverges (non-finite loss or parameters) exits with status 1 a
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import os
 import sys
+import textwrap
+from dataclasses import dataclass
+
+import yaml
 
 from crowdexp.errors import ConfigError, TrainingDiverged
 from crowdexp.jsonio import dumps
 from crowdexp.runtime import configure
 
-COMMANDS = (
-    "train", "evaluate", "bench", "show", "analyze", "sweep", "run", "figures", "render",
-    "validate",
-)  # fmt: skip
 RUN_OVERRIDES = "Every other key=value is a run override (crowdexp train's keys)."
-# `crowdexp <command> --help`: command -> (module, options class, positional fields, doc); the
-# options class is the one that command's main parses (crowdexp.command_options.parse_command)
-OPTIONS = {
-    "evaluate": ("crowdexp.commands.evaluate", "EvaluateOptions", ("run_dir",),
-                 "Re-evaluate a trained run (or a baseline: policy=orca) as JSON, optionally in "
-                 "another crowd (scenario=..., scenario.n_agents=..., max_steps=...). "
-                 + RUN_OVERRIDES),
-    "bench": ("crowdexp.commands.bench", "BenchOptions", (),
-              "Simulator (what=sim), training (ppo) and baseline throughput, as CSV files."),
-    "show": ("crowdexp.commands.show", "ShowOptions", (),
-             "Reset one environment of a run config and draw it (with agent=: what it "
-             "perceives). " + RUN_OVERRIDES),
-    "figures": ("crowdexp.commands.figures", "FiguresOptions", (),
-                "Tables and every figure that the run directories under roots allow."),
-    "render": ("crowdexp.commands.figures", "RenderOptions", ("run_dirs",),
-               "trajectory.png and trajectory.gif of each run's evaluation episode."),
-    "analyze reward-model": ("crowdexp.commands.analyze", "RewardModelOptions", (),
-                             "The one-agent reward model of SPEC section 10 (no simulator): "
-                             "figures, CSV curves, reward_model.json. Flags: --json, "
-                             "--no-figures."),
-    "analyze study": ("crowdexp.commands.analyze", "StudyFiguresOptions", (),
-                      "Figures and findings of a study preset from its committed tables."),
-    "analyze sweep": ("crowdexp.commands.analyze", "SweepReportOptions", (),
-                      "Sweeps side by side (e.g. with and without pruning): their tables and "
-                      "the SPEC 9.1 top-5 bars, drawn from the tables."),
-    "validate": ("crowdexp.commands.validate", "ValidateOptions", ("check",),
-                 "Pedestrian-science checks of baselines and trained runs."),
-    "run": ("crowdexp.commands.run", "StudyOptions", (),
-            "The study presets of conf/experiment through joblib. An axis key restricts the "
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command: its name (``analyze sweep`` for a sub-command), the entry point
+    ``module.function(args) -> int`` (or a dict, printed as JSON), the options dataclass that
+    entry point parses (``--help`` lists its fields; None: the command answers ``--help`` itself,
+    as ``train`` does through Hydra), the fields filled by leading bare arguments, and its doc."""
+
+    name: str
+    module: str
+    function: str
+    options: str | None = None
+    positional: tuple[str, ...] = ()
+    doc: str = ""
+
+    def schema(self) -> type:
+        return getattr(importlib.import_module(self.module), self.options)
+
+    def help(self) -> str:
+        """``crowdexp <name> --help``: the doc (a command without one: its module's ``HELP``
+        text, laid out by hand), then every option with its default and rule."""
+        from crowdexp.compose import options_help
+
+        module = importlib.import_module(self.module)
+        doc = textwrap.fill(self.doc, 96) if self.doc else module.HELP
+        schema = self.schema()
+        text = options_help(schema, self.name, doc, self.positional)
+        extra = getattr(schema, "extra_help", None)  # options that are no field: policy.<param>=
+        return f"{text}\n\n{extra()}" if extra else text
+
+    def run(self, args: list[str]) -> int:
+        result = getattr(importlib.import_module(self.module), self.function)(args)
+        if isinstance(result, dict):
+            print(dumps(result, indent=2, default=str))
+            return 0
+        return result
+
+
+# every command, once: dispatch, --help and the command list come from these records
+COMMANDS = (
+    Command("train", "crowdexp.app", "train_main",
+            doc="Train shared-parameter PPO crowds (a Hydra application: --help, --cfg, -m)."),
+    Command("evaluate", "crowdexp.commands.evaluate", "evaluate_main", "EvaluateOptions",
+            ("run_dir",), "Re-evaluate a trained run or a baseline as JSON (policy=orca), "
+            "optionally in another crowd (scenario=..., scenario.n_agents=..., max_steps=...). "
+            + RUN_OVERRIDES),
+    Command("bench", "crowdexp.commands.bench", "bench_main", "BenchOptions",
+            doc="Throughput of the simulator, training and baselines as CSV files (what=sim, ppo, "
+            "baselines)."),
+    Command("show", "crowdexp.commands.show", "show_main", "ShowOptions",
+            doc="Reset one environment of a run config and draw it (with agent=: what it "
+            "perceives). " + RUN_OVERRIDES),
+    Command("analyze reward-model", "crowdexp.commands.analyze", "reward_model_main",
+            "RewardModelOptions", doc="The one-agent reward model of SPEC section 10 (no "
+            "simulator): figures, CSV curves, reward_model.json. Flags: --json, --no-figures."),
+    Command("analyze study", "crowdexp.commands.analyze", "study_main", "StudyFiguresOptions",
+            doc="Figures and findings of a study preset from its committed tables."),
+    Command("analyze sweep", "crowdexp.commands.analyze", "report_main", "SweepReportOptions",
+            doc="The SPEC 9.1 top-5 bars and tables of sweeps side by side (with and without "
+            "pruning, say) or of a sweep campaign (results= holding trials.csv), drawn from "
+            "the tables."),
+    Command("analyze validation", "crowdexp.commands.analyze", "validation_main",
+            "ValidationFiguresOptions", doc="The figures of crowdexp validate (fundamental "
+            "diagram, bottleneck flow) from its CSV tables, without running a simulation."),
+    Command("sweep", "crowdexp.commands.sweep", "sweep_main", "SweepOptions",
+            doc=""),  # its --help text: crowdexp.commands.sweep.HELP
+    Command("run", "crowdexp.commands.run", "run_main", "StudyOptions",
+            doc="The study presets of conf/experiment through joblib. An axis key restricts the "
             "preset's grids (dynamics=polar_vel,cart_vel); " + RUN_OVERRIDES.lower()),
-}  # fmt: skip
+    Command("figures", "crowdexp.commands.figures", "figures_main", "FiguresOptions",
+            doc="Tables and every figure that the run directories under roots allow."),
+    Command("render", "crowdexp.commands.figures", "render_main", "RenderOptions", ("run_dirs",),
+            "trajectory.png and trajectory.gif of each run's evaluation episode."),
+    Command("validate", "crowdexp.commands.validate", "validate_main", "ValidateOptions",
+            ("check",), "Pedestrian-science checks of baselines and trained runs."),
+)  # fmt: skip
+BY_NAME = {c.name: c for c in COMMANDS}
+NAMES = tuple(dict.fromkeys(c.name.split()[0] for c in COMMANDS))  # first words, in order
+OPTIONS = {c.name: c for c in COMMANDS if c.options}  # the commands whose --help we print
 
 
 def command_help(command: str) -> str:
-    """The ``--help`` text of a command of :data:`OPTIONS` (its options with their defaults)."""
-    import importlib
-    import textwrap
+    """The ``--help`` text of a command with options (its options with their defaults)."""
+    return BY_NAME[command].help()
 
-    from crowdexp.compose import options_help
 
-    module, cls, positional, doc = OPTIONS[command]
-    schema = getattr(importlib.import_module(module), cls)
-    return options_help(schema, command, textwrap.fill(doc, 96), positional)
+def _resolve(argv: list[str]) -> tuple[Command, list[str]]:
+    """The command of a command line (``analyze sweep ...`` a sub-command) and its arguments."""
+    first, rest = argv[0], argv[1:]
+    subs = [c for c in COMMANDS if c.name.startswith(f"{first} ")]
+    if not subs:
+        return BY_NAME[first], rest
+    named = f"{first} {rest[0]}" if rest else ""
+    if named in BY_NAME:
+        return BY_NAME[named], rest[1:]
+    allowed = ", ".join(c.name.split(" ", 1)[1] for c in subs)
+    raise ConfigError(f"{first}: unknown {first} command; allowed values: {allowed}")
 
 
 def _helps(command: str, rest: list[str]) -> list[str]:
-    """The commands of :data:`OPTIONS` whose help ``crowdexp <command> ... --help`` asks for."""
+    """The commands whose help ``crowdexp <command> ... --help`` asks for (train: Hydra's)."""
     if not {"-h", "--help"} & set(rest):
         return []
-    if command == "analyze":
-        named = f"analyze {rest[0]}"
-        return [named] if named in OPTIONS else [k for k in OPTIONS if k.startswith("analyze ")]
+    subs = [c.name for c in COMMANDS if c.name.startswith(f"{command} ")]
+    if subs:
+        named = f"{command} {rest[0]}"
+        return [named] if named in OPTIONS else subs
     return [command] if command in OPTIONS else []
 
 
-def cmd_train(args: list[str]) -> int:
-    from crowdexp.app import train_main
-
-    return train_main(args)
-
-
-def cmd_evaluate(args: list[str]) -> int:
-    from crowdexp.commands.evaluate import evaluate_main
-
-    print(dumps(evaluate_main(args), indent=2, default=str))
-    return 0
-
-
-def cmd_bench(args: list[str]) -> int:
-    from crowdexp.commands.bench import bench_main
-
-    return bench_main(args)
-
-
-def cmd_show(args: list[str]) -> int:
-    from crowdexp.commands.show import show_main
-
-    return show_main(args)
-
-
-def cmd_analyze(args: list[str]) -> int:
-    if not args or args[0] not in ("reward-model", "study", "sweep"):
-        raise ConfigError("analyze: unknown analysis; allowed values: reward-model, study, sweep")
-    if args[0] == "sweep":
-        from crowdexp.commands.analyze import report_main
-
-        return report_main(args[1:])
-    if args[0] == "study":
-        from crowdexp.commands.analyze import study_main
-
-        return study_main(args[1:])
-    from crowdexp.commands.analyze import reward_model_main as main
-
-    return main(args[1:])
-
-
-def cmd_figures(args: list[str]) -> int:
-    from crowdexp.commands.figures import figures_main
-
-    return figures_main(args)
-
-
-def cmd_render(args: list[str]) -> int:
-    from crowdexp.commands.figures import render_main
-
-    return render_main(args)
-
-
-def cmd_validate(args: list[str]) -> int:
-    from crowdexp.commands.validate import validate_main
-
-    return validate_main(args)
-
-
-def cmd_sweep(args: list[str]) -> int:
-    from crowdexp.commands.sweep import sweep_main
-
-    return sweep_main(args)
-
-
-def cmd_run(args: list[str]) -> int:
-    from crowdexp.commands.run import run_main
-
-    return run_main(args)
+def top_help() -> str:
+    """``crowdexp --help``: the examples above, then every command of :data:`COMMANDS`."""
+    width = max(len(c.name) for c in COMMANDS)
+    lines = [f"usage: crowdexp {{{','.join(NAMES)}}} [args ...]", "", __doc__.strip(), "",
+             "commands (crowdexp <command> --help lists its options):"]  # fmt: skip
+    for c in COMMANDS:
+        doc = c.doc or importlib.import_module(c.module).HELP
+        first = doc.split(": ")[0].split(". ")[0].split(" (")[0].rstrip(".")
+        lines.append(f"  {c.name:<{width}}  {textwrap.shorten(first, 96 - width)}")
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(
-        prog="crowdexp", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("command", choices=COMMANDS)
-    parser.add_argument("args", nargs=argparse.REMAINDER)
     if not argv or argv[0] in ("-h", "--help"):
-        parser.print_help()
+        print(top_help())
         return 0
-    if argv[0] not in COMMANDS:
-        print(f"error: unknown command {argv[0]!r}; allowed values: {', '.join(COMMANDS)}",
+    if argv[0] not in NAMES:
+        print(f"error: unknown command {argv[0]!r}; allowed values: {', '.join(NAMES)}",
               file=sys.stderr)  # fmt: skip
         return 2
-    command, rest = argv[0], argv[1:]
-    # train (Hydra's --help) and sweep (crowdexp.commands.sweep.sweep_main prints its options
-    # below its hand-laid HELP text) answer --help themselves: they are not in OPTIONS
-    if helps := _helps(command, rest):
+    if helps := _helps(argv[0], argv[1:]):
         print("\n\n".join(command_help(c) for c in helps))
         return 0
-    handler = globals().get(f"cmd_{command}")
     configure()  # one thread unless the command's own `threads=` says otherwise
     try:
-        if handler is None:
-            raise ConfigError(f"command {command!r} is not available in this version")
-        return handler(rest)
+        command, rest = _resolve(argv)
+        return command.run(rest)
     except ConfigError as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
     except TrainingDiverged as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 1
+    except yaml.YAMLError as e:  # a preset, --config-dir, experiment or sweep file of the user's
+        print(f"error: a YAML file cannot be read: {_one_line(e)}; allowed: valid YAML",
+              file=sys.stderr)  # fmt: skip
+        return 2
     except KeyboardInterrupt:
         print("interrupted: finished work is kept; rerun with resume=true", file=sys.stderr)
         return 130

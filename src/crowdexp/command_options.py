@@ -88,37 +88,6 @@ def parse_command(schema: type[T], args: list[str], command: str,
     return parse_options(schema, named + checked, command)  # paths: check_paths, there
 
 
-# options that name files or directories: each value is checked as a path
-# (crowdexp.paths.check_path: not too long, not under /proc, /sys or /dev, no symlink loop)
-# before the command's validate() touches the file system; URLs and empty values (defaults) pass
-PATH_OPTIONS = ("out", "out_dir", "tables", "results", "dir", "storage", "roots", "run_dir",
-                "run_dirs", "out_root", "hparams")  # fmt: skip
-
-
-def check_paths(args: list[str], names: set[str]) -> None:
-    """Every value of a :data:`PATH_OPTIONS` option among ``args`` (``key=value`` text) is a
-    path the file system can hold (called by :func:`crowdexp.compose.parse_options`)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
-    from crowdexp.paths import check_path
-
-    for arg in args:
-        key = arg.split("=", 1)[0].lstrip("+~")
-        if key not in PATH_OPTIONS or key not in names or "=" not in arg:
-            continue
-        try:
-            value = OverridesParser.create().parse_override(arg).value()
-        except HydraException:
-            continue  # parse_options names the grammar error
-        items = value if isinstance(value, list) else [value]
-        for item in items:
-            text = "" if item is None else str(item)
-            if "://" in text or (not text and not isinstance(value, list)):
-                continue
-            check_path(key, text)
-
-
 def _check(arg: str, schema: type, hints: dict, command: str) -> str:
     """One ``key=value`` argument, checked against the schema's rules and rewritten as above."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -190,3 +159,87 @@ def check_list(key: str, values: list, allowed: str) -> None:
     """A list option must not be empty."""
     if not values:
         raise ConfigError(f"{key}=[] is empty; allowed: {allowed}")
+
+
+# ------------------------------------------------------------------------ baseline parameters
+POLICY_PARAM = "policy."  # prefix of a baseline's parameter on a command line
+
+
+def split_policy_params(args: list[str]) -> tuple[list[str], list[str]]:
+    """``(policy.<param>=value arguments, the others)`` of a command that runs baselines
+    (``evaluate``, ``validate``); ``+policy.<param>=`` sets it like ``policy.<param>=``."""
+    mine = [a.lstrip("+") for a in args if a.lstrip("+").startswith(POLICY_PARAM)]
+    return mine, [a for a in args if not a.lstrip("+").startswith(POLICY_PARAM)]
+
+
+def baseline_configs(policies: list[str], args: list[str], command: str) -> dict[str, Any]:
+    """``{name: config}`` of the baselines among ``policies`` (names of
+    :func:`crowdexp.baselines.evaluate.policy_names`, or run directories), each with the
+    ``policy.<param>=value`` arguments ``args`` over its defaults, checked against the
+    parameters' contracts. Every policy must have every parameter set (a trained run has none):
+    one-line ConfigError naming the key and the allowed keys otherwise."""
+    from crowdexp.baselines.evaluate import policy_config, policy_names
+    from crowdexp.registry import parameters
+
+    defaults = {p: policy_config(p) for p in policies if p in policy_names()}
+    params = {p: list(parameters(defaults[p])) if p in defaults else [] for p in policies}
+    common = [k for k in params[policies[0]] if all(k in params[p] for p in policies)]
+    for arg in args:
+        key = arg.split("=", 1)[0]
+        if "=" not in arg:
+            raise ConfigError(f"{command}: {arg!r} is not of the form policy.<param>=value")
+        lacking = [p for p in policies if key.removeprefix(POLICY_PARAM) not in params[p]]
+        if lacking:
+            allowed = ", ".join(POLICY_PARAM + k for k in common) or "none"
+            if len(policies) == 1:
+                where = f"policy={policies[0]}" + ("" if defaults else " (a trained run)")
+                raise ConfigError(f"{command}: unknown key {key!r} of {where}; allowed keys: "
+                                  f"{allowed}")  # fmt: skip
+            raise ConfigError(
+                f"{command}: {key!r} is not a parameter of {', '.join(lacking)}; allowed keys "
+                f"(the parameters of every policy of policy=[{','.join(policies)}]): {allowed}"
+            )
+    return {p: _with_params(cfg, args, command) for p, cfg in defaults.items()}
+
+
+def _with_params(cfg: Any, args: list[str], command: str) -> Any:
+    """``cfg`` with the ``policy.<param>=value`` arguments (the one parser's checks and errors:
+    :func:`crowdexp.compose.parse_options` of a schema whose one field ``policy`` is ``cfg``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    from crowdexp.compose import parse_options
+    from crowdexp.params import contracts
+
+    for arg in args:
+        try:
+            sweep = OverridesParser.create().parse_override(arg).is_sweep_override()
+        except HydraException:
+            continue  # parse_options names the grammar error
+        if sweep:
+            key, _, raw = arg.partition("=")
+            allowed = contracts(type(cfg))[key.removeprefix(POLICY_PARAM)].allowed()
+            raise ConfigError(f"{command}: {key}={raw!r} is a list of values; allowed: one value "
+                              f"({allowed})")  # fmt: skip
+    schema = dataclasses.make_dataclass(
+        "BaselineParams", [("policy", type(cfg), dataclasses.field(default_factory=lambda: cfg))]
+    )
+    return parse_options(schema, args, command).policy
+
+
+def policy_params_help() -> str:
+    """The ``--help`` lines of the baselines' parameters: ``policy.<param>=<default>``, its doc
+    and what it allows (from the contracts, :mod:`crowdexp.params`)."""
+    from crowdexp.baselines.evaluate import policy_config, policy_names
+    from crowdexp.params import contracts
+    from crowdexp.registry import parameters
+
+    lines = ["baseline parameters (policy.<param>=value; with several policies, a parameter "
+             "that every one of them has):"]  # fmt: skip
+    for name in policy_names():
+        cfg = policy_config(name)
+        lines.append(f"  policy={name}:")
+        for key, value in parameters(cfg).items():
+            c = contracts(type(cfg))[key]
+            lines.append(f"    {POLICY_PARAM + key + '=' + str(value):<30} {c.doc} [{c.allowed()}]")
+    return "\n".join(lines)

@@ -4,6 +4,9 @@
   validated :class:`~crowdexp.config.RunConfig`. The registry's options are Hydra config-group
   options (``scenario=circle``, ``perception=rays``), stored in Hydra's ConfigStore by
   :func:`store`; YAML presets in ``conf/`` name their kind and what differs from its defaults.
+- Settings: :func:`settings` reads run overrides into typed settings
+  (:class:`~crowdexp.config.Setting`: key, value, text), which the layers below the command line
+  apply with :func:`crowdexp.config.with_values`: composition happens here, once.
 - Commands: :func:`parse_options` reads a command's options (a dataclass) with the same grammar
   (``key=value``, lists ``[a,b]``, ``+key=``, ``~key``) and the same one-line errors;
   :func:`options_help` prints them for ``--help``.
@@ -21,7 +24,14 @@ from typing import Any, TypeVar
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from crowdexp.config import CHOICE_GROUPS, GROUPS, RunConfig, run_config_from_dict
+from crowdexp.config import (
+    CHOICE_GROUPS,
+    GROUPS,
+    RunConfig,
+    Setting,
+    group_names,
+    run_config_from_dict,
+)
 from crowdexp.errors import ConfigError, first_lines
 from crowdexp.params import check_fields, check_override, contracts
 from crowdexp.paths import conf_dir
@@ -95,8 +105,8 @@ def group_options(group: str, config_dirs: tuple[str, ...] = ()) -> list[str]:
     (and of each extra config directory)."""
     from pathlib import Path
 
-    names = set(options(group)) if group in CHOICE_GROUPS else set()
-    for root in (conf_dir(), *map(Path, config_dirs)):
+    names = set(group_names(group))
+    for root in map(Path, config_dirs):
         names |= {p.stem for p in (root / group).glob("*.yaml")}
     return sorted(names)
 
@@ -229,7 +239,16 @@ def compose(
     return cfg
 
 
-def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: str) -> DictConfig:
+def check_hydra_choices(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> None:
+    """Hydra's own config-group choices (``hydra/launcher=joblib``, ``hydra/sweeper=...``) name
+    options that exist, among the installed plugins': composed once with Hydra's config, so that
+    a wrong one is one line naming the available options before anything runs."""
+    if overrides:
+        _compose(overrides, config_dirs, "config", hydra_config=True)
+
+
+def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: str,
+             hydra_config: bool = False) -> DictConfig:  # fmt: skip
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
@@ -242,8 +261,9 @@ def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: st
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
             return hydra_compose(
-                config_name=config_name, overrides=(search if config_dirs else []) + overrides
-            )
+                config_name=config_name, overrides=(search if config_dirs else []) + overrides,
+                return_hydra_config=hydra_config,
+            )  # fmt: skip
     except (HydraException, OmegaConfBaseException) as e:
         raise ConfigError(first_lines(e)) from None
 
@@ -278,6 +298,55 @@ def compose_run(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> RunC
     return to_run_config(compose(overrides, config_dirs))
 
 
+# ------------------------------------------------------------------------ typed settings
+def settings(overrides: list[str]) -> list[Setting]:
+    """Run overrides as typed settings, in order (:func:`setting` each)."""
+    return [setting(o) for o in overrides]
+
+
+def setting(override: str) -> Setting:
+    """One run override (``key=value`` text) as a typed :class:`~crowdexp.config.Setting`, for
+    :func:`crowdexp.config.with_values`, which checks the key and the value: Hydra's grammar
+    reads the value (``1e-3``, ``[64,64]``, ``null``, ``'quoted text'``), ``+key=`` is
+    ``key=`` and ``.inf`` is infinity, as :func:`compose` reads them. One value: a comma list
+    (a sweep) or ``~key`` is a one-line ConfigError."""
+    from hydra.core.override_parser.types import OverrideType
+
+    (parsed,) = _parse(normalise([override]))
+    key = parsed.key_or_group
+    if parsed.type == OverrideType.DEL or parsed.package:
+        raise ConfigError(f"{override!r}: allowed here: a value, {key}=<value>")
+    if parsed.is_sweep_override():
+        raise ConfigError(
+            f"{override!r} is a comma list of values; allowed here: one value, {key}=<value>"
+        )
+    return Setting(key, parsed.value(), override.split("=", 1)[1])
+
+
+def axis_settings(override: str) -> tuple[str, list[Setting]]:
+    """The key of an override and each of its values as a setting: a sweep ``key=a,b`` (also
+    ``range(...)``) and a list ``key=[a,b]`` give one setting per item, any other one. The
+    values of a study's grid axis (:mod:`crowdexp.experiments.study`)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    if "=" not in override:
+        raise ConfigError(f"override {override!r} is not of the form key=value")
+    try:
+        o = OverridesParser.create().parse_override(override)
+    except HydraException as e:
+        line = str(e).strip().splitlines()[0]
+        raise ConfigError(f"override {override!r}: {line}; allowed: key=value, key=a,b") from None
+    if o.is_sweep_override():
+        texts = [str(v) for v in o.sweep_string_iterator()]
+    elif isinstance(o.value(), list):
+        texts = [str(v) for v in o.value()]
+    else:
+        texts = [override.split("=", 1)[1].strip()]
+    key = o.key_or_group
+    return key, [setting(f"{key}={text}") for text in texts]
+
+
 # ------------------------------------------------------------------------ command options
 def parse_options(schema: type[T], args: list[str], command: str,
                   positional: tuple[str, ...] = ()) -> T:  # fmt: skip
@@ -287,7 +356,6 @@ def parse_options(schema: type[T], args: list[str], command: str,
     is ``evaluate run_dir=RUN_DIR``). Returns a ``schema`` instance; its ``validate()`` runs if
     it has one. Errors are one-line :class:`ConfigError` naming the key and what is allowed.
     """
-    from hydra._internal.config_loader_impl import ConfigLoaderImpl
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
@@ -305,13 +373,11 @@ def parse_options(schema: type[T], args: list[str], command: str,
         )
     overrides = named + args
     parsed = _parse(overrides)
-    from crowdexp.command_options import check_paths
-
     check_paths(overrides, {f.name for f in dataclasses.fields(schema)})  # before validate()
     cfg = OmegaConf.structured(schema)
     check_keys(parsed, cfg)
-    try:  # Hydra's own application of value overrides (+, ~, ++): options have no groups
-        ConfigLoaderImpl._apply_overrides_to_config(parsed, cfg)
+    try:
+        apply_values(parsed, cfg)
         opts = OmegaConf.to_object(cfg)
     except (HydraException, OmegaConfBaseException) as e:
         raise ConfigError(f"{command}: {first_lines(e)}") from None
@@ -319,6 +385,60 @@ def parse_options(schema: type[T], args: list[str], command: str,
     if hasattr(opts, "validate"):
         opts.validate()
     return opts
+
+
+# options that name files or directories: each value is checked as a path
+# (crowdexp.paths.check_path: not too long, not under /proc, /sys or /dev, no symlink loop)
+# before the command's validate() touches the file system; URLs and empty values (defaults) pass
+PATH_OPTIONS = ("out", "out_dir", "tables", "results", "dir", "storage", "roots", "run_dir",
+                "run_dirs", "out_root", "hparams")  # fmt: skip
+
+
+def check_paths(args: list[str], names: set[str]) -> None:
+    """Every value of a :data:`PATH_OPTIONS` option among ``args`` (``key=value`` text) is a
+    path the file system can hold (called by :func:`parse_options`)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    from crowdexp.paths import check_path
+
+    for arg in args:
+        key = arg.split("=", 1)[0].lstrip("+~")
+        if key not in PATH_OPTIONS or key not in names or "=" not in arg:
+            continue
+        try:
+            value = OverridesParser.create().parse_override(arg).value()
+        except HydraException:
+            continue  # parse_options names the grammar error
+        items = value if isinstance(value, list) else [value]
+        for item in items:
+            text = "" if item is None else str(item)
+            if "://" in text or (not text and not isinstance(value, list)):
+                continue
+            check_path(key, text)
+
+
+def apply_values(overrides, cfg: DictConfig) -> None:
+    """Hydra's meaning of value overrides on a config without groups (a command's options):
+    ``key=v`` sets, ``+key=v`` and ``++key=v`` add or set, ``~key`` (``~key=v``: if it holds v)
+    deletes, so the option falls back to its default. OmegaConf's public API only, in place."""
+    from omegaconf import open_dict
+
+    for o in overrides:
+        key, value = o.key_or_group, o.value()
+        if o.package is not None:
+            raise ConfigError(f"{o.input_line}: options have no config groups; allowed: key=value")
+        if not o.is_delete():
+            OmegaConf.update(cfg, key, value, merge=True, force_add=o.is_add() or o.is_force_add())
+            continue
+        held = OmegaConf.select(cfg, key, throw_on_missing=False)
+        if held is None:
+            raise ConfigError(f"~{key}: there is no {key} to delete")
+        if value is not None and value != held:
+            raise ConfigError(f"~{o.input_line[1:]}: {key} is {held}, not {value}")
+        parent, _, leaf = key.rpartition(".")
+        with open_dict(cfg):
+            del (OmegaConf.select(cfg, parent) if parent else cfg)[leaf]
 
 
 def quote(text: str) -> str:

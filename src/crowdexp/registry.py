@@ -35,6 +35,7 @@ GROUP_MODULES = {
     "perception": "crowdexp.sim.observations",
     "frame": "crowdexp.sim.observations",
     "reward": "crowdexp.sim.reward",
+    "policy": "crowdexp.baselines.evaluate",  # the classical baselines (not a run's group)
 }
 META_FIELDS = ("kind", "name")  # fields that name a config, not parameters of its class
 

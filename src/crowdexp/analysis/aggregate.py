@@ -148,15 +148,26 @@ def collect(roots: str | Path | Iterable[str | Path] = ("outputs",)) -> pd.DataF
 
 
 # ------------------------------------------------------------------------------ final values
-def _summary(run_dir: str) -> dict | None:
-    """A run's checked ``summary.json`` (its final evaluation), None when it has none."""
+def _summary(run_dir: str, logged: int, planned: int | None) -> dict | None:
+    """A run's checked ``summary.json`` (its final evaluation), None when it has none or when
+    the run files disagree: a summary is the run's only when it evaluated as many iterations as
+    ``metrics.csv`` logs (``logged``) and its config plans (``planned``, ``ppo.iterations``). An
+    extension of a finished run (``resume=true`` with a larger ``ppo.iterations``) that was
+    interrupted leaves the shorter run's summary behind: that run is not finished."""
     path = Path(run_dir) / "summary.json"
-    return read_summary(path) if path.is_file() else None  # checked: one line naming damage
+    if not path.is_file():
+        return None
+    summary = read_summary(path)  # checked: one line naming damage
+    done = summary.get("iterations")
+    if done != logged or (planned is not None and done != planned):
+        return None
+    return summary
 
 
 def final_table(df: pd.DataFrame) -> pd.DataFrame:
-    """One row per run: its configuration, ``iterations`` logged, ``train_time_s`` and
-    ``train_cpu_s`` (NaN without a summary) and its final values
+    """One row per run: its configuration, ``iterations`` logged, ``finished`` (a summary that
+    agrees with the other run files, :func:`_summary`), ``train_time_s`` and
+    ``train_cpu_s`` (NaN without such a summary) and its final values
     (:func:`crowdexp.analysis.final_values.final_values`): ``mean_action.<metric>`` and
     ``sampled.<metric>``, the final evaluation on unseen seeds (NaN for a run without one),
     and ``tail.<metric>``, the mean over the last 5 % of its training iterations."""
@@ -166,9 +177,12 @@ def final_table(df: pd.DataFrame) -> pd.DataFrame:
     config = [c for c in df.columns if c in ID_COLUMNS or c.split(".")[0] in sections]
     rows = []
     for run_dir, run in df.groupby("run_dir", sort=True):
-        summary = _summary(str(run_dir))
         row = run.iloc[0][config].to_dict()
+        planned = row.get("ppo.iterations")
+        planned = None if planned is None or pd.isna(planned) else int(planned)
+        summary = _summary(str(run_dir), len(run), planned)
         row["iterations"] = len(run)
+        row["finished"] = summary is not None
         for key in ("train_time_s", "train_cpu_s"):
             value = (summary or {}).get(key)
             row[key] = math.nan if value is None else float(value)
@@ -179,7 +193,7 @@ def final_table(df: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def write_tables(df: pd.DataFrame, out: str | Path = "results/tables") -> list[Path]:
+def write_tables(df: pd.DataFrame, out: str | Path = "outputs/tables") -> list[Path]:
     """Write ``runs.parquet`` (``runs.csv`` when Parquet is not available) and ``final.csv``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,12 @@ For each run and each of the curve's ``reward`` and ``energy`` (training, sample
 
 A run is ``converged`` when neither its reward nor its energy is moving; a curve shorter than
 :data:`MIN_ITERATIONS` iterations cannot be tested (``converged`` is missing, not False).
+
+The same test against the run's own iteration-to-iteration noise alone (the residual standard
+deviation about the tail's line, whatever its cell's seeds do): ``<metric>.moving_own`` and
+``converged_own``. It is the stricter test where a cell's seeds disagree (a wide seed spread is
+a lenient tolerance), and the one that asks of each run on its own whether more iterations would
+change it by more than its own noise.
 """
 
 from __future__ import annotations
@@ -32,9 +38,9 @@ TENTH = 0.1  # the last two tenths are compared
 MIN_TAIL = 5
 MIN_ITERATIONS = 10
 ALPHA = 0.05
-TEST_COLUMNS = ["iterations_in_curve", *(f"{m}.{k}" for m in CURVE_METRICS for k in (
-    "moving", "slope", "slope_p", "drift", "step", "tolerance", "tolerance_from", "tail_mean",
-    "noise"))]  # fmt: skip
+TEST_COLUMNS = ["iterations_in_curve", "converged_own", *(f"{m}.{k}" for m in CURVE_METRICS
+                for k in ("moving", "moving_own", "slope", "slope_p", "drift", "step", "tolerance",
+                          "tolerance_from", "tail_mean", "noise"))]  # fmt: skip
 
 
 def tail_trend(iteration: np.ndarray, values: np.ndarray) -> dict:
@@ -76,7 +82,7 @@ def run_convergence(curves: pd.DataFrame, runs: pd.DataFrame, cell: list[str]) -
     table = runs[["run", *cell]].merge(pd.DataFrame(rows), on="run", how="left")
     testable = table["iterations_in_curve"] >= MIN_ITERATIONS
     key = table[cell].astype(str).agg("|".join, axis=1)
-    moving = []
+    moving, moving_own = [], []
     for m in CURVE_METRICS:
         if f"{m}.tail_mean" not in table:
             table[f"{m}.tail_mean"] = np.nan
@@ -88,11 +94,16 @@ def run_convergence(curves: pd.DataFrame, runs: pd.DataFrame, cell: list[str]) -
         table[f"{m}.tolerance"] = spread.where(~own, table[f"{m}.noise"])
         table[f"{m}.tolerance_from"] = np.where(own, "own noise (n = 1)", "seeds")
         big = np.maximum(table[f"{m}.drift"].abs(), table[f"{m}.step"].abs())
-        flag = (table[f"{m}.slope_p"] < ALPHA) & (big > table[f"{m}.tolerance"])
+        trend = table[f"{m}.slope_p"] < ALPHA
+        flag = trend & (big > table[f"{m}.tolerance"])
         table[f"{m}.moving"] = flag.where(testable).astype("boolean")
         moving.append(table[f"{m}.moving"])
+        own_flag = trend & (big > table[f"{m}.noise"])
+        table[f"{m}.moving_own"] = own_flag.where(testable).astype("boolean")
+        moving_own.append(table[f"{m}.moving_own"])
     still = moving[0] | moving[1]
     table["converged"] = (~still).where(testable).astype("boolean")
+    table["converged_own"] = (~(moving_own[0] | moving_own[1])).where(testable).astype("boolean")
     return table
 
 

@@ -48,6 +48,7 @@ from crowdexp.analysis.final_values import (
 )
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.registry import options
+from crowdexp.viz.files import save_figure
 
 # the registered options of each design choice, in registration order
 ORDER = {key: list(options(key)) for key in ("perception", "frame", "dynamics")}
@@ -80,10 +81,9 @@ def _figure(size: tuple[float, float]) -> Figure:
 
 
 def _save(fig: Figure, out: Path, name: str, pdf: bool = True) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"{name}.png"] + ([out / f"{name}.pdf"] if pdf else [])
     for p in paths:
-        fig.savefig(p, dpi=DPI)
+        save_figure(fig, p, dpi=DPI)
     return paths
 
 
@@ -381,7 +381,7 @@ def scenario_figure(out: Path) -> Result:
 # ------------------------------------------------------------------------------------- driver
 def make_figures(
     roots: str | Path | Iterable[str | Path] = ("outputs",),
-    out: str | Path = "results/figures",
+    out: str | Path = "outputs/figures",
     df: pd.DataFrame | None = None,
     value: str = PRIMARY,
 ) -> dict[str, Result]:

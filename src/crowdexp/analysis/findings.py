@@ -155,10 +155,12 @@ def markdown(head: list[str], rows: list[list]) -> str:
 
 
 def cells_table(cells: pd.DataFrame, labels: list[str]) -> str:
-    """One row per cell: its choices, mean ± s.e. of every metric, n and converged."""
-    head = [*labels, *(LABELS[m] for m in sc.SHOWN), "n", "converged"]
+    """One row per cell: its choices, mean ± s.e. of every metric, n and converged (against the
+    seed spread, and against each run's own noise)."""
+    head = [*labels, *(LABELS[m] for m in sc.SHOWN), "n", "converged", "converged (own noise)"]
     rows = [[*(sc._text(c[k]) for k in labels), *(mean_se(c[m], c[f"{m}.se"]) for m in sc.SHOWN),
-             c["n"], c["converged"]] for _, c in cells.iterrows()]  # fmt: skip
+             c["n"], c["converged"], c.get("converged_own", "?")]
+            for _, c in cells.iterrows()]  # fmt: skip
     return markdown(head, rows)
 
 
@@ -310,7 +312,27 @@ def convergence_section(a: Analysis) -> tuple[list[str], list[str]]:
                 f"Convergence).")  # fmt: skip
     if (~tested).any():
         sentence += f" {int((~tested).sum())} run(s) have curves too short to test."
+    own_sentence = _own_noise_sentence(a, tested)
+    if own_sentence:
+        lines += [own_sentence, ""]
+        sentence += " " + own_sentence
     return lines, [sentence]
+
+
+def _own_noise_sentence(a: Analysis, tested: pd.Series) -> str:
+    """The test against each run's own iteration-to-iteration noise, in one sentence."""
+    runs = a.runs
+    if "converged_own" not in runs:
+        return ""
+    still = tested & ~runs["converged_own"].fillna(True).astype(bool)
+    n_reward = int(runs["reward.moving_own"].fillna(False).sum())
+    n_energy = int(runs["energy.moving_own"].fillna(False).sum())
+    cells_ok = int((a.cells.get("converged_own") == "yes").sum())
+    return (f"Against each run's own noise alone (its residual standard deviation about the "
+            f"tail's line as the tolerance): {int(still.sum())} of the {int(tested.sum())} are "
+            f"still moving (reward in {n_reward}, energy in {n_energy}), and {cells_ok} of "
+            f"{len(a.cells)} cells have every run converged (`converged (own noise)` in the "
+            f"tables).")  # fmt: skip
 
 
 def choices_table(part: pd.DataFrame) -> str:

@@ -55,7 +55,6 @@ from crowdexp.sim.reward import RewardConfig
 
 _EPS = 1e-9
 GRID_MAX = 1e5  # points of any one grid (speeds, c_e, c_v, gamma) or steps T_max
-REWARD_KEYS = ("c_g", "c_p", "c_v", "c_e", "c_c", "c_t", "v_0", "e_s", "e_w")  # of RewardConfig
 
 
 @dataclass
@@ -361,6 +360,8 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
     import matplotlib.pyplot as plt
     import seaborn as sns
 
+    from crowdexp.viz.files import save_figure
+
     data = figure_data(p) if data is None else data
     out = Path(p.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -368,7 +369,7 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
 
     def save(fig, name):
         fig.tight_layout()
-        fig.savefig(out / name, dpi=120)
+        save_figure(fig, out / name, dpi=120)
         plt.close(fig)
         paths.append(out / name)
 

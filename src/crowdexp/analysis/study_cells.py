@@ -51,7 +51,8 @@ def distinct_runs(final: pd.DataFrame, curves: pd.DataFrame) -> pd.DataFrame:
 
 def cell_summary(runs: pd.DataFrame, mode: str = PRIMARY, by: list[str] = CELL) -> pd.DataFrame:
     """One row per value of `by`: ``<metric>`` (mean), ``<metric>.se``, ``n`` and
-    ``converged`` (``yes``, ``no (k/n)``, ``?``)."""
+    ``converged`` (``yes``, ``no (k/n)``, ``?``), ``converged_own`` (the same against each run's
+    own noise)."""
     rows = []
     for keys, group in runs.groupby(by, sort=False, dropna=False):
         keys = keys if isinstance(keys, tuple) else (keys,)
@@ -62,6 +63,8 @@ def cell_summary(runs: pd.DataFrame, mode: str = PRIMARY, by: list[str] = CELL) 
             row[f"{m}.se"] = float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
         row["n"] = len(group)
         row["converged"] = cell_mark(group["converged"])
+        if "converged_own" in group:
+            row["converged_own"] = cell_mark(group["converged_own"])
         row["runs"] = list(group["run"])
         rows.append(row)
     return pd.DataFrame(rows)

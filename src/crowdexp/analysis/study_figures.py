@@ -39,6 +39,7 @@ from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
 from crowdexp.analysis.study_cells import sort_cells
 from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
+from crowdexp.viz.files import save_figure
 
 PRIMARY = sc.PRIMARY
 METRIC_LABELS = {
@@ -59,10 +60,7 @@ DPI = 100  # PNG only; the study's figures are many panels, kept light and quick
 
 
 def _save(fig, out: Path, name: str) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{name}.png"
-    fig.savefig(path, dpi=DPI)
-    return [path]
+    return [save_figure(fig, out / f"{name}.png", dpi=DPI)]
 
 
 # ------------------------------------------------------------------------------------- bars
@@ -237,7 +235,8 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
     runs["hue"] = runs[hue_cols].map(sc._text).agg("/".join, axis=1)
     cells = g.cells.copy()
     cells["hue"] = cells[hue_cols].map(sc._text).agg("/".join, axis=1)
-    mark = {(c[facet] if facet else None, c["hue"]): "" if c["converged"] == "yes" else " †"
+    mark = {(c[facet] if facet else None, c["hue"]): ("" if c["converged"] == "yes" else " †")
+            + ("" if c.get("converged_own", "yes") == "yes" else " *")
             for _, c in cells.iterrows()}  # fmt: skip
     df = curves.merge(runs, on="run")
     if df.empty:
@@ -276,7 +275,8 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
             ax.set_xlabel("iteration")
         from matplotlib.lines import Line2D
 
-        title = "/".join(hue_cols) + " († not converged)"
+        title = "/".join(hue_cols) + " (not converged: † against the seeds' spread, * against "
+        title += "each run's own noise)"
         for k, value in enumerate(facets):  # each facet its own marks
             shown = [h for h in hues if (value, h) in mark]
             handles = [Line2D([], [], color=style[h][0], linestyle=style[h][1]) for h in shown]

@@ -9,12 +9,14 @@
 
 (Lists may also be written ``policy=orca,social_force`` or, for one item, ``policy=orca``.)
 
-A policy is ``orca``, ``social_force``, ``cfsm`` (the collision-free speed model; all three
-drive ``cart_vel``, walking at 1.33 m/s when free; the
-Juelich check asks them for 1 m/s; ``speed_sd=0.26`` gives the fundamental diagram's and the
-bottleneck's agents desired speeds drawn from N(1.33, sd), clipped to [0.5, 1.9]) or a trained
-run directory (its dynamics, observation model
-and mean action; it walks at whatever speed it learned). Each check writes a CSV (and a figure)
+A policy is a baseline, ``orca``, ``social_force``, ``cfsm`` (the collision-free speed model;
+all three drive ``cart_vel``, walking at their ``desired_speed`` when free, the comfort speed
+1.33 m/s by default; RiMEA 1 asks them for 1.33 m/s and the Juelich check for 1 m/s whatever
+their desired speed; ``speed_sd=0.26`` gives the fundamental diagram's and the bottleneck's
+agents desired speeds drawn from N(desired_speed, sd), clipped to [0.5, 1.9]) given by its name
+(its defaults) or by its config (:mod:`crowdexp.baselines.evaluate`: ``crowdexp validate ...
+policy.time_gap=0.8``), or a trained run directory (its dynamics, observation model and mean
+action; it walks at whatever speed it learned). Each check writes a CSV (and a figure)
 under ``out`` (default ``outputs/validation``) and prints one line per policy. Measures come from
 :mod:`crowdexp.analysis.pedestrian` (PedPy).
 """
@@ -48,7 +50,6 @@ from crowdexp.sim.validation_scenarios import (
 from crowdexp.sim.world import DT
 
 CHECKS = ("fd", "rimea1", "juelich", "bottleneck", "all")
-BASELINES = ("orca", "social_force", "cfsm")
 # fundamental diagram: the closed ring (inner radius, width [m]), a 60 degree sector of it as
 # measurement area, warm-up and measurement [s]
 FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES, FD_SECTOR_DEG = 2.5, 3.0, 48, 60.0
@@ -66,18 +67,32 @@ FD_RULE = (
     f"(mean speeds of the two halves of the measurement within max({FD_STATIONARY_ABS:g} m/s, "
     f"{FD_STATIONARY_REL:.0%})); warm-up >= {FD_WARMUP:g} s, measurement >= {FD_MEASURE:g} s"
 )
+# RiMEA test 1 prescribes the walker's speed (1.33 m/s, whatever the comfort speed)
 RIMEA1 = {"length": 40.0, "width": 2.0, "speed": 1.33, "range": (26.0, 34.0)}
 JUELICH = {"length": 10.0, "width": 2.0, "speed": 1.0, "expect": 10.0, "tol": 0.5}
 BOTTLENECK_STEPS = 900  # 75 s: time for the room to empty
 
 
 # ----------------------------------------------------------------------------------- policies
-def policy_label(spec: str) -> str:
-    return spec if spec in BASELINES else f"ppo:{Path(spec).name}"
+# a policy spec: a baseline's config, a baseline's name (its defaults), or a run directory
+def baseline_config(spec):
+    """The baseline config ``spec`` stands for, or None for a trained run's directory."""
+    from crowdexp.baselines.evaluate import policy_config, policy_names
+
+    if not isinstance(spec, str):
+        return spec
+    return policy_config(spec) if spec in policy_names() else None
 
 
-def check_policy(spec: str) -> str:
-    if spec in BASELINES:
+def policy_label(spec) -> str:
+    cfg = baseline_config(spec)
+    return cfg.kind if cfg is not None else f"ppo:{Path(spec).name}"
+
+
+def check_policy(spec):
+    from crowdexp.baselines.evaluate import policy_names
+
+    if baseline_config(spec) is not None:
         return spec
     from crowdexp.runs.rundir import load_run_config
 
@@ -86,26 +101,28 @@ def check_policy(spec: str) -> str:
     except ConfigError:
         raise ConfigError(
             f"policy={spec!r} is neither a baseline nor a run directory; allowed values: "
-            f"{', '.join(BASELINES)}, or a run directory (config.yaml, checkpoint.pt)"
+            f"{', '.join(policy_names())}, or a run directory (config.yaml, checkpoint.pt)"
         ) from None
     return spec
 
 
-def make_driver(spec: str, scenario, max_steps: int, seed: int, speed: float = 1.33,
+def make_driver(spec, scenario, max_steps: int, seed: int, speed: float | None = None,
                 speed_sd: float = 0.0):  # fmt: skip
     """``(env, policy)``: a B = 1 environment of ``scenario`` and a baseline or a trained run's
-    mean action driving it. Baselines walk at ``speed`` when free, or per agent at
-    N(speed, speed_sd) clipped to [0.5, 1.9] m/s."""
+    mean action driving it. Baselines walk at ``speed`` when free (default: their desired
+    speed), or per agent at N(speed, speed_sd) clipped to [0.5, 1.9] m/s."""
     from crowdexp.baselines.evaluate import baseline_policy
     from crowdexp.sim.env import CrowdEnv
 
-    if spec in BASELINES:
+    cfg = baseline_config(spec)
+    if cfg is not None:
         env = CrowdEnv(scenario, "cart_vel", 1, max_steps=max_steps, seed=seed)
+        speed = cfg.desired_speed if speed is None else speed
         if speed_sd > 0:  # [1, N, 1] desired speeds, seeded
             g = torch.Generator().manual_seed(seed + 7919)
             draw = speed + speed_sd * torch.randn(1, scenario.n_agents, 1, generator=g)
             speed = draw.clamp(0.5, 1.9)
-        return env, baseline_policy(spec, env, speed)
+        return env, baseline_policy(cfg, env, speed)
     from crowdexp.runs.rundir import load_run_config
     from crowdexp.runs.train import load_model, model_policy
 
@@ -117,7 +134,7 @@ def make_driver(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
     return env, model_policy(load_model(Path(spec), cfg, env), "mean")
 
 
-def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1.33,
+def run_episode(spec, scenario, max_steps: int, seed: int, speed: float | None = None,
                 speed_sd: float = 0.0) -> dict:  # fmt: skip
     """One episode of ``scenario`` (B = 1) driven by ``spec`` (:func:`make_driver`); returns the
     recorded episode (:func:`crowdexp.sim.record.record_episode`)."""
@@ -126,7 +143,7 @@ def run_episode(spec: str, scenario, max_steps: int, seed: int, speed: float = 1
 
 
 @torch.no_grad()
-def ring_episode(spec: str, ring: Ring, steps: int, seed: int, speed_sd: float = 0.0) -> dict:
+def ring_episode(spec, ring: Ring, steps: int, seed: int, speed_sd: float = 0.0) -> dict:
     """``steps`` decisions of the closed ring driven by ``spec``, the goals moved ahead of every
     agent after each (:meth:`Ring.move_goals`; the goal part of the observation is recomputed).
     Returns pos ``[T+1, N, 2]`` and done ``[T+1, N]`` (all False). RuntimeError if an agent
@@ -172,7 +189,7 @@ def ring_geometry(ring: Ring) -> tuple[list, list, list]:
     return pieces, outer, inner
 
 
-def fd_run(spec: str, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
+def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
            measure: float = FD_MEASURE) -> dict:  # fmt: skip
     """One ring run: ``warmup`` s to forget the start, then ``measure`` s of measurement
     (:func:`ring_measures`) and the stationarity test of the mean speed of everyone
@@ -193,7 +210,7 @@ def fd_run(spec: str, rho: float, seed: int, speed_sd: float = 0.0, warmup: floa
     }  # fmt: skip
 
 
-def fundamental_diagram(policies: list[str], densities: list[float], seeds: list[int],
+def fundamental_diagram(policies: list, densities: list[float], seeds: list[int],
                         progress=None, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
                         measure: float = FD_MEASURE, n_jobs: int = 1,
                         partial: Path | None = None) -> pd.DataFrame:  # fmt: skip
@@ -295,7 +312,7 @@ def plot_fd(table: pd.DataFrame, path: Path) -> Path:
 
 
 # ------------------------------------------------------------------ single-walker travel times
-def travel_time(spec: str, length: float, width: float, speed: float, angle: float,
+def travel_time(spec, length: float, width: float, speed: float, angle: float,
                 seed: int = 0) -> float:  # fmt: skip
     """Seconds one walker takes for ``length`` m of a corridor rotated by ``angle`` degrees."""
     sc, start, axis = walker_corridor(length, width, angle)
@@ -304,7 +321,7 @@ def travel_time(spec: str, length: float, width: float, speed: float, angle: flo
     return crossing_time(traj, start.numpy(), axis.numpy(), length)
 
 
-def rimea1(policies: list[str], seed: int = 0, progress=None) -> pd.DataFrame:
+def rimea1(policies: list, seed: int = 0, progress=None) -> pd.DataFrame:
     """RiMEA test 1: one pedestrian, 40 m of a 2 m corridor at 1.33 m/s: 26-34 s."""
     lo, hi = RIMEA1["range"]
     rows = []
@@ -318,7 +335,7 @@ def rimea1(policies: list[str], seed: int = 0, progress=None) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def juelich(policies: list[str], seed: int = 0, progress=None) -> pd.DataFrame:
+def juelich(policies: list, seed: int = 0, progress=None) -> pd.DataFrame:
     """10 m of a 2 m corridor at 1 m/s takes 10 s (+-0.5 s), along x and rotated by 45 deg."""
     rows = []
     for spec in policies:
@@ -335,7 +352,7 @@ def juelich(policies: list[str], seed: int = 0, progress=None) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------------- bottleneck
-def bottleneck(policies: list[str], widths: list[float], n_agents: int = 100, seed: int = 0,
+def bottleneck(policies: list, widths: list[float], n_agents: int = 100, seed: int = 0,
                progress=None, speed_sd: float = 0.0) -> pd.DataFrame:  # fmt: skip
     """Flow through a bottleneck against its width (PedPy N(t) at the bottleneck's exit)."""
     rows = []
@@ -402,12 +419,35 @@ def _figure():
 
 
 def _save(fig, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    return path
+    from crowdexp.viz.files import save_figure
+
+    return save_figure(fig, path, dpi=110)
 
 
 def _write(table: pd.DataFrame, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(path, index=False, float_format="%.4g")
     return path
+
+
+# the figures drawn from a check's table: table -> (figure, drawing function)
+FIGURES = {"fd.csv": ("fd.png", plot_fd), "bottleneck.csv": ("bottleneck.png", plot_bottleneck)}
+
+
+def figure_from_table(table: Path, out: Path | None = None) -> Path:
+    """The figure of one check's CSV table (:data:`FIGURES`), drawn from the table as written
+    (rounded as :func:`_write` rounds it), into ``out`` (default: beside the table). ``crowdexp
+    validate`` draws its figures this way, so redrawing them from committed tables gives the
+    same bytes."""
+    name, draw = FIGURES[table.name]
+    return draw(pd.read_csv(table), (table.parent if out is None else out) / name)
+
+
+def figures_from_tables(results: Path, out: Path | None = None) -> list[Path]:
+    """``fd.png`` and ``bottleneck.png`` from the ``fd.csv`` and ``bottleneck.csv`` in
+    ``results`` (those that are there; ConfigError if neither is), no simulation run."""
+    tables = [results / name for name in FIGURES if (results / name).is_file()]
+    if not tables:
+        raise ConfigError(f"results={results}: no {' or '.join(FIGURES)} there; allowed: a "
+                          "folder that crowdexp validate out=... wrote")  # fmt: skip
+    return [figure_from_table(t, out) for t in tables]

@@ -32,8 +32,8 @@ validate fd``: with ``l = 0.4 m`` agents keep 0.1 m more of every gap free (V is
 at every headway) and walk at 1.10 / 0.81 / 0.34 / 0.17 / 0.10 m/s at 0.5 / 1 / 2 / 3 / 4 /m^2,
 about half of Weidmann's speed from 2 /m^2 on (JuPedSim 1.4.2's own model with its defaults
 gives the same in that ring: 0.36 m/s at 2 /m^2, 0.17 at 3). The desired speed is an argument;
-the policy uses 1.33 m/s like ORCA and social force (the paper and JuPedSim use 1.2 m/s;
-Weidmann's free speed is 1.34 m/s).
+it defaults to the comfort speed (``crowdexp.sim.world.COMFORT_SPEED``, 1.33 m/s) like ORCA's and
+social force's (the paper and JuPedSim use 1.2 m/s; Weidmann's free speed is 1.34 m/s).
 
 The simulator's bodies have radius 0.2 m (0.4 m wide), wider than the model's 0.3 m: two agents
 closer than 0.4 m touch, and the simulator resolves the contact, before the model would stop
@@ -58,6 +58,7 @@ from __future__ import annotations
 import torch
 
 from crowdexp.sim import spatial
+from crowdexp.sim.world import COMFORT_SPEED
 
 TIME_GAP = 1.0  # T [s]
 AGENT_LENGTH = 0.3  # l [m], Tordeux, Chraibi and Seyfried 2016
@@ -112,7 +113,7 @@ def cfsm_velocity(
     segments: torch.Tensor | None,
     pillars: torch.Tensor | None,
     radius: float,
-    desired_speed: float | torch.Tensor = 1.33,
+    desired_speed: float | torch.Tensor = COMFORT_SPEED,
     time_gap: float = TIME_GAP,
     a: float = NEIGHBOUR_STRENGTH,
     d_range: float = NEIGHBOUR_RANGE,

@@ -53,12 +53,22 @@ import math
 import torch
 
 from crowdexp.sim import spatial
+from crowdexp.sim.world import COMFORT_SPEED
 
 RVO_EPSILON = 1e-5  # RVO2's threshold for (almost) parallel lines
+SLOW_RADIUS = 0.5  # the preferred speed falls linearly to 0 within this distance of the goal [m]
+TIME_HORIZON = 2.0  # agent-agent time horizon tau [s]
+NEIGHBOUR_DIST = 5.0  # agents farther than this are ignored [m]
+MAX_NEIGHBOURS = 10  # nearest agents that give constraints
+MAX_SEGMENTS = 6  # nearest wall segments within reach that give constraints
+MAX_PILLARS = 6  # nearest pillars within reach that give constraints
 
 
 def preferred_velocity(
-    pos: torch.Tensor, goal: torch.Tensor, speed: float = 1.33, slow_radius: float = 0.5
+    pos: torch.Tensor,
+    goal: torch.Tensor,
+    speed: float | torch.Tensor = COMFORT_SPEED,
+    slow_radius: float = SLOW_RADIUS,
 ) -> torch.Tensor:
     """Velocity pointing at the goal with the given speed, slowed down linearly near the goal.
 
@@ -69,7 +79,8 @@ def preferred_velocity(
     Args:
         pos: ``[B, N, 2]`` positions.
         goal: ``[B, N, 2]`` goal points.
-        speed: cruising speed [m/s] (1.33 m/s is the energy-optimal walking speed).
+        speed: cruising speed [m/s], a number or per agent ``[B, N, 1]`` (default: the comfort
+            speed, about the energy-optimal walking speed).
         slow_radius: distance [m] below which the speed decreases linearly to 0.
     Returns:
         ``[B, N, 2]`` preferred velocities.
@@ -316,14 +327,14 @@ def orca_velocity(
     pillars: torch.Tensor | None,
     radius: float,
     max_speed: float,
-    time_horizon: float = 2.0,
+    time_horizon: float = TIME_HORIZON,
     time_horizon_obst: float = 1.0,
     dt: float = 1.0 / 12.0,
-    neighbour_dist: float = 5.0,
-    max_neighbours: int = 10,
+    neighbour_dist: float = NEIGHBOUR_DIST,
+    max_neighbours: int = MAX_NEIGHBOURS,
     *,
-    max_segments: int = 6,
-    max_pillars: int = 6,
+    max_segments: int = MAX_SEGMENTS,
+    max_pillars: int = MAX_PILLARS,
     pillar_radius: float | None = None,
 ) -> torch.Tensor:
     """ORCA velocities of every agent of a batch of environments.

@@ -34,8 +34,13 @@ from __future__ import annotations
 
 import torch
 
-from crowdexp.baselines.orca import preferred_velocity
+from crowdexp.baselines.orca import SLOW_RADIUS, preferred_velocity
 from crowdexp.sim import spatial
+from crowdexp.sim.world import COMFORT_SPEED
+
+RELAXATION_TIME = 0.3  # tau [s]
+AGENT_STRENGTH, AGENT_RANGE = 10.0, 0.2  # A [m/s^2], B [m]
+WALL_STRENGTH, WALL_RANGE = 10.0, 0.15  # A_wall [m/s^2], B_wall [m] (walls and pillars)
 
 # Large crowds (from spatial.PAIRS_GRID_MIN agents on) find the agent pairs with the simulator's
 # cell lists, within this distance [m]: the repulsion there is A exp((2 r - 3) / B) = 2e-5 m/s^2
@@ -70,17 +75,17 @@ def social_force_velocity(
     segments: torch.Tensor | None,
     pillars: torch.Tensor | None,
     radius: float,
-    desired_speed: float = 1.33,
-    relaxation_time: float = 0.3,
-    A: float = 10.0,
-    B: float = 0.2,
-    A_wall: float = 10.0,
-    B_wall: float = 0.15,
+    desired_speed: float | torch.Tensor = COMFORT_SPEED,
+    relaxation_time: float = RELAXATION_TIME,
+    A: float = AGENT_STRENGTH,
+    B: float = AGENT_RANGE,
+    A_wall: float = WALL_STRENGTH,
+    B_wall: float = WALL_RANGE,
     dt: float = 1.0 / 12.0,
     max_speed: float = 2.0,
     *,
     anisotropy: float = 1.0,
-    slow_radius: float = 0.5,
+    slow_radius: float = SLOW_RADIUS,
     pillar_radius: float | None = None,
 ) -> torch.Tensor:
     """Social-force velocities of every agent of a batch of environments.
@@ -93,7 +98,8 @@ def social_force_velocity(
         segments: ``[S, 4]`` wall segments (x1, y1, x2, y2) shared by all environments, or None.
         pillars: ``[B, P, 2]`` pillar centres per environment, or None.
         radius: agent radius [m].
-        desired_speed: v0, cruising speed towards the goal [m/s].
+        desired_speed: v0, cruising speed towards the goal [m/s], a number or per agent
+            ``[B, N, 1]``.
         relaxation_time: tau, time to relax to the preferred velocity [s].
         A: agent-agent repulsion at contact [m/s^2].
         B: agent-agent repulsion range [m].

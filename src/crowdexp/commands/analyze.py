@@ -1,4 +1,5 @@
-"""``crowdexp analyze reward-model | study | sweep``: the analyses, from their own inputs."""
+"""``crowdexp analyze reward-model | study | sweep | validation``: the analyses, from their own
+inputs."""
 
 from __future__ import annotations
 
@@ -15,7 +16,9 @@ from crowdexp.analysis.reward_model import (
     write_json,
 )
 from crowdexp.analysis.study_figures import study_figures
+from crowdexp.analysis.validation import figures_from_tables
 from crowdexp.errors import ConfigError
+from crowdexp.experiments.sweep import campaign_report
 from crowdexp.experiments.sweep.report import collect, summary_markdown, top5_bars
 from crowdexp.params import check_name, param
 
@@ -87,6 +90,12 @@ class SweepReportOptions:
     sweeps: list[str] = param(factory=list, doc="[label:sweep_dir,...]; empty: tables only")
     results: str = param("results/sweep_demo", "tables are written (sweeps=) and read here")
     out: str = param("", "figures and summary.md; empty: <results>/figures")
+    trials: int = param(
+        20,
+        "a campaign's trial cap per pair (results= holding trials.csv): the CPU hours left",
+        ge=1,
+        le=1_000_000,
+    )
 
     def labelled(self) -> list[tuple[str, Path]]:
         out = []
@@ -118,6 +127,10 @@ def report_main(args: list[str]) -> int:
     opts = parse_command(SweepReportOptions, args, "analyze sweep")
     results = Path(opts.results)
     out = Path(opts.out) if opts.out else results / "figures"
+    if not opts.sweeps and campaign_report.is_campaign(results):
+        for path in campaign_report.report(results, out, opts.trials):
+            print(f"wrote {path}")
+        return 0
     written = collect(opts.labelled(), results) if opts.sweeps else []
     if not (results / "summary.csv").is_file():
         raise ConfigError(f"results={results}: no summary.csv there; allowed: a directory that "
@@ -126,5 +139,29 @@ def report_main(args: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.md").write_text(summary_markdown(results))
     for path in [*written, out / "summary.md"]:
+        print(f"wrote {path}")
+    return 0
+
+
+@dataclass
+class ValidationFiguresOptions:
+    """Options of ``crowdexp analyze validation``."""
+
+    results: str = param("results/validation", "the tables of crowdexp validate (fd.csv, ...)")
+    out: str = param("", "the figures go here; empty: results")
+
+
+def validation_main(args: list[str]) -> int:
+    """``crowdexp analyze validation [results=results/validation] [out=<results>]``: fd.png and
+    bottleneck.png from the fd.csv and bottleneck.csv that ``crowdexp validate`` wrote, without
+    running a simulation (``validate`` draws them the same way: the same bytes)."""
+    from crowdexp.command_options import parse_command
+    from crowdexp.paths import check_writable_dir
+
+    opts = parse_command(ValidationFiguresOptions, args, "analyze validation")
+    results = Path(opts.results)
+    out = Path(opts.out) if opts.out else results
+    check_writable_dir("out", out)
+    for path in figures_from_tables(results, out):
         print(f"wrote {path}")
     return 0

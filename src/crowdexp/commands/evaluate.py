@@ -5,17 +5,19 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from crowdexp.baselines.evaluate import policy_names
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.params import param
-from crowdexp.runs.evaluate import BASELINES, evaluate_run
+from crowdexp.runs.evaluate import evaluate_run
 
 
 @dataclass
 class EvaluateOptions:
-    """Options of ``crowdexp evaluate``; every other ``key=value`` is a run override."""
+    """Options of ``crowdexp evaluate``; ``policy.<param>=`` sets a baseline's parameter, every
+    other ``key=value`` is a run override."""
 
     run_dir: str = param("", "trained run directory (config.yaml, checkpoint.pt); or policy=")
-    policy: str = param("", "a baseline instead of a trained run: orca | social_force | cfsm")
+    policy: str = param("", "a baseline instead of a trained run: " + " | ".join(policy_names()))
     episodes: int = param(
         4, "evaluation episodes per action mode (sampled, mean action)", ge=1, le=10_000
     )
@@ -23,23 +25,49 @@ class EvaluateOptions:
 
     def validate(self) -> None:
         if self.policy:
-            check_choice("policy", self.policy, BASELINES)
+            check_choice("policy", self.policy, policy_names())
         if bool(self.policy) == bool(self.run_dir):
             raise ConfigError(
                 "evaluate: allowed: one run directory with episodes=N trajectory=true|false "
-                "[scenario=... max_steps=...], or policy=orca|social_force|cfsm with run overrides"
+                f"[scenario=... max_steps=...], or policy={'|'.join(policy_names())} with "
+                "policy.<param>=value and run overrides"
             )
+
+    @staticmethod
+    def extra_help() -> str:
+        from crowdexp.command_options import policy_params_help
+
+        return policy_params_help()
 
 
 def evaluate_main(args: list[str]) -> dict:
     """``crowdexp evaluate RUN_DIR [episodes=4] [trajectory=false] [scenario=... max_steps=...]``
-    or ``crowdexp evaluate policy=orca|social_force|cfsm [episodes=4] [run overrides]``."""
-    from crowdexp.command_options import parse_command, split_run_overrides
+    or ``crowdexp evaluate policy=orca|social_force|cfsm [policy.<param>=value ...]
+    [episodes=4] [run overrides]``."""
+    from crowdexp.command_options import (
+        baseline_configs,
+        parse_command,
+        split_policy_params,
+        split_run_overrides,
+    )
 
+    params, args = split_policy_params(args)
     own, overrides = split_run_overrides(EvaluateOptions, args)
     opts = parse_command(EvaluateOptions, own, "evaluate", ("run_dir",))
     if opts.policy:
         from crowdexp.baselines.evaluate import evaluate_baseline
+        from crowdexp.compose import compose_run
 
-        return evaluate_baseline(opts.policy, overrides, opts.episodes)
-    return evaluate_run(Path(opts.run_dir), opts.episodes, opts.trajectory, overrides)
+        cfg = baseline_configs([opts.policy], params, "evaluate")[opts.policy]
+        run = compose_run([*overrides, "dynamics=cart_vel"])  # the crowd it walks in
+        return evaluate_baseline(cfg, run, opts.episodes)
+    if params:
+        raise ConfigError(
+            f"evaluate RUN_DIR: {params[0]!r} sets a baseline's parameter; allowed with "
+            f"policy={'|'.join(policy_names())} instead of a run directory"
+        )
+    from crowdexp.compose import settings
+    from crowdexp.config import values_of
+
+    changes = values_of(settings(overrides))  # the scenario and max_steps to evaluate in
+    return evaluate_run(Path(opts.run_dir), opts.episodes, opts.trajectory, changes)

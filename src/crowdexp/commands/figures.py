@@ -18,7 +18,7 @@ class FiguresOptions:
     """Options of ``crowdexp figures``."""
 
     roots: list[str] | None = param(None, "run directories are searched under these; null: outputs")
-    out: str = param("outputs/figures", "figures go here (make figures: results/figures)")
+    out: str = param("outputs/figures", "figures go here")
     tables: str = param("outputs/tables", "runs.parquet and final.csv go here")
     value: str = param(
         PRIMARY, "the final value plotted: mean_action | sampled (evaluation) | tail"
@@ -40,8 +40,9 @@ class FiguresOptions:
 def figures_main(args: list[str]) -> int:
     """``crowdexp figures [roots=[outputs,more]] [out=outputs/figures] [tables=outputs/tables]
     [value=mean_action]``: write the tables and every figure of ``value`` (mean_action, sampled,
-    tail); one line per figure (its files, or why it is skipped).
-    ``make figures`` passes ``out=results/figures tables=results/tables``."""
+    tail); one line per figure (its files, or why it is skipped). ``make run-figures`` runs it.
+    Its input, run directories under ``outputs/``, is not committed, so neither is its output:
+    ``make figures`` redraws the committed results from committed tables instead."""
     from crowdexp.command_options import parse_command
 
     opts = parse_command(FiguresOptions, args, "figures")

@@ -1,14 +1,25 @@
 """``crowdexp run experiment=<preset>``: the study presets of SPEC section 9 through joblib
-(presets, grids and runs: :mod:`crowdexp.experiments.study`)."""
+(presets, grids and runs: :mod:`crowdexp.experiments.study`).
+
+Here, at the command line, a preset's override text (its ``overrides`` and axes), the command
+line's run overrides and the best hyperparameters of a sweep are read into a typed
+:class:`~crowdexp.experiments.study.Study` with one base config (:func:`read_study`); the study
+derives every run from them with :func:`crowdexp.config.with_values`.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-from crowdexp.errors import check_choice
+from crowdexp.config import Setting
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.experiments.study import (
     BACKENDS,
     Backend,
+    Grid,
+    Study,
+    hparams_dir,
     load_preset,
     run_evaluate,
     run_train,
@@ -64,10 +75,88 @@ def run_main(args: list[str]) -> int:
     check_writable_dir("out_root", runs_root(preset, opts.out_root))
     where = Backend(opts.backend, opts.scheduler, opts.n_jobs)
     if preset.get("kind", "train") == "evaluate":
-        return run_evaluate(preset, rest, experiment=opts.experiment, where=where,
+        return run_evaluate(preset, read_filters(rest), experiment=opts.experiment, where=where,
                             out_root=opts.out_root, source=opts.source, episodes=opts.episodes,
                             dry_run=opts.dry_run)  # fmt: skip
-    return run_train(preset, rest, experiment=opts.experiment, where=where, grids=opts.grids,
-                     seeds=opts.seeds, seed=opts.seed, hparams=opts.hparams,
+    study = read_study(preset, opts.experiment, rest, grids=opts.grids, hparams=opts.hparams)
+    return run_train(preset, study, where=where, seeds=opts.seeds, seed=opts.seed,
                      out_root=opts.out_root, results=opts.results,
                      dry_run=opts.dry_run)  # fmt: skip
+
+
+# ------------------------------------------------------------------------- reading a preset
+def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
+               grids: list[str] | None = None, hparams: str = "") -> Study:  # fmt: skip
+    """A train preset (:func:`~crowdexp.experiments.study.load_preset` of ``experiment``) and
+    the command line's run overrides as a typed Study: the base config (``crowdexp train``'s
+    defaults, composed here), the chosen ``grids`` (None or empty: all), an override of an axis
+    key restricts or replaces that axis (``dynamics=polar_vel,cart_vel``), any other one is a
+    setting of every run; ``hparams``: a sweep directory, ``reference``, or empty (the
+    preset's)."""
+    from crowdexp.compose import axis_settings, compose_run, setting
+
+    chosen = read_grids(preset, grids)
+    axis_keys = {key for g in chosen for key in g.axes}
+    axes, run = {}, []
+    for o in run_overrides:
+        if o.split("=", 1)[0].lstrip("+") in axis_keys:
+            key, values = axis_settings(o)
+            axes[key] = tuple(values)
+        else:
+            run.append(setting(o))
+    sweep = hparams_dir(preset, hparams)
+    best = read_best(sweep) if sweep else None
+    return Study(experiment, compose_run([]), chosen, tuple(run), axes, best, sweep,
+                 int(preset.get("seeds", 1)))  # fmt: skip
+
+
+def read_grids(preset: dict, chosen: list[str] | None = None) -> tuple[Grid, ...]:
+    """The preset's grids (``chosen``: those, in that order; None or empty: all) as typed
+    grids: the preset's and each grid's ``overrides``, and each axis value, read as the command
+    line reads ``key=value``."""
+    from crowdexp.compose import setting, settings
+
+    grids = {str(k): dict(v or {}) for k, v in (preset.get("grids") or {}).items()}
+    for g in chosen or []:
+        if g not in grids:
+            raise ConfigError(f"grids={g!r} is not known; allowed values: {', '.join(grids)}")
+    common = settings([str(o) for o in preset.get("overrides") or []])
+    out = []
+    for name in chosen or list(grids):
+        grid = grids[name]
+        own = settings([str(o) for o in grid.get("overrides") or []])
+        axes = {str(k): tuple(setting(f"{k}={v}") for v in values)
+                for k, values in (grid.get("axes") or {}).items()}  # fmt: skip
+        seeds = int(grid["seeds"]) if "seeds" in grid else None
+        out.append(Grid(name, (*common, *own), axes, seeds))
+    return tuple(out)
+
+
+def read_best(sweep_dir: Path) -> dict[str, tuple[Setting, ...]]:
+    """The best hyperparameters of each pair of a sweep directory as settings
+    (:func:`best_settings` of each ``best/<dynamics>-<frame>.yaml``)."""
+    from crowdexp.experiments.sweep.export import read_best as records
+
+    return {pair: best_settings(record) for pair, record in records(sweep_dir).items()}
+
+
+def best_settings(record: dict) -> tuple[Setting, ...]:
+    """The settings of one ``best/<pair>.yaml`` record: its typed ``values`` where it has them,
+    else (a file of before typed values) its ``overrides`` read as the command line reads
+    them. The one reader of a best file's override text."""
+    from crowdexp.compose import settings
+
+    if record.get("values") is not None:
+        return tuple(Setting.of(str(k), v) for k, v in record["values"].items())
+    return tuple(settings([str(o) for o in record.get("overrides") or []]))
+
+
+def read_filters(run_overrides: list[str]) -> dict[str, set[str]]:
+    """The filters of an evaluate preset (``dynamics=polar_vel,cart_vel``): key -> values."""
+    from crowdexp.compose import axis_settings
+
+    filters = {}
+    for o in run_overrides:
+        key, values = axis_settings(o)
+        filters[key] = {s.text for s in values}
+    return filters

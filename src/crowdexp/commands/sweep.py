@@ -11,6 +11,10 @@ A command line holds three kinds of ``key=value`` arguments, all in Hydra's over
 - ``pruner.<param>=<value>`` options of the pruner (:mod:`crowdexp.experiments.sweep.pruning`);
 - everything else: run overrides passed through to every trial (``ppo.epochs=1``,
   ``scenario=circle6``), checked by composing one trial's config before anything is written.
+
+The text is read here only: the space gets typed edits and settings (:func:`read_space`), each
+pair's config is composed here once (:func:`pair_bases`), and the workers derive every trial's
+config from it with :func:`crowdexp.config.with_values`.
 """
 
 from __future__ import annotations
@@ -18,18 +22,33 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import re
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.errors import ConfigError
-from crowdexp.experiments.sweep import pruning
-from crowdexp.experiments.sweep.checks import check_run_overrides, check_trial, parse_pairs
+from crowdexp.config import RunConfig
+from crowdexp.errors import ConfigError, first_lines
+from crowdexp.experiments.sweep import campaign, pruning
+from crowdexp.experiments.sweep.checks import check_trial, parse_pairs
 from crowdexp.experiments.sweep.export import export
-from crowdexp.experiments.sweep.space import Space, build_space, space_path
+from crowdexp.experiments.sweep.space import (
+    DEFAULT,
+    FORBIDDEN,
+    Edit,
+    Space,
+    build_space,
+    space_path,
+)
 from crowdexp.experiments.sweep.storage import open_storage, storage_label
-from crowdexp.experiments.sweep.worker import SweepSettings, Worker, _worker_process
-from crowdexp.params import SEED, check_name, param
+from crowdexp.experiments.sweep.worker import (
+    SweepSettings,
+    Worker,
+    _worker_process,
+    trial_overrides,
+)
+from crowdexp.params import SEED, check_name, param, parse_number
 from crowdexp.paths import check_writable_dir
+from crowdexp.runs.identity import RUNTIME_KEYS
 
 HELP = """\
 Hyperparameter search of SPEC section 9.1: one Optuna study per (dynamics, frame) pair, each
@@ -53,7 +72,15 @@ pruner.reduction_factor=3, pruner.bootstrap_count=0 (hyperband); steps are itera
 Every other key=value is a run override of every trial (ppo.epochs=1 pins a searched key).
 At the end: <dir>/top5.csv, <dir>/trials.csv and <dir>/best/<dynamics>-<frame>.yaml."""
 
-LITERAL = ("storage", "dir", "space", "pruner")  # strings taken as typed (URLs, paths, none)
+ENQUEUE = ("none", "reference")
+LITERAL = (
+    "storage",
+    "dir",
+    "space",
+    "pruner",
+    "results",
+    "preset",
+)  # strings taken as typed (URLs, paths, none)
 
 
 @dataclass
@@ -86,6 +113,24 @@ class SweepOptions:
     export_only: bool = param(False, "only export top5.csv and best/ from the storage")
     pruner: str = param("none", "none | median | hyperband (options: pruner.<param>=, see above)")
     pruner_params: dict[str, int] = param(factory=dict, doc="set as pruner.<param>=")
+    enqueue: str = param(
+        "none",
+        "reference: trial 0 of every empty study is the reference hyperparameters",
+        choices=ENQUEUE,
+    )
+    results: str = param(
+        "",
+        "committed tables rewritten after every trial, and a fresh storage rebuilt from "
+        "them (a campaign); empty: none",
+    )
+    preset: str = param(
+        "",
+        "sweep preset: conf/sweep_preset/<preset>.yaml or a YAML file (options and run "
+        "overrides; the command line wins)",
+    )
+
+    def results_dir(self) -> Path | None:
+        return Path(self.results).resolve() if self.results else None
 
     def sweep_dir(self) -> Path:
         return Path(self.dir or f"outputs/sweeps/{self.name}").resolve()
@@ -93,19 +138,25 @@ class SweepOptions:
     def pair_list(self) -> list[tuple[str, str]]:
         return parse_pairs(self.pairs)
 
-    def settings(self) -> SweepSettings:
-        """What the workers need of these options (the directory and the pairs resolved)."""
+    def settings(self, overrides: list[str] | tuple[str, ...] = ()) -> SweepSettings:
+        """What the workers need of these options (the directory and the pairs resolved) and
+        of the run ``overrides`` (their text, for the records)."""
+        runtime = tuple(f"{k}=" for k in RUNTIME_KEYS)
         return SweepSettings(
             name=self.name, dir=self.sweep_dir(), storage=self.storage, pairs=self.pair_list(),
             trials=self.trials, sampler_seed=self.sampler_seed, worker=self.worker,
             heartbeat=self.heartbeat, stale_after=self.stale_after, pruner=self.pruner,
-            pruner_params=dict(self.pruner_params),
+            pruner_params=dict(self.pruner_params), enqueue=self.enqueue,
+            results=self.results_dir(), overrides=tuple(overrides),
+            recorded=tuple(o for o in overrides if not o.startswith(runtime)),
         )  # fmt: skip
 
     def validate(self) -> None:
         """One-line ConfigError on a bad option (called by ``parse_options``)."""
         check_name("name", self.name)
         check_writable_dir("dir", self.sweep_dir())
+        if self.results:
+            check_writable_dir("results", self.results_dir())
         if self.stale_after <= 2 * self.heartbeat:
             raise ConfigError(
                 f"stale_after={self.stale_after:g} is too short; allowed: more than 2 x "
@@ -143,10 +194,74 @@ def _option_arg(arg: str, key: str) -> str:
     return arg
 
 
+def _arg_key(arg: str) -> str:
+    return arg.split("=", 1)[0].lstrip("+~")
+
+
+def preset_args(preset: str) -> list[str]:
+    """A sweep preset as command-line arguments: ``conf/sweep_preset/<preset>.yaml`` (or a YAML
+    file path) maps sweep options to values (``pruner_params`` to a mapping, ``space`` entries
+    under ``space_options``) and lists run overrides under ``overrides``."""
+    import yaml
+
+    from crowdexp.paths import conf_dir
+
+    names = {f.name for f in dataclasses.fields(SweepOptions)} - {"preset"}
+    folder = conf_dir() / "sweep_preset"
+    path = Path(preset) if preset.endswith((".yaml", ".yml")) else folder / f"{preset}.yaml"
+    if not path.is_file():
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise ConfigError(
+            f"preset={preset!r} is not a preset; allowed values: {', '.join(known)}, or a YAML "
+            "file path"
+        )
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise ConfigError(
+            f"preset={preset!r}: {path.name} cannot be read: {first_lines(e, 1)}"
+        ) from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"preset={preset!r}: {path.name} is not a mapping of sweep options")
+    out: list[str] = []
+    for key, value in data.items():
+        if key == "overrides" and isinstance(value, list):
+            out += [str(o) for o in value]
+        elif key == "pruner_params" and isinstance(value, dict):
+            out += [f"pruner.{k}={v}" for k, v in value.items()]
+        elif key == "space_options" and isinstance(value, dict):
+            out += [f"space.{k}={v}" for k, v in value.items()]
+        elif key in names:
+            text = f"[{','.join(map(str, value))}]" if isinstance(value, list) else value
+            out.append(f"{key}={'true' if text is True else 'false' if text is False else text}")
+        else:
+            raise ConfigError(
+                f"preset={preset!r}: unknown key {key!r}; allowed keys: "
+                f"{', '.join(sorted(names - {'pruner_params'}))}, pruner_params, space_options, "
+                "overrides"
+            )
+    return out
+
+
+def with_preset(args: list[str]) -> list[str]:
+    """``args`` after the arguments of their ``preset=`` (if any): a key typed wins."""
+    presets = [a for a in args if _arg_key(a) == "preset"]
+    if not presets:
+        return args
+    rest = [a for a in args if _arg_key(a) != "preset"]
+    typed = {_arg_key(a) for a in rest}
+    base = [
+        a for a in preset_args(_unquote(presets[-1].split("=", 1)[1])) if _arg_key(a) not in typed
+    ]
+    return base + rest
+
+
 def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
-    """A sweep command line -> (options, search space, run overrides), all checked."""
+    """A sweep command line -> (options, search space, run overrides that pin nothing), all
+    checked: one trial's config is composed (:func:`check_trial`)."""
     from crowdexp.compose import parse_options
 
+    args = with_preset(list(args))
     names = [f.name for f in dataclasses.fields(SweepOptions)]
     option_args, space_args, pruner_args, run_args = [], [], [], []
     for a in args:
@@ -166,13 +281,131 @@ def parse(args: list[str]) -> tuple[SweepOptions, Space, list[str]]:
             run_args.append(a)
     opts = parse_options(SweepOptions, option_args, "sweep")
     if pruner_args:
-        opts.pruner_params = {
-            **opts.pruner_params,
-            **pruning.parse_params(opts.pruner, pruner_args),
-        }
-    space, rest = build_space(space_args, check_run_overrides(run_args), opts.space)
-    check_trial(opts.pair_list()[0], space, rest, opts.pruner, opts.pruner_params)
+        opts.pruner_params = {**opts.pruner_params, **pruner_params(opts.pruner, pruner_args)}
+    space, rest = read_space(space_args, check_run_overrides(run_args), opts.space)
+    (base,) = pair_bases(opts.pair_list()[:1], space, rest).values()
+    check_trial(base, space, opts.pruner, opts.pruner_params)
     return opts, space, rest
+
+
+def check_run_overrides(overrides: list[str]) -> list[str]:
+    """Run overrides the sweep passes on: none of the keys it sets itself, Hydra's grammar."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        if key.split(".")[0] in FORBIDDEN:
+            raise ConfigError(
+                f"{o}: the sweep sets {key} itself; allowed: {FORBIDDEN[key.split('.')[0]]}"
+            )
+        try:
+            parser.parse_override(o)
+        except HydraException as e:
+            first = " ".join(str(e).split())[:200]
+            raise ConfigError(f"override {o!r}: {first}; allowed: Hydra's key=value") from None
+    return list(overrides)
+
+
+def read_space(space_args: dict[str, str] | list[str], run_overrides: list[str],
+               space: str = DEFAULT) -> tuple[Space, list[str]]:  # fmt: skip
+    """The search space of file ``space`` after ``space.*`` options and the run overrides that
+    pin a searched key (:func:`~crowdexp.experiments.sweep.space.build_space`).
+
+    ``space_args`` are ``space.*`` overrides (``["space.lr=[1e-4,1e-3]", "~space.epochs"]``) or
+    ``{name: value text}`` (``{"lr": "[1e-4,1e-3]"}``). Returns the space and the run overrides
+    that pin nothing.
+    """
+    from crowdexp.compose import settings
+
+    if isinstance(space_args, dict):
+        space_args = [f"space.{name}={text}" for name, text in space_args.items()]
+    run = settings(run_overrides)
+    out, rest = build_space([space_edit(a) for a in space_args], run, space)
+    return out, [o for o, s in zip(run_overrides, run, strict=True) if s in rest]
+
+
+def space_edit(arg: str) -> Edit:
+    """One ``space.*`` option (Hydra's grammar) as an :class:`Edit` of the space."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from hydra.errors import HydraException
+
+    allowed = "[low,high], a choice list or one value"
+    text = arg.split("=", 1)[1] if "=" in arg else ""
+    try:
+        o = OverridesParser.create().parse_override(arg)
+    except HydraException as e:
+        raise ConfigError(f"{arg}: {first_lines(e, 1)}; allowed: space.<name>={allowed}") from None
+    name, _, part = o.key_or_group.removeprefix("space.").partition(".")
+    if o.is_sweep_override():
+        raise ConfigError(
+            f"space.{name}={text}: a comma list is ambiguous; allowed: [a,b] ({allowed})"
+        )
+    actions = {OverrideType.ADD: "add", OverrideType.FORCE_ADD: "force_add",
+               OverrideType.DEL: "drop"}  # fmt: skip
+    action = actions.get(o.type, "set")
+    return Edit(name, part, action, None if action == "drop" else o.value(), text)
+
+
+def pruner_params(kind: str, args: list[str]) -> dict[str, int]:
+    """``["pruner.n_startup_trials=3", ...]`` -> ``{"n_startup_trials": 3}``, checked
+    (:func:`crowdexp.experiments.sweep.pruning.check_params`)."""
+    params: dict[str, int] = {}
+    for a in args:
+        key, _, text = a.lstrip("+").partition("=")
+        name = key.split(".", 1)[1]
+        if a.startswith("~") or "=" not in a:
+            raise ConfigError(
+                f"{a}: a pruner option takes a value; allowed {pruning.allowed(kind)}"
+            )
+        if name in pruning.PARAMS.get(kind, {}):
+            text = text.strip().strip("'\"")
+            params[name] = parse_number(f"pruner.{name}", text, pruning.PARAMS[kind][name][0])
+        else:
+            params[name] = text  # check_params names the key and what is allowed
+    pruning.check_params(kind, params)
+    return params
+
+
+def pair_bases(pairs: list[tuple[str, str]], space: Space,
+               overrides: list[str]) -> dict[tuple[str, str], RunConfig]:  # fmt: skip
+    """Each pair's trial config but the trial's hyperparameters, composed here once: the
+    sweep's base, the pair, the run ``overrides`` and the keys they pin
+    (:func:`~crowdexp.experiments.sweep.worker.trial_overrides`). A trial's config is
+    ``with_values(base, space.hparams(...))``."""
+    from crowdexp.compose import compose_run
+
+    pinned = [s.override() for s in space.pinned]
+    return {pair: compose_run(trial_overrides(pair, overrides, pinned)) for pair in pairs}
+
+
+def _join_workers(procs) -> int:
+    """Wait for the worker processes; a SIGTERM to this process (a scheduler's, ``kill``) is
+    passed on to each of them (they mark their running trial failed, ``interrupted``, and stop)
+    instead of leaving them training as orphans. Returns the signal that stopped them, or 0.
+    Ctrl-C reaches the workers itself (the terminal signals the whole process group)."""
+    stopped = {"signal": 0}
+
+    def on_term(signum, frame):
+        stopped["signal"] = signum
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        for p in procs:
+            try:
+                p.join()
+            except KeyboardInterrupt:
+                for q in procs:
+                    q.join()
+                raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return stopped["signal"]
 
 
 # ----------------------------------------------------------------------------------------- entry
@@ -181,21 +414,29 @@ def sweep_main(args: list[str]) -> int:
     ``--help`` prints the options."""
     import optuna
 
-    if "-h" in args or "--help" in args:
-        from crowdexp.compose import options_help
-
-        print(options_help(SweepOptions, "sweep", HELP))
-        return 0
     optuna.logging.set_verbosity(optuna.logging.WARNING)
 
     opts, space, overrides = parse(args)  # composes one trial: nothing is written on bad input
     storage = open_storage(opts.storage, opts.sweep_dir())  # fails fast, one line
     pairs = opts.pair_list()
     if not opts.export_only and opts.trials > 0:
-        settings = opts.settings()
-        worker = Worker(settings, space, overrides)
+        settings = opts.settings(overrides)
+        bases = pair_bases(pairs, space, overrides)  # each pair's config, composed once
+        worker = Worker(settings, space, bases)
+        if settings.results is not None:  # a campaign: a fresh storage rebuilt from its tables
+            added = campaign.restore(storage, opts.name, pairs, settings.results, space,
+                                     worker.record(), settings.dir)  # fmt: skip
+            for key, n in added.items():
+                print(f"sweep {opts.name}: {key}: {n} trial(s) restored from "
+                      f"{settings.results / campaign.TRIALS}", flush=True)  # fmt: skip
         for pair in pairs:  # fail fast on a study started with other overrides or space
-            worker.open_study(storage, pair)
+            study = worker.open_study(storage, pair)
+            if opts.enqueue == "reference" and campaign.enqueue_reference(
+                study, worker.reference_point(pair)
+            ):
+                print(f"sweep {opts.name}: {pair[0]}-{pair[1]}: the reference hyperparameters "
+                      "enqueued", flush=True)  # fmt: skip
+        worker.save_results(storage)
         print(f"sweep {opts.name}: {len(pairs)} studies x {opts.trials} trials, storage "
               f"{storage_label(opts.storage) or opts.sweep_dir() / 'journal.log'}, "
               f"{opts.n_workers} worker(s) here", flush=True)  # fmt: skip
@@ -203,17 +444,16 @@ def sweep_main(args: list[str]) -> int:
             worker.run()
         else:
             ctx = multiprocessing.get_context("spawn")
-            procs = [ctx.Process(target=_worker_process, args=(settings, space, overrides, k))
+            procs = [ctx.Process(target=_worker_process, args=(settings, space, bases, k))
                      for k in range(opts.n_workers)]  # fmt: skip
             for p in procs:
                 p.start()
-            try:
-                for p in procs:
-                    p.join()
-            except KeyboardInterrupt:
-                for p in procs:
-                    p.join()
-                raise
+            stopped = _join_workers(procs)
+            if stopped:
+                print(f"sweep {opts.name}: stopped by signal {stopped}: the workers marked their "
+                      "running trials failed (interrupted); the same command continues",
+                      flush=True)  # fmt: skip
+                return 128 + stopped
             bad = [p.exitcode for p in procs if p.exitcode != 0]
             if bad:
                 print(f"error: {len(bad)} worker(s) failed (exit codes {bad})", flush=True)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from crowdexp.analysis.validation import (
-    BASELINES,
     CHECKS,
     FD_MEASURE,
     FD_RULE,
@@ -18,13 +18,13 @@ from crowdexp.analysis.validation import (
     bottleneck_fit,
     check_policy,
     fd_summary,
+    figure_from_table,
     fundamental_diagram,
     juelich,
-    plot_bottleneck,
-    plot_fd,
     rimea1,
 )
-from crowdexp.errors import check_choice
+from crowdexp.baselines.evaluate import policy_names
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.params import N_JOBS, SEED_MAX, param
 from crowdexp.sim.validation_scenarios import MAX_RING_DENSITY
 
@@ -35,7 +35,7 @@ class ValidateOptions:
     """Options of ``crowdexp validate``."""
 
     check: str = param("", "fd | rimea1 | juelich | bottleneck | all (positional)")
-    policy: list[str] = param(factory=lambda: [*BASELINES], doc="baselines, run directories")
+    policy: list[str] = param(factory=lambda: [*policy_names()], doc="baselines, run directories")
     densities: list[float] = param(
         factory=lambda: [0.5, 1, 2, 3, 4], doc="fd [1/m^2]", gt=0, le=MAX_RING_DENSITY
     )
@@ -65,21 +65,53 @@ class ValidateOptions:
         from crowdexp.paths import check_writable_dir
 
         check_choice("validate: check", self.check, CHECKS)
-        allowed = f"{', '.join(BASELINES)}, or run directories, e.g. policy=[orca,RUN_DIR]"
+        allowed = f"{', '.join(policy_names())}, or run directories, e.g. policy=[orca,RUN_DIR]"
         check_list("policy", self.policy, allowed)
         check_list("densities", self.densities, "densities, e.g. densities=[0.5,1,2]")
         check_list("widths", self.widths, "widths, e.g. widths=[0.8,1.2]")
+        if self.check in ("bottleneck", "all") and len(set(self.widths)) < 2:
+            raise ConfigError(
+                f"widths={self.widths}: the bottleneck check fits a line of flow against width; "
+                "allowed: at least 2 distinct widths, e.g. widths=[0.8,1.2]"
+            )
         for spec in self.policy:
             check_policy(spec)
         check_writable_dir("out", self.out)
 
+    @staticmethod
+    def extra_help() -> str:
+        from crowdexp.command_options import policy_params_help
+
+        return policy_params_help()
+
+
+def policy_specs(opts: ValidateOptions, params: list[str]) -> list:
+    """The policies to validate: each baseline's config with the ``policy.<param>=value``
+    arguments ``params`` (:func:`crowdexp.command_options.baseline_configs`), run directories as
+    they are. RiMEA 1 and Juelich prescribe the walker's speed: ``policy.desired_speed`` is
+    refused there."""
+    from crowdexp.command_options import baseline_configs
+
+    if opts.check in ("rimea1", "juelich", "all") and any(
+        p.startswith("policy.desired_speed=") for p in params
+    ):
+        raise ConfigError(
+            f"validate {opts.check}: policy.desired_speed is set by RiMEA 1 (1.33 m/s) and "
+            "Juelich (1 m/s); allowed with fd and bottleneck"
+        )
+    configs = baseline_configs(opts.policy, params, "validate")
+    return [configs.get(spec, spec) for spec in opts.policy]
+
 
 def validate_main(args: list[str]) -> int:
-    """``crowdexp validate CHECK [policy=[...]] [densities=[...]] ...`` (module docstring)."""
-    from crowdexp.command_options import parse_command
+    """``crowdexp validate CHECK [policy=[...]] [policy.<param>=value] [densities=[...]] ...``
+    (module docstring)."""
+    from crowdexp.command_options import parse_command, split_policy_params
 
+    params, args = split_policy_params(args)
     opts = parse_command(ValidateOptions, args, "validate", ("check",))
-    policies, seed, speed_sd, out = opts.policy, opts.seed, opts.speed_sd, Path(opts.out)
+    policies = policy_specs(opts, params)
+    seed, speed_sd, out = opts.seed, opts.speed_sd, Path(opts.out)
     torch.set_num_threads(opts.threads)
     chosen = ("fd", "rimea1", "juelich", "bottleneck") if opts.check == "all" else (opts.check,)
 
@@ -96,8 +128,8 @@ def validate_main(args: list[str]) -> int:
             (out / "fd_partial.csv").unlink()
             full = opts.warmup >= FD_WARMUP and opts.measure >= FD_MEASURE
             summary = fd_summary(table, full)
-            plot = plot_fd(table, out / "fd.png")
             written = f"{_write(table, out / 'fd.csv')}, {_write(summary, out / 'fd_summary.csv')}"
+            plot = figure_from_table(out / "fd.csv")
             print(f"wrote {written} and {plot}")
             for r in table[~table["stationary"]].itertuples():
                 print(f"fd NON-STATIONARY: {r.policy} rho={r.set_density:g} seed={r.seed}: "
@@ -117,10 +149,14 @@ def validate_main(args: list[str]) -> int:
                 print(f"{name}: {p}: {times}: {verdict}")
         else:
             table = bottleneck(policies, opts.widths, opts.n_agents, seed, log, speed_sd)
-            plot = plot_bottleneck(table, out / "bottleneck.png")
-            print(f"wrote {_write(table, out / 'bottleneck.csv')} and {plot}")
+            written = _write(table, out / "bottleneck.csv")
+            print(f"wrote {written} and {figure_from_table(written)}")
             for p, f in bottleneck_fit(table).items():
                 verdict = "pass" if f["passed"] else "FAIL"
+                if math.isnan(f["slope"]):  # fewer than 2 widths with a measured flow
+                    print(f"bottleneck: {p}: no fit (a flow was measured at fewer than 2 "
+                          f"widths: too few got through): {verdict}")  # fmt: skip
+                    continue
                 print(f"bottleneck: {p}: flow = {f['slope']:.2f} w + {f['intercept']:.2f} "
                       f"(R^2 {f['r2']:.2f}): {verdict}")  # fmt: skip
     return 0

@@ -12,16 +12,14 @@ defaults:
   - reward: default
   - model: deepsets
   - override hydra/help: crowdexp_train
-  - override hydra/launcher: joblib
+  - override hydra/launcher: crowdexp_joblib
 
 hydra:
   job:
     name: train
     chdir: false
   run:
-    dir: ${crowdexp.run_dir:}  # crowdexp.config.run_directory: <out_root>/<label>/seed<k>-<fingerprint>
+    dir: ${crowdexp.run_dir:}  # crowdexp.runs.identity.run_directory: <out_root>/<label>/seed<k>-<fingerprint>
   sweep:
     dir: ${out_root}
     subdir: ${crowdexp.run_subdir:}
-  launcher:
-    n_jobs: ${n_jobs}

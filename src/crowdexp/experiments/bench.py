@@ -108,13 +108,13 @@ def bench_baselines(device: str, blocks: int, steps: int) -> list[dict]:
     agent-decisions per second of wall time and per CPU second (this process), with the
     simulator step and for the policy alone, at B=64 (circle12, crossway50) and B=1
     (crowd1000); the median of ``blocks`` timed blocks of ``steps`` decisions each."""
-    from crowdexp.baselines.evaluate import POLICIES, baseline_policy
+    from crowdexp.baselines.evaluate import baseline_policy, policy_config, policy_names
 
     rows = []
     for scenario, batch in BASELINE_CASES:
-        for name in POLICIES:
+        for name in policy_names():
             env = CrowdEnv(make_scenario(scenario), "cart_vel", batch, device=device)
-            policy = baseline_policy(name, env)
+            policy = baseline_policy(policy_config(name), env)
             obs = env.reset(0)
             for _ in range(3):  # warm-up
                 obs = env.step(policy(obs))[0]

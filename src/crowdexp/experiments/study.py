@@ -15,8 +15,11 @@ not a Hydra patch of the run config: a grid is not one run). Its keys:
 - evaluate presets: ``source`` (an experiment name under ``out_root``, or a directory of trained
   runs) and ``episodes`` per action mode.
 
-Each run is composed with the Hydra compose API from, in order: the pair's best hyperparameters,
-the preset's and the grid's overrides, the cell's axis values, the command line's run overrides,
+The command line (:mod:`crowdexp.commands.run`) reads a preset and its own run overrides into a
+typed :class:`Study`: one base config, composed there, and settings
+(:class:`~crowdexp.config.Setting`). Here each run is ``with_values(base, ...)``
+(:func:`crowdexp.config.with_values`) of, in order: the pair's best hyperparameters, the preset's
+and the grid's overrides, the cell's axis values, the command line's run overrides,
 ``seed=<k>``, and ``resume=true``: a study's runs are resumable by design (a finished run is
 returned as it is, a partial one continues). On the command line an axis key restricts or
 replaces that axis (Hydra's sweep spelling: ``dynamics=polar_vel,cart_vel``), ``grids=`` picks
@@ -41,11 +44,11 @@ import math
 import os
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from crowdexp.config import RunConfig, Setting, values_of, with_values
 from crowdexp.errors import ConfigError, check_choice
-from crowdexp.experiments.sweep import best_overrides
 from crowdexp.jsonio import dumps
 
 KINDS = ("train", "evaluate")
@@ -69,27 +72,60 @@ class Backend:
 
 
 @dataclass(frozen=True)
+class Grid:
+    """One grid of a train preset, as typed settings: the settings of each of its runs (the
+    preset's ``overrides``, then the grid's own), its axes (key -> the setting of each value, in
+    the preset's order; the grid is their product) and its own seed count (None: the preset's)."""
+
+    name: str
+    settings: tuple[Setting, ...]
+    axes: dict[str, tuple[Setting, ...]]
+    seeds: int | None = None
+
+
+@dataclass(frozen=True)
+class Study:
+    """A train preset with the command line's run overrides, as typed data (read from the YAML
+    and the command line by :mod:`crowdexp.commands.run`, the only place that reads override
+    text): every run is ``with_values(base, ...)`` of its settings."""
+
+    name: str  # the preset (experiment), the directory of its runs below out_root
+    base: RunConfig  # what every run derives from: crowdexp train's defaults, composed once
+    grids: tuple[Grid, ...]  # the grids to run
+    run: tuple[Setting, ...] = ()  # the command line's settings of every run; they come last
+    axes: dict[str, tuple[Setting, ...]] = field(default_factory=dict)  # ...of an axis: its values
+    best: dict[str, tuple[Setting, ...]] | None = None  # '<dynamics>-<frame>' -> hyperparameters
+    hparams: Path | None = None  # the sweep directory of ``best`` (None: reference ones)
+    seeds: int = 1  # seeded runs per grid cell, the preset's
+
+
+@dataclass(frozen=True)
 class RunSpec:
-    """One run of a preset: its Hydra overrides, directory and grid coordinates."""
+    """One run of a preset: its name, directory, settings, grid coordinates and config."""
 
     name: str  # <grid>/<axis values>/seed<k>, the run directory below the preset's
     run_dir: str  # absolute
-    overrides: tuple[str, ...]
+    settings: tuple[Setting, ...]  # over the study's base: best, preset, grid, cell, run, seed
     cell: tuple[tuple[str, str], ...]  # (("grid", g), (axis key, value), ..., ("seed", k))
+    cfg: RunConfig = field(compare=False, repr=False)  # with_values(base, settings)
 
-    def config(self):
-        """The run's RunConfig, composed with Hydra (resuming a partial run)."""
-        from crowdexp.compose import compose_run
+    @property
+    def overrides(self) -> tuple[str, ...]:
+        """The settings as command-line overrides (``crowdexp train`` composes them to the same
+        config): listed by ``dry_run=true``, saved as the run's ``overrides.yaml``."""
+        return tuple(s.override() for s in self.settings)
 
-        cfg = compose_run(list(self.overrides))
-        return dataclasses.replace(cfg, run_dir=self.run_dir, resume=True, seeds=1)  # resumable
+    def config(self) -> RunConfig:
+        """The run's RunConfig in its directory, resumable (a partial run continues)."""
+        return dataclasses.replace(self.cfg, run_dir=self.run_dir, resume=True, seeds=1)
 
 
 # --------------------------------------------------------------------------------------- presets
 def preset_names() -> list[str]:
-    from crowdexp.compose import group_options
+    """The presets: the files ``conf/experiment/<name>.yaml``."""
+    from crowdexp.paths import conf_dir
 
-    return group_options("experiment")
+    return sorted(p.stem for p in (conf_dir() / "experiment").glob("*.yaml"))
 
 
 def load_preset(name: str) -> dict:
@@ -116,40 +152,14 @@ def load_preset(name: str) -> dict:
     return preset
 
 
-def _key_values(override: str) -> tuple[str, list[str]]:
-    """The key of an override and its values in Hydra's grammar (``a,b`` sweeps, ``[a,b]``,
-    ``range(...)``, or one value)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException
-
-    if "=" not in override:
-        raise ConfigError(f"override {override!r} is not of the form key=value")
-    try:
-        o = OverridesParser.create().parse_override(override)
-    except HydraException as e:
-        line = str(e).strip().splitlines()[0]
-        raise ConfigError(f"override {override!r}: {line}; allowed: key=value, key=a,b") from None
-    if o.is_sweep_override():
-        return o.key_or_group, [str(v) for v in o.sweep_string_iterator()]
-    value = o.value()
-    if isinstance(value, list):
-        return o.key_or_group, [str(v) for v in value]
-    return o.key_or_group, [override.split("=", 1)[1].strip()]
-
-
-def _is_axis_override(override: str, grids: dict) -> bool:
-    key = override.split("=", 1)[0].lstrip("+")
-    return any(key in (g.get("axes") or {}) for g in grids.values())
-
-
-def _canonical(value: str, axis_values: list[str]) -> str:
+def _canonical(value: Setting, axis: tuple[Setting, ...]) -> Setting:
     """An axis value as the preset spells it when it is numerically one of them (0.0 -> 0)."""
-    for v in axis_values:
+    for v in axis:
         try:
-            if float(v) == float(value):
+            if float(v.text) == float(value.text):
                 return v
         except ValueError:
-            if v == value:
+            if v.text == value.text:
                 return v
     return value
 
@@ -160,99 +170,72 @@ def _dir_part(key: str, value: str) -> str:
     return value if key in GROUPS else f"{key}={value}"
 
 
-def _pair(overrides: list[str], default: tuple[str, str]) -> tuple[str, str]:
-    dynamics, frame = default
-    for o in overrides:
-        key, _, value = o.partition("=")
-        key = key.lstrip("+")
-        dynamics = value if key in ("dynamics", "dynamics.kind") else dynamics
-        frame = value if key in ("frame", "frame.kind") else frame
-    return dynamics, frame
+def _axes(grid: Grid, chosen: dict[str, tuple[Setting, ...]]) -> dict[str, tuple[Setting, ...]]:
+    """The grid's axes, each restricted or replaced by the command line's values of its key."""
+    axes = dict(grid.axes)
+    for key, values in chosen.items():
+        if key in axes:
+            axes[key] = tuple(_canonical(v, axes[key]) for v in values)
+    return axes
 
 
-def expand(preset: dict, run_overrides: list[str], *, experiment: str,
-           grids: list[str] | None = None, seeds: int | None = None, seed: int = 0,
-           hparams: str = "", out_root: str = "") -> list[RunSpec]:  # fmt: skip
-    """Every run of the preset's (chosen) grids, seeds as separate runs.
+def expand(study: Study, *, out_root: Path, seeds: int | None = None,
+           seed: int = 0) -> list[RunSpec]:  # fmt: skip
+    """Every run of the study's grids, seeds as separate runs.
 
-    ``preset``: :func:`load_preset` of ``experiment``; ``run_overrides``: the command line's
-    (an axis key restricts that axis); ``grids``: the grids to run (None or empty: all);
-    ``seeds``: runs per cell (None: the preset's or the grid's), seeds ``seed``, ``seed + 1``,
-    ...; ``hparams``: a sweep directory, ``reference``, or empty (the preset's); ``out_root``:
-    empty: the preset's. Each run's directory is ``<out_root>/<experiment>/<name>``.
+    Each run is ``with_values(study.base, ...)`` of, in order: the pair's best hyperparameters
+    (``study.best``; the pair is the one the other settings choose), the grid's settings, the
+    cell's axis values, the command line's run settings and ``seed=<k>`` (later settings of a
+    key win). ``seeds``: runs per cell (None: the preset's or the grid's), seeds ``seed``,
+    ``seed + 1``, ...; each run's directory is ``<out_root>/<study.name>/<name>``.
     """
-    from crowdexp.compose import compose_run
-
-    chosen = grids
-    grids = {str(k): dict(v or {}) for k, v in (preset.get("grids") or {}).items()}
-    if chosen:
-        for g in chosen:
-            if g not in grids:
-                raise ConfigError(f"grids={g!r} is not known; allowed values: {', '.join(grids)}")
-        grids = {g: grids[g] for g in chosen}
-    axis_args = [o for o in run_overrides if _is_axis_override(o, grids)]
-    plain = [o for o in run_overrides if o not in axis_args]  # checked when composed below
-    replaced = dict(_key_values(o) for o in axis_args)
-    hparams = _hparams_dir(preset, hparams)
-    default_pair = _pair([], _default_pair())
-    n_seeds = seeds if seeds is not None else int(preset.get("seeds", 1))
-    out = runs_root(preset, out_root)
-    base = [str(o) for o in preset.get("overrides") or []]
+    n_seeds = seeds if seeds is not None else study.seeds
     runs, missing = [], set()
-    for gname, grid in grids.items():
-        axes = {str(k): [str(v) for v in vs] for k, vs in (grid.get("axes") or {}).items()}
-        for key, values in replaced.items():
-            if key in axes:
-                axes[key] = [_canonical(v, axes[key]) for v in values]
-        grid_overrides = [*base, *[str(o) for o in grid.get("overrides") or []]]
-        grid_seeds = int(grid.get("seeds", n_seeds)) if seeds is None else n_seeds
-        for values in itertools.product(*axes.values()):
-            cell = list(zip(axes, values, strict=True))
-            cell_overrides = [*grid_overrides, *[f"{k}={v}" for k, v in cell], *plain]
-            pair = _pair(cell_overrides, default_pair)
-            best = best_overrides(hparams, *pair) if hparams else None
-            if hparams and best is None:
-                missing.add(f"{pair[0]}-{pair[1]}")
-            parts = [gname, *[_dir_part(k, v) for k, v in cell]]
+    for grid in study.grids:
+        axes = _axes(grid, study.axes)
+        grid_seeds = n_seeds if seeds is not None or grid.seeds is None else grid.seeds
+        for cell in itertools.product(*axes.values()):
+            own = (*grid.settings, *cell, *study.run)
+            cfg = with_values(study.base, values_of(own))  # a bad setting fails here, at once
+            pair = f"{cfg.dynamics.kind}-{cfg.frame.kind}"
+            best = () if study.best is None else study.best.get(pair)
+            if best is None:
+                best = ()
+                missing.add(pair)
+            elif best:
+                cfg = with_values(study.base, values_of((*best, *own)))
+            parts = [grid.name, *[_dir_part(s.key, s.text) for s in cell]]
             for k in range(grid_seeds):
                 run_seed = seed + k
                 name = "/".join([*parts, f"seed{run_seed}"])
-                overrides = (*(best or []), *cell_overrides, f"seed={run_seed}")
-                coords = (("grid", gname), *cell, ("seed", str(run_seed)))
-                runs.append(RunSpec(name, str(out / experiment / name), overrides, coords))
+                settings = (*best, *own, Setting.of("seed", run_seed))
+                coords = (("grid", grid.name), *[(s.key, s.text) for s in cell],
+                          ("seed", str(run_seed)))  # fmt: skip
+                run_dir = str(out_root / study.name / name)
+                runs.append(RunSpec(name, run_dir, settings, coords,
+                                    with_values(cfg, {"seed": run_seed})))  # fmt: skip
     if missing:
-        print(f"note: no sweep result in {hparams} for {', '.join(sorted(missing))}: "
+        print(f"note: no sweep result in {study.hparams} for {', '.join(sorted(missing))}: "
               "reference hyperparameters for those pairs", flush=True)  # fmt: skip
-    if len(runs) <= MAX_DEDUPE:
-        return _share_duplicates(runs)  # composes every cell: a bad override fails here
-    first = {}  # the first run of each grid, and of each value of an axis
-    for r in runs:
-        for coordinate in r.cell[:-1]:
-            first.setdefault((r.cell[0], coordinate), r)
-    for r in {id(r): r for r in first.values()}.values():
-        compose_run(list(r.overrides))  # fail fast on a bad override, before any run starts
-    return runs
+    return _share_duplicates(runs) if len(runs) <= MAX_DEDUPE else runs
 
 
-MAX_DEDUPE = 2000  # presets up to this size are checked for runs that repeat another's config
+# presets up to this size share the runs that repeat another's config; larger ones never did
+# (their run directories stay where they were)
+MAX_DEDUPE = 2000
 
 
 def _share_duplicates(runs: list[RunSpec]) -> list[RunSpec]:
-    """Point every run whose composed config equals an earlier run's at that run's directory.
+    """Point every run whose config equals an earlier run's at that run's directory.
 
     The grids of a preset may hold the same run twice (e.g. the default collision penalty is a
     cell of the collision grid and of the pairs grid): it is trained once, and both cells report
     it.
     """
     canonical: dict[str, str] = {}
-    cells: dict[tuple[str, ...], object] = {}  # a cell's config, composed once for its seeds
     out = []
     for r in runs:
-        *cell, seed = r.overrides  # seed=<k> comes last and sets only the seed
-        if tuple(cell) not in cells:
-            cells[tuple(cell)] = RunSpec(r.name, r.run_dir, tuple(cell), r.cell).config()
-        cfg = dataclasses.asdict(cells[tuple(cell)])
-        cfg["seed"] = int(seed.split("=", 1)[1])
+        cfg = dataclasses.asdict(r.cfg)
         cfg.pop("run_dir")
         key = json.dumps(cfg, sort_keys=True, default=str)
         out.append(dataclasses.replace(r, run_dir=canonical.setdefault(key, r.run_dir)))
@@ -264,14 +247,7 @@ def runs_root(preset: dict, out_root: str = "") -> Path:
     return Path(out_root or preset.get("out_root", "outputs/experiments")).resolve()
 
 
-def _default_pair() -> tuple[str, str]:
-    from crowdexp.compose import compose_run
-
-    cfg = compose_run([])
-    return cfg.dynamics.kind, cfg.frame.kind
-
-
-def _hparams_dir(preset: dict, hparams: str) -> Path | None:
+def hparams_dir(preset: dict, hparams: str = "") -> Path | None:
     """The sweep directory of the best hyperparameters (``hparams``, else the preset's), or None:
     the reference ones."""
     if hparams == "reference":
@@ -428,21 +404,22 @@ def index_runs(path: Path, runs: list[RunSpec]) -> int:
 # each run of a study prints a progress line (cell, seed, iteration, reward, success, ETA) at its
 # first iteration and every 100th, so that the log of a long study shows where its parallel runs
 # are; progress=false or log_every=N after it override this (how a run prints is no part of it)
-RUN_PROGRESS = "log_every=100"
+RUN_PROGRESS = Setting("log_every", 100, "100")
 
 
-def run_train(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
-              grids: list[str] | None = None, seeds: int | None = None, seed: int = 0,
-              hparams: str = "", out_root: str = "", results: str = "",
+def run_train(preset: dict, study: Study, *, where: Backend, seeds: int | None = None,
+              seed: int = 0, out_root: str = "", results: str = "",
               dry_run: bool = False) -> int:  # fmt: skip
-    """Train every run of a ``kind: train`` preset that is not finished (nor recorded in its
-    tables: ``results``, else the preset's), through ``where``; ``runs.csv`` indexes the
-    finished ones. The other arguments as :func:`expand`'s; ``dry_run``: list the runs only.
-    Returns the exit status: 1 if a run failed, else 0."""
+    """Train every run of a ``kind: train`` preset (``study``: it as typed data) that is not
+    finished (nor recorded in its tables: ``results``, else the preset's), through ``where``;
+    ``runs.csv`` indexes the finished ones. ``seeds``, ``seed`` as :func:`expand`'s;
+    ``out_root``: empty: the preset's; ``dry_run``: list the runs only. Returns the exit
+    status: 1 if a run failed, else 0."""
     from joblib import delayed
 
-    runs = expand(preset, [RUN_PROGRESS, *run_overrides], experiment=experiment, grids=grids,
-                  seeds=seeds, seed=seed, hparams=hparams, out_root=out_root)  # fmt: skip
+    experiment = study.name
+    study = dataclasses.replace(study, run=(RUN_PROGRESS, *study.run))
+    runs = expand(study, out_root=runs_root(preset, out_root), seeds=seeds, seed=seed)
     root = runs_root(preset, out_root) / experiment
     tables = _results_tables(preset, results)
     if dry_run or not runs:
@@ -505,10 +482,10 @@ def _print_progress(experiment: str, tables, runs: list[RunSpec]) -> None:
 
 def _trained_otherwise(spec: RunSpec) -> bool:
     """The run directory holds a run of another config than ``spec``'s: another fingerprint
-    (what it trains, :func:`crowdexp.config.fingerprint`), seed or number of iterations. How it
-    was told to run or print (:data:`crowdexp.config.RUNTIME_KEYS`) and which grid's overrides
-    said it (a run that several grids share) do not count."""
-    from crowdexp.config import fingerprint
+    (what it trains, :func:`crowdexp.runs.identity.fingerprint`), seed or number of iterations.
+    How it was told to run or print (:data:`crowdexp.runs.identity.RUNTIME_KEYS`) and which
+    grid's overrides said it (a run that several grids share) do not count."""
+    from crowdexp.runs.identity import fingerprint
     from crowdexp.runs.rundir import load_run_config
 
     if not (Path(spec.run_dir) / "config.yaml").exists():
@@ -522,22 +499,20 @@ def _trained_otherwise(spec: RunSpec) -> bool:
         fingerprint(mine), mine.seed, mine.ppo.iterations)  # fmt: skip
 
 
-def run_evaluate(preset: dict, run_overrides: list[str], *, experiment: str, where: Backend,
-                 out_root: str = "", source: str = "", episodes: int | None = None,
-                 dry_run: bool = False) -> int:  # fmt: skip
+def run_evaluate(preset: dict, filters: dict[str, set[str]], *, experiment: str,
+                 where: Backend, out_root: str = "", source: str = "",
+                 episodes: int | None = None, dry_run: bool = False) -> int:  # fmt: skip
     """Evaluate every trained run under the source with sampled and mean actions, through
-    ``where``, into ``<out_root>/<experiment>/<experiment>.csv``. ``run_overrides``: filters
-    (:data:`CHOICE_KEYS`); ``source``, ``episodes`` (per action mode) and ``out_root``: empty or
-    None: the preset's. Returns the exit status: 1 if a run failed, else 0."""
+    ``where``, into ``<out_root>/<experiment>/<experiment>.csv``. ``filters``: choice key (one
+    of :data:`CHOICE_KEYS`) -> the values of the runs to evaluate; ``source``, ``episodes`` (per
+    action mode) and ``out_root``: empty or None: the preset's. Returns the exit status: 1 if a
+    run failed, else 0."""
     from joblib import delayed
 
-    filters = {}
-    for o in run_overrides:
-        key, values = _key_values(o)
+    for key in filters:
         if key not in CHOICE_KEYS:
             raise ConfigError(f"{experiment} evaluates trained runs; {key}= is not an "
                               f"option; allowed filters: {', '.join(CHOICE_KEYS)}")  # fmt: skip
-        filters[key] = set(values)
     root = runs_root(preset, out_root)
     source = source or str(preset.get("source", ""))
     src = Path(source) if "/" in source or not source else root / source

@@ -46,7 +46,8 @@ class PPOConfig:
                                 "smaller)", ge=1, le=100_000_000)  # fmt: skip
     iterations: int = param(1000, "training iterations (one episode per environment each)",
                             ge=1, le=COUNT_MAX)  # fmt: skip
-    num_envs: int = param(2, "environments per iteration", ge=1, le=65_536)
+    num_envs: int | None = param(None, "environments per iteration (null: the scenario's "
+                                 "reference count, SPEC 8)", ge=1, le=65_536)  # fmt: skip
     norm_adv: bool = param(True, "normalise advantages per minibatch")
     clip_vloss: bool = param(False, "clip the value loss around the old values like the "
                              "surrogate")  # fmt: skip

@@ -2,53 +2,52 @@
 
 A trained run can be evaluated in another scenario than it was trained in (the Deep Sets
 policy does not depend on N): ``crowdexp evaluate RUN_DIR scenario=circle30`` or
-``scenario.n_agents=20``; the run's perception, frame, dynamics and reward are kept.
+``scenario.n_agents=20``; the run's perception, frame, dynamics and reward are kept. The command
+line (:mod:`crowdexp.commands.evaluate`) reads those overrides into typed values.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
-from crowdexp.config import RunConfig, build_env, flat_choices
+from crowdexp.config import RunConfig, build_env, flat_choices, with_values
 from crowdexp.errors import ConfigError
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.rundir import load_run_config, save_npz
 from crowdexp.runs.train import evaluate_model, load_model, model_policy, record_trajectory
 
-BASELINES = ("orca", "social_force", "cfsm")
+CHANGEABLE = ("scenario", "max_steps")  # what an evaluation may change of a trained run
 
 
-def _other_scenario(cfg: RunConfig, overrides: list[str]) -> RunConfig:
-    """The run's config with its scenario (and max_steps) replaced as the overrides say."""
-    from dataclasses import replace
-
-    from crowdexp.compose import compose_run, group_options
-
-    bad = [o for o in overrides if not o.lstrip("+").startswith(("scenario", "max_steps"))]
+def in_other_scenario(cfg: RunConfig, changes: Mapping[str, Any]) -> RunConfig:
+    """The run's config with its scenario (and max_steps) changed: ``changes`` are typed values
+    of :func:`crowdexp.config.with_values` (``{"scenario": "circle30"}``: that preset, with its
+    reference number of environments; ``{"scenario.n_agents": 20, "max_steps": 300}``: the
+    run's own scenario with 20 agents); any other key is a one-line ConfigError."""
+    bad = [key for key in changes if key.split(".")[0] not in CHANGEABLE]
     if bad:
         raise ConfigError(
             f"evaluate RUN_DIR: {bad[0]!r} cannot change; allowed keys: scenario, "
             "scenario.*, max_steps"
         )
-    named = any(o.lstrip("+").startswith("scenario=") for o in overrides)
-    base = []
-    if not named and cfg.scenario.label() in group_options("scenario"):
-        base = [f"scenario={cfg.scenario.label()}"]  # dotted keys change the run's own scenario
-    other = compose_run([*base, *overrides])
-    steps = other.max_steps if any(o.startswith("max_steps") for o in overrides) else None
-    ppo = replace(cfg.ppo, num_envs=other.ppo.num_envs) if named else cfg.ppo  # preset's envs
-    return replace(cfg, scenario=other.scenario, max_steps=steps or cfg.max_steps, ppo=ppo)
+    if "scenario" in changes:  # a named scenario brings its reference number of environments
+        changes = {"ppo.num_envs": None, **changes}
+    return with_values(cfg, changes)
 
 
-def evaluate_run(
-    run_dir: Path, episodes: int, trajectory: bool, overrides: list[str] | None = None
-) -> dict:
+def evaluate_run(run_dir: Path, episodes: int, trajectory: bool = False,
+                 changes: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
+    """Evaluate the trained run in ``run_dir`` for ``episodes`` per action mode (in the
+    scenario ``changes`` give it: :func:`in_other_scenario`); ``trajectory``: also record one
+    mean-action episode into ``run_dir/trajectory.npz``."""
     if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
     cfg = load_run_config(run_dir)
     trained_in = cfg.scenario.label()
-    if overrides:
-        cfg = _other_scenario(cfg, overrides)
+    if changes:
+        cfg = in_other_scenario(cfg, changes)
     env = build_env(cfg)
     model = load_model(run_dir, cfg, env)
     out = {

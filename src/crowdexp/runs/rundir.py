@@ -183,7 +183,8 @@ def check_own_dir(key: str, run_dir: Path) -> None:
 def run_identity(cfg) -> dict:
     """What a checkpoint stores of its run, to be checked on resume: the fingerprint, the seed
     and every key that the fingerprint covers (flat ``{"ppo.lr": ...}``)."""
-    from crowdexp.config import EXTENDABLE_KEYS, RUNTIME_KEYS, fingerprint, flat
+    from crowdexp.config import flat
+    from crowdexp.runs.identity import EXTENDABLE_KEYS, RUNTIME_KEYS, fingerprint
 
     skip = {*RUNTIME_KEYS, *EXTENDABLE_KEYS}
     config = {k: v for k, v in flat(cfg).items() if k not in skip}
@@ -228,7 +229,7 @@ def check_run_dir(cfg, run_dir: Path) -> None:
     there (if any) is this one.
 
     - A directory holding a run of another config is not reused: ConfigError naming the
-      differing keys (only how it runs, :data:`crowdexp.config.RUNTIME_KEYS`, may differ),
+      differing keys (only how it runs, :data:`crowdexp.runs.identity.RUNTIME_KEYS`, may differ),
       unless ``overwrite=true`` (an explicit retrain in that place).
     - ``resume=true`` continues the run; a larger ``ppo.iterations`` extends it, a smaller one
       than it has trained is refused.
@@ -237,8 +238,8 @@ def check_run_dir(cfg, run_dir: Path) -> None:
     """
     from omegaconf import OmegaConf
 
-    from crowdexp.config import EXTENDABLE_KEYS, RUNTIME_KEYS
     from crowdexp.paths import check_writable_dir
+    from crowdexp.runs.identity import EXTENDABLE_KEYS, RUNTIME_KEYS
 
     key = "run_dir" if cfg.run_dir else "out_root"
     check_writable_dir(key, run_dir)

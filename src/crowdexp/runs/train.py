@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from crowdexp.config import RunConfig, build_env, flat_choices, run_directory
+from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.errors import ConfigError, TrainingDiverged
 from crowdexp.jsonio import dumps
 from crowdexp.rl.networks import ActorCritic
@@ -32,6 +32,7 @@ from crowdexp.rl.ppo import (
     make_optimizer,
     ppo_update,
 )
+from crowdexp.runs.identity import run_directory
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.rundir import (
     check_identity,

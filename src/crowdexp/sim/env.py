@@ -108,7 +108,6 @@ class CrowdEnv:
         self.dynamics = dynamics if isinstance(dynamics, Dynamics) else make_dynamics(dynamics)
         self.num_envs, self.num_agents, self.max_steps = num_envs, scenario.n_agents, max_steps
         self.reward = make_reward(reward)
-        self.reward_cfg = getattr(self.reward, "cfg", None)
         self.device = torch.device(device)
         self.boxes = scenario.boxes()
         self.walls = scenario.walls()  # free wall segments [W, 4]

@@ -16,6 +16,7 @@ import torch
 from crowdexp.params import SCALE_MAX, param
 from crowdexp.registry import build, option, register
 from crowdexp.sim.physics import _const
+from crowdexp.sim.world import COMFORT_SPEED
 
 TERMS = ("goal", "progress", "comfort", "collision", "urgency", "energy")
 
@@ -47,7 +48,7 @@ class RewardConfig:
     c_e: float = param(1.0, "comfort-speed exponent: -c_v * | |v| - v_0 |^c_e", gt=0, le=10)
     c_c: float = param(0.05, "penalty per contact per substep", **SCALE)
     c_t: float = param(0.005, "urgency penalty per decision", **SCALE)
-    v_0: float = param(1.33, "comfort speed [m/s]", ge=0, le=10)
+    v_0: float = param(COMFORT_SPEED, "comfort speed [m/s]", ge=0, le=10)
     energy: bool = param(False, "pay -E_t dt per decision instead of the comfort and urgency "
                          "terms")  # fmt: skip
     e_s: float = param(2.23, "Whittle energy: standing rate [J/(kg s)]", **SCALE)

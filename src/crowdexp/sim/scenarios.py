@@ -395,6 +395,21 @@ def scenarios() -> dict[str, type[Scenario]]:
     return {name: opt.target for name, opt in options("scenario").items()}
 
 
+# environments per iteration of a scenario's reference runs (SPEC 8: 4,800 to 10,000 samples per
+# iteration), by preset name; any other scenario gets DEFAULT_ENVS. The one place both the Python
+# API (RunConfig) and the command line (crowdexp train scenario=...) read: ppo.num_envs=null
+# (the default) means this number, a value given means itself.
+REFERENCE_ENVS = {"circle12": 2, "circle12_r4": 2, "random20": 2, "circle30": 1, "crossway50": 1,
+                  "corridor50": 1, "crowd1000": 1, "crowd10000": 1,
+                  "circle6": 4}  # circle6: a small circle for quick learning checks  # fmt: skip
+DEFAULT_ENVS = 2
+
+
+def reference_envs(scenario: ScenarioConfig) -> int:
+    """The reference number of environments per iteration of ``scenario``, by its name."""
+    return REFERENCE_ENVS.get(scenario.label(), DEFAULT_ENVS)
+
+
 def preset_names() -> list[str]:
     """Names of the scenario presets: the files ``conf/scenario/<name>.yaml``."""
     return sorted(p.stem for p in (conf_dir() / "scenario").glob("*.yaml"))

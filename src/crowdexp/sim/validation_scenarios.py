@@ -15,7 +15,7 @@ import torch
 
 from crowdexp.errors import ConfigError
 from crowdexp.sim.scenarios import MIN_GAP, FixedLayout, Layout, Scenario, _rejection_sample
-from crowdexp.sim.world import ARENA_HALF, RADIUS
+from crowdexp.sim.world import ARENA_HALF, COMFORT_SPEED, DT, RADIUS
 
 MAX_DENSITY = 5.4  # [1/m^2] Weidmann's jam density; a denser fill would overlap
 MAX_RING_DENSITY = 5.0  # [1/m^2] about the densest start of the default ring
@@ -132,14 +132,14 @@ def polygon_segments(radius: float, sides: int) -> torch.Tensor:
 
 
 # a decision's step at the free speed, for the inward turn of the ring goals [m]
-_STEP = 1.33 / 12.0
+_STEP = COMFORT_SPEED * DT
 
 
 def ring_goals(pos: torch.Tensor, lead: float) -> torch.Tensor:
     """Goals ``lead`` m ahead of ``pos [..., 2]`` along the counter-clockwise ring about the
-    origin: along the tangent turned inwards by ``asin(step / 2 r)`` (step: one decision at
-    1.33 m/s), so that walking one decision towards the goal ends on the circle it started on
-    (straight along the tangent would drift outwards by ``step^2 / 2 r`` per decision)."""
+    origin: along the tangent turned inwards by ``asin(step / 2 r)`` (step: one decision at the
+    comfort speed), so that walking one decision towards the goal ends on the circle it started
+    on (straight along the tangent would drift outwards by ``step^2 / 2 r`` per decision)."""
     r = pos.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     radial = pos / r
     tangent = torch.stack([-radial[..., 1], radial[..., 0]], -1)

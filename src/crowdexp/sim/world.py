@@ -19,6 +19,9 @@ RADIUS = 0.2  # agent (and pillar) radius [m]
 ARENA_HALF = 10.0  # default world: inner faces of the arena walls at x, y = +-10 [m]
 T_MAX = 200  # decisions per episode
 V_MAX = 2.0  # maximum speed of every dynamics model [m/s]
+# comfort walking speed [m/s]: the default of the reward's v_0 and of the baselines' desired
+# speed (about the energy-optimal speed sqrt(e_s / e_w) = 1.3304 m/s of the Whittle energy)
+COMFORT_SPEED = 1.33
 A_MAX = 5.0  # maximum acceleration of the acceleration models [m/s^2]
 DAMPING = A_MAX / V_MAX  # linear damping lambda [1/s], so terminal speed == V_MAX
 TURN_PER_SUBSTEP = math.radians(1.0)  # polar models turn at most 1 degree per substep

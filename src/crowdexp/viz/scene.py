@@ -26,9 +26,10 @@ from matplotlib.patches import Circle, Rectangle
 from crowdexp.sim.rays import ray_directions
 from crowdexp.sim.record import record_episode  # noqa: F401  (re-exported)
 from crowdexp.sim.world import ARENA_HALF, RADIUS
+from crowdexp.viz.files import save_figure
 
 WALL, BLOCK, PILLAR = "0.15", "0.62", "0.3"  # greys
-HIT, MISS, SEEN = "tab:red", "tab:blue", "darkorange"
+HIT, SEEN = "tab:red", "darkorange"
 PRESET_OVERVIEW = ("circle12", "crossway50", "corridor50", "random20")
 
 
@@ -247,10 +248,7 @@ def render_rgb(env, env_index: int = 0) -> np.ndarray:
 
 
 def _save(fig: Figure, path, dpi: int) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi)
-    return path
+    return save_figure(fig, path, dpi=dpi)
 
 
 # ----------------------------------------------------------------------- trajectories

@@ -5,5 +5,3 @@ defaults:
   - _self_
 scenario:
   name: circle12
-ppo:
-  num_envs: 2

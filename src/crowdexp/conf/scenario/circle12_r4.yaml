@@ -6,5 +6,3 @@ defaults:
 scenario:
   name: circle12_r4
   radius: 4.0
-ppo:
-  num_envs: 2

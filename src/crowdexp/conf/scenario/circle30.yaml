@@ -5,5 +5,3 @@ defaults:
 scenario:
   name: circle30
   n_agents: 30
-ppo:
-  num_envs: 1

@@ -7,5 +7,3 @@ scenario:
   name: circle6
   n_agents: 6
   radius: 3.0
-ppo:
-  num_envs: 4

@@ -5,5 +5,3 @@ defaults:
   - _self_
 scenario:
   name: corridor50
-ppo:
-  num_envs: 1

@@ -10,5 +10,3 @@ scenario:
   half_size: 24.0
   pillars: 0
   world_half: 25.0
-ppo:
-  num_envs: 1

@@ -10,5 +10,3 @@ scenario:
   half_size: 76.0
   pillars: 0
   world_half: 77.0
-ppo:
-  num_envs: 1

@@ -5,5 +5,3 @@ defaults:
   - _self_
 scenario:
   name: random20
-ppo:
-  num_envs: 2

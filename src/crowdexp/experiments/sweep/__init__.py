@@ -20,19 +20,21 @@ The code, by concern:
   ``best/<dynamics>-<frame>.yaml``;
 - ``report``: ``crowdexp analyze sweep``, sweeps side by side (the measured
   sweep with and without pruning) and their SPEC 9.1 bars;
-- ``checks``: the pairs, the run overrides and one trial's config, checked before anything
-  is written.
+- ``checks``: the pairs and one trial's config, checked before anything is written.
 
-The command line (``SweepOptions``, ``sweep_main``) is :mod:`crowdexp.commands.sweep`.
+The command line (``SweepOptions``, ``sweep_main``) is :mod:`crowdexp.commands.sweep`: it reads
+the options, the run overrides and the ``space.*`` options, and composes each pair's config; the
+modules here take typed configs (:func:`crowdexp.config.with_values` derives a trial's).
 """
 
 from __future__ import annotations
 
-from crowdexp.experiments.sweep.checks import check_run_overrides, check_trial, parse_pairs
-from crowdexp.experiments.sweep.export import TOP, best_overrides, export
+from crowdexp.experiments.sweep.checks import check_trial, parse_pairs
+from crowdexp.experiments.sweep.export import TOP, export, read_best
 from crowdexp.experiments.sweep.space import (
     DEFAULT,
     FORBIDDEN,
+    Edit,
     Param,
     Space,
     build_space,
@@ -64,8 +66,8 @@ from crowdexp.experiments.sweep.worker import (
 
 __all__ = [
     "BASE_OVERRIDES", "DEFAULT", "FORBIDDEN", "HOST", "NO_SLOT", "PID_NS",
-    "SPACE", "TOP", "Heartbeat", "Param", "Space", "SweepSettings",
-    "Worker", "best_overrides", "build_space", "check_run_overrides", "check_trial",
+    "SPACE", "TOP", "Edit", "Heartbeat", "Param", "Space", "SweepSettings",
+    "Worker", "build_space", "check_trial", "read_best",
     "death_reason", "every_pair", "export", "fail_dead_trials", "layers", "load_space",
     "objective_from_metrics", "open_storage", "parse_pairs", "process_start", "storage_label",
     "storage_url", "study_name", "takes_slot", "trial_overrides",

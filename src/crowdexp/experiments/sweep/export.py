@@ -4,8 +4,10 @@
 energy, success, evaluation, parameters, overrides, run directory), pairs in the registry's
 order. ``<dir>/trials.csv``: every trial of every study (state, objective, the iteration a
 pruned trial stopped at, CPU seconds, parameters), what a sweep cost and what pruning saved.
-``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters as Hydra overrides,
-read by the study presets (``crowdexp run``) through :func:`best_overrides`.
+``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters, as typed values
+(``values``: ``{ppo.lr: 0.0003, model.common_layers: [64, 64], ...}``) and as the overrides that
+set them (``overrides``, to read); the study presets (``crowdexp run``) read them through
+:func:`read_best` (files of before ``values`` have only ``overrides``).
 """
 
 from __future__ import annotations
@@ -63,6 +65,8 @@ def export(storage, sweep_dir: Path, sweep_name: str) -> tuple[Path, list[Path]]
             record = {"study": name, "trial": best.number, "reward": best.value,
                       "energy": best.user_attrs.get("energy"), "params": dict(best.params),
                       "overrides": list(best.user_attrs.get("hparams", []))}  # fmt: skip
+            if "values" in best.user_attrs:  # trials of before typed values have none
+                record["values"] = dict(best.user_attrs["values"])
             OmegaConf.save(OmegaConf.create(record), path)
             best_files.append(path)
     table = sweep_dir / "top5.csv"
@@ -82,11 +86,11 @@ def _write_csv(path: Path, rows: list[dict], empty: list[str]) -> None:
         w.writerows(rows)
 
 
-def best_overrides(sweep_dir: Path, dynamics: str, frame: str) -> list[str] | None:
-    """The best hyperparameters of a pair as Hydra overrides, or None without a result."""
+def read_best(sweep_dir: Path) -> dict[str, dict]:
+    """The best hyperparameters of every pair of a sweep directory: ``'<dynamics>-<frame>'`` ->
+    the record of ``best/<dynamics>-<frame>.yaml`` (plain values: ``values`` where the file has
+    them, ``overrides``); empty without ``best/``."""
     from omegaconf import OmegaConf
 
-    path = Path(sweep_dir) / "best" / f"{dynamics}-{frame}.yaml"
-    if not path.exists():
-        return None
-    return [str(o) for o in OmegaConf.load(path).get("overrides", [])]
+    files = sorted((Path(sweep_dir) / "best").glob("*.yaml"))
+    return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) or {} for p in files}

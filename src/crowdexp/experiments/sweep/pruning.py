@@ -26,7 +26,7 @@ from collections import deque
 from typing import Any
 
 from crowdexp.errors import ConfigError, check_choice
-from crowdexp.params import Int, parse_number
+from crowdexp.params import Int
 
 KINDS = ("none", "median", "hyperband")
 # pruner -> {param: (rule, default)}; None: the trials' ppo.iterations
@@ -47,7 +47,8 @@ PARAMS: dict[str, dict[str, tuple[Any, int | None]]] = {
 }
 
 
-def _allowed(kind: str) -> str:
+def allowed(kind: str) -> str:
+    """The options of pruner ``kind``, for a message."""
     names = ", ".join(f"pruner.{p}" for p in PARAMS[kind])
     return f"with pruner={kind}: {names or 'none (pick pruner=median or hyperband)'}"
 
@@ -59,7 +60,7 @@ def check_params(kind: str, params: dict[str, Any]) -> None:
         if name not in PARAMS[kind]:
             owner = next((k for k in KINDS if name in PARAMS[k]), None)
             what = f"an option of pruner={owner}" if owner else "not a pruner option"
-            raise ConfigError(f"pruner.{name} is {what}; allowed {_allowed(kind)}")
+            raise ConfigError(f"pruner.{name} is {what}; allowed {allowed(kind)}")
         PARAMS[kind][name][0].check(f"pruner.{name}", value)
     low, high = params.get("min_resource"), params.get("max_resource")
     if low is not None and high is not None and low > high:
@@ -67,23 +68,6 @@ def check_params(kind: str, params: dict[str, Any]) -> None:
             f"pruner.min_resource={low} is above pruner.max_resource={high}; allowed: "
             "min_resource <= max_resource"
         )
-
-
-def parse_params(kind: str, args: list[str]) -> dict[str, int]:
-    """``["pruner.n_startup_trials=3", ...]`` -> ``{"n_startup_trials": 3}``, checked."""
-    params: dict[str, int] = {}
-    for a in args:
-        key, _, text = a.lstrip("+").partition("=")
-        name = key.split(".", 1)[1]
-        if a.startswith("~") or "=" not in a:
-            raise ConfigError(f"{a}: a pruner option takes a value; allowed {_allowed(kind)}")
-        if name in PARAMS.get(kind, {}):
-            text = text.strip().strip("'\"")
-            params[name] = parse_number(f"pruner.{name}", text, PARAMS[kind][name][0])
-        else:
-            params[name] = text  # check_params names the key and what is allowed
-    check_params(kind, params)
-    return params
 
 
 def resolved(kind: str, params: dict[str, Any], iterations: int) -> dict[str, int]:

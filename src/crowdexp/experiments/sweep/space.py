@@ -7,7 +7,8 @@ config key it sets, its kind (``float`` | ``int`` | ``categorical``), its range 
 (``one_minus``: the key gets ``1 - value``, so ``one_minus_gamma`` searches gamma near 1 on a
 log scale; ``layers``: a choice ``64x64`` sets the key to ``[64, 64]``).
 
-On the command line, in Hydra's override grammar:
+On the command line, in Hydra's override grammar (read by :mod:`crowdexp.commands.sweep` into
+edits (:class:`Edit`) and settings: nothing here reads override text):
 
 - ``space.<name>=[lo,hi]`` changes a range (a log range stays log), ``space.<name>=[a,b]`` the
   choices of a categorical, ``space.<name>=<value>`` fixes it (searched no more);
@@ -29,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from crowdexp.config import Setting
 from crowdexp.errors import ConfigError, first_lines
 
 DEFAULT = "spec"  # conf/sweep/spec.yaml
@@ -169,8 +171,19 @@ class Param:
             return value
         return _number(where, where, value, self.kind)
 
+    def value(self, value: Any) -> Any:
+        """The config value that one value of this entry stands for (``one_minus``: 1 - value,
+        ``layers``: ``64x64`` -> ``[64, 64]``, a float: a float)."""
+        if self.transform == "one_minus":
+            return 1.0 - float(value)
+        if self.transform == "layers":
+            return layers(value)
+        if self.kind == "float":
+            return float(value)
+        return value
+
     def override(self, value: Any) -> str:
-        """The Hydra override that one value of this entry stands for."""
+        """The override text that one value of this entry stands for (the trial's record)."""
         if self.transform == "one_minus":
             return f"{self.key}={1.0 - float(value)!r}"
         if self.transform == "layers":
@@ -267,7 +280,7 @@ class Space:
 
     searched: dict = field(default_factory=dict)  # name -> optuna distribution
     fixed: dict = field(default_factory=dict)  # name -> value, from space.<name>=<value>
-    pinned: list = field(default_factory=list)  # run overrides of searched keys (ppo.epochs=1)
+    pinned: list = field(default_factory=list)  # settings of searched keys (ppo.epochs=1)
     params: dict = field(default_factory=dict)  # name -> Param: every entry, in file order
     source: str = DEFAULT  # the space= it was loaded from
 
@@ -290,11 +303,46 @@ class Space:
             n: d.choices[0] if hasattr(d, "choices") else d.low for n, d in self.searched.items()
         }
 
-    def hparams(self, params: dict[str, Any]) -> list[str]:
-        """Overrides of every searched key: the trial's values, the fixed and pinned ones."""
+    def point(self, values: dict[str, Any]) -> dict[str, Any]:
+        """The point of the space whose overrides set each searched key to ``values[key]`` (a
+        config's values: ``{"ppo.lr": 8.75e-5, "model.common_layers": [128, 128], ...}``),
+        the inverse of :meth:`hparams`; one-line ConfigError if a value lies outside its range
+        or choices."""
+        out = {}
+        for name, d in self.searched.items():
+            p = self.params[name]
+            value = values[p.key]
+            if p.transform == "one_minus":
+                value = 1.0 - float(value)
+            elif p.transform == "layers":
+                value = "x".join(str(int(w)) for w in value)
+            elif p.kind == "float":
+                value = float(value)
+            if not d._contains(d.to_internal_repr(value)):
+                raise ConfigError(
+                    f"space.{name}: the config's {p.key}={values[p.key]!r} lies outside the "
+                    f"searched {_bounds(p)}; allowed: a space that contains it (or no enqueue=)"
+                )
+            out[name] = value
+        return out
+
+    def hparams(self, params: dict[str, Any]) -> dict[str, Any]:
+        """The config values of every searched key (``{"ppo.lr": 0.0003, ...}``, for
+        :func:`crowdexp.config.with_values`): the trial's values, the fixed and pinned ones."""
+        chosen = {**params, **self.fixed}
+        values = {p.key: p.value(chosen[n]) for n, p in self.params.items() if n in chosen}
+        return {**values, **{s.key: s.value for s in self.pinned}}
+
+    def hparams_text(self, params: dict[str, Any]) -> list[str]:
+        """The same as overrides (``ppo.lr=0.0003``), the trial's readable record."""
         chosen = {**params, **self.fixed}
         entries = self.params.items()
-        return [p.override(chosen[n]) for n, p in entries if n in chosen] + list(self.pinned)
+        texts = [p.override(chosen[n]) for n, p in entries if n in chosen]
+        return texts + [s.override() for s in self.pinned]
+
+    def pinned_keys(self) -> set[str]:
+        """The config keys pinned by run overrides (searched no more)."""
+        return {s.key for s in self.pinned}
 
     def describe(self) -> dict:
         """JSON form, stored on each study so that all workers of a study agree."""
@@ -303,36 +351,48 @@ class Space:
         return {
             "searched": {n: distribution_to_json(d) for n, d in self.searched.items()},
             "fixed": {n: str(v) for n, v in self.fixed.items()},
-            "pinned": list(self.pinned),
+            "pinned": [s.override() for s in self.pinned],
         }
 
 
-def build_space(space_args: dict[str, str] | list[str], run_overrides: list[str],
-                space: str = DEFAULT) -> tuple[Space, list[str]]:  # fmt: skip
-    """The search space of file ``space`` after ``space.*`` options and pinning run overrides.
+def _bounds(p: Param) -> str:
+    return f"choices {list(p.choices)}" if p.kind == "categorical" else f"range [{p.low}, {p.high}]"
 
-    ``space_args`` are ``space.*`` overrides (``["space.lr=[1e-4,1e-3]", "~space.epochs"]``) or
-    ``{name: value text}`` (``{"lr": "[1e-4,1e-3]"}``). Returns the space and the run overrides
-    that pin nothing.
-    """
+
+@dataclass(frozen=True)
+class Edit:
+    """One ``space.*`` option, as the command line read it: ``action`` ``set``
+    (``space.<name>=<value>``: a range, choices, a fixed value or a whole entry; with ``part``:
+    one field, ``space.<name>.<part>=<value>``), ``add`` / ``force_add`` (``+space.<name>=``,
+    ``++space.<name>=``) or ``drop`` (``~space.<name>``); ``text``: the value as typed."""
+
+    name: str
+    part: str = ""
+    action: str = "set"
+    value: Any = None
+    text: str = ""
+
+
+def build_space(edits: list[Edit], run: list[Setting],
+                space: str = DEFAULT) -> tuple[Space, list[Setting]]:  # fmt: skip
+    """The search space of file ``space`` after ``space.*`` options (``edits``) and the run
+    settings that pin a searched key (``ppo.epochs=1``). Returns the space and the run settings
+    that pin nothing."""
     params = load_space(space)
-    if isinstance(space_args, dict):
-        space_args = [f"space.{name}={text}" for name, text in space_args.items()]
     fixed: dict[str, Any] = {}
-    for arg in space_args:
-        _apply(params, fixed, arg)
+    for edit in edits:
+        _apply(params, fixed, edit)
     _check_unique(params, "space.* options")
     out = Space(params=params, source=str(space))
     by_key = {p.key: n for n, p in params.items()}
     rest = []
-    for o in run_overrides:
-        key = o.split("=", 1)[0].lstrip("+~")
-        if key in by_key:
-            fixed.pop(by_key[key], None)
-            out.pinned.append(o.lstrip("+"))
+    for s in run:
+        if s.key in by_key:
+            fixed.pop(by_key[s.key], None)
+            out.pinned.append(s)
         else:
-            rest.append(o)
-    pinned = {by_key[o.split("=", 1)[0].lstrip("+~")] for o in out.pinned}
+            rest.append(s)
+    pinned = {by_key[s.key] for s in out.pinned}
     out.fixed = {n: fixed[n] for n in params if n in fixed}
     out.searched = {n: p.distribution() for n, p in params.items()
                     if n not in fixed and n not in pinned}  # fmt: skip
@@ -358,50 +418,25 @@ def check_points(space: Space) -> None:
         else:
             continue
         for v in values:
-            key, _, text = p.override(v).partition("=")
             try:
-                *path, leaf = key.split(".")
+                *path, leaf = p.key.split(".")
                 node = base
                 for part in path:
                     node = getattr(node, part, None)
                 if dataclasses.is_dataclass(node) and leaf in contracts(type(node)):
-                    check_override(key, _plain_value(text), contracts(type(node))[leaf])
+                    check_override(p.key, p.value(v), contracts(type(node))[leaf])
             except ConfigError as e:
                 raise ConfigError(f"space.{name}: the value {v!r} is refused: {e}") from None
 
 
-def _plain_value(text: str) -> Any:
-    """The value of override text: an int, a float (``1e-05``), else YAML (lists, names)."""
-    import yaml
-
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return yaml.safe_load(text)
-
-
-def _apply(params: dict[str, Param], fixed: dict[str, Any], arg: str) -> None:
-    """Apply one ``space.*`` override (Hydra grammar) to ``params`` and ``fixed``."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.core.override_parser.types import OverrideType
-    from hydra.errors import HydraException
-
+def _apply(params: dict[str, Param], fixed: dict[str, Any], edit: Edit) -> None:
+    """Apply one ``space.*`` option to ``params`` and ``fixed``."""
     allowed = "[low,high], a choice list or one value"
-    text = arg.split("=", 1)[1] if "=" in arg else ""
-    try:
-        o = OverridesParser.create().parse_override(arg)
-    except HydraException as e:
-        raise ConfigError(f"{arg}: {first_lines(e, 1)}; allowed: space.<name>={allowed}") from None
-    name, _, part = o.key_or_group.removeprefix("space.").partition(".")
+    name, part, value, text = edit.name, edit.part, edit.value, edit.text
     where = f"space.{name}"
     known = ", ".join(params)
-    if o.is_sweep_override():
-        raise ConfigError(f"{where}={text}: a comma list is ambiguous; allowed: [a,b] ({allowed})")
-    value = o.value()
-    if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and not part:
-        if name in params and o.type == OverrideType.ADD:
+    if edit.action in ("add", "force_add") and not part:
+        if name in params and edit.action == "add":
             raise ConfigError(
                 f"+{where}: {name} is in the space already; allowed: {where}=... to change it"
             )
@@ -414,7 +449,7 @@ def _apply(params: dict[str, Param], fixed: dict[str, Any], arg: str) -> None:
             "add one)"
         )
     param = params[name]
-    if o.type == OverrideType.DEL:
+    if edit.action == "drop":
         if part:
             raise ConfigError(f"~{where}.{part}: allowed: ~{where} (the whole entry)")
         del params[name]

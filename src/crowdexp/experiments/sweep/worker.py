@@ -2,7 +2,10 @@
 
 Every trial trains one run on circle12_r4 with agent perception and the default reward
 (:data:`BASE_OVERRIDES`), the study's (dynamics, frame) pair, the user's run overrides and the
-trial's hyperparameters (:mod:`crowdexp.experiments.sweep.space`).
+trial's hyperparameters (:mod:`crowdexp.experiments.sweep.space`). The command line
+(:mod:`crowdexp.commands.sweep`) composes each pair's config but the hyperparameters once (the
+worker's ``bases``); a trial's config is ``with_values(base, hyperparameters)``
+(:func:`crowdexp.config.with_values`): a worker composes nothing.
 
 Objective: the mean training episode reward over the last 5% of iterations of ``metrics.csv``
 (at least one iteration; :func:`objective_from_metrics`), the ``tail.reward`` of a run's final
@@ -22,9 +25,10 @@ numbers decide which racer wins (measured: 8 workers racing for 2-trial studies 
 placeholder per study, 2 workers none). Dead workers' trials are found and freed by
 :mod:`crowdexp.experiments.sweep.storage`.
 
-A trial's run directory is ``<dir>/<dynamics>-<frame>/trial_<number>`` (``config.yaml`` composed
-with Hydra's compose API and saved by ``train``, ``overrides.yaml``, metrics, summary); its
-overrides, result and worker are Optuna user attributes.
+A trial's run directory is ``<dir>/<dynamics>-<frame>/trial_<number>`` (``config.yaml`` saved by
+``train``; ``overrides.yaml``, the overrides that compose to the same config on the command line;
+metrics, summary); its hyperparameters (as values and as overrides), overrides, result and
+worker are Optuna user attributes.
 """
 
 from __future__ import annotations
@@ -44,9 +48,10 @@ from pathlib import Path
 from typing import Any
 
 from crowdexp.analysis.final_values import tail_rows
-from crowdexp.config import RUNTIME_KEYS
+from crowdexp.config import RunConfig, with_values
 from crowdexp.errors import ConfigError, first_lines
 from crowdexp.experiments.sweep import pruning
+from crowdexp.experiments.sweep.campaign import eval_attrs
 from crowdexp.experiments.sweep.space import Space
 from crowdexp.experiments.sweep.storage import (
     HOST,
@@ -81,7 +86,8 @@ def objective_from_metrics(path: Path, n: int | None = None) -> dict[str, Any]:
 
 
 def trial_overrides(pair: tuple[str, str], overrides: list[str], hparams: list[str]) -> list[str]:
-    """The overrides of one trial: base, pair, the run overrides, then its hyperparameters."""
+    """The overrides of one trial: base, pair, the run overrides, then its hyperparameters (what
+    the command line composes a pair's config from, and each trial's readable record)."""
     return [*BASE_OVERRIDES, f"dynamics={pair[0]}", f"frame={pair[1]}", "progress=false",
             *overrides, *hparams]  # fmt: skip
 
@@ -103,6 +109,11 @@ class SweepSettings:
     stale_after: float  # a RUNNING trial without a heartbeat this long has died [s]
     pruner: str  # none | median | hyperband (crowdexp.experiments.sweep.pruning)
     pruner_params: dict[str, int]  # the pruner's options given, Optuna's names
+    enqueue: str = "none"  # none | reference: the reference hyperparameters first (campaign)
+    results: Path | None = None  # committed tables rewritten after every trial (campaign)
+    overrides: tuple[str, ...] = ()  # the run overrides as typed, in each trial's overrides.yaml
+    recorded: tuple[str, ...] = ()  # those that every worker of a study must share (all but
+    # how a trial runs, crowdexp.runs.identity.RUNTIME_KEYS): the study's record
 
 
 @dataclass
@@ -111,15 +122,14 @@ class Worker:
 
     sweep: SweepSettings
     space: Space
-    overrides: list[str]  # run overrides passed through to every trial
+    bases: dict[tuple[str, str], RunConfig]  # each pair's config but the hyperparameters
     index: int = 0  # local worker index (first pair to work on)
-    _iterations: int | None = dataclasses.field(default=None, init=False, repr=False)
 
     def label(self) -> str:
         return f"{HOST}:{os.getpid()}" if self.sweep.worker < 0 else str(self.sweep.worker)
 
     def trial_overrides(self, pair: tuple[str, str], hparams: list[str]) -> list[str]:
-        return trial_overrides(pair, self.overrides, hparams)
+        return trial_overrides(pair, list(self.sweep.overrides), hparams)
 
     def open_study(self, storage, pair: tuple[str, str]):
         import optuna
@@ -139,13 +149,7 @@ class Worker:
 
     def iterations(self) -> int:
         """``ppo.iterations`` of the trials (the run overrides and pinned keys composed)."""
-        if self._iterations is None:
-            from crowdexp.compose import compose, to_run_config
-
-            pair = self.sweep.pairs[0]
-            base = trial_overrides(pair, self.overrides, list(self.space.pinned))
-            self._iterations = to_run_config(compose(base)).ppo.iterations
-        return self._iterations
+        return self.bases[self.sweep.pairs[0]].ppo.iterations
 
     def pruner_record(self) -> dict[str, Any] | None:
         """The pruner and all its parameters, as the study records it (None: no pruner)."""
@@ -154,15 +158,30 @@ class Worker:
         params = pruning.resolved(self.sweep.pruner, self.sweep.pruner_params, self.iterations())
         return {"kind": self.sweep.pruner, **params}
 
-    def _check_consistent(self, study) -> None:
-        # how a trial runs (crowdexp.config.RUNTIME_KEYS) is left out of the shared record
-        runtime = tuple(f"{k}=" for k in RUNTIME_KEYS)
-        record = {
-            "overrides": [o for o in self.overrides if not o.startswith(runtime)],
-            "space": self.space.describe(),
-        }
-        if self.pruner_record() is not None:  # absent without one: studies of before pruning
+    def record(self) -> dict[str, Any]:
+        """What every worker of a study must share (the study's ``sweep`` attribute): the run
+        overrides but how a trial runs (:data:`crowdexp.runs.identity.RUNTIME_KEYS`), the space, the
+        pruner (absent without one: studies of before pruning)."""
+        record = {"overrides": list(self.sweep.recorded), "space": self.space.describe()}
+        if self.pruner_record() is not None:
             record["pruner"] = self.pruner_record()
+        return record
+
+    def reference_point(self, pair: tuple[str, str]) -> dict[str, Any]:
+        """The point of the space that the composed config of ``pair`` holds without any trial's
+        hyperparameters: the reference hyperparameters (``enqueue=reference``)."""
+        cfg = self.bases[pair]
+        values = {}
+        for name in self.space.searched:
+            key = self.space.params[name].key
+            node = cfg
+            for part in key.split("."):
+                node = getattr(node, part)
+            values[key] = node
+        return self.space.point(values)
+
+    def _check_consistent(self, study) -> None:
+        record = self.record()
         attrs = study.user_attrs
         if "sweep" not in attrs:
             study.set_user_attr("sweep", record)
@@ -201,7 +220,10 @@ class Worker:
         while True:
             fail_dead_trials(study, self.sweep.stale_after)
             trials = study.get_trials(deepcopy=False)
-            if sum(takes_slot(t) for t in trials) >= self.sweep.trials:
+            # an enqueued (WAITING) trial is the next one asked for: it takes no slot before
+            if sum(takes_slot(t) and t.state != TrialState.WAITING for t in trials) >= (
+                self.sweep.trials
+            ):
                 return ran
             trial = study.ask()
             process = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(),
@@ -220,6 +242,15 @@ class Worker:
             with Heartbeat(study._storage, trial._trial_id, self.sweep.heartbeat):
                 self.run_trial(study, trial, pair)
             ran += 1
+            self.save_results(study._storage)
+
+    def save_results(self, storage) -> None:
+        """With ``results=``: the committed tables rewritten from the storage (campaign)."""
+        if self.sweep.results is not None:
+            from crowdexp.experiments.sweep import campaign
+
+            campaign.save(storage, self.sweep.name, self.sweep.pairs, self.sweep.results,
+                          self.sweep.dir)  # fmt: skip
 
     def run_trial(self, study, trial, pair: tuple[str, str]) -> None:
         import optuna
@@ -227,19 +258,20 @@ class Worker:
         from optuna.exceptions import UpdateFinishedTrialError
         from optuna.trial import TrialState
 
-        from crowdexp.compose import compose, to_run_config
         from crowdexp.runs.train import train
 
         t0, c0 = time.time(), time.process_time()
         reporter = None
         run_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
         try:
-            hparams = self.space.hparams(self.space.suggest(trial))
+            params = self.space.suggest(trial)
+            values, hparams = self.space.hparams(params), self.space.hparams_text(params)
             overrides = self.trial_overrides(pair, hparams)
             trial.set_user_attr("hparams", hparams)
+            trial.set_user_attr("values", values)
             trial.set_user_attr("overrides", overrides)
             trial.set_user_attr("run_dir", str(run_dir))
-            cfg = to_run_config(compose(overrides))
+            cfg = with_values(self.bases[pair], values)
             # a trial starts fresh in its own directory (overwrite: a directory left by a trial
             # of the same number, e.g. a sweep of this directory with another storage)
             cfg = dataclasses.replace(
@@ -254,6 +286,7 @@ class Worker:
             result = objective_from_metrics(run_dir / "metrics.csv")
             result["eval_reward"] = summary.get("sampled", {}).get("reward")
             result["eval_energy"] = summary.get("sampled", {}).get("energy")
+            result.update(eval_attrs(summary))
             result["train_time_s"] = summary.get("train_time_s")
             result["train_cpu_s"] = summary.get("train_cpu_s")
             result["trial_cpu_s"] = time.process_time() - c0  # training and evaluation
@@ -373,11 +406,12 @@ def _restore_sigterm(previous) -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _worker_process(sweep: SweepSettings, space: Space, overrides: list[str], index: int) -> None:
+def _worker_process(sweep: SweepSettings, space: Space, bases: dict[tuple[str, str], RunConfig],
+                    index: int) -> None:  # fmt: skip
     import sys
 
     try:
-        Worker(sweep, space, overrides, index).run()
+        Worker(sweep, space, bases, index).run()
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)
