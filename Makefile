@@ -4,16 +4,16 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
+.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
 
-install: ## create .venv and install crowdexp with its test, postgres and dask extras (CPU torch)
+install: ## create .venv and install crowdexp with its test, postgres, dask and docs extras (CPU torch)
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,postgres,dask]'
+	$(BIN)/pip install -q -e '.[test,postgres,dask,docs]'
 
 # pytest-xdist: one test process per core (TEST_WORKERS=0 runs them in this process)
 TEST_WORKERS ?= 2
@@ -23,6 +23,9 @@ test: ## run the whole test suite (the CI command), TEST_WORKERS processes
 
 test-fast: ## skip the slow tests (learning, sweeps), TEST_WORKERS processes
 	$(BIN)/pytest -q -n $(TEST_WORKERS) -m "not slow"
+
+docs: ## build the manual (docs/, mkdocs.yml) into site/, strict: a broken link or reference fails
+	$(BIN)/mkdocs build --strict -d site
 
 lint: ## ruff lint and format check
 	$(BIN)/ruff check src tests
