@@ -66,7 +66,7 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 # results/sweep_circle12_r4/trials.csv is committed) and the validation figures. A minute or two;
 # on a clean checkout the tree is clean afterwards, byte for byte (tests/test_make_figures.py).
 # Not part of it, as they need trained runs or simulations (each made by):
-#   results/figures/demo_circle6_trajectory.png   the circle6 training of README "Does it learn?"
+#   results/figures/demo_circle6_trajectory.png   the circle6 training of docs/results.md "Does it learn?"
 #       (run_dir=outputs/demo/circle6), then `crowdexp render outputs/demo/circle6`: its
 #       trajectory.png
 #   results/figures/main_circle12_trajectory.png  `crowdexp train` (the main job), then
@@ -75,7 +75,7 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 #   results/validation/*.csv                      make validate (it draws the figures as well)
 #   results/bench/                                make bench, bench-ppo, bench-baselines, bench-crowds
 #   results/study_small/, results/study_circle12/ tables: make study, make campaign
-#   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (README: "Measured sweep")
+#   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (docs/sweep.md: "Measured sweep")
 #   results/sweep_circle12_r4/trials.csv          make sweep-campaign
 figures: ## every figure, table and findings file under results/ drawn from committed tables
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
@@ -108,7 +108,7 @@ study-figures: ## the reduced study's figures and findings from its committed ta
 
 # the measured sweep: one pair, the SPEC 9.1 space, the same trials and sampler seed with and
 # without pruning, each one worker on one core, the two side by side (make -j2); about 2
-# CPU-hours in all (README: "Measured sweep")
+# CPU-hours in all (docs/sweep.md: "Measured sweep")
 SWEEP_DEMO_DIR ?= outputs/sweeps/demo
 SWEEP_DEMO_RESULTS ?= results/sweep_demo
 SWEEP_DEMO_BUDGET ?= trials=30 ppo.iterations=60

@@ -433,7 +433,7 @@ def test_large_crowds_use_cell_lists_with_the_dense_result(model, monkeypatch):
 
 
 # ----------------------------------------------------------- the registered policies' parameters
-# the documented defaults (README "Baselines", the models' docstrings); a changed default fails
+# the documented defaults (docs/baselines.md, the models' docstrings); a changed default fails
 DOCUMENTED = {
     "orca": dict(desired_speed=1.33, slow_radius=0.5, safety_margin=0.01, max_speed=2.0,
                  time_horizon=2.0, time_horizon_obst=0.5, neighbour_dist=5.0, max_neighbours=10,

@@ -1,4 +1,4 @@
-"""One test per extension point (README "How to extend"): a toy option is registered inside the
+"""One test per extension point (docs/extending.md): a toy option is registered inside the
 test as one class + one config dataclass (+ one YAML preset where it is a named preset), then
 selected by name on the command line and trained for one iteration."""
 

@@ -289,20 +289,21 @@ def test_one_run_cells_and_a_comparison_matched_by_choices(tmp_path, capsys):
     assert "compare=" in capsys.readouterr().err
 
 
-def test_committed_study_small_findings_are_generated_and_quoted_in_the_readme():
+def test_committed_study_small_findings_are_generated_and_quoted_in_the_docs():
     results = ROOT / "results" / "study_small"
     final = pd.read_csv(results / "final.csv")
     curves = pd.read_parquet(results / "curves.parquet")
     text = render(analyse("study_small", final, curves))
     assert (results / "figures" / "findings.md").read_text() == text
-    readme = (ROOT / "README.md").read_text()
+    page = (ROOT / "docs" / "results.md").read_text()  # the manual's Results page
     for line in summary_lines(text):
-        assert line in readme, line
+        assert line in page, line
 
 
 def test_committed_campaign_findings_are_generated_and_its_seed_sentence_quoted():
     """The campaign's findings.md is what its committed tables give (beside the reduced study),
-    and the README quotes its seed-to-seed sentence as generated (wrapped, so whitespace aside)."""
+    and the manual's Results page quotes its seed-to-seed sentence as generated (wrapped, so
+    whitespace aside)."""
     results = ROOT / "results" / "study_circle12"
     small = ROOT / "results" / "study_small"
     other = ("study_small", pd.read_csv(small / "final.csv"),
@@ -311,8 +312,8 @@ def test_committed_campaign_findings_are_generated_and_its_seed_sentence_quoted(
     text = render(analyse("study_circle12", final, pd.read_parquet(results / "curves.parquet"),
                           other))  # fmt: skip
     assert (results / "figures" / "findings.md").read_text() == text
-    readme = " ".join((ROOT / "README.md").read_text().split())
+    page = " ".join((ROOT / "docs" / "results.md").read_text().split())
     seeds = [line[2:] for line in summary_lines(text) if line.startswith("- Seed to seed")]
     assert seeds or final.groupby(list(sc.CELL)).size().max() < 2
     for sentence in seeds:
-        assert sentence in readme, sentence
+        assert sentence in page, sentence

@@ -253,10 +253,10 @@ def test_actions_outside_the_box_are_squashed_not_rejected():
     assert x_edge == pytest.approx(x_far, rel=2e-4)  # clipping to the box: immaterial
 
 
-def test_readme_pettingzoo_example_runs():
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = [b.split("```")[0] for b in readme.split("```python\n")[1:]]
+def test_docs_pettingzoo_example_runs():
+    page = (Path(__file__).resolve().parents[1] / "docs" / "python.md").read_text()
+    blocks = [b.split("```")[0] for b in page.split("```python\n")[1:]]
     (code,) = [b for b in blocks if "crowd_v0.parallel_env" in b]
     scope: dict = {}
-    exec(compile(code, "README.md", "exec"), scope)  # the reset/step loop to the episode's end
+    exec(compile(code, "docs/python.md", "exec"), scope)  # the reset/step loop to the episode's end
     assert scope["env"].agents == [] and set(scope["rewards"]) <= set(scope["env"].possible_agents)

@@ -13,7 +13,7 @@ from crowdexp.sim.world import ARENA_HALF, RADIUS
 
 # [m] largest overlap allowed after a decision. Random walks stay within ~2 mm; a crush (the
 # whole crowd driven at full speed into a corner, `bias` below) compresses by up to ~1 cm even
-# with 20 Jacobi rounds (README, "Physics").
+# with 20 Jacobi rounds (docs/physics.md).
 OVERLAP_TOL = 0.005
 CRUSH_TOL = 0.015
 

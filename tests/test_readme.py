@@ -1,11 +1,13 @@
-"""Every command line shown in README.md runs as typed (a tiny budget appended).
+"""Every command line shown in README.md and in the manual (docs/*.md) runs as typed (a tiny
+budget appended), and the numbers the text quotes from committed tables are those tables'.
 
-The commands are read from the README's ``bash`` blocks, so a documented command that does not
-work is a failing test here. Each runs in a fresh working directory through ``crowdexp.cli.main``
-(the same entry point as the console script), with the budget of :data:`TINY` appended as extra
-overrides (later overrides win). Placeholders stand for a tiny trained run: ``RUN_DIR``, the
-``outputs/runs/.../seed0-*`` glob, and ``outputs/demo/circle6`` where a command reads it; ``...``
-in ``crowdexp train ... resume=true`` stands for that run's own overrides.
+The commands are read from the ``bash`` blocks of README.md and of every page of docs/, so a
+documented command that does not work is a failing test here. Each runs in a fresh working
+directory through ``crowdexp.cli.main`` (the same entry point as the console script), with the
+budget of :data:`TINY` appended as extra overrides (later overrides win). Placeholders stand for
+a tiny trained run: ``RUN_DIR``, the ``outputs/runs/.../seed0-*`` glob, and
+``outputs/demo/circle6`` where a command reads it; ``...`` in ``crowdexp train ... resume=true``
+stands for that run's own overrides.
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ from crowdexp.config import GROUPS
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+DOCS = ROOT / "docs"
+TEXTS = [README, *sorted(DOCS.glob("*.md"))]  # the front page and the manual's pages
 TRAIN_TINY = ["ppo.iterations=1", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=10",
               "eval_episodes=1", "ppo.num_envs=1", "progress=false"]  # fmt: skip
 TINY = {  # per command (and sub-command): the budget appended to the README's line
@@ -70,16 +74,16 @@ def bash_blocks(text: str) -> list[str]:
 
 
 def readme_commands() -> list[str]:
-    """The ``crowdexp`` and ``make`` lines of the README's bash blocks (continuations joined,
-    comments dropped)."""
+    """The ``crowdexp`` and ``make`` lines of the bash blocks of README.md and docs/*.md
+    (continuations joined, comments dropped; each command once, in the order shown)."""
     out = []
-    for block in bash_blocks(README.read_text()):
+    for block in (b for path in TEXTS for b in bash_blocks(path.read_text())):
         joined = re.sub(r"\\\n\s*", " ", block)
         for line in joined.splitlines():
             line = line.strip()
             if line.startswith(("crowdexp ", ".venv/bin/crowdexp", "make ")):
                 out.append(" ".join(shlex.split(line, comments=True)))
-    return out
+    return list(dict.fromkeys(out))
 
 
 COMMANDS = [c for c in readme_commands() if not c.startswith("make ")]
@@ -91,6 +95,8 @@ CASES = [pytest.param(c, marks=pytest.mark.slow) if any(s in f"{c} " for s in SL
 def test_the_readme_shows_the_design_command_first_and_every_make_target_exists():
     commands = readme_commands()
     assert "crowdexp train +dynamics=polar_vel" in commands
+    front = [c for b in bash_blocks(README.read_text()) for c in b.splitlines()]
+    assert any(c.startswith("crowdexp train +dynamics=polar_vel") for c in front)
     assert len(COMMANDS) >= 20
     makefile = (ROOT / "Makefile").read_text()
     targets = set(re.findall(r"^([a-z][a-z-]*):", makefile, flags=re.M))
@@ -110,13 +116,13 @@ def trained_run(tmp_path_factory) -> Path:
 
 
 def _my_conf(cwd: Path) -> None:
-    """``my_conf/scenario/ring8.yaml`` as the README's "How to extend" shows it."""
-    for block in re.findall(r"```yaml\n(.*?)```", README.read_text(), flags=re.S):
+    """``my_conf/scenario/ring8.yaml`` as the manual's "Extending" page shows it."""
+    for block in re.findall(r"```yaml\n(.*?)```", (DOCS / "extending.md").read_text(), flags=re.S):
         if "name: ring8" in block:
             (cwd / "my_conf" / "scenario").mkdir(parents=True)
             (cwd / "my_conf" / "scenario" / "ring8.yaml").write_text(block)
             return
-    raise AssertionError("the README shows no my_conf/scenario/ring8.yaml")
+    raise AssertionError("docs/extending.md shows no my_conf/scenario/ring8.yaml")
 
 
 def _arguments(command: str, cwd: Path, run: Path) -> list[str]:
@@ -198,9 +204,9 @@ def test_the_pettingzoo_keywords_the_readme_and_docstring_name_are_the_construct
     from crowdexp.pettingzoo.env import CrowdParallelEnv
 
     taken = set(inspect.signature(CrowdParallelEnv.__init__).parameters) - {"self"}
-    text = " ".join(README.read_text().split())
+    text = " ".join((DOCS / "python.md").read_text().split())
     listed = re.search(r"both pass PettingZoo's API tests\. Keywords: (.*?)\. Observations", text)
-    assert listed, "README's PettingZoo section lists no keywords"
+    assert listed, "docs/python.md's PettingZoo section lists no keywords"
     assert set(re.findall(r"`(\w+)(?:=[^`]*)?`", listed.group(1))) - {"Scenario"} == taken
     doc = " ".join(crowd_v0.__doc__.split())
     named = re.search(r"\((``scenario``.*?)\)\.", doc)
@@ -215,15 +221,45 @@ def test_the_readme_campaign_progress_is_the_committed_tables():
     from crowdexp.analysis.study_tables import progress
 
     final = pd.read_csv(ROOT / "results" / "study_circle12" / "final.csv")
-    text = " ".join(README.read_text().split())
+    text = " ".join((DOCS / "experiments.md").read_text().split())
     said = re.search(
         r"Progress \(updated as runs land\): \*\*(\d+)/(\d+) runs committed\*\*"
         r".*?([\d.]+) CPU hours spent.*?about ([\d.]+) CPU hours left",
         text,
     )
-    assert said, "README has no campaign progress line"
+    assert said, "docs/experiments.md has no campaign progress line"
     done, total, spent, left = said.groups()
     assert (int(done), int(total)) == (final["run"].nunique(), 42)
     computed = re.search(r"; ([\d.]+) CPU hours spent, about ([\d.]+) left", progress(final, 42))
     assert float(spent) == float(computed.group(1)), (spent, computed.group(0))
     assert round(float(left)) == round(float(computed.group(2))), (left, computed.group(0))
+
+
+def _numbers(text: str) -> list[str]:
+    return re.findall(r"(?<![\w.#])-?\d+\.\d+(?![\w.])", text)
+
+
+def test_the_readme_headline_numbers_are_the_linked_tables():
+    """Each headline result links to the committed file it comes from, and every decimal it
+    quotes is a number of that file (to the digits quoted: 0.072 for 0.07171; SPEC section
+    numbers aside)."""
+    text = README.read_text().split("## Headline results", 1)[1].split("\n## ", 1)[0]
+    bullets = [" ".join(b.split()) for b in re.split(r"\n- ", text) if b.strip()]
+    assert 3 <= len(bullets) <= 5, bullets
+    for bullet in bullets:
+        links = re.findall(r"\]\((results/[^)]+)\)", bullet)
+        assert links, f"a headline without a link to its results file: {bullet[:80]}"
+        source = " ".join((ROOT / link).read_text() for link in links)
+        values = [float(n) for n in _numbers(source)]
+        said = re.sub(r"SPEC [\d.]+", "", bullet.split("](results/")[0])  # section numbers
+        for quoted in _numbers(said):
+            half = 0.5 * 10.0 ** -len(quoted.split(".")[1])
+            assert quoted in source or any(abs(v - float(quoted)) <= half + 1e-12
+                                           for v in values), (quoted, links)  # fmt: skip
+
+
+def test_the_readme_python_example_runs():
+    (code,) = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    scope: dict = {}
+    exec(compile(code, "README.md", "exec"), scope)
+    assert set(scope["obs"]) and scope["reward"].shape == (64, 50)

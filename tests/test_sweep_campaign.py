@@ -121,7 +121,7 @@ def test_the_campaign_preset_is_the_issue_38_setting(tmp_path):
     iterations = compose_run([*BASE_OVERRIDES, *rest, *pinned]).ppo.iterations
     assert iterations == 1000
     assert opts.pruner_params == {"n_startup_trials": 5, "n_warmup_steps": iterations // 4}
-    assert pinned == ["ppo.epochs=20"]  # the deviation from SPEC 9.1 the README states
+    assert pinned == ["ppo.epochs=20"]  # the deviation from SPEC 9.1 docs/sweep.md states
     assert space.hparams({})["ppo.epochs"] == 20
     full, _ = read_space({}, [])
     assert set(space.searched) == set(full.searched) - {"epochs"}
@@ -189,17 +189,18 @@ def test_the_report_of_a_campaign_is_hand_checked(tmp_path):
     assert "| b-egocentric | 1/4 | 0 | 0 | 1.00 | 2.5 | #0: 2.00 ± 0.50, 30.0 | 1 |" in summary
 
 
-def test_the_committed_campaign_report_is_what_its_tables_give_and_the_readme_quotes_it(tmp_path):
+def test_the_committed_campaign_report_is_what_its_tables_give_and_the_docs_quote_it(tmp_path):
     """``results/sweep_circle12_r4``: the report regenerates byte for byte from ``trials.csv``,
-    and the README's progress block is its ``summary.md`` (until the first trial lands: a note)."""
+    and the progress block of the manual's sweep page (docs/sweep.md) is its ``summary.md`` (until
+    the first trial lands: a note)."""
     import shutil
     from pathlib import Path
 
     from crowdexp.experiments.sweep.campaign_report import report
 
     root = Path(__file__).resolve().parents[1]
-    readme = (root / "README.md").read_text()
-    block = readme.split("<!-- sweep-campaign-progress -->", 1)[1]
+    page = (root / "docs" / "sweep.md").read_text()
+    block = page.split("<!-- sweep-campaign-progress -->", 1)[1]
     block = block.split("<!-- /sweep-campaign-progress -->", 1)[0]
     committed = root / "results" / "sweep_circle12_r4"
     if not (committed / TRIALS).exists():

@@ -4,7 +4,7 @@ integrated over the substeps in :func:`crowdexp.sim.env.advance`.
 A reward is a class with a config dataclass, registered in the ``reward`` group: it turns what
 one decision did (:class:`Outcome`) into unweighted terms and sums them with signed weights.
 :class:`SpecReward` is the 5-term reward of the SPEC (or, with ``energy=true``, the energy
-variant); a reward with one more term subclasses it (README "How to extend").
+variant); a reward with one more term subclasses it (docs/extending.md).
 """
 
 from __future__ import annotations

@@ -151,7 +151,7 @@ def bars(top: pd.DataFrame, out: Path) -> list[Path]:
 
 
 def summary_markdown(prog: pd.DataFrame, top: pd.DataFrame) -> str:
-    """The progress and the best trial of every pair, as markdown (the README quotes it)."""
+    """The progress and the best trial of every pair, as markdown (quoted in docs/sweep.md)."""
     head = ["pair", "trials done", "pruned", "running", "CPU h", "CPU h left (est.)",
             "best trial: objective ± se, energy (J/kg)", "reference trial's rank"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

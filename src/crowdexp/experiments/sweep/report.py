@@ -131,7 +131,7 @@ def top5_bars(results: Path, out: Path) -> list[Path]:
 
 
 def summary_markdown(results: Path) -> str:
-    """The summary table as markdown (the README quotes it)."""
+    """The summary table as markdown (quoted in docs/sweep.md)."""
     s = pd.read_csv(results / "summary.csv")
     head = ["sweep", "pair", "trials", "complete", "pruned", "iterations trained", "CPU h",
             "CPU ratio", "best reward ± se (trial)", "best energy",
