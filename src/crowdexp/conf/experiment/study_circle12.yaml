@@ -1,7 +1,7 @@
 # SPEC 9.2 on circle12 (R = 6 m) at the real budget: the reference hyperparameters of
 # conf/ppo/reference.yaml unchanged, 1000 iterations, final evaluation on unseen seeds with both
 # action modes (8 episodes each, as in study_small). 42 runs of about 37 CPU-minutes each, run as
-# a background campaign (README "The circle12 campaign"): seeds 0 and 1 of every cell first (28
+# a background campaign (docs/experiments.md "The circle12 campaign"): seeds 0 and 1 of every cell first (28
 # runs), then seed 2 (14 runs). Finished runs are recorded in the committed tables under
 # `results` and never trained again, even on a fresh machine without outputs/; a partial run
 # resumes from its checkpoint.

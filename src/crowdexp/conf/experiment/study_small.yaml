@@ -1,6 +1,6 @@
 # The reduced-budget reproduction of SPEC 9 (one 2-core machine, about 2 hours): four grids, one
 # training budget everywhere (the reference hyperparameters of conf/ppo/reference.yaml with a
-# higher, linearly annealed learning rate, fewer epochs and 120 iterations; README "Findings of
+# higher, linearly annealed learning rate, fewer epochs and 120 iterations; docs/results.md "Findings of
 # the reduced study" says how it was chosen). Runs with the same composed config in several grids
 # are trained once. Finished runs are recorded in the committed tables under `results` and never
 # trained again, even on a fresh machine without outputs/.

@@ -1,5 +1,5 @@
 # The SPEC 9.1 sweep at the real budget on the four egocentric pairs (the tuning campaign,
-# README "The sweep campaign"): circle12 R = 4 m, agent perception, the SPEC 9.1 space
+# docs/sweep.md "The tuning campaign"): circle12 R = 4 m, agent perception, the SPEC 9.1 space
 # (conf/sweep/spec.yaml) with ppo.epochs fixed at 20 (a deviation from SPEC, to bound the cost),
 # 1000 iterations per trial, TPE with sampler seed 0, 20 trials per pair.
 #   - trial 0 of every pair is the reference hyperparameters (enqueue=reference);
