@@ -160,11 +160,9 @@ def test_the_library_does_not_import_the_command_line_edge():
 
 def test_options_classes_and_entry_points_live_in_the_edge():
     """No library module defines a command's options (a class ``*Options``) or entry point (a
-    function ``*_main``); ``crowdexp.app`` (``crowdexp train``, a Hydra application) aside."""
+    function ``*_main``), with no exemption: ``crowdexp train`` lives in ``commands/`` too."""
     found = []
     for module, path in library_modules().items():
-        if module == "crowdexp.app":
-            continue
         for node in ast.parse(path.read_text()).body:
             options = isinstance(node, ast.ClassDef) and node.name.endswith("Options")
             main = isinstance(node, ast.FunctionDef) and node.name.endswith("_main")
@@ -177,8 +175,7 @@ def test_options_classes_and_entry_points_live_in_the_edge():
 # The command line composes a run config once, here; below it only typed configs travel
 # (crowdexp.config.RunConfig, the options dataclasses, crowdexp.config.Setting), and a variant
 # is crowdexp.config.with_values, never a parse of override text.
-COMMAND_LINE = ("crowdexp.commands", "crowdexp.compose", "crowdexp.command_options",
-                "crowdexp.app", "crowdexp.cli")  # fmt: skip
+COMMAND_LINE = ("crowdexp.commands", "crowdexp.compose", "crowdexp.command_options", "crowdexp.cli")
 COMPOSING = ("hydra", "crowdexp.compose")
 # modules below the edge that still compose or read key=value text, each with its reason
 COMPOSING_EXEMPT: dict[str, str] = {}
@@ -249,10 +246,10 @@ def test_the_exemptions_are_still_needed():
 
 def test_the_command_line_modules_import_each_other_one_way():
     """compose (the one parser) imports none of the command-line modules that build on it:
-    command_options, commands/, app, cli; so the arrows of the edge go one way, with no circle."""
+    command_options, commands/, cli; so the arrows of the edge go one way, with no circle."""
     path = PACKAGE / "compose.py"
     names = imported_names(path.read_text(), "crowdexp.compose")
-    above = ("crowdexp.command_options", "crowdexp.commands", "crowdexp.app", "crowdexp.cli")
+    above = ("crowdexp.command_options", "crowdexp.commands", "crowdexp.cli")
     assert _hits(names, above) == []
 
 

@@ -78,7 +78,7 @@ class Command:
 
 # every command, once: dispatch, --help and the command list come from these records
 COMMANDS = (
-    Command("train", "crowdexp.app", "train_main",
+    Command("train", "crowdexp.commands.train", "train_main",
             doc="Train shared-parameter PPO crowds (a Hydra application: --help, --cfg, -m)."),
     Command("evaluate", "crowdexp.commands.evaluate", "evaluate_main", "EvaluateOptions",
             ("run_dir",), "Re-evaluate a trained run or a baseline as JSON (policy=orca), "
