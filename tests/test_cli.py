@@ -361,3 +361,66 @@ def test_a_hydra_launcher_choice_is_taken_and_a_wrong_one_refused(tmp_path, caps
     assert main(["train", "-m", "seed=0,1", "hydra/launcher=nope", *TINY]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "hydra/launcher/nope" in err
+
+
+def _counting(monkeypatch) -> dict:
+    """Counters of Hydra's compositions (its config loader, a private class: counted here only),
+    of the compose API crowdexp calls, and of conversions into a RunConfig."""
+    import collections
+
+    import hydra
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    import crowdexp.compose
+    import crowdexp.config
+
+    counts = collections.Counter()
+
+    def counted(name, fn):
+        def wrapper(*args, **kwargs):
+            counts[name] += 1
+            return fn(*args, **kwargs)
+
+        return wrapper
+
+    load = ConfigLoaderImpl.load_configuration
+    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted("hydra", load))
+    monkeypatch.setattr(hydra, "compose", counted("compose_api", hydra.compose))
+    convert = counted("converted", crowdexp.config.run_config_from_dict)
+    monkeypatch.setattr(crowdexp.config, "run_config_from_dict", convert)
+    monkeypatch.setattr(crowdexp.compose, "run_config_from_dict", convert)
+    return counts
+
+
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_a_job_is_composed_once_by_crowdexp_and_never_converted_again(jobs, tmp_path, monkeypatch):
+    """Issue 39: the precheck composes each job once (Hydra's compose API) and converts it once
+    into a validated RunConfig; Hydra's config of the job is not converted again (the run
+    directory's resolvers and the task reuse the precheck's RunConfig). The rest is Hydra's own:
+    hydra.main composes twice (for its mode, then the run or the sweep), and in a multirun the
+    basic sweeper (checking the batch) and the launcher compose each job once more. Measured
+    before: 3 conversions for one run, 8 for two jobs."""
+    counts = _counting(monkeypatch)
+    multirun = ["-m", "seed=0,1", "n_jobs=1"] if jobs == 2 else []  # n_jobs=1: in this process
+    assert main(["train", *multirun, f"out_root={tmp_path}", *TINY]) == 0
+    assert len(_run_dirs(tmp_path)) == jobs
+    assert counts["compose_api"] == jobs  # the precheck's: every job, before Hydra writes
+    assert counts["converted"] == jobs  # the precheck's alone
+    hydra_own = 2 + (2 * jobs if jobs > 1 else 0)
+    assert 0 < counts["hydra"] - counts["compose_api"] <= hydra_own
+
+
+def test_a_precheck_run_config_serves_only_a_job_of_the_same_values():
+    """A job whose values differ from every checked one (a user sweeper's job, a preset edited
+    while a multirun runs) gets its own RunConfig, not a checked one of other values."""
+    from crowdexp.commands.train import TrainCall
+    from crowdexp.compose import compose, plain_values
+
+    call = TrainCall()
+    plain = plain_values(compose(TINY))
+    checked = call.checked(plain)
+    assert call.run_config(plain_values(compose(TINY))) == (checked, True)
+    for other in ({**plain, "seed": 7}, {**plain, "reward": {**plain["reward"], "c_e": 2.0}}):
+        run, validated = call.run_config(other)
+        assert run is not checked and not validated
+    assert call.run_config({**plain, "seed": 7})[0].seed == 7

@@ -277,17 +277,23 @@ def _abs(path: str) -> str:
     return str(p)
 
 
+def plain_values(cfg: DictConfig) -> dict:
+    """The values of a composed config as plain nested data, interpolations resolved, without
+    Hydra's own ``hydra`` key (left unresolved: its run directory is resolved from these values)."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    if "hydra" in cfg:
+        cfg = OmegaConf.masked_copy(cfg, [k for k in cfg if k != "hydra"])
+    try:
+        return OmegaConf.to_container(cfg, resolve=True)
+    except OmegaConfBaseException as e:
+        raise ConfigError(first_lines(e)) from None
+
+
 def to_run_config(cfg: DictConfig, validate: bool = True) -> RunConfig:
     """The typed RunConfig of a composed config (the ``hydra`` key dropped), validated unless
     the caller already validated the same composition."""
-    from omegaconf.errors import OmegaConfBaseException
-
-    try:
-        plain = OmegaConf.to_container(cfg, resolve=True)
-    except OmegaConfBaseException as e:
-        raise ConfigError(first_lines(e)) from None
-    plain.pop("hydra", None)
-    run = run_config_from_dict(plain)
+    run = run_config_from_dict(plain_values(cfg))
     if validate:
         run.validate()
     return run

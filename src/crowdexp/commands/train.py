@@ -14,21 +14,36 @@ runs of different configs never share a directory.
 
 Before Hydra starts, every job's config and run directory are checked with the one-line errors
 of :mod:`crowdexp.compose` (exit status 2): nothing is written for a command that would fail.
+
+Compositions: the precheck composes each job once (Hydra's compose API) and converts it once
+into a validated RunConfig. Hydra then composes on its own, as it writes ``.hydra/`` and names
+the output directory: ``hydra.main`` twice per command (to read the mode, then for the run or the
+sweep) and, in a multirun, each job twice more (the basic sweeper checks the batch, the launcher
+composes the job). Hydra's config is not converted again: the run-directory resolvers and the
+task look the precheck's RunConfig up by the job's values (a content key, so that no checked
+RunConfig serves a job of other values); a job whose values no precheck composed (a user
+sweeper's, one past MAX_CHECKED_JOBS) is converted once, then validated (tests/test_cli.py
+counts all of this).
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import itertools
+import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from crowdexp.errors import ConfigError, TrainingDiverged
+
+if TYPE_CHECKING:
+    from crowdexp.config import RunConfig
 
 FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p", "--config-path", "-cp", "--config-name",
                     "-cn", "--config-dir", "-cd", "--experimental-rerun")  # fmt: skip
 MAX_CHECKED_JOBS = 256
-_EXIT = {"code": 0}
-_PRECHECKED = {"all": False}  # precheck validated every job of this command
 
 
 def split_argv(argv: list[str]) -> tuple[list[str], list[str], dict]:
@@ -133,9 +148,10 @@ def job_overrides(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> li
     return [list(job) for job in itertools.product(*axes)]
 
 
-def precheck(overrides: list[str], facts: dict) -> None:
-    """Compose and validate every job, and check its run directory, before Hydra starts."""
-    from crowdexp.compose import check_hydra_choices, compose_run
+def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
+    """Compose and validate every job, and check its run directory, before Hydra starts; each
+    job's RunConfig is kept in ``call`` for Hydra's run of it."""
+    from crowdexp.compose import check_hydra_choices, compose, plain_values
     from crowdexp.runs.identity import run_directory
     from crowdexp.runs.train import check_start
 
@@ -149,11 +165,10 @@ def precheck(overrides: list[str], facts: dict) -> None:
                 "a comma list (key=a,b) needs -m/--multirun: crowdexp train -m key=a,b"
             )
     check_hydra_choices([o for o in overrides if o.startswith("hydra/")], dirs)
-    _PRECHECKED["all"] = len(jobs) <= MAX_CHECKED_JOBS
     seen: dict[Path, list[str]] = {}
     for job in jobs[:MAX_CHECKED_JOBS]:
         run_overrides = [o for o in job if not o.startswith(("hydra.", "hydra/"))]
-        cfg = compose_run(run_overrides, dirs)
+        cfg = call.checked(plain_values(compose(run_overrides, dirs)))  # once per job
         if facts["cfg"]:
             continue
         run_dir = _hydra_dir(job, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
@@ -197,62 +212,81 @@ def _hydra_dir(job: list[str], multirun: bool, derived: Path, out_root: Path) ->
 
 
 # ------------------------------------------------------------------------ Hydra plumbing
-def _register_resolvers() -> None:
-    from omegaconf import OmegaConf
+@dataclasses.dataclass
+class TrainCall:
+    """One call of :func:`train_main`: the RunConfig of each job it composed, keyed by the job's
+    values (:func:`_content_key`), and its exit status. Hydra runs :meth:`task` and resolves
+    :meth:`run_dir` and :meth:`run_subdir` (``conf/config.yaml``); a joblib worker process gets
+    a copy of this object with them."""
 
-    def run_dir(*, _root_) -> str:
-        return str(_derived(_root_))
+    runs: dict[str, tuple[RunConfig, bool]] = dataclasses.field(default_factory=dict)
+    exit_code: int = 0
 
-    def run_subdir(*, _root_) -> str:
+    def checked(self, plain: dict) -> RunConfig:
+        """The validated RunConfig of these values (converted once, then remembered)."""
+        run, valid = self.run_config(plain)
+        if not valid:
+            run.validate()
+            self.runs[_content_key(plain)] = (run, True)
+        return run
+
+    def run_config(self, plain: dict) -> tuple[RunConfig, bool]:
+        """(RunConfig, validated) of a job's values: the one composed for the same values if
+        there is one, else converted here (not validated) and remembered."""
         from crowdexp.config import run_config_from_dict
 
-        path = _derived(_root_)
-        cfg = run_config_from_dict(_plain(_root_))
+        key = _content_key(plain)
+        if key not in self.runs:
+            self.runs[key] = (run_config_from_dict(plain), False)
+        return self.runs[key]
+
+    def _derived(self, root) -> tuple[RunConfig, Path]:
+        """The RunConfig of Hydra's config ``root`` (its values: ``hydra`` left out) and the run
+        directory it derives."""
+        from crowdexp.compose import plain_values
+        from crowdexp.runs.identity import run_directory
+
+        run, _ = self.run_config(plain_values(root))
+        return run, run_directory(run)
+
+    def run_dir(self, *, _root_) -> str:
+        """``${crowdexp.run_dir:}``: a single run's directory."""
+        return str(self._derived(_root_)[1])
+
+    def run_subdir(self, *, _root_) -> str:
+        """``${crowdexp.run_subdir:}``: a multirun job's directory below ``out_root``."""
+        run, path = self._derived(_root_)
         try:
-            return str(path.relative_to(Path(cfg.out_root)))
+            return str(path.relative_to(Path(run.out_root)))
         except ValueError:
             return str(path)
 
-    OmegaConf.register_new_resolver("crowdexp.run_dir", run_dir, replace=True)
-    OmegaConf.register_new_resolver("crowdexp.run_subdir", run_subdir, replace=True)
+    def task(self, cfg) -> dict | None:
+        """One Hydra job: the run in Hydra's output directory."""
+        from hydra.core.hydra_config import HydraConfig
+
+        from crowdexp.compose import plain_values
+        from crowdexp.jsonio import dumps
+        from crowdexp.runs.train import train
+
+        hydra_cfg = HydraConfig.get()
+        multirun = hydra_cfg.mode.name == "MULTIRUN"
+        try:
+            run = self.checked(plain_values(cfg))  # the precheck's, unless no job had these values
+            summary = train(dataclasses.replace(run, run_dir=hydra_cfg.runtime.output_dir))
+        except (ConfigError, TrainingDiverged) as e:
+            if multirun:
+                raise  # Hydra reports the failed job and exits with status 1
+            print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
+            self.exit_code = 2 if isinstance(e, ConfigError) else 1
+            return None
+        print(dumps({"run_dir": summary["run_dir"], "sampled": summary["sampled"]}, default=str))
+        return summary
 
 
-def _plain(root) -> dict:
-    from omegaconf import OmegaConf
-
-    node = OmegaConf.masked_copy(root, [k for k in root if k != "hydra"])
-    return OmegaConf.to_container(node, resolve=True)
-
-
-def _derived(root) -> Path:
-    from crowdexp.config import run_config_from_dict
-    from crowdexp.runs.identity import run_directory
-
-    return run_directory(run_config_from_dict(_plain(root)))
-
-
-def _task(cfg) -> dict | None:
-    """One Hydra job: the run in Hydra's output directory."""
-    from hydra.core.hydra_config import HydraConfig
-
-    from crowdexp.compose import to_run_config
-    from crowdexp.runs.train import train
-
-    multirun = HydraConfig.get().mode.name == "MULTIRUN"
-    try:  # a job the precheck validated is not validated again
-        run = to_run_config(cfg, validate=not _PRECHECKED.get("all"))
-        run.run_dir = HydraConfig.get().runtime.output_dir
-        summary = train(run)
-    except (ConfigError, TrainingDiverged) as e:
-        if multirun:
-            raise  # Hydra reports the failed job and exits with status 1
-        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
-        _EXIT["code"] = 2 if isinstance(e, ConfigError) else 1
-        return None
-    from crowdexp.jsonio import dumps
-
-    print(dumps({"run_dir": summary["run_dir"], "sampled": summary["sampled"]}, default=str))
-    return summary
+def _content_key(plain: dict) -> str:
+    """A job's values as one string: equal for equal values (a bool, an int and a float differ)."""
+    return json.dumps(plain, sort_keys=True, default=repr)
 
 
 def train_main(argv: list[str]) -> int:
@@ -263,15 +297,16 @@ def train_main(argv: list[str]) -> int:
     overrides = normalise(seeds_to_sweep(overrides, facts))  # Hydra composes what was checked
     if facts["multirun"] and not any(f in ("-m", "--multirun") for f in flags):
         flags.append("--multirun")
+    call = TrainCall()
     # every job is composed and validated (also for --cfg and --help: a bad value is one line);
     # its directory is checked unless nothing will run
-    precheck(overrides, {**facts, "cfg": facts["cfg"] or facts["help"]})
+    precheck(call, overrides, {**facts, "cfg": facts["cfg"] or facts["help"]})
     if facts["multirun"] and (facts["help"] or facts["cfg"]):
-        return _each_job(flags, overrides, facts)  # Hydra takes --cfg/--help with one job only
-    return _hydra(flags, overrides)
+        return _each_job(call, flags, overrides, facts)  # Hydra takes --cfg/--help of one job
+    return _hydra(call, flags, overrides)
 
 
-def _each_job(flags: list[str], overrides: list[str], facts: dict) -> int:
+def _each_job(call: TrainCall, flags: list[str], overrides: list[str], facts: dict) -> int:
     """``--cfg``/``--help`` of a multirun: each job's config in turn (``--help``: the first)."""
     single = [f for f in flags if f not in ("-m", "--multirun")]
     jobs = job_overrides(overrides, tuple(facts["config_dirs"]))
@@ -279,7 +314,7 @@ def _each_job(flags: list[str], overrides: list[str], facts: dict) -> int:
     for k, job in enumerate(shown):
         if facts["cfg"]:
             print(f"# job {k} of {len(jobs)}: {' '.join(job)}", flush=True)
-        code = _hydra(single, job)
+        code = _hydra(call, single, job)
         if code:
             return code
     if len(shown) < len(jobs) and facts["cfg"]:
@@ -287,24 +322,40 @@ def _each_job(flags: list[str], overrides: list[str], facts: dict) -> int:
     return 0
 
 
-def _hydra(flags: list[str], overrides: list[str]) -> int:
+def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
+    """Hydra's run of the command line, with ``call``'s task and run-directory resolvers."""
     import hydra
     from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
 
     from crowdexp.compose import store
     from crowdexp.paths import conf_dir
 
     store()
-    _register_resolvers()
+    resolvers = {"crowdexp.run_dir": call.run_dir, "crowdexp.run_subdir": call.run_subdir}
+    for name, resolver in resolvers.items():
+        OmegaConf.register_new_resolver(name, resolver, replace=True)
     GlobalHydra.instance().clear()
-    _EXIT["code"] = 0
-    main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")(_task)
-    saved = sys.argv
-    sys.argv = ["crowdexp-train", *flags, *overrides]
+    call.exit_code = 0
+    main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
     try:
-        main()
+        with _command_line([*flags, *overrides]):
+            main(call.task)()
     except SystemExit as e:  # Hydra's own exits (--help, failed multirun jobs)
         return int(e.code or 0) if not isinstance(e.code, str) else 1
     finally:
+        for name in resolvers:
+            OmegaConf.clear_resolver(name)
+    return call.exit_code
+
+
+@contextlib.contextmanager
+def _command_line(args: list[str]):
+    """``sys.argv`` holds ``args`` while Hydra runs: ``hydra.main`` reads its command line from
+    ``sys.argv`` alone, and Hydra has no public way to pass one. Restored however Hydra ends."""
+    saved = sys.argv
+    sys.argv = ["crowdexp-train", *args]
+    try:
+        yield
+    finally:
         sys.argv = saved
-    return _EXIT["code"]
