@@ -9,11 +9,11 @@ export PYTHONUNBUFFERED := 1
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
 
-install: ## create .venv and install crowdexp with its test, postgres, dask and docs extras (CPU torch)
+install: ## create .venv and install crowdexp with its test, postgres, dask, slurm and docs extras (CPU torch)
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[test,postgres,dask,docs]'
+	$(BIN)/pip install -q -e '.[test,postgres,dask,slurm,docs]'
 
 # pytest-xdist: one test process per core (TEST_WORKERS=0 runs them in this process)
 TEST_WORKERS ?= 2

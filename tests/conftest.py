@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from slurm_fixture import slurm  # noqa: F401 - the SLURM test cluster (session scope)
+
 
 @pytest.fixture(autouse=True)
 def _one_thread():

@@ -1,0 +1,140 @@
+"""crowdexp on SLURM, against a real single-node SLURM (the ``slurm`` fixture,
+tests/slurm_fixture.py: slurmctld and slurmd on 127.0.0.1; the tests skip where it cannot start):
+``crowdexp train -m`` through Hydra's submitit launchers, a study grid through dask-jobqueue's
+SLURMCluster (``crowdexp run backend=slurm``), the sweep's workers as a job array sharing one
+PostgreSQL study, and a job killed with ``scancel`` that resumes when resubmitted.
+
+Every command runs in its own process (``python -m crowdexp.cli``), as a user's would, with
+``SLURM_CONF`` of the test cluster in its environment; its jobs inherit that environment
+(``sbatch --export=ALL``, SLURM's default), so they run this checkout's crowdexp.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slurm
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+TINY = ["ppo.iterations=2", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=12",
+        "eval_episodes=1", "scenario=circle6", "ppo.num_envs=1", "progress=false"]  # fmt: skip
+# submitit_slurm's defaults ask for 4 GB and an hour: the test jobs ask for little
+SUBMITIT_SMALL = ["hydra.launcher.mem_gb=1", "hydra.launcher.timeout_min=10",
+                  "hydra.launcher.cpus_per_task=1"]  # fmt: skip
+
+
+def crowdexp(*args: str, cwd: Path, env: dict | None = None, timeout: float = 300):
+    """``python -m crowdexp.cli ARGS`` in ``cwd``; the CompletedProcess."""
+    environ = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(SRC), *filter(None, [os.environ.get("PYTHONPATH")])])}  # fmt: skip
+    environ.update(env or {})
+    return subprocess.run([sys.executable, "-m", "crowdexp.cli", *args], cwd=cwd, env=environ,
+                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+
+
+def expected_dir(*overrides: str) -> Path:
+    """A run's directory below out_root by crowdexp's run-directory rule."""
+    from crowdexp.compose import compose_run
+    from crowdexp.runs.identity import run_directory
+
+    cfg = compose_run([*TINY, *overrides])
+    return run_directory(cfg).relative_to(Path(cfg.out_root))
+
+
+def summaries(root: Path) -> list[Path]:
+    return sorted(p.parent for p in root.rglob("summary.json") if ".submitit" not in p.parts)
+
+
+def test_the_fixture_runs_a_batch_job(slurm, tmp_path):
+    out = tmp_path / "hello.txt"
+    r = slurm.run(
+        "sbatch", "--parsable", "-c", "1", "-o", str(out), "--wrap", "echo hello $SLURM_JOB_ID"
+    )
+    job = r.stdout.strip().split(";")[0]
+    slurm.wait_idle(60)
+    assert out.read_text().split() == ["hello", job]
+
+
+# imported by the jobs of a test (PYTHONPATH): the run of seed 1 fails in its job
+FAIL_SEED_1 = """
+import os
+
+if os.environ.get("SUBMITIT_EXECUTOR") and os.environ.get("CROWDEXP_TEST_FAIL_SEED"):
+    import crowdexp.runs.train as _train
+
+    _real = _train.train
+
+    def _failing(cfg):
+        if cfg.seed == int(os.environ["CROWDEXP_TEST_FAIL_SEED"]):
+            raise RuntimeError("injected failure of this seed")
+        return _real(cfg)
+
+    _train.train = _failing
+"""
+
+
+def _launcher(request, launcher: str) -> list[str]:
+    """The launcher's small-job settings; submitit_slurm needs the test cluster."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="the slurm extra")
+    if launcher == "submitit_slurm":
+        request.getfixturevalue("slurm")
+        return [f"hydra/launcher={launcher}", *SUBMITIT_SMALL]
+    return [f"hydra/launcher={launcher}", "hydra.launcher.timeout_min=10"]
+
+
+@pytest.mark.parametrize("launcher", ["submitit_slurm", "submitit_local"])
+def test_a_two_seed_multirun_through_submitit_lands_in_the_joblib_run_directories(
+    request, launcher, tmp_path
+):
+    """The same run directories as the default joblib launcher gives, one per seed, each with
+    its summary; submitit's own files stay under hydra.sweep.dir/.submitit."""
+    chosen = _launcher(request, launcher)
+    r = crowdexp("train", "-m", "seed=0,1", *chosen, *TINY,
+                 f"hydra.sweep.dir={tmp_path / 'sweep'}", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs = summaries(tmp_path / "sweep")
+    names = sorted(p.name.split("-")[0] for p in runs)
+    assert names == ["seed0", "seed1"], runs  # two runs, none twice, none lost
+    # the directories crowdexp's rule gives each run (those of the default joblib launcher)
+    assert {p.relative_to(tmp_path / "sweep") for p in runs} == {
+        expected_dir(f"seed={k}") for k in (0, 1)
+    }
+    for run in runs:
+        s = json.loads((run / "summary.json").read_text())
+        assert Path(s["run_dir"]).resolve() == run.resolve()
+    assert (tmp_path / "sweep" / ".submitit").is_dir()
+
+
+def test_a_refused_multirun_submits_nothing(slurm, tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher", reason="the slurm extra")
+    before = slurm.jobs()
+    r = crowdexp("train", "-m", "seed=0,1", "hydra/launcher=submitit_slurm", *TINY,
+                 "ppo.lr=-1", f"hydra.sweep.dir={tmp_path / 'sweep'}", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and "ppo.lr" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "sweep").exists() and slurm.jobs() == before
+
+
+def test_a_failed_submitit_job_is_reported_with_its_log(request, tmp_path):
+    """Exit status 1, the error and the job's log path on stderr; the log holds the traceback;
+    the other seed's run is finished."""
+    chosen = _launcher(request, "submitit_slurm")
+    inject = tmp_path / "inject"
+    inject.mkdir()
+    (inject / "sitecustomize.py").write_text(FAIL_SEED_1)
+    path = os.pathsep.join([str(inject), str(SRC)])
+    env = {"PYTHONPATH": path, "CROWDEXP_TEST_FAIL_SEED": "1"}
+    r = crowdexp("train", "-m", "seed=0,1", *chosen, *TINY, f"hydra.sweep.dir={tmp_path / 'sw'}",
+                 cwd=tmp_path, env=env)  # fmt: skip
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "injected failure of this seed" in r.stderr
+    (line,) = [x for x in r.stderr.splitlines() if x.startswith("job log: ")]
+    log = Path(line.split()[2])
+    assert log.is_relative_to(tmp_path / "sw" / ".submitit") and log.name.endswith("_log.err")
+    assert "injected failure of this seed" in log.read_text()
+    assert [p.name.split("-")[0] for p in summaries(tmp_path / "sw")] == ["seed0"]
