@@ -11,6 +11,7 @@ Every command runs in its own process (``python -m crowdexp.cli``), as a user's 
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -138,3 +139,38 @@ def test_a_failed_submitit_job_is_reported_with_its_log(request, tmp_path):
     assert log.is_relative_to(tmp_path / "sw" / ".submitit") and log.name.endswith("_log.err")
     assert "injected failure of this seed" in log.read_text()
     assert [p.name.split("-")[0] for p in summaries(tmp_path / "sw")] == ["seed0"]
+
+
+STUDY_TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1",
+              "eval_episodes=1", "ppo.minibatch_size=512"]  # fmt: skip
+SMALL_GRID = ["scenario=circle6", "perception=agents", "frame=egocentric",
+              "dynamics=polar_vel,cart_vel", "seeds=1"]  # fmt: skip
+
+
+def test_a_tiny_study_grid_through_a_slurm_cluster_skips_finished_runs(slurm, tmp_path):
+    """crowdexp run backend=slurm: two SLURM jobs of Dask workers train the grid's two runs, each
+    once, into the study's run directories; the jobs end with the command; a rerun submits
+    nothing and trains nothing."""
+    pytest.importorskip("dask_jobqueue", reason="the slurm extra")
+    args = ["run", "experiment=all_scenarios", *SMALL_GRID, *STUDY_TINY, f"out_root={tmp_path}",
+            "hparams=reference", "backend=slurm", "n_jobs=2", "slurm_memory=1GB",
+            "slurm_walltime=00:10:00", "progress=false"]  # fmt: skip
+    r = crowdexp(*args, cwd=tmp_path)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "0 finished already, 2 to run (slurm)" in r.stdout and "2 job(s)" in r.stdout
+    study = tmp_path / "all_scenarios"
+    runs = summaries(study)
+    assert [str(p.relative_to(study)) for p in runs] == [  # none lost, none twice
+        f"all/circle6/agents/{d}/egocentric/seed0" for d in ("cart_vel", "polar_vel")
+    ]
+    for run in runs:  # trained once: one row per iteration in its metrics
+        assert len((run / "metrics.csv").read_text().strip().splitlines()) == 2
+    assert len(list((study / "slurm-logs").glob("*.err"))) == 2  # the two jobs' logs
+    slurm.wait_idle(60)  # the command cancelled its jobs
+    stamps = {p: (p / "summary.json").stat().st_mtime_ns for p in runs}
+    r = crowdexp(*args, cwd=tmp_path)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert "2 finished already, 0 to run" in r.stdout and "job(s)" not in r.stdout
+    assert {p: (p / "summary.json").stat().st_mtime_ns for p in runs} == stamps
+    with (study / "runs.csv").open() as f:
+        assert sorted(row["dynamics"] for row in csv.DictReader(f)) == ["cart_vel", "polar_vel"]

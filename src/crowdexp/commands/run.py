@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from crowdexp.cluster import SlurmJobs
 from crowdexp.config import Setting
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.experiments.study import (
@@ -38,12 +39,24 @@ class StudyOptions:
     seeds: int | None = param(None, "seeds per grid cell; null: the preset's", ge=1, le=10_000)
     seed: int = param(0, "first seed", **SEED)
     hparams: str = param("", "sweep directory (best/*.yaml); reference: none; empty: the preset's")
-    backend: str = param("loky", "joblib backend: loky (local processes) | threading | dask")
+    backend: str = param(
+        "loky", "joblib backend: loky (local processes) | threading | dask | slurm (SLURM jobs)"
+    )
     scheduler: str = param("", "dask scheduler address (tcp://host:8786); empty: a local cluster")
     n_jobs: int = param(
         -1,
-        "parallel runs for loky/threading (-1: one per core); dask: its workers",
+        "parallel runs for loky/threading (-1: one per core); dask: its workers; slurm: SLURM "
+        "jobs (-1: one per run to run, at most 64)",
         **N_JOBS,
+    )
+    slurm_partition: str = param("", "backend=slurm: the partition; empty: the default one")
+    slurm_cores: int = param(
+        1, "backend=slurm: cores of each job, one run at a time on each", ge=1, le=1024
+    )
+    slurm_memory: str = param("4GB", "backend=slurm: memory of each job")
+    slurm_walltime: str = param("24:00:00", "backend=slurm: time limit of each job")
+    slurm_extra: list[str] = param(
+        factory=list, doc="backend=slurm: more sbatch options, e.g. [--account=me,--qos=long]"
     )
     out_root: str = param("", "empty: the preset's")
     dry_run: bool = param(False, "list the runs without running them")
@@ -73,7 +86,7 @@ def run_main(args: list[str]) -> int:
     opts = parse_command(StudyOptions, own, "run")
     preset = load_preset(opts.experiment)
     check_writable_dir("out_root", runs_root(preset, opts.out_root))
-    where = Backend(opts.backend, opts.scheduler, opts.n_jobs)
+    where = Backend(opts.backend, opts.scheduler, opts.n_jobs, slurm_jobs(opts, preset))
     if preset.get("kind", "train") == "evaluate":
         return run_evaluate(preset, read_filters(rest), experiment=opts.experiment, where=where,
                             out_root=opts.out_root, source=opts.source, episodes=opts.episodes,
@@ -82,6 +95,15 @@ def run_main(args: list[str]) -> int:
     return run_train(preset, study, where=where, seeds=opts.seeds, seed=opts.seed,
                      out_root=opts.out_root, results=opts.results,
                      dry_run=opts.dry_run)  # fmt: skip
+
+
+def slurm_jobs(opts: StudyOptions, preset: dict) -> SlurmJobs | None:
+    """The SLURM jobs of ``backend=slurm`` (logs in ``<out_root>/<experiment>/slurm-logs``)."""
+    if opts.backend != "slurm":
+        return None
+    logs = runs_root(preset, opts.out_root) / opts.experiment / "slurm-logs"
+    return SlurmJobs(opts.slurm_partition, opts.slurm_cores, opts.slurm_memory,
+                     opts.slurm_walltime, tuple(opts.slurm_extra), str(logs))  # fmt: skip
 
 
 # ------------------------------------------------------------------------- reading a preset

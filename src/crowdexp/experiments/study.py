@@ -29,7 +29,9 @@ need no other file.
 
 Runs go through ``joblib.Parallel``: local processes (``loky``) by default, a Dask cluster with
 ``backend=dask scheduler=tcp://host:8786`` (joblib's dask backend on a ``distributed.Client``;
-the workers need crowdexp installed and ``out_root`` on a shared file system). A run whose
+the workers need crowdexp installed and ``out_root`` on a shared file system), or SLURM jobs
+with ``backend=slurm`` (the same on a dask-jobqueue ``SLURMCluster`` that this command starts:
+``n_jobs`` jobs, :class:`crowdexp.cluster.SlurmJobs`; docs/cluster.md). A run whose
 ``summary.json`` exists is skipped, a run with a checkpoint resumes, so an interrupted grid
 continues where it stopped. ``runs.csv`` indexes every finished run.
 """
@@ -47,12 +49,13 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from crowdexp.cluster import SlurmJobs
 from crowdexp.config import RunConfig, Setting, values_of, with_values
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.jsonio import dumps
 
 KINDS = ("train", "evaluate")
-BACKENDS = ("loky", "threading", "dask")
+BACKENDS = ("loky", "threading", "dask", "slurm")
 PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides", "grids",
                "source", "episodes", "results")  # fmt: skip
 CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
@@ -61,14 +64,17 @@ CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluat
 @dataclass(frozen=True)
 class Backend:
     """Where a study's runs go: a joblib backend (``loky``, ``threading`` or ``dask``, one of
-    :data:`BACKENDS`), the Dask scheduler's address (``tcp://host:8786``; empty: a local
+    :data:`BACKENDS`; ``slurm``: joblib's dask backend on a dask-jobqueue ``SLURMCluster``
+    started here), the Dask scheduler's address (``tcp://host:8786``; empty: a local
     cluster) and ``n_jobs`` (parallel runs of loky/threading, -1: one per core; dask: its local
-    workers). One value, because these three always travel together, from the command line to
-    :func:`joblib_backend`."""
+    workers; slurm: SLURM jobs, -1: enough for every run, at most
+    :data:`crowdexp.cluster.MAX_SLURM_JOBS`), and ``slurm``: those jobs' resources. One value,
+    because these always travel together, from the command line to :func:`joblib_backend`."""
 
     backend: str
     scheduler: str
     n_jobs: int
+    slurm: SlurmJobs | None = None
 
 
 @dataclass(frozen=True)
@@ -309,10 +315,26 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
 
 
 @contextmanager
-def joblib_backend(where: Backend):
-    """Yield ``n_jobs`` inside the chosen joblib backend (a Dask client for ``dask``)."""
+def joblib_backend(where: Backend, runs: int = 1):
+    """Yield ``n_jobs`` inside the chosen joblib backend (a Dask client for ``dask``; for
+    ``slurm``, on a SLURMCluster of jobs for ``runs`` runs, closed, its jobs cancelled, at the
+    end)."""
     import joblib
 
+    if where.backend == "slurm":
+        from distributed import Client
+
+        from crowdexp.cluster import slurm_cluster, slurm_jobs_for
+
+        jobs = where.slurm or SlurmJobs()
+        n = slurm_jobs_for(where.n_jobs, runs, jobs.cores)
+        print(f"slurm: {n} job(s) of {jobs.cores} worker(s) submitted; logs in "
+              f"{jobs.log_dir or 'the working directory'}", flush=True)  # fmt: skip
+        with slurm_cluster(jobs, n) as cluster, Client(cluster) as client:
+            del client
+            with joblib.parallel_config(backend="dask"):
+                yield -1
+        return
     if where.backend != "dask":
         with joblib.parallel_config(backend=where.backend):
             yield where.n_jobs
@@ -342,7 +364,7 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
           f"({where.backend})", flush=True)  # fmt: skip
     if not tasks:
         return results
-    with joblib_backend(where) as n_jobs:
+    with joblib_backend(where, len(tasks)) as n_jobs:
         parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
         for res in parallel(tasks):
             results.append(res)
