@@ -16,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -174,3 +175,53 @@ def test_a_tiny_study_grid_through_a_slurm_cluster_skips_finished_runs(slurm, tm
     assert {p: (p / "summary.json").stat().st_mtime_ns for p in runs} == stamps
     with (study / "runs.csv").open() as f:
         assert sorted(row["dynamics"] for row in csv.DictReader(f)) == ["cart_vel", "polar_vel"]
+
+
+def _trials(storage_url: str, sweep_dir: Path) -> dict[str, list]:
+    import optuna
+
+    from crowdexp.experiments.sweep import open_storage
+
+    storage = open_storage(storage_url, sweep_dir)
+    return {s.study_name: optuna.load_study(study_name=s.study_name, storage=storage).trials
+            for s in optuna.get_all_study_summaries(storage)}  # fmt: skip
+
+
+def _wait(slurm, job: str, timeout: float) -> None:
+    end = time.time() + timeout
+    while any(j.split("_")[0] == job for j in slurm.jobs()):
+        assert time.time() < end, f"job {job} still queued after {timeout} s"
+        time.sleep(0.5)
+
+
+def test_two_sweep_workers_as_a_job_array_share_one_postgres_study(slurm, postgres_url, tmp_path):
+    """crowdexp sweep slurm_array=2: one job array of two workers, each one process, on one
+    PostgreSQL study with the median pruner: the cap of trials, each trial once, both workers
+    at work; export_only writes the tables from the shared storage."""
+    from optuna.trial import TrialState
+
+    d = tmp_path / "sweep"
+    args = ["sweep", "pairs=polar_vel:egocentric", "trials=4", f"dir={d}",
+            f"storage={postgres_url}", "name=arr", "pruner=median", "pruner.n_startup_trials=1",
+            "slurm_array=2", "slurm_memory=1G", "slurm_time=00:10:00", *STUDY_TINY,
+            "ppo.iterations=3"]  # fmt: skip
+    r = crowdexp(*args, cwd=tmp_path)
+    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    job = r.stdout.split("submitted job array ")[1].split()[0]
+    script = (d / "slurm" / "sweep.sbatch").read_text()
+    assert "#SBATCH --array=0-1" in script and "slurm_array" not in script.split("exec", 1)[1]
+    _wait(slurm, job, 240)
+    logs = sorted((d / "slurm").glob(f"{job}_*.out"))
+    assert [p.name for p in logs] == [f"{job}_0.out", f"{job}_1.out"]
+    ((name, trials),) = _trials(postgres_url, d).items()
+    assert name == "arr/polar_vel-egocentric"
+    done = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    assert len(done) == 4, [(t.number, t.state, t.user_attrs.get("fail_kind")) for t in trials]
+    assert len({t.user_attrs["run_dir"] for t in done}) == 4  # each trial its own run, once
+    assert {t.user_attrs["worker"] for t in done} <= {"0", "1"}
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    assert all("error" not in p.read_text().lower() for p in logs), logs[0].read_text()
+    r = crowdexp("sweep", *args[1:6], "export_only=true", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    with (d / "trials.csv").open() as f:
+        assert len([row for row in csv.DictReader(f) if row["state"] in ("COMPLETE", "PRUNED")]) == 4

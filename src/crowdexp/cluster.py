@@ -113,3 +113,68 @@ def slurm_cluster(jobs: SlurmJobs, n: int):
     cluster = SLURMCluster(**options)
     cluster.scale(jobs=n)
     return cluster
+
+
+# --------------------------------------------------------------------- sweeps: a job array
+# the options of `crowdexp sweep` that say how it is submitted, not what the workers do
+SWEEP_SLURM_KEYS = ("slurm_array", "slurm_partition", "slurm_memory", "slurm_time",
+                    "slurm_cpus", "slurm_extra", "slurm_submit", "n_workers", "worker")  # fmt: skip
+
+
+def sweep_array_script(args: list[str], *, name: str, sweep_dir, workers: int, first: int,
+                       partition: str = "", memory: str = "4G", time: str = "24:00:00",
+                       cpus: int = 1, extra: tuple[str, ...] = (), cwd: str = "") -> str:  # fmt: skip
+    """An ``sbatch`` script of a job array of ``workers`` sweep workers: task k runs
+    ``crowdexp sweep ARGS n_workers=1 worker=<first + k>`` (``args``: the command line's, its
+    submission options dropped) in ``cwd`` (this directory: the paths of ``args`` are read the
+    same in every task, on a shared file system), logs in ``<sweep_dir>/slurm/``."""
+    import os
+    import shlex
+    import sys
+
+    logs = f"{sweep_dir}/slurm"
+    kept = [a for a in args if a.split("=", 1)[0].lstrip("+~") not in SWEEP_SLURM_KEYS]
+    lines = [
+        "#!/bin/bash",
+        f"# written by: crowdexp sweep ... slurm_array={workers}; submit: sbatch <this file>",
+        f"#SBATCH --job-name=crowdexp-sweep-{name}",
+        f"#SBATCH --array=0-{workers - 1}",
+        "#SBATCH --ntasks=1",
+        f"#SBATCH --cpus-per-task={cpus}",
+        f"#SBATCH --mem={memory}",
+        f"#SBATCH --time={time}",
+        f"#SBATCH --output={logs}/%A_%a.out",
+        # a stop (scancel, the time limit) is SIGTERM: the worker marks its trial failed
+        # (interrupted) and exits; a resubmitted array continues the studies
+        "#SBATCH --signal=TERM@60",
+    ]
+    if partition:
+        lines.append(f"#SBATCH --partition={partition}")
+    lines += [f"#SBATCH {e}" for e in extra]
+    command = [sys.executable, "-m", "crowdexp.cli", "sweep", *kept, "n_workers=1"]
+    lines += [
+        "set -euo pipefail",
+        f"cd {shlex.quote(cwd or os.getcwd())}",
+        f"exec {' '.join(shlex.quote(c) for c in command)} worker=$(({first} + SLURM_ARRAY_TASK_ID))",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def submit(script_path, sbatch: str = "sbatch") -> str:
+    """``sbatch SCRIPT``: the job id (a ConfigError naming sbatch's message if it refuses)."""
+    import subprocess
+
+    from crowdexp.errors import ConfigError
+
+    try:
+        r = subprocess.run([sbatch, "--parsable", str(script_path)], capture_output=True,
+                           text=True, timeout=120)  # fmt: skip
+    except FileNotFoundError:
+        raise ConfigError(
+            f"slurm_array: no {sbatch} on PATH (run it on a SLURM login node, or "
+            f"slurm_submit=false and submit {script_path} there)"
+        ) from None
+    if r.returncode != 0:
+        raise ConfigError(f"sbatch {script_path} failed: {' '.join(r.stderr.split())}")
+    return r.stdout.strip().split(";")[0]

@@ -128,6 +128,23 @@ class SweepOptions:
         "sweep preset: conf/sweep_preset/<preset>.yaml or a YAML file (options and run "
         "overrides; the command line wins)",
     )
+    slurm_array: int = param(
+        0,
+        "submit this many workers as one SLURM job array (worker=<worker>+task id, one process "
+        "each) instead of running here; storage: a database (or journal) all nodes reach",
+        ge=0,
+        le=100_000,
+    )
+    slurm_partition: str = param("", "slurm_array: the partition; empty: the default one")
+    slurm_cpus: int = param(1, "slurm_array: cores of each worker's job", ge=1, le=1024)
+    slurm_memory: str = param("4G", "slurm_array: memory of each worker's job (sbatch --mem)")
+    slurm_time: str = param("24:00:00", "slurm_array: time limit of each worker (sbatch --time)")
+    slurm_extra: list[str] = param(
+        factory=list, doc="slurm_array: more sbatch options, e.g. [--account=me,--qos=long]"
+    )
+    slurm_submit: bool = param(
+        True, "slurm_array: submit the script (false: write <dir>/slurm/sweep.sbatch only)"
+    )
 
     def results_dir(self) -> Path | None:
         return Path(self.results).resolve() if self.results else None
@@ -408,6 +425,33 @@ def _join_workers(procs) -> int:
     return stopped["signal"]
 
 
+def submit_array(args: list[str], opts: SweepOptions) -> int:
+    """``slurm_array=N``: write ``<dir>/slurm/sweep.sbatch`` (N workers as one job array,
+    :func:`crowdexp.cluster.sweep_array_script`) and submit it unless ``slurm_submit=false``."""
+    from crowdexp.cluster import submit, sweep_array_script
+
+    if not opts.storage:
+        print(f"note: the journal {opts.sweep_dir() / 'journal.log'} is the storage: every node "
+              "must see it on a shared file system (or give storage=postgresql://...)",
+              flush=True)  # fmt: skip
+    folder = opts.sweep_dir() / "slurm"
+    folder.mkdir(parents=True, exist_ok=True)
+    script = folder / "sweep.sbatch"
+    script.write_text(sweep_array_script(
+        args, name=opts.name, sweep_dir=opts.sweep_dir(), workers=opts.slurm_array,
+        first=max(opts.worker, 0), partition=opts.slurm_partition, memory=opts.slurm_memory,
+        time=opts.slurm_time, cpus=opts.slurm_cpus, extra=tuple(opts.slurm_extra),
+    ))  # fmt: skip
+    if not opts.slurm_submit:
+        print(f"sweep {opts.name}: wrote {script}; submit it with: sbatch {script}", flush=True)
+        return 0
+    job = submit(script)
+    print(f"sweep {opts.name}: submitted job array {job} ({opts.slurm_array} workers): "
+          f"{script}; logs {folder}/{job}_<task>.out; the same command submits more workers, "
+          "which continue the studies", flush=True)  # fmt: skip
+    return 0
+
+
 # ----------------------------------------------------------------------------------------- entry
 def sweep_main(args: list[str]) -> int:
     """``crowdexp sweep [pairs=...] [trials=N] [storage=URL] [space=NAME] [overrides...]``;
@@ -440,6 +484,8 @@ def sweep_main(args: list[str]) -> int:
         print(f"sweep {opts.name}: {len(pairs)} studies x {opts.trials} trials, storage "
               f"{storage_label(opts.storage) or opts.sweep_dir() / 'journal.log'}, "
               f"{opts.n_workers} worker(s) here", flush=True)  # fmt: skip
+        if opts.slurm_array:
+            return submit_array(args, opts)
         if opts.n_workers == 1:
             worker.run()
         else:
