@@ -224,4 +224,49 @@ def test_two_sweep_workers_as_a_job_array_share_one_postgres_study(slurm, postgr
     r = crowdexp("sweep", *args[1:6], "export_only=true", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     with (d / "trials.csv").open() as f:
-        assert len([row for row in csv.DictReader(f) if row["state"] in ("COMPLETE", "PRUNED")]) == 4
+        assert (
+            len([row for row in csv.DictReader(f) if row["state"] in ("COMPLETE", "PRUNED")]) == 4
+        )
+
+
+def _rows(metrics: Path) -> list[str]:
+    try:
+        return metrics.read_text().splitlines()[1:]
+    except FileNotFoundError:
+        return []
+
+
+def test_a_train_job_killed_with_scancel_resumes_when_resubmitted(slurm, tmp_path):
+    """sbatch of crowdexp train ... resume=true, scancel once it has checkpoints, the same
+    sbatch again: the run continues from its checkpoint (its first iterations' rows, with their
+    wall times, are those of the first job) and ends with each iteration once."""
+    run = tmp_path / "run"
+    iterations = 150
+    train = [sys.executable, "-m", "crowdexp.cli", "train", *TINY, f"ppo.iterations={iterations}",
+             "checkpoint_every=5", f"run_dir={run}", "resume=true"]  # fmt: skip
+    env = {**slurm.env(), "PYTHONPATH": str(SRC)}
+
+    def sbatch(log: str) -> str:
+        r = subprocess.run([slurm.bindir["sbatch"], "--parsable", "-c", "1", "--mem=1G", "-t", "10",
+                            "-o", str(tmp_path / log), "--wrap", "exec " + " ".join(train)],
+                           capture_output=True, text=True, env=env, timeout=60)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        return r.stdout.strip().split(";")[0]
+
+    job = sbatch("first.log")
+    end = time.time() + 120
+    while len(_rows(run / "metrics.csv")) < 30:
+        assert time.time() < end and job in slurm.jobs(), (tmp_path / "first.log").read_text()
+        time.sleep(0.2)
+    slurm.run("scancel", job)
+    _wait(slurm, job, 60)
+    assert not (run / "summary.json").exists()
+    killed = _rows(run / "metrics.csv")
+    assert 30 <= len(killed) < iterations
+    job = sbatch("second.log")
+    _wait(slurm, job, 240)
+    assert (run / "summary.json").exists(), (tmp_path / "second.log").read_text()[-2000:]
+    rows = _rows(run / "metrics.csv")
+    assert [int(r.split(",")[0]) for r in rows] == list(range(iterations))  # each once
+    kept = len(killed) - len(killed) % 5  # up to the last checkpoint: the first job's rows
+    assert rows[: kept - 5] == killed[: kept - 5]

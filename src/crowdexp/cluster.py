@@ -123,7 +123,8 @@ SWEEP_SLURM_KEYS = ("slurm_array", "slurm_partition", "slurm_memory", "slurm_tim
 
 def sweep_array_script(args: list[str], *, name: str, sweep_dir, workers: int, first: int,
                        partition: str = "", memory: str = "4G", time: str = "24:00:00",
-                       cpus: int = 1, extra: tuple[str, ...] = (), cwd: str = "") -> str:  # fmt: skip
+                       cpus: int = 1, extra: tuple[str, ...] = (),
+                       cwd: str = "") -> str:  # fmt: skip
     """An ``sbatch`` script of a job array of ``workers`` sweep workers: task k runs
     ``crowdexp sweep ARGS n_workers=1 worker=<first + k>`` (``args``: the command line's, its
     submission options dropped) in ``cwd`` (this directory: the paths of ``args`` are read the
@@ -152,10 +153,11 @@ def sweep_array_script(args: list[str], *, name: str, sweep_dir, workers: int, f
         lines.append(f"#SBATCH --partition={partition}")
     lines += [f"#SBATCH {e}" for e in extra]
     command = [sys.executable, "-m", "crowdexp.cli", "sweep", *kept, "n_workers=1"]
+    worker = f"worker=$(({first} + SLURM_ARRAY_TASK_ID))"
     lines += [
         "set -euo pipefail",
         f"cd {shlex.quote(cwd or os.getcwd())}",
-        f"exec {' '.join(shlex.quote(c) for c in command)} worker=$(({first} + SLURM_ARRAY_TASK_ID))",
+        f"exec {' '.join(shlex.quote(c) for c in command)} {worker}",
         "",
     ]
     return "\n".join(lines)
