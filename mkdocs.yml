@@ -46,6 +46,7 @@ nav:
   - From Python: python.md
   - Experiments and campaigns: experiments.md
   - The sweep: sweep.md
+  - Running on a cluster: cluster.md
   - Results: results.md
   - Baselines: baselines.md
   - Validation: validation.md

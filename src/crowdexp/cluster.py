@@ -147,7 +147,7 @@ def sweep_array_script(args: list[str], *, name: str, sweep_dir, workers: int, f
         f"#SBATCH --output={logs}/%A_%a.out",
         # a stop (scancel, the time limit) is SIGTERM: the worker marks its trial failed
         # (interrupted) and exits; a resubmitted array continues the studies
-        "#SBATCH --signal=TERM@60",
+        "#SBATCH --signal=B:TERM@60",
     ]
     if partition:
         lines.append(f"#SBATCH --partition={partition}")
