@@ -232,6 +232,10 @@ def slurm():
     finally:
         for job in cluster.jobs():
             cluster.run("scancel", job, check=False)
+        try:  # the jobs' slurmstepd processes end with their jobs, before slurmd stops
+            cluster.wait_idle(30)
+        except AssertionError:
+            pass
         stop(procs)
         if saved is None:
             os.environ.pop("SLURM_CONF", None)
