@@ -16,6 +16,7 @@ tests that use it skip with the reason.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import secrets
 import shutil
@@ -232,10 +233,9 @@ def slurm():
     finally:
         for job in cluster.jobs():
             cluster.run("scancel", job, check=False)
-        try:  # the jobs' slurmstepd processes end with their jobs, before slurmd stops
+        # the jobs' slurmstepd processes end with their jobs, before slurmd stops
+        with contextlib.suppress(AssertionError):
             cluster.wait_idle(30)
-        except AssertionError:
-            pass
         stop(procs)
         if saved is None:
             os.environ.pop("SLURM_CONF", None)
