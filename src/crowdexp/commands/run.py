@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.cluster import SlurmJobs
 from crowdexp.config import Setting
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.experiments.slurm import SlurmJobs
 from crowdexp.experiments.study import (
     BACKENDS,
     Backend,

@@ -427,8 +427,9 @@ def _join_workers(procs) -> int:
 
 def submit_array(args: list[str], opts: SweepOptions) -> int:
     """``slurm_array=N``: write ``<dir>/slurm/sweep.sbatch`` (N workers as one job array,
-    :func:`crowdexp.cluster.sweep_array_script`) and submit it unless ``slurm_submit=false``."""
-    from crowdexp.cluster import submit, sweep_array_script
+    :func:`crowdexp.commands.cluster.sweep_array_script`) and submit it unless
+    ``slurm_submit=false``."""
+    from crowdexp.commands.cluster import submit, sweep_array_script
 
     if not opts.storage:
         print(f"note: the journal {opts.sweep_dir() / 'journal.log'} is the storage: every node "

@@ -15,9 +15,9 @@ defaults:
   - override hydra/launcher: crowdexp_joblib
 
 hydra:
-  callbacks:  # a failed job of a submitit launcher names its log (crowdexp.cluster.SubmititLogs)
+  callbacks:  # a failed job of a submitit launcher names its log (crowdexp.commands.cluster.SubmititLogs)
     submitit_logs:
-      _target_: crowdexp.cluster.SubmititLogs
+      _target_: crowdexp.commands.cluster.SubmititLogs
   job:
     name: train
     chdir: false

@@ -31,7 +31,7 @@ Runs go through ``joblib.Parallel``: local processes (``loky``) by default, a Da
 ``backend=dask scheduler=tcp://host:8786`` (joblib's dask backend on a ``distributed.Client``;
 the workers need crowdexp installed and ``out_root`` on a shared file system), or SLURM jobs
 with ``backend=slurm`` (the same on a dask-jobqueue ``SLURMCluster`` that this command starts:
-``n_jobs`` jobs, :class:`crowdexp.cluster.SlurmJobs`; docs/cluster.md). A run whose
+``n_jobs`` jobs, :class:`crowdexp.experiments.slurm.SlurmJobs`; docs/cluster.md). A run whose
 ``summary.json`` exists is skipped, a run with a checkpoint resumes, so an interrupted grid
 continues where it stopped. ``runs.csv`` indexes every finished run.
 """
@@ -49,9 +49,9 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from crowdexp.cluster import SlurmJobs
 from crowdexp.config import RunConfig, Setting, values_of, with_values
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.experiments.slurm import SlurmJobs
 from crowdexp.jsonio import dumps
 
 KINDS = ("train", "evaluate")
@@ -68,8 +68,8 @@ class Backend:
     started here), the Dask scheduler's address (``tcp://host:8786``; empty: a local
     cluster) and ``n_jobs`` (parallel runs of loky/threading, -1: one per core; dask: its local
     workers; slurm: SLURM jobs, -1: enough for every run, at most
-    :data:`crowdexp.cluster.MAX_SLURM_JOBS`), and ``slurm``: those jobs' resources. One value,
-    because these always travel together, from the command line to :func:`joblib_backend`."""
+    :data:`crowdexp.experiments.slurm.MAX_SLURM_JOBS`), and ``slurm``: those jobs' resources. One
+    value, because these always travel together, from the command line to :func:`joblib_backend`."""
 
     backend: str
     scheduler: str
@@ -324,7 +324,7 @@ def joblib_backend(where: Backend, runs: int = 1):
     if where.backend == "slurm":
         from distributed import Client
 
-        from crowdexp.cluster import slurm_cluster, slurm_jobs_for
+        from crowdexp.experiments.slurm import slurm_cluster, slurm_jobs_for
 
         jobs = where.slurm or SlurmJobs()
         n = slurm_jobs_for(where.n_jobs, runs, jobs.cores)
