@@ -22,7 +22,7 @@ import itertools
 import sys
 from pathlib import Path
 
-from crowdexp.errors import ConfigError, TrainingDiverged
+from crowdexp.errors import ConfigError, TrainingDiverged, WriteFailed
 
 FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p", "--config-path", "-cp", "--config-name",
                     "-cn", "--config-dir", "-cd", "--experimental-rerun")  # fmt: skip
@@ -243,7 +243,7 @@ def _task(cfg) -> dict | None:
         run = to_run_config(cfg, validate=not _PRECHECKED.get("all"))
         run.run_dir = HydraConfig.get().runtime.output_dir
         summary = train(run)
-    except (ConfigError, TrainingDiverged) as e:
+    except (ConfigError, TrainingDiverged, WriteFailed) as e:
         if multirun:
             raise  # Hydra reports the failed job and exits with status 1
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)

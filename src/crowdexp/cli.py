@@ -19,7 +19,9 @@ Config groups: scenario, perception, frame, dynamics, reward, model, ppo (see co
 it in a shell) or key=a,b.
 
 Bad input exits with status 2 and one line naming the key, the value and what is allowed; a
-training run that diverges (non-finite loss or parameters) exits with status 1 and one line.
+training run that diverges (non-finite loss or parameters) or a file that cannot be written
+(disk full, read-only, ...) exits with status 1 and one line. A closed stdout (| head -1) exits
+quietly with status 141 once the command is done.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from dataclasses import dataclass
 
 import yaml
 
-from crowdexp.errors import ConfigError, TrainingDiverged
+from crowdexp.errors import ConfigError, TrainingDiverged, WriteFailed
+from crowdexp.fileio import guard_stdout
 from crowdexp.jsonio import dumps
 from crowdexp.runtime import configure
 
@@ -173,13 +176,19 @@ def main(argv: list[str] | None = None) -> int:
         print("\n\n".join(command_help(c) for c in helps))
         return 0
     configure()  # one thread unless the command's own `threads=` says otherwise
+    with guard_stdout() as out:  # a closed stdout (| head -1): the work goes on, exit 141
+        code = _main(argv)
+    return 141 if out.closed_reader and code == 0 else code
+
+
+def _main(argv: list[str]) -> int:
     try:
         command, rest = _resolve(argv)
         return command.run(rest)
     except ConfigError as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
-    except TrainingDiverged as e:
+    except (TrainingDiverged, WriteFailed) as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 1
     except yaml.YAMLError as e:  # a preset, --config-dir, experiment or sweep file of the user's

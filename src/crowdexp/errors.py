@@ -28,3 +28,11 @@ class TrainingDiverged(RuntimeError):
 
 class RunLocked(ConfigError):
     """Another live process is writing the run directory (exit code 2, like bad input)."""
+
+
+class WriteFailed(RuntimeError):
+    """A file could not be written (disk full, read-only, no permission, a directory in the
+    way, ...): one line naming the path and what happened (:mod:`crowdexp.fileio`).
+
+    Not bad input as such: the CLI prints it as one line with exit code 1, like a failed run.
+    """

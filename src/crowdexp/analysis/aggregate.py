@@ -32,6 +32,7 @@ from pathlib import Path
 import pandas as pd
 
 from crowdexp.analysis.final_values import final_values
+from crowdexp.fileio import write_csv, write_parquet
 from crowdexp.registry import options
 from crowdexp.runs.rundir import read_config_dict, read_metrics, read_summary
 from crowdexp.runs.train import METRICS
@@ -199,13 +200,13 @@ def write_tables(df: pd.DataFrame, out: str | Path = "outputs/tables") -> list[P
     out.mkdir(parents=True, exist_ok=True)
     runs = out / "runs.parquet"
     try:
-        df.to_parquet(runs, index=False)
+        write_parquet(runs, df, index=False)
     except (ImportError, ValueError, TypeError):  # no pyarrow/fastparquet, or mixed types
         runs.unlink(missing_ok=True)
         runs = out / "runs.csv"
-        df.to_csv(runs, index=False)
+        write_csv(runs, df, index=False)
     final = out / "final.csv"
-    final_table(df).to_csv(final, index=False)
+    write_csv(final, final_table(df), index=False)
     return [runs, final]
 
 

@@ -423,19 +423,23 @@ def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,
                fps: int = 12, stride: int = 2) -> list[Path]:  # fmt: skip
     """Write ``trajectory.png`` and ``trajectory.gif`` into ``run_dir`` from its
     ``trajectory.npz``, recorded again from ``checkpoint.pt`` when missing (or ``rebuild``)."""
+    from crowdexp.runs.lock import RunLock
     from crowdexp.viz.scene import save_trajectory_gif, save_trajectory_png
 
     run_dir = Path(run_dir)
     if not (run_dir / "config.yaml").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no config.yaml)")
-    if rebuild or not (run_dir / "trajectory.npz").is_file():
-        if not (run_dir / "checkpoint.pt").is_file():
-            raise ConfigError(f"{run_dir} has no trajectory.npz and no checkpoint.pt to record one")
-        from crowdexp.runs.evaluate import evaluate_run
+    with RunLock(run_dir, "rendering"):  # it writes into the run: not while it trains
+        if rebuild or not (run_dir / "trajectory.npz").is_file():
+            if not (run_dir / "checkpoint.pt").is_file():
+                raise ConfigError(
+                    f"{run_dir} has no trajectory.npz and no checkpoint.pt to record one"
+                )
+            from crowdexp.runs.evaluate import evaluate_run
 
-        evaluate_run(run_dir, episodes=episodes, trajectory=True)
-    traj = load_trajectory(run_dir)
-    return [
-        save_trajectory_png(traj, run_dir / "trajectory.png"),
-        save_trajectory_gif(traj, run_dir / "trajectory.gif", fps=fps, stride=stride),
-    ]
+            evaluate_run(run_dir, episodes=episodes, trajectory=True)
+        traj = load_trajectory(run_dir)
+        return [
+            save_trajectory_png(traj, run_dir / "trajectory.png"),
+            save_trajectory_gif(traj, run_dir / "trajectory.gif", fps=fps, stride=stride),
+        ]

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.fileio import atomic_open, write_text
 from crowdexp.jsonio import dumps
 from crowdexp.params import param
 from crowdexp.sim.reward import RewardConfig
@@ -346,7 +347,8 @@ def write_data(p: RewardModelParams, data: dict) -> dict[str, Path]:
     for name, cols in data.items():
         path = out / f"reward_model_{name}.csv"
         table = np.column_stack([np.asarray(x, dtype=float) for x in cols.values()])
-        np.savetxt(path, table, fmt="%.10g", delimiter=",", header=",".join(cols), comments="")
+        with atomic_open(path, "w", newline="") as f:
+            np.savetxt(f, table, fmt="%.10g", delimiter=",", header=",".join(cols), comments="")
         paths[name] = path
     return paths
 
@@ -449,8 +451,7 @@ def write_json(
     params = {f.name: getattr(p, f.name) for f in fields(RewardModelParams)}
     text = dumps({**head, "data_files": files, "params": params}, indent=2)
     path = Path(p.out_dir) / "reward_model.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text + "\n")
+    write_text(path, text + "\n")
     return path, text
 
 

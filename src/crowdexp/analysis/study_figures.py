@@ -39,6 +39,7 @@ from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
 from crowdexp.analysis.study_cells import sort_cells
 from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
+from crowdexp.fileio import write_csv, write_text
 from crowdexp.viz.files import save_figure
 
 PRIMARY = sc.PRIMARY
@@ -407,7 +408,7 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
 # -------------------------------------------------------------------------------- the files
 def _csv(df: pd.DataFrame, path: Path) -> Path:
     df = df.drop(columns=[c for c in df if df[c].map(type).eq(list).any()])  # runs, values
-    df.to_csv(path, index=False, float_format="%.6g")
+    write_csv(path, df, index=False, float_format="%.6g")
     return path
 
 
@@ -455,5 +456,5 @@ def study_figures(results: Path, out: Path, compare: Path | None = None) -> list
             written += compare_figure(a, out)
     for name, df in tables.items():
         written.append(_csv(df, out / name))
-    (out / "findings.md").write_text(render(a))
+    write_text(out / "findings.md", render(a))
     return [*written, out / "findings.md"]

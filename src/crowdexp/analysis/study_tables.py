@@ -12,13 +12,13 @@ so nothing finished is trained twice, even on a fresh machine without ``outputs/
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pandas as pd
 
 from crowdexp.analysis.final_values import final_values
 from crowdexp.errors import ConfigError
+from crowdexp.fileio import write_csv, write_parquet
 from crowdexp.runs.rundir import read_summary
 
 CHOICES = ("scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e", "seed")
@@ -97,10 +97,10 @@ class StudyTables:
             return 0
         self.root.mkdir(parents=True, exist_ok=True)
         final = pd.concat([self.final(), pd.DataFrame(rows)], ignore_index=True)
-        _atomic(self.final_path, lambda p: final.to_csv(p, index=False, float_format="%.6g"))
+        write_csv(self.final_path, final, index=False, float_format="%.6g")
         old = self.curves()
         all_curves = pd.concat([c for c in (old, *curves) if len(c)], ignore_index=True)
-        _atomic(self.curves_path, lambda p: all_curves.to_parquet(p, index=False))
+        write_parquet(self.curves_path, all_curves, index=False)
         return len(rows)
 
 
@@ -118,9 +118,3 @@ def progress(final: pd.DataFrame, total: int) -> str:
         f"{done}/{total} runs recorded; {spent:.1f} CPU hours spent, "
         f"about {left:.1f} left at {seconds.mean() / 60:.0f} CPU-min per run"
     )
-
-
-def _atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)

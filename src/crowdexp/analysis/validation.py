@@ -39,6 +39,7 @@ from crowdexp.analysis.pedestrian import (
     weidmann_speed,
 )
 from crowdexp.errors import ConfigError
+from crowdexp.fileio import write_csv
 from crowdexp.sim.record import record_episode
 from crowdexp.sim.validation_scenarios import (
     MAX_DENSITY,
@@ -425,8 +426,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def _write(table: pd.DataFrame, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    table.to_csv(path, index=False, float_format="%.4g")
+    write_csv(path, table, index=False, float_format="%.4g")
     return path
 
 

@@ -20,6 +20,7 @@ from crowdexp.analysis.validation import figures_from_tables
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import campaign_report
 from crowdexp.experiments.sweep.report import collect, summary_markdown, top5_bars
+from crowdexp.fileio import write_text
 from crowdexp.params import check_name, param
 
 
@@ -137,7 +138,7 @@ def report_main(args: list[str]) -> int:
                           "crowdexp analyze sweep sweeps=... wrote")  # fmt: skip
     written += top5_bars(results, out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.md").write_text(summary_markdown(results))
+    write_text(out / "summary.md", summary_markdown(results))
     for path in [*written, out / "summary.md"]:
         print(f"wrote {path}")
     return 0

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from crowdexp.fileio import atomic_open
 from crowdexp.sim.env import CrowdEnv
 from crowdexp.sim.scenarios import make_scenario
 
@@ -148,8 +149,7 @@ def bench_baselines(device: str, blocks: int, steps: int) -> list[dict]:
 
 def write(rows: list[dict], path: Path) -> None:
     """``rows`` (one dict per row, the first one's keys as columns) as the CSV file ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]))
         w.writeheader()
         w.writerows(rows)

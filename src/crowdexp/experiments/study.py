@@ -49,6 +49,7 @@ from pathlib import Path
 
 from crowdexp.config import RunConfig, Setting, values_of, with_values
 from crowdexp.errors import ConfigError, check_choice
+from crowdexp.fileio import atomic_open, translate, write_text, write_yaml
 from crowdexp.jsonio import dumps
 
 KINDS = ("train", "evaluate")
@@ -269,17 +270,18 @@ def hparams_dir(preset: dict, hparams: str = "") -> Path | None:
 # ----------------------------------------------------------------------------------------- tasks
 def train_one(spec: RunSpec) -> dict:
     """Train one run (resuming a partial one); a short status, never an exception."""
-    from omegaconf import OmegaConf
-
+    from crowdexp.runs.lock import RunLock
     from crowdexp.runs.train import train
 
     t0 = time.time()
     try:
         cfg = spec.config()
-        Path(spec.run_dir).mkdir(parents=True, exist_ok=True)
-        record = OmegaConf.create({"overrides": list(spec.overrides)})
-        OmegaConf.save(record, Path(spec.run_dir) / "overrides.yaml")
-        summary = train(cfg)
+        run_dir = Path(spec.run_dir)
+        with translate(run_dir, "creating"):
+            run_dir.mkdir(parents=True, exist_ok=True)
+        with RunLock(run_dir, "training"):  # overrides.yaml too is written under the lock
+            write_yaml(run_dir / "overrides.yaml", {"overrides": list(spec.overrides)})
+            summary = train(cfg)
         reward = summary.get("sampled", {}).get("reward")
         return {"name": spec.name, "status": "done", "seconds": time.time() - t0, "reward": reward,
                 "run_dir": spec.run_dir}  # fmt: skip
@@ -298,11 +300,7 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
         torch.set_num_threads(1)
         result = evaluate_run(Path(run_dir), episodes, trajectory=False)
         result["episodes"] = episodes
-        path = Path(out_path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(dumps(result, indent=2, default=str))
-        os.replace(tmp, path)
+        write_text(Path(out_path), dumps(result, indent=2, default=str))
         return {"name": name, "status": "done", "seconds": time.time() - t0}
     except Exception as e:  # noqa: BLE001
         return {"name": name, "status": "failed", "error": f"{type(e).__name__}: {e}"}
@@ -369,13 +367,10 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     columns: list[str] = []
     for r in rows:
         columns += [k for k in r if k not in columns]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.DictWriter(f, columns or ["run"])
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def _metrics(prefix: str, values: dict) -> dict:

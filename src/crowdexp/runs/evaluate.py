@@ -41,9 +41,22 @@ def evaluate_run(run_dir: Path, episodes: int, trajectory: bool = False,
                  changes: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
     """Evaluate the trained run in ``run_dir`` for ``episodes`` per action mode (in the
     scenario ``changes`` give it: :func:`in_other_scenario`); ``trajectory``: also record one
-    mean-action episode into ``run_dir/trajectory.npz``."""
+    mean-action episode into ``run_dir/trajectory.npz``.
+
+    With ``trajectory``, the run's lock is held from before its checkpoint is read until the
+    trajectory is written: a training of the same run (``resume=true``) cannot run meanwhile,
+    so the trajectory is always the policy of the checkpoint on disk; RunLocked (one line,
+    nothing written) when another process holds it."""
     if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
+    if not trajectory:
+        return _evaluate(run_dir, episodes, False, changes)
+    with RunLock(run_dir, "recording a trajectory into"):
+        return _evaluate(run_dir, episodes, True, changes)
+
+
+def _evaluate(run_dir: Path, episodes: int, trajectory: bool,
+              changes: Mapping[str, Any] | None) -> dict:  # fmt: skip
     cfg = load_run_config(run_dir)
     trained_in = cfg.scenario.label()
     if changes:
@@ -57,7 +70,6 @@ def evaluate_run(run_dir: Path, episodes: int, trajectory: bool = False,
     }
     if trajectory:
         path = run_dir / "trajectory.npz"
-        with RunLock(run_dir, "recording a trajectory into"):
-            save_npz(path, record_trajectory(env, model_policy(model, "mean")))
+        save_npz(path, record_trajectory(env, model_policy(model, "mean")))
         out["trajectory"] = str(path)
     return out

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from crowdexp.errors import ConfigError, RunLocked
+from crowdexp.fileio import write_error
 
 LOCK_NAME = ".lock"
 HOST = socket.gethostname()
@@ -106,8 +107,14 @@ class RunLock:
             except OSError as e:
                 where = self.path.parent
                 raise ConfigError(f"cannot lock the run directory {where}: {e}") from None
-            with os.fdopen(fd, "w") as f:
-                f.write(json.dumps(me))
+            try:  # the O_EXCL file is the lock: written in place (fileio's rename would race)
+                with os.fdopen(fd, "w") as f:
+                    f.write(json.dumps(me))
+            except OSError as e:
+                with contextlib.suppress(OSError):
+                    os.unlink(self.path)
+                note = "the run is not locked"
+                raise write_error(e, self.path, "writing the lock", note) from None
             self.held = True
             return self
         raise RunLocked(f"{self.path.parent}: could not take its lock {self.path}; retry")

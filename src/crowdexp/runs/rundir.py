@@ -2,8 +2,8 @@
 
 A run directory holds ``config.yaml``, ``checkpoint.pt``, ``metrics.csv``, ``summary.json`` and
 ``trajectory.npz`` (see :mod:`crowdexp.runs.train`). Files written here go through a temporary
-file and ``os.replace``, so a kill never leaves half a file; files read here that are damaged
-(truncated, empty, garbage) or that do not fit each other give a
+file and ``os.replace`` (:mod:`crowdexp.fileio`), so a kill never leaves half a file; files
+read here that are damaged (truncated, empty, garbage) or that do not fit each other give a
 :class:`~crowdexp.errors.ConfigError` that names the file and what is wrong.
 """
 
@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from crowdexp import fileio
 from crowdexp.errors import ConfigError, first_lines
 
 CHECKPOINT_KEYS = ("model", "optimizer", "iteration", "elapsed")
@@ -284,11 +285,9 @@ def check_run_dir(cfg, run_dir: Path) -> None:
 
 # -------------------------------------------------------------------------- other files
 def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """``np.savez_compressed`` through a temporary file: a kill never leaves half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("wb") as f:
-        np.savez_compressed(f, **arrays)
-    os.replace(tmp, path)
+    """``np.savez_compressed`` through a temporary file (:func:`crowdexp.fileio.save_npz`): a
+    kill never leaves half a file, a failed write is one line naming the file."""
+    fileio.save_npz(path, arrays)
 
 
 def load_npz(path: Path, keys: tuple[str, ...] = TRAJECTORY_KEYS) -> dict[str, np.ndarray]:

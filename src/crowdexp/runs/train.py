@@ -23,6 +23,7 @@ import torch
 
 from crowdexp.config import RunConfig, build_env, flat_choices
 from crowdexp.errors import ConfigError, TrainingDiverged
+from crowdexp.fileio import appending, atomic_open, save_torch, write_text, write_yaml
 from crowdexp.jsonio import dumps
 from crowdexp.rl.networks import ActorCritic
 from crowdexp.rl.ppo import (
@@ -133,19 +134,17 @@ class MetricsLog:
             header, rows = read_metrics_rows(path, drop_torn_tail=True)
             keep = [r for r in rows if float(r["iteration"]) < start_iteration]
             self.fields = header if rows else None
-            tmp = path.with_suffix(".tmp")
-            with tmp.open("w", newline="") as f:
+            with atomic_open(path, "w", newline="") as f:
                 if self.fields:
                     w = csv.DictWriter(f, self.fields)
                     w.writeheader()
                     w.writerows(keep)
-            os.replace(tmp, path)
 
     def append(self, row: dict) -> None:
         new = self.fields is None or not self.path.exists() or self.path.stat().st_size == 0
         if self.fields is None:
             self.fields = list(row.keys())
-        with self.path.open("a", newline="") as f:
+        with appending(self.path, "a", newline="") as f:  # a failed append is cut back off
             w = csv.DictWriter(f, self.fields, extrasaction="ignore")
             if new:
                 w.writeheader()
@@ -157,12 +156,11 @@ def _save_checkpoint(
     identity: dict | None = None,
 ) -> None:  # fmt: skip
     """``identity``: :func:`crowdexp.runs.rundir.run_identity`, checked when the run resumes."""
-    tmp = path.with_suffix(".tmp")
     state = {"model": model.state_dict(), "optimizer": optimizer.state_dict()}
     times = {"elapsed": elapsed, "cpu_elapsed": cpu_elapsed}
     extra = {"identity": identity} if identity is not None else {}
-    torch.save({**state, "iteration": iteration, **times, **extra}, tmp)
-    os.replace(tmp, path)  # atomic: a kill never leaves a half-written checkpoint
+    # atomic: a kill or a full disk never leaves a half-written checkpoint
+    save_torch(path, {**state, "iteration": iteration, **times, **extra})
 
 
 def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
@@ -262,7 +260,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
         for stale in ("metrics.csv", "checkpoint.pt", "summary.json", "trajectory.npz"):
             (run_dir / stale).unlink(missing_ok=True)
         shutil.rmtree(run_dir / "tb", ignore_errors=True)
-    OmegaConf.save(OmegaConf.structured(cfg), run_dir / "config.yaml")  # once the checkpoint fits
+    write_yaml(run_dir / "config.yaml", OmegaConf.structured(cfg))  # once the checkpoint fits
     log = MetricsLog(run_dir / "metrics.csv", start)
     saved = start  # iteration of the checkpoint on disk
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
@@ -309,7 +307,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
             eta = (time.perf_counter() - t_run) / done_its * (iterations - it - 1)
-            print(
+            print(  # a closed stdout never stops training (crowdexp.fileio.guard_stdout)
                 f"[{cfg.label()} seed {cfg.seed}] it {it + 1}/{iterations} "
                 f"reward {episode['reward']:.2f} energy {episode['energy']:.1f} "
                 f"success {episode['success_rate']:.2f} {row['charts/samples_per_s']:.0f} "
@@ -341,7 +339,5 @@ def finish(
         "config": asdict(cfg),
     }
     save_npz(run_dir / "trajectory.npz", record_trajectory(env, model_policy(model, "mean")))
-    tmp = run_dir / "summary.tmp"
-    tmp.write_text(dumps(summary, indent=2, default=str))
-    os.replace(tmp, run_dir / "summary.json")
+    write_text(run_dir / "summary.json", dumps(summary, indent=2, default=str))
     return summary

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import matplotlib as mpl
 
+from crowdexp import fileio
+
 # per file suffix: the metadata keys matplotlib fills in by itself, set to None (= left out)
 NO_METADATA = {
     "png": {"Software": None},
@@ -23,12 +25,12 @@ SVG_SALT = "crowdexp"
 
 
 def save_figure(fig, path: str | Path, **kwargs) -> Path:
-    """``fig.savefig(path, **kwargs)`` without version or time stamps (the module docstring);
-    the folder is created. Returns the path."""
+    """``fig.savefig(path, **kwargs)`` without version or time stamps (the module docstring),
+    through a temporary file (:func:`crowdexp.fileio.save_figure`: never half a picture, a
+    failed write is one line); the folder is created. Returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    kind = str(kwargs.get("format") or path.suffix.lstrip(".")).lower()
+    kind = str(kwargs.pop("format", None) or path.suffix.lstrip(".")).lower()
     metadata = {**NO_METADATA.get(kind, {}), **(kwargs.pop("metadata", None) or {})}
     with mpl.rc_context({"svg.hashsalt": SVG_SALT}):
-        fig.savefig(path, metadata=metadata or None, **kwargs)
+        fileio.save_figure(fig, path, format=kind, metadata=metadata or None, **kwargs)
     return path

@@ -23,6 +23,7 @@ from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
+from crowdexp.fileio import atomic_path
 from crowdexp.sim.rays import ray_directions
 from crowdexp.sim.record import record_episode  # noqa: F401  (re-exported)
 from crowdexp.sim.world import ARENA_HALF, RADIUS
@@ -300,10 +301,10 @@ def save_trajectory_gif(traj: dict, path, fps: int = 12, stride: int = 2) -> Pat
     draw_static(ax, traj["boxes"], traj["pillars"], half, traj.get("walls"))
     draw_goals(ax, traj["goal"], traj["goal_half"], colours, half)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     writer = PillowWriter(fps=fps)
     trail = 12  # decisions of trail behind each agent (1 s)
-    with writer.saving(fig, str(path), dpi=80):
+    # pillow picks the format from the name: the temporary file keeps the .gif suffix
+    with atomic_path(path, keep_suffix=True) as tmp, writer.saving(fig, str(tmp), dpi=80):
         artists: list = []
         for t in frames:
             for a in artists:

@@ -34,13 +34,13 @@ import csv
 import fcntl
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep.space import Space
 from crowdexp.experiments.sweep.storage import study_name
+from crowdexp.fileio import atomic_open, translate, write_parquet, write_text
 
 TRIALS = "trials.csv"
 INTERMEDIATE = "intermediate.parquet"
@@ -86,19 +86,16 @@ def enqueue_reference(study, point: dict[str, Any]) -> bool:
 @contextlib.contextmanager
 def _locked(sweep_dir: Path):
     """One writer of the results at a time (workers of this host; on many hosts, one writer)."""
-    sweep_dir.mkdir(parents=True, exist_ok=True)
-    with (sweep_dir / "results.lock").open("w") as f:
+    lock = sweep_dir / "results.lock"
+    with translate(lock, "locking"):
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        f = lock.open("w")  # an empty file to flock (fileio exemption: not data)
+    with f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
-
-
-def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 def trial_row(pair: tuple[str, str], t, sweep_dir: Path) -> dict[str, Any]:
@@ -143,23 +140,14 @@ def save(storage, name: str, pairs: list[tuple[str, str]], results: Path, sweep_
         columns += sorted({k for r in rows for k in r if k.startswith("param.")})
         columns += [*NUMBERS, *EVALS, *TEXTS, "hparams", "run_dir"]
 
-        def write_csv(path: Path) -> None:
-            with path.open("w", newline="") as f:
-                w = csv.DictWriter(f, columns, lineterminator="\n")
-                w.writeheader()
-                w.writerows(rows)
-
-        def write_steps(path: Path) -> None:
-            table = pd.DataFrame(steps, columns=["pair", "trial", "step", "value"])
-            table = table.astype({"trial": "int32", "step": "int32", "value": "float64"})
-            table.to_parquet(path, index=False, compression="zstd")
-
-        def write_records(path: Path) -> None:
-            path.write_text(json.dumps(records, indent=1, sort_keys=True) + "\n")
-
-        _atomic_write(results / TRIALS, write_csv)
-        _atomic_write(results / INTERMEDIATE, write_steps)
-        _atomic_write(results / STUDIES, write_records)
+        with atomic_open(results / TRIALS, "w", newline="") as f:
+            w = csv.DictWriter(f, columns, lineterminator="\n")
+            w.writeheader()
+            w.writerows(rows)
+        table = pd.DataFrame(steps, columns=["pair", "trial", "step", "value"])
+        table = table.astype({"trial": "int32", "step": "int32", "value": "float64"})
+        write_parquet(results / INTERMEDIATE, table, index=False, compression="zstd")
+        write_text(results / STUDIES, json.dumps(records, indent=1, sort_keys=True) + "\n")
         return len(rows)
 
 

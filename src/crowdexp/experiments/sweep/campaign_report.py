@@ -25,6 +25,7 @@ import pandas as pd
 
 from crowdexp.experiments.sweep.campaign import TRIALS
 from crowdexp.experiments.sweep.export import TOP
+from crowdexp.fileio import write_csv, write_text, write_yaml
 
 DONE = ("COMPLETE", "PRUNED")
 TOP_COLUMNS = ["pair", "dynamics", "frame", "rank", "trial", "reference", "reward", "reward_se",
@@ -103,7 +104,6 @@ def progress(trials: pd.DataFrame, cap: int, pairs: list[str] | None = None) -> 
 def write_best(top: pd.DataFrame, results: Path) -> list[Path]:
     """``best/<pair>.yaml`` of every pair with a COMPLETE trial (read by
     :func:`crowdexp.experiments.sweep.export.read_best`)."""
-    from omegaconf import OmegaConf
 
     written = []
     for _, r in top[top["rank"] == 1].iterrows():
@@ -112,7 +112,7 @@ def write_best(top: pd.DataFrame, results: Path) -> list[Path]:
         record = {"pair": r["pair"], "trial": int(r["trial"]), "reference": bool(r["reference"]),
                   "reward": float(r["reward"]), "energy": float(r["energy"]),
                   "overrides": str(r["hparams"]).split()}  # fmt: skip
-        OmegaConf.save(OmegaConf.create(record), path)
+        write_yaml(path, record)
         written.append(path)
     return written
 
@@ -177,11 +177,11 @@ def report(results: Path, out: Path, cap: int) -> list[Path]:
     trials = read(results)
     top = top5(trials)
     prog = progress(trials, cap, pairs_of(results, trials))
-    top.to_csv(results / "top5.csv", index=False, lineterminator="\n")
-    prog.to_csv(results / "progress.csv", index=False, lineterminator="\n")
+    write_csv(results / "top5.csv", top, index=False, lineterminator="\n")
+    write_csv(results / "progress.csv", prog, index=False, lineterminator="\n")
     written = [results / "top5.csv", results / "progress.csv", *write_best(top, results)]
     if len(top):
         written += bars(top, out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.md").write_text(summary_markdown(prog, top))
+    write_text(out / "summary.md", summary_markdown(prog, top))
     return [*written, out / "summary.md"]

@@ -16,6 +16,7 @@ import csv
 from pathlib import Path
 
 from crowdexp.experiments.sweep.storage import every_pair, study_name
+from crowdexp.fileio import atomic_open, write_yaml
 
 TOP = 5  # rows per pair in top5.csv
 
@@ -29,7 +30,6 @@ def export(storage, sweep_dir: Path, sweep_name: str) -> tuple[Path, list[Path]]
     ``sweep_dir`` for every study of the sweep ``sweep_name`` in ``storage`` (an Optuna storage);
     returns the path of ``top5.csv`` and the ``best/`` files written."""
     import optuna
-    from omegaconf import OmegaConf
     from optuna.trial import TrialState
 
     names = set(optuna.get_all_study_names(storage))
@@ -67,7 +67,7 @@ def export(storage, sweep_dir: Path, sweep_name: str) -> tuple[Path, list[Path]]
                       "overrides": list(best.user_attrs.get("hparams", []))}  # fmt: skip
             if "values" in best.user_attrs:  # trials of before typed values have none
                 record["values"] = dict(best.user_attrs["values"])
-            OmegaConf.save(OmegaConf.create(record), path)
+            write_yaml(path, record)
             best_files.append(path)
     table = sweep_dir / "top5.csv"
     _write_csv(table, rows, ["pair", "rank", "trial", "reward"])
@@ -80,7 +80,7 @@ def _write_csv(path: Path, rows: list[dict], empty: list[str]) -> None:
     columns: list[str] = []
     for r in rows:
         columns += [k for k in r if k not in columns]
-    with path.open("w", newline="") as f:
+    with atomic_open(path, "w", newline="") as f:
         w = csv.DictWriter(f, columns or empty)
         w.writeheader()
         w.writerows(rows)

@@ -25,6 +25,8 @@ from typing import Any
 from optuna.storages.journal import JournalFileBackend
 from optuna.storages.journal._file import get_lock_file
 
+from crowdexp.fileio import APPEND_NOTE, appending, atomic_open, translate
+
 TAIL_CHUNK = 1 << 16
 
 
@@ -48,7 +50,7 @@ def salvage(line: bytes) -> tuple[bytes, bytes]:
 
 def _set_aside(path: Path, torn: list[bytes], why: str) -> Path:
     side = path.with_name(f"{path.name}.torn-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}")
-    with side.open("ab") as f:
+    with appending(side, "ab") as f:
         for t in torn:
             f.write(t.rstrip(b"\n") + b"\n")
     n = sum(len(t) for t in torn)
@@ -75,19 +77,16 @@ def repair_file(path: str | Path) -> Path | None:
         torn.append(prefix)
         if record:
             kept.append(record)
-    tmp = path.with_name(path.name + ".repair")
-    with tmp.open("wb") as f:
+    with atomic_open(path, "wb", fsync=True) as f:
         f.write(b"".join(kept))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
     return _set_aside(path, torn, f"{len(torn)} partial record(s), a worker killed mid-write")
 
 
 def repair_tail(path: str | Path) -> Path | None:
     """Set aside a partial last line (call under the journal's lock); the side file or None."""
     path = Path(path)
-    with path.open("rb+") as f:
+    # in place (readers keep byte offsets into the journal), under its lock: not a rename
+    with translate(path, "repairing", APPEND_NOTE), path.open("rb+") as f:
         size = f.seek(0, os.SEEK_END)
         if size == 0:
             return None
@@ -125,7 +124,7 @@ class RepairingJournalFileBackend(JournalFileBackend):
         with get_lock_file(self._lock):
             repair_tail(self._file_path)
             text = "\n".join([json.dumps(log, separators=(",", ":")) for log in logs]) + "\n"
-            with open(self._file_path, "ab") as f:
+            with appending(self._file_path, "ab") as f:  # a failed append is cut back off
                 f.write(text.encode("utf-8"))
                 f.flush()
                 os.fsync(f.fileno())

@@ -23,6 +23,7 @@ from pathlib import Path
 import pandas as pd
 
 from crowdexp.errors import ConfigError
+from crowdexp.fileio import write_csv
 
 SLOT_STATES = ("COMPLETE", "PRUNED")  # the trials Optuna's cap (MaxTrialsCallback) counts
 
@@ -36,10 +37,10 @@ def collect(sweeps: list[tuple[str, Path]], results: Path) -> list[Path]:
             table = pd.read_csv(path / f"{name}.csv")
             table = table.drop(columns=[c for c in ("run_dir",) if c in table.columns])
             table.insert(0, "sweep", label)
-            table.to_csv(results / f"{label}_{name}.csv", index=False)
+            write_csv(results / f"{label}_{name}.csv", table, index=False)
             written.append(results / f"{label}_{name}.csv")
     summary = summarise(results, [label for label, _ in sweeps])
-    summary.to_csv(results / "summary.csv", index=False)
+    write_csv(results / "summary.csv", summary, index=False)
     return [*written, results / "summary.csv"]
 
 

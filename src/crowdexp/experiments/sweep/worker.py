@@ -62,7 +62,8 @@ from crowdexp.experiments.sweep.storage import (
     study_name,
     takes_slot,
 )
-from crowdexp.runs.lock import process_start
+from crowdexp.fileio import translate, write_text, write_yaml
+from crowdexp.runs.lock import RunLock, process_start
 
 BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
 
@@ -253,16 +254,23 @@ class Worker:
                           self.sweep.dir)  # fmt: skip
 
     def run_trial(self, study, trial, pair: tuple[str, str]) -> None:
+        """One trial in its run directory, holding the directory's lock (RunLock)."""
+        t0, c0 = time.time(), time.process_time()
+        reporter = None
+        run_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
+        lock = RunLock(run_dir, "training a sweep trial in")
+        try:
+            self._run_trial(study, trial, pair, run_dir, lock, reporter, t0, c0)
+        finally:
+            lock.release()
+
+    def _run_trial(self, study, trial, pair, run_dir: Path, lock, reporter, t0, c0) -> None:
         import optuna
-        from omegaconf import OmegaConf
         from optuna.exceptions import UpdateFinishedTrialError
         from optuna.trial import TrialState
 
         from crowdexp.runs.train import train
 
-        t0, c0 = time.time(), time.process_time()
-        reporter = None
-        run_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
         try:
             params = self.space.suggest(trial)
             values, hparams = self.space.hparams(params), self.space.hparams_text(params)
@@ -277,8 +285,10 @@ class Worker:
             cfg = dataclasses.replace(
                 cfg, run_dir=str(run_dir), resume=False, overwrite=True, seeds=1
             )
-            run_dir.mkdir(parents=True, exist_ok=True)
-            OmegaConf.save(OmegaConf.create({"overrides": overrides}), run_dir / "overrides.yaml")
+            with translate(run_dir, "creating"):
+                run_dir.mkdir(parents=True, exist_ok=True)
+            lock.acquire()  # the trial's files, pruned.json included, are written under it
+            write_yaml(run_dir / "overrides.yaml", {"overrides": overrides})
             if self.sweep.pruner != "none":
                 rows = tail_rows(cfg.ppo.iterations)
                 reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
@@ -334,7 +344,7 @@ class Worker:
         marker = {"state": "PRUNED", "study": study.study_name, "trial": trial.number,
                   "pruner": self.pruner_record(), **result, "iterations_done": step,
                   "iterations": reporter.iterations, "running_reward": value}  # fmt: skip
-        (run_dir / "pruned.json").write_text(dumps(marker, indent=2, default=str) + "\n")
+        write_text(run_dir / "pruned.json", dumps(marker, indent=2, default=str) + "\n")
         try:
             trial.set_user_attr("pruned_at", step)
             for k, v in result.items():
