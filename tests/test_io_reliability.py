@@ -85,14 +85,11 @@ def test_each_listed_errno_is_one_line_naming_the_path(tmp_path, monkeypatch, co
     target = tmp_path / "checkpoint.pt"
     fileio.save_torch(target, {"iteration": 1})
     before = target.read_bytes()
-
-    def failing_save(obj, path, *args, **kwargs):
-        Path(path).write_bytes(b"PK\x03\x04 half a checkpoint")
-        raise OSError(code, os.strerror(code), str(path))
-
-    monkeypatch.setattr(torch, "save", failing_save)
+    real_open = open
+    monkeypatch.setattr(fileio, "open", lambda *a, **k: _FullDisk(real_open(*a, **k), code),
+                        raising=False)  # fmt: skip
     with pytest.raises(WriteFailed) as info:
-        fileio.save_torch(target, {"iteration": 2})
+        fileio.save_torch(target, {"iteration": 2, "weights": torch.zeros(1000)})
     text = _one_line(info.value)
     assert text.startswith(f"{fileio.WHAT[code]} writing {target}"), text
     assert target.read_bytes() == before and sorted(tmp_path.iterdir()) == [target]
@@ -147,13 +144,16 @@ def test_a_full_disk_at_checkpoint_time_is_one_line_and_leaves_no_partial_file(
     tmp_path, monkeypatch, capsys
 ):
     calls = []
+    real_open = open
 
-    def full_disk(obj, path, *args, **kwargs):
-        calls.append(path)
-        Path(path).write_bytes(b"PK\x03\x04 a third of a checkpoint")
-        raise OSError(errno.ENOSPC, "No space left on device")
+    def full_disk_for_checkpoints(file, *args, **kwargs):
+        f = real_open(file, *args, **kwargs)
+        if "checkpoint.pt" not in str(file):
+            return f
+        calls.append(file)
+        return _FullDisk(f, errno.ENOSPC)
 
-    monkeypatch.setattr(torch, "save", full_disk)
+    monkeypatch.setattr(fileio, "open", full_disk_for_checkpoints, raising=False)
     run = tmp_path / "run"
     capsys.readouterr()
     assert main(["train", f"run_dir={run}", *TINY]) == 1
@@ -163,6 +163,36 @@ def test_a_full_disk_at_checkpoint_time_is_one_line_and_leaves_no_partial_file(
     assert lines[0].startswith("error: no space left on device writing "), err
     assert str(run / "checkpoint.pt") in lines[0] and "Traceback" not in err
     assert _no_temporaries(run) == [] and not (run / "checkpoint.pt").exists()
+    assert not (run / LOCK_NAME).exists()
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 64 KiB tmpfs (root only; skipped where it cannot be mounted)."""
+    where = tmp_path / "small"
+    where.mkdir()
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(where)],
+                       capture_output=True)  # fmt: skip
+    if r.returncode != 0:
+        pytest.skip(f"no tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", str(where)], check=True)
+
+
+def test_a_real_full_disk_is_one_line_and_leaves_no_partial_file(small_disk, tmp_path):
+    """The same with the kernel's ENOSPC (torch.save into a file reports it as a RuntimeError
+    of its C++ stream, so the checkpoint is serialised in memory first)."""
+    run = small_disk / "run"
+    proc = _cli("train", f"run_dir={run}", *TINY, cwd=tmp_path)
+    out, err = (s.decode() for s in proc.communicate(timeout=300))
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 1 and len(lines) == 1, err
+    assert lines[0].startswith("error: no space left on device writing "), err
+    assert "Traceback" not in err and _no_temporaries(run) == []
     assert not (run / LOCK_NAME).exists()
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import os
 import secrets
 import sys
@@ -155,12 +156,14 @@ def write_yaml(path: str | Path, config) -> Path:
 
 
 def save_torch(path: str | Path, obj: Any, fsync: bool = True) -> Path:
-    """``torch.save`` (fsync'ed by default: a checkpoint is what a run resumes from)."""
+    """``torch.save`` (fsync'ed by default: a checkpoint is what a run resumes from). Serialised
+    in memory first: torch's own file writer reports a full disk as a RuntimeError of its C++
+    stream ("unexpected pos ..."), not as an OSError with an errno."""
     import torch
 
-    with atomic_path(path, fsync=fsync) as tmp:
-        torch.save(obj, tmp)
-    return Path(path)
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return write_bytes(path, buffer.getbuffer(), fsync=fsync)
 
 
 def save_npz(path: str | Path, arrays: dict, compressed: bool = True) -> Path:
@@ -179,9 +182,11 @@ def write_csv(path: str | Path, frame, **kwargs) -> Path:
 
 
 def write_parquet(path: str | Path, frame, **kwargs) -> Path:
-    with atomic_path(path) as tmp:
-        frame.to_parquet(tmp, **kwargs)
-    return Path(path)
+    """``frame.to_parquet`` (serialised in memory first, as :func:`save_torch`: pyarrow's
+    writer does not always give the errno)."""
+    buffer = io.BytesIO()
+    frame.to_parquet(buffer, **kwargs)
+    return write_bytes(path, buffer.getbuffer())
 
 
 def save_figure(fig, path: str | Path, **kwargs) -> Path:

@@ -49,7 +49,7 @@ from typing import Any
 
 from crowdexp.analysis.final_values import tail_rows
 from crowdexp.config import RunConfig, with_values
-from crowdexp.errors import ConfigError, first_lines
+from crowdexp.errors import ConfigError, WriteFailed, first_lines
 from crowdexp.experiments.sweep import pruning
 from crowdexp.experiments.sweep.campaign import eval_attrs
 from crowdexp.experiments.sweep.space import Space
@@ -425,5 +425,8 @@ def _worker_process(sweep: SweepSettings, space: Space, bases: dict[tuple[str, s
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         sys.exit(2)
+    except WriteFailed as e:  # the sweep's tables (results=) could not be written: one line
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.exit(1)
     except (KeyboardInterrupt, SystemExit):
         sys.exit(130)
