@@ -36,7 +36,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from crowdexp.errors import ConfigError, TrainingDiverged
+from crowdexp.errors import ConfigError, TrainingDiverged, WriteFailed
 
 if TYPE_CHECKING:
     from crowdexp.config import RunConfig
@@ -274,7 +274,7 @@ class TrainCall:
         try:
             run = self.checked(plain_values(cfg))  # the precheck's, unless no job had these values
             summary = train(dataclasses.replace(run, run_dir=hydra_cfg.runtime.output_dir))
-        except (ConfigError, TrainingDiverged) as e:
+        except (ConfigError, TrainingDiverged, WriteFailed) as e:
             if multirun:
                 raise  # Hydra reports the failed job and exits with status 1
             print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
