@@ -430,6 +430,7 @@ def submit_array(args: list[str], opts: SweepOptions) -> int:
     :func:`crowdexp.commands.cluster.sweep_array_script`) and submit it unless
     ``slurm_submit=false``."""
     from crowdexp.commands.cluster import submit, sweep_array_script
+    from crowdexp.fileio import write_text
 
     if not opts.storage:
         print(f"note: the journal {opts.sweep_dir() / 'journal.log'} is the storage: every node "
@@ -437,8 +438,7 @@ def submit_array(args: list[str], opts: SweepOptions) -> int:
               flush=True)  # fmt: skip
     folder = opts.sweep_dir() / "slurm"
     folder.mkdir(parents=True, exist_ok=True)
-    script = folder / "sweep.sbatch"
-    script.write_text(sweep_array_script(
+    script = write_text(folder / "sweep.sbatch", sweep_array_script(
         args, name=opts.name, sweep_dir=opts.sweep_dir(), workers=opts.slurm_array,
         first=max(opts.worker, 0), partition=opts.slurm_partition, memory=opts.slurm_memory,
         time=opts.slurm_time, cpus=opts.slurm_cpus, extra=tuple(opts.slurm_extra),
