@@ -611,11 +611,14 @@ def test_the_help_lists_every_policy_parameter(capsys):
 
 
 def test_evaluate_policy_param_from_the_command_line(capsys):
-    """The default is the old result (measured before the parameters were options: cfsm,
-    circle12, 2 episodes); ``policy.time_gap=0.8`` changes it; the JSON names the values."""
+    """The command line's default is the library's default config (cfsm, circle12, 2 episodes),
+    bit for bit, and close to the result measured before the parameters were options;
+    ``policy.time_gap=0.8`` changes it; the JSON names the values."""
     import json
 
+    from crowdexp.baselines.evaluate import CfsmConfig, evaluate_baseline
     from crowdexp.cli import main
+    from crowdexp.config import RunConfig, with_values
 
     def evaluate(*extra):
         args = ["evaluate", "policy=cfsm", *extra, "scenario=circle12", "episodes=2"]
@@ -625,9 +628,14 @@ def test_evaluate_policy_param_from_the_command_line(capsys):
     default = evaluate()
     same, other = evaluate("policy.time_gap=1.0"), evaluate("policy.time_gap=0.8")
     m = default["sampled"]
-    assert m["energy"] == pytest.approx(45.61445426940918, rel=1e-6)
-    assert m["time_to_goal"] == pytest.approx(11.525867938995361, rel=1e-6)
-    assert m["efficiency"] == pytest.approx(1.2018597722053528, rel=1e-6)
+    run = with_values(RunConfig(), {"scenario": "circle12", "dynamics": "cart_vel"})
+    assert evaluate_baseline(CfsmConfig(), run, 2)["sampled"] == m
+    # measured before the parameters were options: 45.614 J/kg, 11.526 s on one AMD EPYC; the
+    # last digits depend on the CPU torch's kernels dispatch to (45.783 J/kg, 11.578 s on
+    # another), so this anchor is loose and the bit-for-bit check is the one above
+    assert m["energy"] == pytest.approx(45.61445426940918, rel=0.01)
+    assert m["time_to_goal"] == pytest.approx(11.525867938995361, rel=0.01)
+    assert m["efficiency"] == pytest.approx(1.2018597722053528, rel=0.01)
     assert same["sampled"] == m and other["sampled"] != m
     assert default["choices"]["policy.time_gap"] == 1.0
     assert other["choices"]["policy.time_gap"] == 0.8
