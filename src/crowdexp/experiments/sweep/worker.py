@@ -219,6 +219,7 @@ class Worker:
 
         ran = 0
         while True:
+            _stop_if_signalled()
             fail_dead_trials(study, self.sweep.stale_after)
             trials = study.get_trials(deepcopy=False)
             # an enqueued (WAITING) trial is the next one asked for: it takes no slot before
@@ -292,7 +293,7 @@ class Worker:
             if self.sweep.pruner != "none":
                 rows = tail_rows(cfg.ppo.iterations)
                 reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
-            summary = train(cfg, on_iteration=reporter)
+            summary = train(cfg, on_iteration=_stoppable(reporter))
             result = objective_from_metrics(run_dir / "metrics.csv")
             result["eval_reward"] = summary.get("sampled", {}).get("reward")
             result["eval_energy"] = summary.get("sampled", {}).get("energy")
@@ -316,6 +317,9 @@ class Worker:
             self._fail(study, trial, "interrupted", "the worker was stopped")
             raise
         except Exception as e:  # noqa: BLE001 - a bad trial is a FAIL, the sweep goes on
+            if _STOPPING.is_set():  # the signal's SystemExit, replaced on its way out
+                self._fail(study, trial, "interrupted", "the worker was stopped")
+                raise SystemExit(128 + signal.SIGTERM) from e
             self._fail(study, trial, "error", f"{type(e).__name__}: {first_lines(e, 1)}")
             return
         try:
@@ -385,6 +389,18 @@ class Worker:
             _restore_sigterm(previous)
 
 
+def _stoppable(reporter):
+    """The trial's ``on_iteration``: the pruning reporter (if any), after a check that no
+    SIGTERM was swallowed during the iteration."""
+
+    def on_iteration(done: int, row: dict) -> None:
+        _stop_if_signalled()
+        if reporter is not None:
+            reporter(done, row)
+
+    return on_iteration
+
+
 def _times(path: Path) -> dict[str, float | None]:
     """Training wall and CPU seconds so far: the last row of ``metrics.csv``."""
     with path.open() as f:
@@ -400,15 +416,28 @@ def _pruner_text(record: dict[str, Any] | None) -> str:
     return f"{record['kind']} ({params})"
 
 
+# Set by SIGTERM in this process. The signal raises SystemExit wherever the worker is, and a
+# library may swallow it or replace it on the way out (a SIGTERM inside Optuna's journal-lock
+# release came out as FileNotFoundError, and the worker went on): so the worker also checks this
+# after every iteration, after a failed trial and before the next one.
+_STOPPING = threading.Event()
+
+
 def _stop_on_sigterm():
     """SIGTERM (cluster schedulers) stops like Ctrl-C, so the running trial is marked failed."""
     if threading.current_thread() is not threading.main_thread():
         return None
 
     def handler(signum, frame):
+        _STOPPING.set()
         raise SystemExit(128 + signum)
 
     return signal.signal(signal.SIGTERM, handler)
+
+
+def _stop_if_signalled() -> None:
+    if _STOPPING.is_set():
+        raise SystemExit(128 + signal.SIGTERM)
 
 
 def _restore_sigterm(previous) -> None:
