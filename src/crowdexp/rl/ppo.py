@@ -99,10 +99,11 @@ def collect_rollout(env, model: ActorCritic, seed: int | None = None) -> tuple[R
     Only the actor runs inside the loop; the critic values ``V_old(o_t)`` are computed after it
     in one batched call (the weights do not change during the rollout).
     """
-    B, N, T = env.num_envs, env.num_agents, env.max_steps
-    M, device = B * N, env.device
+    device = env.device
     gen = None if seed is None else torch.Generator(device=device).manual_seed(seed)
     obs = env.reset(seed=seed)
+    B, N, T = env.num_envs, env.num_agents, env.max_steps  # N after the reset (the ring draws it)
+    M = B * N
     # the buffers are ordinary tensors, made before inference mode: the update trains on them
     obs_buf = {k: v.new_empty((T, M, *v.shape[2:])) for k, v in obs.items()}
     act_dim = model.log_std.numel()

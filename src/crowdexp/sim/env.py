@@ -105,6 +105,8 @@ class CrowdEnv:
         check_actions: bool = True,
     ):
         self.scenario = scenario
+        # moves the goals after every decision (a scenario whose goals move, e.g. the ring)
+        self.update_goals = getattr(scenario, "update_goals", None)
         self.dynamics = dynamics if isinstance(dynamics, Dynamics) else make_dynamics(dynamics)
         self.num_envs, self.num_agents, self.max_steps = num_envs, scenario.n_agents, max_steps
         self.reward = make_reward(reward)
@@ -127,6 +129,7 @@ class CrowdEnv:
             self.generator.manual_seed(seed)
         lay = self.scenario.sample(self.num_envs, self.generator)
         lay = {k: v.to(self.device, torch.float32) for k, v in vars(lay).items()}
+        self.num_agents = lay["start"].shape[1]  # the ring draws N per reset
         zeros = torch.zeros(self.num_envs, self.num_agents, device=self.device)
         self.state = State(
             pos=lay["start"].clone(),
@@ -170,6 +173,8 @@ class CrowdEnv:
         reward = reward * live0
         per_step = [terms[name] for name in rw.term_names]  # in the order of _total's rows
         self._total += torch.stack([*per_step, reward, m.path, m.walked, m.arrival_time])
+        if self.update_goals is not None:
+            self.update_goals(s)
         obs = self.observer.observe(s)
         info = {"terms": terms, "t": s.t, "episode_over": s.t >= self.max_steps}
         return obs, reward, s.done, info

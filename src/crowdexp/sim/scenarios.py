@@ -133,6 +133,9 @@ class Scenario:
     def sample(self, batch: int, g: torch.Generator) -> Layout:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    # A scenario whose goals move defines ``update_goals(state)``: the environment calls it after
+    # every decision (rewards taken), before it observes (the ring: goals ahead of every agent).
+
 
 def _random_pillars(g, batch, count, half, avoid: torch.Tensor | None = None) -> torch.Tensor:
     if count == 0:
@@ -401,7 +404,8 @@ def scenarios() -> dict[str, type[Scenario]]:
 # (the default) means this number, a value given means itself.
 REFERENCE_ENVS = {"circle12": 2, "circle12_r4": 2, "random20": 2, "circle30": 1, "crossway50": 1,
                   "corridor50": 1, "crowd1000": 1, "crowd10000": 1,
-                  "circle6": 4}  # circle6: a small circle for quick learning checks  # fmt: skip
+                  "circle6": 4,  # circle6: a small circle for quick learning checks
+                  "ring": 1}  # ring: 38-301 agents, 7,600-60,200 samples  # fmt: skip
 DEFAULT_ENVS = 2
 
 
@@ -452,3 +456,7 @@ def make_scenario(kind: str, **params) -> Scenario:
         raise ConfigError(f"scenario {kind!r}: {e}") from None
     check_fields(cfg, "scenario.")
     return build("scenario", cfg)
+
+
+# the pedestrian-science scenarios; ``ring`` (the fundamental diagram's closed ring) registers here
+from crowdexp.sim import validation_scenarios  # noqa: E402, F401

@@ -10,11 +10,21 @@ measurements themselves live in :mod:`crowdexp.analysis.validation`.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
 from crowdexp.errors import ConfigError
-from crowdexp.sim.scenarios import MIN_GAP, FixedLayout, Layout, Scenario, _rejection_sample
+from crowdexp.params import COUNT_MAX, param
+from crowdexp.registry import register
+from crowdexp.sim.scenarios import (
+    MIN_GAP,
+    FixedLayout,
+    Layout,
+    Scenario,
+    ScenarioConfig,
+    _rejection_sample,
+)
 from crowdexp.sim.world import ARENA_HALF, COMFORT_SPEED, DT, RADIUS
 
 MAX_DENSITY = 5.4  # [1/m^2] Weidmann's jam density; a denser fill would overlap
@@ -112,6 +122,103 @@ class Ring(Scenario):
     def move_goals(self, state) -> None:
         """Put every agent's goal ``GOAL_LEAD`` m ahead of it along the ring (in place)."""
         state.goal = ring_goals(state.pos, self.GOAL_LEAD)
+
+
+# the densities the fundamental diagram measures [1/m^2] (its rule's range,
+# crowdexp.analysis.validation.FD_RULE_RANGE), drawn per episode by the ring training scenario
+RING_DENSITIES = (0.5, 4.0)
+
+
+def ring_area(inner: float, width: float, sides: int) -> float:
+    """The walkable area between the ring's two wall polygons [m^2] (:class:`Ring`'s)."""
+    half = math.pi / sides
+    return sides * math.sin(half) * math.cos(half) * ((inner + width) ** 2 - inner**2)
+
+
+RING_MAX_AGENTS = round(RING_DENSITIES[1] * ring_area(2.5, 3.0, 48))  # 301
+
+
+@dataclass
+class RingConfig(ScenarioConfig):
+    """Config of the ``ring`` kind (:class:`RingTraining`): the closed ring of ``crowdexp
+    validate fd`` as a training scenario, its density drawn per episode."""
+
+    kind: str = "ring"
+    n_agents: int = param(
+        RING_MAX_AGENTS,
+        "the most agents, at density_max: round(density_max x area), 301 for the defaults (an "
+        "episode holds round(density x area) of them)",
+        ge=1, le=COUNT_MAX,
+    )  # fmt: skip
+    density_min: float = param(RING_DENSITIES[0], "lowest density drawn per episode [1/m^2]",
+                               gt=0, le=MAX_RING_DENSITY)  # fmt: skip
+    density_max: float = param(RING_DENSITIES[1], "highest density drawn per episode [1/m^2]",
+                               gt=0, le=MAX_RING_DENSITY)  # fmt: skip
+    inner: float = param(2.5, "inner radius of the ring [m]", gt=1, le=100)
+    width: float = param(3.0, "width of the ring [m]", gt=2 * RADIUS + 0.01, le=100)
+    sides: int = param(48, "sides of each wall polygon", ge=8, le=1000)
+
+
+@register("scenario", "ring", RingConfig)
+class RingTraining(Scenario):
+    """The closed ring of the fundamental-diagram check (:class:`Ring`: same walls, starts and
+    goals) for training: each reset draws one density uniform in ``[density_min,
+    density_max]`` (shared by the reset's environments) and places ``round(density x area)``
+    agents as the check does; after every decision each agent's goal is put
+    :attr:`Ring.GOAL_LEAD` m ahead of it along the ring (:meth:`update_goals`, called by the
+    environment before it observes), so nobody arrives and an episode runs to ``max_steps``.
+    The number of agents changes from reset to reset; ``n_agents`` is the most, at
+    ``density_max``. Success rate, time to goal and the energy bound mean nothing here (no
+    goal is ever reached); reward, energy, speed and contacts do.
+    """
+
+    name = "ring"
+
+    def __init__(
+        self, n_agents: int = RING_MAX_AGENTS, density_min: float = RING_DENSITIES[0],
+        density_max: float = RING_DENSITIES[1], inner: float = 2.5, width: float = 3.0,
+        sides: int = 48, world_half: float = ARENA_HALF,
+    ):  # fmt: skip
+        if density_min > density_max:
+            raise ConfigError(
+                f"scenario.density_min={density_min:g} exceeds scenario.density_max="
+                f"{density_max:g}; allowed: density_min <= density_max"
+            )
+        self.geometry = (inner, width, sides, world_half)
+        self.densest = Ring(density_max, *self.geometry)  # checks the fit of the densest start
+        lowest = Ring(density_min, *self.geometry)
+        if lowest.n_agents < 2:
+            raise ConfigError(
+                f"scenario.density_min={density_min:g} puts {lowest.n_agents} agents in the "
+                f"{lowest.area:.1f} m^2 ring; allowed: at least 2 agents"
+            )
+        most = self.densest.n_agents
+        if n_agents != most:
+            raise ConfigError(
+                f"scenario.n_agents={n_agents} is not the ring's most agents, round(density_max "
+                f"{density_max:g} x {self.densest.area:.1f} m^2) = {most}; allowed: "
+                f"scenario.n_agents={most}"
+            )
+        super().__init__(most, world_half)
+        self.density_min, self.density_max = density_min, density_max
+        self.area = self.densest.area
+        self.density = density_max  # the density of the last reset
+
+    def walls(self) -> torch.Tensor:
+        return self.densest.walls()
+
+    def draw_density(self, g: torch.Generator) -> float:
+        """One density, uniform in ``[density_min, density_max]``, from ``g``."""
+        u = float(torch.rand((), generator=g))
+        return self.density_min + (self.density_max - self.density_min) * u
+
+    def sample(self, batch: int, g: torch.Generator) -> Layout:
+        self.density = self.draw_density(g)
+        return Ring(self.density, *self.geometry).sample(batch, g)
+
+    def update_goals(self, state) -> None:
+        """Every agent's goal :attr:`Ring.GOAL_LEAD` m ahead of it along the ring (in place)."""
+        state.goal = ring_goals(state.pos, Ring.GOAL_LEAD)
 
 
 def _shares(n: int, radii: list[float]) -> list[int]:
