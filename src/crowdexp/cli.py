@@ -2,10 +2,12 @@
 
     crowdexp train [dynamics=polar_vel] [scenario=crossway50] [ppo.lr=3e-4] [-m seed=0,1,2]
     crowdexp evaluate RUN_DIR [episodes=8] [trajectory=true]   # or: evaluate policy=orca ...
+    crowdexp evaluate circle6_demo          # a shipped policy (results/policies/), by name or path
+    crowdexp export RUN_DIR name=NAME [out=results/policies]  # a run as a shipped policy
     crowdexp sweep [pairs=polar_vel:egocentric] [trials=150] [storage=postgresql://...]
     crowdexp run experiment=all_scenarios|exponent|collision|mean_vs_sampling [seeds=2]
     crowdexp figures [roots=outputs] [out=outputs/figures]
-    crowdexp render RUN_DIR
+    crowdexp render RUN_DIR                 # or a shipped policy: render circle6_demo
     crowdexp bench [what=sim|ppo|baselines|all] [quick=true]
     crowdexp show scenario=crossway50 [perception=rays agent=0]    # or: show overview=true
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
@@ -84,6 +86,9 @@ COMMANDS = (
             ("run_dir",), "Re-evaluate a trained run or a baseline as JSON (policy=orca), "
             "optionally in another crowd (scenario=..., scenario.n_agents=..., max_steps=...). "
             + RUN_OVERRIDES),
+    Command("export", "crowdexp.commands.export", "export_main", "ExportOptions", ("run_dir",),
+            "A trained run as a shipped policy: OUT/NAME holds weights.pt (the actor's weights, "
+            "read weights-only), config.yaml and meta.json (source run, evaluation)."),
     Command("bench", "crowdexp.commands.bench", "bench_main", "BenchOptions",
             doc="Throughput of the simulator, training and baselines as CSV files (what=sim, ppo, "
             "baselines)."),

@@ -420,12 +420,25 @@ def load_trajectory(run_dir: str | Path) -> dict[str, np.ndarray]:
 
 
 def render_run(run_dir: str | Path, episodes: int = 1, rebuild: bool = False,
-               fps: int = 12, stride: int = 2) -> list[Path]:  # fmt: skip
+               fps: int = 12, stride: int = 2, out: Path | None = None) -> list[Path]:  # fmt: skip
     """Write ``trajectory.png`` and ``trajectory.gif`` into ``run_dir`` from its
-    ``trajectory.npz``, recorded again from ``checkpoint.pt`` when missing (or ``rebuild``)."""
+    ``trajectory.npz``, recorded again from ``checkpoint.pt`` when missing (or ``rebuild``).
+    ``out``: a shipped policy's directory instead (:mod:`crowdexp.runs.policies`, read-only):
+    its episode is recorded into ``out/trajectory.npz`` and drawn there."""
     from crowdexp.viz.scene import save_trajectory_gif, save_trajectory_png
 
     run_dir = Path(run_dir)
+    if out is not None:
+        from crowdexp.runs.policies import record_policy
+
+        out = Path(out)
+        if rebuild or not (out / "trajectory.npz").is_file():
+            record_policy(run_dir, out / "trajectory.npz")
+        traj = load_trajectory(out)
+        return [
+            save_trajectory_png(traj, out / "trajectory.png"),
+            save_trajectory_gif(traj, out / "trajectory.gif", fps=fps, stride=stride),
+        ]
     if not (run_dir / "config.yaml").is_file():
         raise ConfigError(f"{run_dir} is not a run directory (no config.yaml)")
     if rebuild or not (run_dir / "trajectory.npz").is_file():

@@ -16,7 +16,8 @@ their desired speed; ``speed_sd=0.26`` gives the fundamental diagram's and the b
 agents desired speeds drawn from N(desired_speed, sd), clipped to [0.5, 1.9]) given by its name
 (its defaults) or by its config (:mod:`crowdexp.baselines.evaluate`: ``crowdexp validate ...
 policy.time_gap=0.8``), or a trained run directory (its dynamics, observation model and mean
-action; it walks at whatever speed it learned). Each check writes a CSV (and a figure)
+action; it walks at whatever speed it learned), or a shipped policy by name or path
+(:mod:`crowdexp.runs.policies`: ``policy=circle6_demo``). Each check writes a CSV (and a figure)
 under ``out`` (default ``outputs/validation``) and prints one line per policy. Measures come from
 :mod:`crowdexp.analysis.pedestrian` (PedPy).
 """
@@ -90,20 +91,29 @@ def policy_label(spec) -> str:
 
 
 def check_policy(spec):
+    """``spec`` itself if it is a baseline, else the directory of the trained run or shipped
+    policy (by name or path, :func:`crowdexp.runs.policies.resolve`) it names, as a string;
+    ConfigError otherwise (a damaged shipped policy: the line naming its file)."""
     from crowdexp.baselines.evaluate import policy_names
 
     if baseline_config(spec) is not None:
         return spec
+    from crowdexp.runs.policies import check_shipped, is_shipped, resolve, shipped_help
     from crowdexp.runs.rundir import load_run_config
 
+    path = resolve(spec)
+    if is_shipped(path):
+        check_shipped(path)
+        return str(path)
     try:
-        load_run_config(Path(spec))
+        load_run_config(path)
     except ConfigError:
         raise ConfigError(
             f"policy={spec!r} is neither a baseline nor a run directory; allowed values: "
-            f"{', '.join(policy_names())}, or a run directory (config.yaml, checkpoint.pt)"
+            f"{', '.join(policy_names())}, a run directory (config.yaml, checkpoint.pt), or a "
+            f"shipped policy ({shipped_help()})"
         ) from None
-    return spec
+    return str(path)
 
 
 def make_driver(spec, scenario, max_steps: int, seed: int, speed: float | None = None,

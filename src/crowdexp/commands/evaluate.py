@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 from crowdexp.baselines.evaluate import policy_names
 from crowdexp.errors import ConfigError, check_choice
@@ -16,7 +15,11 @@ class EvaluateOptions:
     """Options of ``crowdexp evaluate``; ``policy.<param>=`` sets a baseline's parameter, every
     other ``key=value`` is a run override."""
 
-    run_dir: str = param("", "trained run directory (config.yaml, checkpoint.pt); or policy=")
+    run_dir: str = param(
+        "",
+        "trained run directory (config.yaml, checkpoint.pt), or a shipped policy's name or "
+        "path (results/policies/NAME); or policy=",
+    )
     policy: str = param("", "a baseline instead of a trained run: " + " | ".join(policy_names()))
     episodes: int = param(
         4, "evaluation episodes per action mode (sampled, mean action)", ge=1, le=10_000
@@ -42,8 +45,8 @@ class EvaluateOptions:
 
 def evaluate_main(args: list[str]) -> dict:
     """``crowdexp evaluate RUN_DIR [episodes=4] [trajectory=false] [scenario=... max_steps=...]``
-    or ``crowdexp evaluate policy=orca|social_force|cfsm [policy.<param>=value ...]
-    [episodes=4] [run overrides]``."""
+    (RUN_DIR: a run directory, or a shipped policy's name or path) or ``crowdexp evaluate
+    policy=orca|social_force|cfsm [policy.<param>=value ...] [episodes=4] [run overrides]``."""
     from crowdexp.command_options import (
         baseline_configs,
         parse_command,
@@ -68,6 +71,7 @@ def evaluate_main(args: list[str]) -> dict:
         )
     from crowdexp.compose import settings
     from crowdexp.config import values_of
+    from crowdexp.runs.policies import resolve
 
     changes = values_of(settings(overrides))  # the scenario and max_steps to evaluate in
-    return evaluate_run(Path(opts.run_dir), opts.episodes, opts.trajectory, changes)
+    return evaluate_run(resolve(opts.run_dir), opts.episodes, opts.trajectory, changes)

@@ -61,31 +61,50 @@ def figures_main(args: list[str]) -> int:
 class RenderOptions:
     """Options of ``crowdexp render``."""
 
-    run_dirs: list[str] = param(factory=list, doc="run directories (positional)")
+    run_dirs: list[str] = param(
+        factory=list, doc="run directories, or shipped policies by name or path (positional)"
+    )
     episodes: int = param(
         1, "evaluation episodes when trajectory.npz is recorded again", ge=1, le=10_000
     )
     rebuild: bool = param(False, "record trajectory.npz again from checkpoint.pt")
     fps: int = param(12, "frames per second of the GIF", ge=1, le=100)
     stride: int = param(2, "every stride-th decision is a GIF frame", ge=1, le=10_000)
+    out: str = param(
+        "outputs/policies", "a shipped policy's pictures go to OUT/NAME (a run's: into it)"
+    )
 
     def validate(self) -> None:
+        from crowdexp.paths import check_writable_dir
+        from crowdexp.runs.policies import resolve, shipped_help
+
         if not self.run_dirs:
             raise ConfigError("render takes at least one run directory")
         for run_dir in self.run_dirs:
-            if not Path(run_dir).is_dir():
-                raise ConfigError(f"{run_dir} is not a run directory (no such directory)")
+            if not resolve(run_dir).is_dir():
+                raise ConfigError(
+                    f"{run_dir} is not a run directory (no such directory) nor a shipped "
+                    f"policy ({shipped_help()})"
+                )
+        check_writable_dir("out", self.out)
 
 
 def render_main(args: list[str]) -> int:
     """``crowdexp render RUN_DIR [RUN_DIR ...] [episodes=1] [rebuild=false] [fps=12]
-    [stride=2]``: trajectory.png and trajectory.gif of each run's evaluation episode."""
+    [stride=2] [out=outputs/policies]``: trajectory.png and trajectory.gif of each run's
+    evaluation episode (of a shipped policy: recorded and drawn into OUT/NAME)."""
     from crowdexp.command_options import parse_command
     from crowdexp.runs.lock import RunLock
+    from crowdexp.runs.policies import is_shipped, resolve
 
     opts = parse_command(RenderOptions, args, "render", ("run_dirs",))
-    for run_dir in opts.run_dirs:
-        with RunLock(run_dir, "rendering"):
-            paths = render_run(run_dir, opts.episodes, opts.rebuild, opts.fps, opts.stride)
+    for spec in opts.run_dirs:
+        run_dir = resolve(spec)
+        # a shipped policy is read-only: its episode and pictures go to OUT/NAME
+        out = Path(opts.out) / run_dir.name if is_shipped(run_dir) else None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        with RunLock(out or run_dir, "rendering"):
+            paths = render_run(run_dir, opts.episodes, opts.rebuild, opts.fps, opts.stride, out)
         print(", ".join(map(str, paths)))
     return 0

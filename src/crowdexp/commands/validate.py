@@ -35,7 +35,10 @@ class ValidateOptions:
     """Options of ``crowdexp validate``."""
 
     check: str = param("", "fd | rimea1 | juelich | bottleneck | all (positional)")
-    policy: list[str] = param(factory=lambda: [*policy_names()], doc="baselines, run directories")
+    policy: list[str] = param(
+        factory=lambda: [*policy_names()],
+        doc="baselines, run directories, shipped policies (by name or path)",
+    )
     densities: list[float] = param(
         factory=lambda: [0.5, 1, 2, 3, 4], doc="fd [1/m^2]", gt=0, le=MAX_RING_DENSITY
     )
@@ -65,7 +68,8 @@ class ValidateOptions:
         from crowdexp.paths import check_writable_dir
 
         check_choice("validate: check", self.check, CHECKS)
-        allowed = f"{', '.join(policy_names())}, or run directories, e.g. policy=[orca,RUN_DIR]"
+        allowed = (f"{', '.join(policy_names())}, run directories or shipped policies, e.g. "
+                   "policy=[orca,RUN_DIR,circle6_demo]")  # fmt: skip
         check_list("policy", self.policy, allowed)
         check_list("densities", self.densities, "densities, e.g. densities=[0.5,1,2]")
         check_list("widths", self.widths, "widths, e.g. widths=[0.8,1.2]")
@@ -99,8 +103,11 @@ def policy_specs(opts: ValidateOptions, params: list[str]) -> list:
             f"validate {opts.check}: policy.desired_speed is set by RiMEA 1 (1.33 m/s) and "
             "Juelich (1 m/s); allowed with fd and bottleneck"
         )
+    from crowdexp.analysis.validation import check_policy
+
     configs = baseline_configs(opts.policy, params, "validate")
-    return [configs.get(spec, spec) for spec in opts.policy]
+    # a trained policy as its directory: a shipped policy's name resolves to its path
+    return [configs[spec] if spec in configs else check_policy(spec) for spec in opts.policy]
 
 
 def validate_main(args: list[str]) -> int:

@@ -15,6 +15,7 @@ from typing import Any
 from crowdexp.config import RunConfig, build_env, flat_choices, with_values
 from crowdexp.errors import ConfigError
 from crowdexp.runs.lock import RunLock
+from crowdexp.runs.policies import is_shipped, read_meta, shipped_help
 from crowdexp.runs.rundir import load_run_config, save_npz
 from crowdexp.runs.train import evaluate_model, load_model, model_policy, record_trajectory
 
@@ -39,11 +40,23 @@ def in_other_scenario(cfg: RunConfig, changes: Mapping[str, Any]) -> RunConfig:
 
 def evaluate_run(run_dir: Path, episodes: int, trajectory: bool = False,
                  changes: Mapping[str, Any] | None = None) -> dict:  # fmt: skip
-    """Evaluate the trained run in ``run_dir`` for ``episodes`` per action mode (in the
+    """Evaluate the trained run in ``run_dir`` (or a shipped policy's directory,
+    :mod:`crowdexp.runs.policies`) for ``episodes`` per action mode (in the
     scenario ``changes`` give it: :func:`in_other_scenario`); ``trajectory``: also record one
     mean-action episode into ``run_dir/trajectory.npz``."""
-    if not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
-        raise ConfigError(f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt)")
+    shipped = is_shipped(run_dir)  # a shipped policy: weights.pt instead of checkpoint.pt
+    if shipped:
+        read_meta(run_dir)
+    elif not (run_dir / "config.yaml").is_file() or not (run_dir / "checkpoint.pt").is_file():
+        raise ConfigError(
+            f"{run_dir} is not a run directory (needs config.yaml, checkpoint.pt) nor a shipped "
+            f"policy ({shipped_help()})"
+        )
+    if trajectory and shipped:
+        raise ConfigError(
+            f"trajectory=true records into the run directory; {run_dir} is a shipped policy "
+            "(read-only): crowdexp render NAME out=DIR records and draws one elsewhere"
+        )
     cfg = load_run_config(run_dir)
     trained_in = cfg.scenario.label()
     if changes:

@@ -166,7 +166,14 @@ def _save_checkpoint(
 
 
 def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
+    """The trained network of a run directory (``checkpoint.pt``) or of a shipped policy
+    (``weights.pt``, :mod:`crowdexp.runs.policies`)."""
+    from crowdexp.runs.policies import WEIGHTS, is_shipped, load_actor, load_weights
+
     model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
+    if is_shipped(run_dir):
+        load_actor(model, load_weights(run_dir, env.device), Path(run_dir) / WEIGHTS)
+        return model
     path = run_dir / "checkpoint.pt"
     load_state(model, load_checkpoint(path, env.device)["model"], path)
     return model
