@@ -27,6 +27,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -117,9 +118,16 @@ def load_weights(policy_dir: Path, device="cpu") -> dict[str, torch.Tensor]:
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 - pickled code, truncated, not a torch file
+        code = re.search(r"(?i)unsupported (?:global: )?GLOBAL ([\w.]+)", str(e))
+        if code:
+            why = f"it holds pickled code, {code.group(1)}"
+        elif "Weights only load failed" in str(e):
+            why = "it holds pickled objects other than tensors"
+        else:
+            why = f"{type(e).__name__}: {first_line(e)}"
         raise ConfigError(
             f"{path} is not a weights-only file of plain tensors (torch.load(weights_only=True) "
-            f"refused it: {type(e).__name__}: {first_line(e)[:100]}); nothing in it was run"
+            f"refused it: {why[:120]}); nothing in it was run"
         ) from None
     if not isinstance(state, dict) or not state:
         raise ConfigError(f"{path} is not a state dict of tensors ({type(state).__name__})")
