@@ -65,6 +65,7 @@ TINY = {  # per command (and sub-command): the budget appended to the README's l
     "show": [],
     "render": [],
     "figures": [],
+    "export": ["episodes=1"],
 }
 NO_BUDGET = ("--help", "--cfg")  # print and exit: nothing to shorten
 

@@ -175,4 +175,4 @@ def test_random_start_goal_rule_holds_in_a_crowded_square():
 
 
 def test_registry_names():
-    assert set(scenarios()) == {"circle", "corridor", "crossway", "random"}
+    assert set(scenarios()) == {"circle", "corridor", "crossway", "random", "ring"}
