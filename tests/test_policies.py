@@ -83,7 +83,9 @@ def test_the_weights_only_load_refuses_a_pickle_with_code(tmp_path, capsys):
     assert err.count("\n") == 0 and "weights.pt" in err and not marker.exists()
 
 
-@pytest.mark.parametrize("damage", ["truncated", "replaced", "meta", "foreign_meta", "config"])
+@pytest.mark.parametrize(
+    "damage", ["truncated", "replaced", "meta", "no_meta", "foreign_meta", "config"]
+)
 def test_a_damaged_shipped_policy_is_named_in_one_line(damage, tmp_path, capsys):
     bad = tmp_path / "bad"
     shutil.copytree(DEMO, bad)
@@ -96,6 +98,9 @@ def test_a_damaged_shipped_policy_is_named_in_one_line(damage, tmp_path, capsys)
         named = "weights.pt"
     elif damage == "meta":
         (bad / "meta.json").write_text("{not json")
+        named = "meta.json"
+    elif damage == "no_meta":
+        (bad / "meta.json").unlink()
         named = "meta.json"
     elif damage == "foreign_meta":
         (bad / "meta.json").write_text(json.dumps({"format": "something-else"}))

@@ -73,9 +73,9 @@ def shipped_help() -> str:
 
 
 def is_shipped(path: str | Path) -> bool:
-    """Whether ``path`` is a shipped policy's directory (it has a ``meta.json``, a run's has
-    not)."""
-    return (Path(path) / META).is_file()
+    """Whether ``path`` is a shipped policy's directory (it has a ``meta.json`` or a
+    ``weights.pt``, a run's has neither)."""
+    return (Path(path) / META).is_file() or (Path(path) / WEIGHTS).is_file()
 
 
 def _finite(x) -> bool:
