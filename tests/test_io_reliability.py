@@ -343,3 +343,20 @@ def test_no_write_of_the_package_bypasses_fileio():
                 found.append(f"{rel}:{line}: {what}")
     assert found == [], "write through crowdexp.fileio (or add a reasoned EXEMPT entry)"
     assert used == set(EXEMPT), f"stale exemptions: {set(EXEMPT) - used}"
+
+
+def test_a_directory_written_whole_replaces_the_old_one_or_leaves_it(tmp_path):
+    """atomic_directory (shipped policies): the old directory stays as it was when the block
+    fails, and is replaced whole when it succeeds; no temporary directory is left either way."""
+    target = tmp_path / "out" / "policy"
+    with fileio.atomic_directory(target) as d:
+        fileio.write_text(d / "a.txt", "first")
+    assert (target / "a.txt").read_text() == "first"
+    with pytest.raises(RuntimeError), fileio.atomic_directory(target) as d:
+        fileio.write_text(d / "a.txt", "second")
+        raise RuntimeError("the evaluation failed")
+    assert (target / "a.txt").read_text() == "first"
+    with fileio.atomic_directory(target) as d:
+        fileio.write_text(d / "b.txt", "third")
+    assert sorted(p.name for p in target.iterdir()) == ["b.txt"]
+    assert sorted(p.name for p in target.parent.iterdir()) == ["policy"]

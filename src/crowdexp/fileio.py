@@ -109,6 +109,31 @@ def atomic_path(path: str | Path, fsync: bool = False, keep_suffix: bool = False
 
 
 @contextlib.contextmanager
+def atomic_directory(path: str | Path) -> Iterator[Path]:
+    """A directory written whole (a shipped policy): the block writes into a temporary sibling
+    directory, which replaces ``path`` when the block ends (an old ``path`` is moved aside, then
+    removed); on any failure the temporary directory goes and ``path`` is left as it was."""
+    import shutil
+
+    path = Path(path)
+    with translate(path.parent, "creating the folder of", f"nothing was written to {path.name}"):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_name(path)
+    old = path.with_name(f".{path.name}.old")
+    try:
+        with translate(path, "creating", note="the previous directory, if any, is unchanged"):
+            tmp.mkdir()
+            yield tmp
+            if path.exists():
+                shutil.rmtree(old, ignore_errors=True)
+                os.replace(path, old)
+            os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+
+
+@contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "w", fsync: bool = False, **kwargs) -> Iterator[IO]:
     """``open(tmp, mode, **kwargs)``, renamed over ``path`` when the block ends (``mode``: "w"
     or "wb"; text is UTF-8 unless ``encoding=`` says otherwise)."""

@@ -28,13 +28,13 @@ import json
 import math
 import os
 import re
-import shutil
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
 from crowdexp.errors import ConfigError
+from crowdexp.fileio import atomic_directory, save_torch, write_text, write_yaml
 from crowdexp.runs.rundir import first_line
 
 FORMAT = "crowdexp-policy/1"
@@ -226,16 +226,13 @@ def export_run(run_dir: Path, name: str, out: Path, episodes: int = 4,
                 f"export: {target} exists and is not a shipped policy; nothing was written "
                 "(overwrite=true replaces only a shipped policy)"
             )
-    tmp = target.with_name(f".{name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(target) as tmp:
         # plain tensors, each with its own storage (a view would save its whole base)
         state = {k: v.detach().cpu().clone().contiguous() for k, v in ckpt["model"].items()
                  if k.startswith(ACTOR_KEYS)}  # fmt: skip
-        torch.save(state, tmp / WEIGHTS)
+        save_torch(tmp / WEIGHTS, state, fsync=False)
         shipped_cfg = replace(cfg, run_dir=None, resume=False, overwrite=False)
-        OmegaConf.save(OmegaConf.structured(shipped_cfg), tmp / CONFIG)
+        write_yaml(tmp / CONFIG, OmegaConf.structured(shipped_cfg))
         identity = ckpt.get("identity") or run_identity(cfg)
         summary_path = run_dir / "summary.json"
         summary = read_summary(summary_path) if summary_path.is_file() else None
@@ -260,7 +257,7 @@ def export_run(run_dir: Path, name: str, out: Path, episodes: int = 4,
             },
             "versions": {"crowdexp": __version__, "torch": torch.__version__},
         }
-        (tmp / META).write_text(dumps(meta, indent=2))  # readable before the evaluation
+        write_text(tmp / META, dumps(meta, indent=2))  # readable before the evaluation
         cfg_read = load_run_config(tmp)  # evaluated as a user's command will read it
         env = build_env(cfg_read)
         evaluation = evaluate_model(env, load_model(tmp, cfg_read, env), episodes)
@@ -269,15 +266,5 @@ def export_run(run_dir: Path, name: str, out: Path, episodes: int = 4,
         if summary is not None:
             own = {k: summary[k] for k in ("sampled", "mean_action")}
             meta["run_summary"] = {"episodes": cfg.eval_episodes, **own}
-        (tmp / META).write_text(dumps(meta, indent=2) + "\n")
-        if target.exists():
-            old = target.with_name(f".{name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(target, old)
-            os.replace(tmp, target)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        write_text(tmp / META, dumps(meta, indent=2) + "\n")
     return {"policy": str(target), **meta}
