@@ -390,7 +390,9 @@ def test_sigterm_of_a_sweep_with_two_workers_stops_both_and_marks_their_trials(t
     for pid in pids:  # the workers are gone too
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
-    after = sum(studies(storage).values(), [])  # trial 0 of each of the two studies
+    # read as the next command reads it: a fresh storage (the polling one caches byte offsets
+    # of the journal's records, which a stopped worker's cut-back append may have moved)
+    after = sum(studies(open_storage("", d)).values(), [])  # trial 0 of each of the two studies
     stopped = [t for t in after if t.user_attrs.get("fail_kind") == "interrupted"]
     assert len(stopped) == 2 and all(t.state == TrialState.FAIL for t in stopped)
     assert "stopped by signal" in (tmp_path / "log").read_text()
