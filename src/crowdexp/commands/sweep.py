@@ -398,6 +398,19 @@ def pair_bases(pairs: list[tuple[str, str]], space: Space,
     return {pair: compose_run(trial_overrides(pair, overrides, pinned)) for pair in pairs}
 
 
+def _mark_interrupted(settings, worker, pairs, pids: set[int]) -> None:
+    """After a stop: the running trials of the stopped workers FAIL (interrupted), where a
+    worker's own mark did not land; read through a fresh storage, as the next command reads."""
+    from crowdexp.experiments.sweep.storage import fail_trials_of, open_storage
+
+    storage = open_storage(settings.storage, settings.dir)
+    for pair in pairs:
+        study = worker.open_study(storage, pair)
+        for n in fail_trials_of(study, pids, "interrupted", "the worker was stopped"):
+            print(f"[{study.study_name}] trial {n} failed: the worker was stopped (marked by "
+                  "the sweep command)", flush=True)  # fmt: skip
+
+
 def _join_workers(procs) -> int:
     """Wait for the worker processes; a SIGTERM to this process (a scheduler's, ``kill``) is
     passed on to each of them (they mark their running trial failed, ``interrupted``, and stop)
@@ -497,6 +510,7 @@ def sweep_main(args: list[str]) -> int:
                 p.start()
             stopped = _join_workers(procs)
             if stopped:
+                _mark_interrupted(settings, worker, pairs, {p.pid for p in procs})
                 print(f"sweep {opts.name}: stopped by signal {stopped}: the workers marked their "
                       "running trials failed (interrupted); the same command continues",
                       flush=True)  # fmt: skip

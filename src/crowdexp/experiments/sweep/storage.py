@@ -146,6 +146,28 @@ def fail_dead_trials(study, stale_after: float) -> list[int]:
     return failed
 
 
+def fail_trials_of(study, pids: set[int], kind: str, reason: str) -> list[int]:
+    """Mark RUNNING trials of this host's processes ``pids`` FAIL (``fail_kind=kind``): what a
+    sweep command does for its stopped workers whose own mark did not land (a signal that came
+    while the worker held the journal's lock); returns their numbers."""
+    from optuna.exceptions import UpdateFinishedTrialError
+    from optuna.trial import TrialState
+
+    failed = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        process = t.user_attrs.get("process") or {}
+        if process.get("host") != HOST or process.get("pid") not in pids:
+            continue
+        try:
+            study._storage.set_trial_user_attr(t._trial_id, "fail_kind", kind)
+            study._storage.set_trial_user_attr(t._trial_id, "fail_reason", reason)
+            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+            failed.append(t.number)
+        except UpdateFinishedTrialError:
+            pass
+    return failed
+
+
 def takes_slot(trial) -> bool:
     """Whether a trial counts toward the cap: all but died, interrupted and over-cap FAILs."""
     from optuna.trial import TrialState
