@@ -261,3 +261,120 @@ def test_run_identity_lives_in_runs():
 
     for name in ("fingerprint", "run_directory", "RUNTIME_KEYS", "EXTENDABLE_KEYS"):
         assert hasattr(identity, name) and not hasattr(config, name), name
+
+
+# ------------------------------------------------------------------------------ private names
+# A name with a leading underscore is its module's own: no other module of the package imports
+# it (``from crowdexp.x import _name``) or reaches for it (``x._name`` on an imported crowdexp
+# module). What two modules share is public (the plotting layer crowdexp.viz.plot, the
+# simulator's crowdexp.sim.physics.const, ...). Each exemption would name its reason here.
+PRIVATE_EXEMPT: dict[tuple[str, str], str] = {}
+
+
+def is_private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def is_module(name: str) -> bool:
+    """Whether the dotted name ``crowdexp....`` is a module or package of this package."""
+    if name != "crowdexp" and not name.startswith("crowdexp."):
+        return False
+    path = PACKAGE.parent.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
+def private_uses(source: str, module: str, is_package: bool = False) -> list[tuple[str, str]]:
+    """(imported module, private name) for every private name of another crowdexp module that
+    ``source`` (the module ``module``) imports or reads as an attribute, at any depth."""
+    package = module if is_package else module.rpartition(".")[0]
+    tree = ast.parse(source)
+    modules: dict[str, str] = {}  # local name -> the crowdexp module it is bound to
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")
+                parent = parent[: len(parent) - (node.level - 1)]
+                base = ".".join([*parent, base] if base else parent)
+            if not is_module(base):
+                continue
+            for alias in node.names:
+                if is_private(alias.name) and base != module:
+                    found.add((base, alias.name))
+                if is_module(f"{base}.{alias.name}"):
+                    modules[alias.asname or alias.name] = f"{base}.{alias.name}"
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.asname and is_module(alias.name):
+                    modules[alias.asname] = alias.name
+                elif alias.name.startswith("crowdexp"):
+                    modules["crowdexp"] = "crowdexp"
+    for node in ast.walk(tree):
+        if not (isinstance(node, ast.Attribute) and is_private(node.attr)):
+            continue
+        chain, value = [], node.value  # `a.b.c._x`: the module a.b.c, through its local name a
+        while isinstance(value, ast.Attribute):
+            chain.insert(0, value.attr)
+            value = value.value
+        if isinstance(value, ast.Name) and value.id in modules:
+            target = ".".join([modules[value.id], *chain])
+            if is_module(target) and target != module:
+                found.add((target, node.attr))
+    return sorted(found)
+
+
+def test_the_private_name_detector_sees_every_spelling():
+    source = """
+from crowdexp.sim.physics import _const, EPS
+from ..scenarios import _rejection_sample
+from crowdexp.analysis import study_cells as sc
+import crowdexp.sim.world as world
+import crowdexp.sim.reward
+from crowdexp.sim.world import _self_private_of_world
+def f(obj):
+    from crowdexp.sim import physics
+    return sc._text(1), world._x, physics._sq, crowdexp.sim.reward._r, obj._ok, sc.__name__
+"""
+    found = private_uses(source, "crowdexp.sim.world.thing")
+    assert found == [
+        ("crowdexp.analysis.study_cells", "_text"),
+        ("crowdexp.sim.physics", "_const"),
+        ("crowdexp.sim.physics", "_sq"),
+        ("crowdexp.sim.reward", "_r"),
+        ("crowdexp.sim.scenarios", "_rejection_sample"),
+        ("crowdexp.sim.world", "_self_private_of_world"),
+        ("crowdexp.sim.world", "_x"),
+    ]
+    # a module's own private names, and another package's, are no one's business here
+    assert (
+        private_uses("from crowdexp.sim.world import _w\nimport os\nos._exit", "crowdexp.sim.world")
+        == []
+    )
+
+
+def all_modules() -> dict[str, Path]:
+    """Every module of the package, the command-line edge included."""
+    return {module_name(path): path for path in sorted(PACKAGE.rglob("*.py"))}
+
+
+def test_no_module_uses_another_modules_private_names():
+    """No module of the package (commands/ and cli.py included) imports or reads another
+    module's private name; an exemption names its reason in PRIVATE_EXEMPT (none today)."""
+    found = []
+    for module, path in all_modules().items():
+        for target, name in private_uses(path.read_text(), module, path.name == "__init__.py"):
+            if (module, f"{target}.{name}") not in PRIVATE_EXEMPT:
+                found.append(f"{module} uses {target}.{name}")
+    assert found == []
+
+
+def test_the_private_name_exemptions_are_reasoned_and_still_needed():
+    """An exemption whose module no longer uses the private name goes from the list."""
+    modules = all_modules()
+    for (module, name), reason in PRIVATE_EXEMPT.items():
+        assert reason and module in modules, module
+        path = modules[module]
+        target, _, private = name.rpartition(".")
+        uses = private_uses(path.read_text(), module, path.name == "__init__.py")
+        assert (target, private) in uses, (module, name)

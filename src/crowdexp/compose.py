@@ -112,7 +112,7 @@ def group_options(group: str, config_dirs: tuple[str, ...] = ()) -> list[str]:
 
 
 # ------------------------------------------------------------------------ checking overrides
-def _parse(overrides: list[str]):
+def parse_overrides(overrides: list[str]):
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import HydraException
 
@@ -225,7 +225,7 @@ def compose(
     """The Hydra config of ``conf/`` (and ``config_dirs``, searched first) with checked
     overrides; one-line ConfigError on any bad key, value or option."""
     overrides = normalise(list(overrides))
-    parsed = _parse(overrides)
+    parsed = parse_overrides(overrides)
     check_groups(parsed, config_dirs)
     chosen = GROUPS
     values = [p for p in parsed if p.key_or_group not in chosen]
@@ -318,7 +318,7 @@ def setting(override: str) -> Setting:
     (a sweep) or ``~key`` is a one-line ConfigError."""
     from hydra.core.override_parser.types import OverrideType
 
-    (parsed,) = _parse(normalise([override]))
+    (parsed,) = parse_overrides(normalise([override]))
     key = parsed.key_or_group
     if parsed.type == OverrideType.DEL or parsed.package:
         raise ConfigError(f"{override!r}: allowed here: a value, {key}=<value>")
@@ -378,7 +378,7 @@ def parse_options(schema: type[T], args: list[str], command: str,
             f"{allowed}"
         )
     overrides = named + args
-    parsed = _parse(overrides)
+    parsed = parse_overrides(overrides)
     check_paths(overrides, {f.name for f in dataclasses.fields(schema)})  # before validate()
     cfg = OmegaConf.structured(schema)
     check_keys(parsed, cfg)

@@ -18,13 +18,11 @@ Agg canvas (no pyplot) and drawn with seaborn; paper-style ones are written as P
 from __future__ import annotations
 
 from collections.abc import Iterable
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import seaborn as sns
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
@@ -47,53 +45,14 @@ from crowdexp.analysis.final_values import (
     tail_rows,
 )
 from crowdexp.errors import ConfigError, check_choice
-from crowdexp.registry import options
-from crowdexp.viz.files import save_figure
+from crowdexp.viz import plot
+from crowdexp.viz.plot import LABELS, ORDER, PAPER_DPI
 
-# the registered options of each design choice, in registration order
-ORDER = {key: list(options(key)) for key in ("perception", "frame", "dynamics")}
-LABELS = {
-    "reward": "episode reward",
-    "energy": "energy per agent (J/kg)",
-    "success_rate": "success rate (fraction arrived)",
-    "contacts_per_agent": "contacts per agent per episode",
-    "mean_speed": "mean speed (m/s)",
-    "iteration": "PPO iteration (one episode per environment)",
-    "reward.c_e": "comfort-speed exponent $c_e$",
-    "reward.c_c": "collision penalty $c_c$ (per contact)",
-}
 BEST_MIN_SUCCESS = 0.9  # the "best combination" is the lowest energy among those this successful
-DPI = 120
 Result = list[Path] | str  # written files, or the message naming what is missing
 
 
 # ------------------------------------------------------------------------------------ helpers
-@contextmanager
-def _style():
-    with sns.axes_style("whitegrid"), sns.plotting_context("notebook", font_scale=0.9):
-        yield
-
-
-def _figure(size: tuple[float, float]) -> Figure:
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Figure, out: Path, name: str, pdf: bool = True) -> list[Path]:
-    paths = [out / f"{name}.png"] + ([out / f"{name}.pdf"] if pdf else [])
-    for p in paths:
-        save_figure(fig, p, dpi=DPI)
-    return paths
-
-
-def _order(values: pd.Series, key: str) -> list[str]:
-    """Registry order of the values present (unknown names last, sorted)."""
-    present = set(values.dropna())
-    known = [v for v in ORDER.get(key, []) if v in present]
-    return known + sorted(present - set(known))
-
-
 def _roots_text(roots) -> str:
     return ", ".join(str(r) for r in as_paths(roots))
 
@@ -157,8 +116,8 @@ def sweep_bars(final: pd.DataFrame, roots, out: Path) -> Result:
             f"no sweep results: no top5.csv or trial_<n>/ run directories under "
             f"{_roots_text(roots)} (a sweep writes them to outputs/sweeps/<name>/)"
         )
-    with _style():
-        fig = _figure((12.0, 4.5))
+    with plot.style():
+        fig = plot.figure((12.0, 4.5))
         axes = fig.subplots(1, 2)
         for ax, metric in zip(axes, ("reward", "energy"), strict=True):
             if metric not in top.columns or top[metric].isna().all():
@@ -166,8 +125,8 @@ def sweep_bars(final: pd.DataFrame, roots, out: Path) -> Result:
                 continue
             sns.barplot(
                 data=top, x="dynamics", y=metric, hue="frame", errorbar="se", capsize=0.15,
-                order=_order(top["dynamics"], "dynamics"), hue_order=_order(top["frame"], "frame"),
-                ax=ax,
+                order=plot.order(top["dynamics"], "dynamics"),
+                hue_order=plot.order(top["frame"], "frame"), ax=ax,
             )  # fmt: skip
             ax.set(
                 xlabel="dynamics (action space)",
@@ -182,7 +141,7 @@ def sweep_bars(final: pd.DataFrame, roots, out: Path) -> Result:
             f"Hyperparameter sweep: top-{n.max()} trials per (dynamics, frame), "
             f"mean ± standard error; {VALUE_LABELS[TAIL]}"
         )
-        return _save(fig, out, "sweep_top5")
+        return plot.save(fig, out, "sweep_top5", dpi=PAPER_DPI, pdf=True)
 
 
 # ---------------------------------------------------------------------------- main study
@@ -212,11 +171,11 @@ def choice_energy_bars(main: pd.DataFrame, scenario: str, out: Path,
     if runs.empty:
         return _no_value(f"training runs of scenario {scenario}", "energy", value)
     ylabel = f"{LABELS['energy']}\n[{SHORT_LABELS[value]}]"
-    with _style():
-        fig = _figure((13.0, 4.8))
+    with plot.style():
+        fig = plot.figure((13.0, 4.8))
         axes = fig.subplots(1, 4, sharey=True, width_ratios=[3, 3, 4, 1.6])
         for ax, key in zip(axes, ("perception", "frame", "dynamics"), strict=False):
-            order = _order(runs[key], key)
+            order = plot.order(runs[key], key)
             sns.barplot(
                 data=runs, x=key, y="energy", hue=key, order=order, hue_order=order,
                 errorbar="se", capsize=0.15, legend=False, ax=ax,
@@ -240,7 +199,7 @@ def choice_energy_bars(main: pd.DataFrame, scenario: str, out: Path,
             f"(mean ± s.e., {len(runs)} run{'s' * (len(runs) != 1)})\n{VALUE_LABELS[value]}; "
             f"best combination: {rule}"
         )
-        return _save(fig, out, f"choice_energy_{scenario}")
+        return plot.save(fig, out, f"choice_energy_{scenario}", dpi=PAPER_DPI, pdf=True)
 
 
 def _final_reward(curve: pd.DataFrame) -> float:
@@ -275,9 +234,9 @@ def training_curves(rows: pd.DataFrame, scenario: str, out: Path, zoom: bool = F
     if rows.empty:
         return f"no logged iterations of scenario {scenario}"
     rows = rows.assign(combination=combination(rows))
-    dynamics = _order(rows["dynamics"], "dynamics")
-    with _style():
-        fig = _figure((3.6 * len(dynamics) + 2.2, 6.4))
+    dynamics = plot.order(rows["dynamics"], "dynamics")
+    with plot.style():
+        fig = plot.figure((3.6 * len(dynamics) + 2.2, 6.4))
         axes = np.asarray(fig.subplots(2, len(dynamics), sharex=True, sharey="row", squeeze=False))
         for j, dyn in enumerate(dynamics):
             part = rows[rows["dynamics"] == dyn]
@@ -285,8 +244,8 @@ def training_curves(rows: pd.DataFrame, scenario: str, out: Path, zoom: bool = F
                 ax = axes[i, j]
                 sns.lineplot(
                     data=part, x="iteration", y=metric, hue="frame", style="perception",
-                    hue_order=_order(rows["frame"], "frame"),
-                    style_order=_order(rows["perception"], "perception"),
+                    hue_order=plot.order(rows["frame"], "frame"),
+                    style_order=plot.order(rows["perception"], "perception"),
                     errorbar="se", lw=1.2, legend=(i == 0 and j == 0), ax=ax,
                 )  # fmt: skip
                 ax.set(xlabel=LABELS["iteration"] if i == 1 else "", ylabel=LABELS[metric])
@@ -306,7 +265,7 @@ def training_curves(rows: pd.DataFrame, scenario: str, out: Path, zoom: bool = F
             title += f", zoomed to rewards ≥ {cut:.3g} (the median training tail)"
             name += "_zoom"
         fig.suptitle(title)
-        return _save(fig, out, name)
+        return plot.save(fig, out, name, dpi=PAPER_DPI, pdf=True)
 
 
 # ----------------------------------------------------------------------------------- studies
@@ -317,8 +276,8 @@ def _study_figure(study: pd.DataFrame, x: str, metrics: tuple[str, ...], name: s
     if study[metrics[0]].isna().all():
         return _no_value(f"runs of the {name.replace('_', ' ')}", metrics[0], value)
     scenarios = sorted(study["scenario"].unique())
-    with _style():
-        fig = _figure((4.2 * len(metrics) + 2.6, 3.6 * len(scenarios)))
+    with plot.style():
+        fig = plot.figure((4.2 * len(metrics) + 2.6, 3.6 * len(scenarios)))
         axes = np.asarray(fig.subplots(len(scenarios), len(metrics), squeeze=False))
         for i, scenario in enumerate(scenarios):
             part = study[study["scenario"] == scenario]
@@ -342,7 +301,7 @@ def _study_figure(study: pd.DataFrame, x: str, metrics: tuple[str, ...], name: s
                 sns.move_legend(axes[i, -1], "upper left", bbox_to_anchor=(1.02, 1),
                                 title="perception/frame/dynamics", fontsize="small")  # fmt: skip
         fig.suptitle(f"{title}\n{VALUE_LABELS[value]}")
-        return _save(fig, out, name)
+        return plot.save(fig, out, name, dpi=PAPER_DPI, pdf=True)
 
 
 def exponent_curves(final: pd.DataFrame, out: Path, value: str = PRIMARY) -> Result:

@@ -158,7 +158,8 @@ def cells_table(cells: pd.DataFrame, labels: list[str]) -> str:
     """One row per cell: its choices, mean ± s.e. of every metric, n and converged (against the
     seed spread, and against each run's own noise)."""
     head = [*labels, *(LABELS[m] for m in sc.SHOWN), "n", "converged", "converged (own noise)"]
-    rows = [[*(sc._text(c[k]) for k in labels), *(mean_se(c[m], c[f"{m}.se"]) for m in sc.SHOWN),
+    rows = [[*(sc.cell_text(c[k]) for k in labels),
+             *(mean_se(c[m], c[f"{m}.se"]) for m in sc.SHOWN),
              c["n"], c["converged"], c.get("converged_own", "?")]
             for _, c in cells.iterrows()]  # fmt: skip
     return markdown(head, rows)
@@ -259,7 +260,7 @@ def failing_sentence(cells: pd.DataFrame, labels: list[str], what: str) -> str |
     low = cells[cells["success_rate"] < sc.ARRIVE]
     if low.empty:
         return None
-    parts = [f"{sc._label(c, labels)} ({mean_se(c['success_rate'], c['success_rate.se'])})"
+    parts = [f"{sc.cell_label(c, labels)} ({mean_se(c['success_rate'], c['success_rate.se'])})"
              for _, c in low.iterrows()]  # fmt: skip
     return (f"{what}: below {sc.ARRIVE:.0%} success, so not ranked by energy / bound (their "
             f"agents that do not arrive spend energy until the time limit): " + ", ".join(parts)
@@ -432,7 +433,7 @@ def compare_section(a: Analysis) -> tuple[list[str], list[str]]:
     head += [f"n ({a.name})", f"n ({other})", f"converged ({a.name})", f"converged ({other})"]
     rows = []
     for _, c in m.iterrows():
-        row = [sc._text(c[k]) for k in labels]
+        row = [sc.cell_text(c[k]) for k in labels]
         for metric in ("efficiency", "reward", "success_rate"):
             row += [mean_se(c[metric], c[f"{metric}.se"]),
                     mean_se(c[f"{metric}.compared"], c[f"{metric}.se.compared"])]  # fmt: skip
@@ -474,8 +475,9 @@ def _compared_seeds(a: Analysis, rid: str) -> tuple[list[str], list[str]]:
     if t is None or t.empty:
         return [], []
     labels = [c for c in sc.CELL if t[c].nunique() > 1] or ["scenario"]
-    rows = [[*(sc._text(r[c]) for c in labels), r["seeds"].replace(" ", ", "), num(r["spread"], 2),
-             num(r["spread.compared"], 2)] for _, r in t.iterrows()]  # fmt: skip
+    rows = [[*(sc.cell_text(r[c]) for c in labels), r["seeds"].replace(" ", ", "),
+             num(r["spread"], 2), num(r["spread.compared"], 2)]
+            for _, r in t.iterrows()]  # fmt: skip
     lines = [f"{rid}: seed to seed, the matched cells with two or more seeds in both studies: the "
              f"spread (largest - smallest) of energy / bound over the seeds both ran.", "",
              markdown([*labels, "seeds", f"spread ({a.name})", f"spread ({other})"], rows),
@@ -510,7 +512,7 @@ def _comparable(part: pd.DataFrame, metric: str) -> tuple[pd.DataFrame, str]:
     """The cells whose spreads of `metric` compare: all of them, or for reward, where the
     reward coefficients differ, the cells of the most frequent coefficients (and the words
     that say so)."""
-    coefficients = part[sc.REWARD_AXES].map(sc._text).agg(", ".join, axis=1)
+    coefficients = part[sc.REWARD_AXES].map(sc.cell_text).agg(", ".join, axis=1)
     if metric != "reward" or coefficients.nunique() == 1:
         return part, ""
     common = coefficients.value_counts(sort=True).index[0]
@@ -536,7 +538,7 @@ def seeds_section(a: Analysis) -> tuple[list[str], list[str]]:
         labels = _seed_labels(part)
         head = ["id", *labels, "seeds", *(LABELS[m] for m in sc.SEEDED)]
         rows = [
-            [r["id"], *(sc._text(r[c]) for c in labels), r["seeds"].replace(" ", ", "),
+            [r["id"], *(sc.cell_text(r[c]) for c in labels), r["seeds"].replace(" ", ", "),
              *(_by_seed(r, m) for m in sc.SEEDED)]
             for _, r in part.iterrows()
         ]  # fmt: skip
@@ -549,7 +551,7 @@ def seeds_section(a: Analysis) -> tuple[list[str], list[str]]:
                          f"(median {_spread(s.median())})")  # fmt: skip
             if s.max() > 0:  # no widest cell where every cell's seeds agree
                 w = pool.loc[s.idxmax()]
-                widest.setdefault(f"{sc._label(w, labels)} [{w['id']}]", []).append(LABELS[m])
+                widest.setdefault(f"{sc.cell_label(w, labels)} [{w['id']}]", []).append(LABELS[m])
         if len(widest) == 1 and len(next(iter(widest.values()))) == len(sc.SEEDED):
             wide = f"; the widest in all {len(sc.SEEDED)}: {next(iter(widest))}"
         elif widest:
@@ -574,7 +576,7 @@ def _best_text(r: dict) -> str:
 
 
 def _grid_title(g: Grid) -> str:
-    fixed = ", ".join(f"{k}={sc._text(v)}" for k, v in g.fixed.items() if k not in g.labels)
+    fixed = ", ".join(f"{k}={sc.cell_text(v)}" for k, v in g.fixed.items() if k not in g.labels)
     return f"Grid {g.name}: {' x '.join(g.labels)}" + (f" ({fixed})" if fixed else "")
 
 

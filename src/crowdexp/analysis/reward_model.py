@@ -356,13 +356,7 @@ def write_data(p: RewardModelParams, data: dict) -> dict[str, Path]:
 def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
     """Write reward_model_{a,b,c,d}.png into p.out_dir (from ``data``, else computed); return
     their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import seaborn as sns
-
-    from crowdexp.viz.files import save_figure
+    from crowdexp.viz import plot
 
     data = figure_data(p) if data is None else data
     out = Path(p.out_dir)
@@ -371,13 +365,13 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
 
     def save(fig, name):
         fig.tight_layout()
-        save_figure(fig, out / name, dpi=120)
-        plt.close(fig)
+        plot.save_file(fig, out / name, dpi=120)
         paths.append(out / name)
 
-    with sns.axes_style("whitegrid"), sns.plotting_context("notebook"):
+    with plot.style(font_scale=1.0):
         a = data["a"]
-        fig, ax = plt.subplots(figsize=(7, 4.5))
+        fig = plot.figure((7, 4.5), layout=None)
+        ax = fig.subplots()
         for c_e in (1, 2):
             ax.plot(a["v"], a[f"reward_ce{c_e}_norm"], label=f"reward, $c_e$={c_e}")
         ax.plot(a["v"], a["neg_walk_energy_norm"], "k--", label="negative energy")
@@ -388,7 +382,8 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
 
         ces, mses = data["b"]["c_e"], data["b"]["mse"]
         i = int(np.argmin(mses))
-        fig, ax = plt.subplots(figsize=(7, 4.5))
+        fig = plot.figure((7, 4.5), layout=None)
+        ax = fig.subplots()
         ax.plot(ces, mses)
         ax.plot(ces[i], mses[i], "ro", label=f"minimum: $c_e$={ces[i]:.2f}, MSE={mses[i]:.2g}")
         ax.set(xlabel="comfort exponent $c_e$", ylabel="MSE (normalised reward vs -energy)")
@@ -398,7 +393,8 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
 
         c = data["c"]
         thr = cv_threshold(p)
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.5), sharey=True)
+        fig = plot.figure((12, 4.5), layout=None)
+        axes = fig.subplots(1, 2, sharey=True)
         for c_e in p.ce_values:
             axes[0].plot(c["c_v"], c[f"v_star_ce{_g(c_e)}_gamma{_g(p.gamma)}"], label=_g(c_e))
         if math.isfinite(thr):
@@ -415,7 +411,8 @@ def make_figures(p: RewardModelParams, data: dict | None = None) -> list[Path]:
         save(fig, "reward_model_c.png")
 
         d, d_opt = data["d"], data["d_opt"]
-        fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
+        fig = plot.figure((18, 4.8), layout=None)
+        axes = fig.subplots(1, 3)
         panels = (
             ("energy_reward", "(d) $-\\sum_{i=0}^{T} \\gamma^i E(v)\\,dt$ (energy term alone)"),
             ("energy_goal_progress_reward", "(d, variant) goal + progress $-$ E dt"),

@@ -26,8 +26,8 @@ import pandas as pd
 
 from crowdexp.analysis.contrasts import axis_contrasts, balanced, paired, welch
 from crowdexp.analysis.convergence import cell_mark, run_convergence
-from crowdexp.analysis.figures import ORDER
 from crowdexp.analysis.final_values import PRIMARY
+from crowdexp.viz.plot import ORDER
 
 CELL = ["scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e"]
 AXES = ["frame", "dynamics", "perception", "reward.c_c", "reward.c_e"]
@@ -105,7 +105,8 @@ def grid_cells(final: pd.DataFrame, runs: pd.DataFrame, grid: str) -> tuple[pd.D
         c
         for c in CELL
         if all(
-            {_text(v), f"{c}={_text(v)}"} & seg for v, seg in zip(rows[c], segments, strict=True)
+            {cell_text(v), f"{c}={cell_text(v)}"} & seg
+            for v, seg in zip(rows[c], segments, strict=True)
         )
     ]
     keep = np.ones(len(runs), dtype=bool)
@@ -140,14 +141,14 @@ def ranking(runs: pd.DataFrame, cells: pd.DataFrame, labels: list[str]) -> list[
             continue
         pool = pool.sort_values(metric, ascending=better == "low", kind="stable")
         best = pool.iloc[0]
-        row = {"metric": metric, "best": _label(best, labels), "best_index": best.name,
+        row = {"metric": metric, "best": cell_label(best, labels), "best_index": best.name,
                "best_mean": best[metric],
                "best_se": best[f"{metric}.se"], "best_n": best["n"],
                "best_converged": best["converged"], "cells": len(pool), "note": ""}  # fmt: skip
         if len(pool) > 1:
             second = pool.iloc[1]
             test = welch(_values(runs, best, metric), _values(runs, second, metric))
-            row.update({"second": _label(second, labels), "second_mean": second[metric],
+            row.update({"second": cell_label(second, labels), "second_mean": second[metric],
                         "second_se": second[f"{metric}.se"], "second_n": second["n"],
                         "second_converged": second["converged"], **{
                             k: test[k] for k in ("difference", "se", "p", "d")}})  # fmt: skip
@@ -166,11 +167,11 @@ def _values(runs: pd.DataFrame, cell: pd.Series, metric: str, mode: str = PRIMAR
     return runs.loc[runs["run"].isin(cell["runs"]), f"{mode}.{metric}"]
 
 
-def _label(cell: pd.Series, labels: list[str]) -> str:
-    return "/".join(_text(cell[c]) for c in labels)
+def cell_label(cell: pd.Series, labels: list[str]) -> str:
+    return "/".join(cell_text(cell[c]) for c in labels)
 
 
-def _text(v) -> str:
+def cell_text(v) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
@@ -188,12 +189,12 @@ def choices(runs: pd.DataFrame) -> pd.DataFrame:
             pooled = pd.concat(slices)
             summary = sort_cells(cell_summary(pooled, by=[axis]), [axis])
             for row in summary.to_dict("records"):
-                row.update(scenario=scenario, axis=axis, choice=_text(row.pop(axis)),
+                row.update(scenario=scenario, axis=axis, choice=cell_text(row.pop(axis)),
                            over=f"{len(slices)}" + ("" if full else " (unbalanced)"))  # fmt: skip
                 rows.append(row)
         cells = cell_summary(part)
         labels = _axes(cells)
-        common = cells[REWARD_AXES].map(_text).agg("|".join, axis=1)
+        common = cells[REWARD_AXES].map(cell_text).agg("|".join, axis=1)
         usual = common.mode().iloc[0] if len(common) else ""
         same = cells[common == usual].reset_index(drop=True)
         where = ", ".join(f"{k}={v}" for k, v in zip(REWARD_AXES, usual.split("|"), strict=True))
@@ -328,4 +329,4 @@ def compare_seed_spread(
 
 def cell_keys(df: pd.DataFrame) -> pd.Series:
     """One text key per row from its choices (float choices read from two CSV files match)."""
-    return df[CELL].map(_text).agg("|".join, axis=1)
+    return df[CELL].map(cell_text).agg("|".join, axis=1)

@@ -33,24 +33,16 @@ from matplotlib.ticker import MaxNLocator
 
 from crowdexp.analysis import study_cells as sc
 from crowdexp.analysis.convergence import TEST_COLUMNS
-from crowdexp.analysis.figures import _figure, _style
 from crowdexp.analysis.final_values import VALUE_LABELS
 from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
 from crowdexp.analysis.study_cells import sort_cells
 from crowdexp.analysis.study_tables import StudyTables
 from crowdexp.errors import ConfigError
 from crowdexp.fileio import write_csv, write_text
-from crowdexp.viz.files import save_figure
+from crowdexp.viz import plot
+from crowdexp.viz.plot import METRIC_LABELS
 
 PRIMARY = sc.PRIMARY
-METRIC_LABELS = {
-    "efficiency": "energy / straight-line bound",
-    "success_rate": "success rate",
-    "contacts_per_agent": "contacts per agent",
-    "energy": "energy [J/kg]",
-    "reward": "episode reward",
-    "mean_speed": "mean speed [m/s]",
-}
 PALETTE = "colorblind"
 STYLES = ["-", "--", ":", "-."]
 HATCH = "///"  # a cell that has not converged
@@ -58,10 +50,6 @@ DWARF = 3.0  # a curve whose range is this many times the others' gets its own p
 
 
 DPI = 100  # PNG only; the study's figures are many panels, kept light and quick to write
-
-
-def _save(fig, out: Path, name: str) -> list[Path]:
-    return [save_figure(fig, out / f"{name}.png", dpi=DPI)]
 
 
 # ------------------------------------------------------------------------------------- bars
@@ -76,11 +64,11 @@ def _bars(ax, cells: pd.DataFrame, x: str, hue: str | None, metric: str, colours
         colour = colours[h] if h is not None else colours[None]
         bars = ax.bar(pos, part[metric], width * 0.92, yerr=part[f"{metric}.se"].fillna(0),
                       color=colour, edgecolor="0.25", linewidth=0.6, capsize=2,
-                      label=None if h is None else sc._text(h))  # fmt: skip
+                      label=None if h is None else sc.cell_text(h))  # fmt: skip
         for bar, mark in zip(bars, part["converged"], strict=True):
             if mark != "yes":
                 bar.set_hatch(HATCH)
-    ax.set_xticks(range(len(xs)), [sc._text(v) for v in xs], rotation=20)
+    ax.set_xticks(range(len(xs)), [sc.cell_text(v) for v in xs], rotation=20)
     ax.set_ylabel(METRIC_LABELS[metric])
     if metric == "success_rate":
         ax.set_ylim(0, 1.05)
@@ -98,8 +86,8 @@ def grid_figure(g: Grid, out: Path) -> list[Path]:
     hues = list(dict.fromkeys(g.cells[hue])) if hue else []
     colours = dict(zip(hues, _palette(len(hues)), strict=False))
     colours[None] = _palette(1)[0]
-    with _style():
-        fig = _figure((13.0, 6.6))
+    with plot.style():
+        fig = plot.figure((13.0, 6.6))
         axes = fig.subplots(2, 3).ravel()
         for ax, m in zip(axes, sc.SHOWN, strict=True):
             _bars(ax, g.cells, x, hue, m, colours)
@@ -107,7 +95,7 @@ def grid_figure(g: Grid, out: Path) -> list[Path]:
         _legend(fig, axes[0], hue, hatch=not (g.cells["converged"] == "yes").all())
         fig.suptitle(f"grid {g.name}: {VALUE_LABELS[PRIMARY]}, mean ± s.e. over seeds, "
                      f"{_n_text(g.cells)}")  # fmt: skip
-        return _save(fig, out, g.name)
+        return plot.save(fig, out, g.name, dpi=DPI)
 
 
 def _legend(fig, ax, title, hatch: bool):
@@ -130,8 +118,8 @@ def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
     axes_names = list(dict.fromkeys(part.loc[~best, "axis"]))
     columns = [*axes_names, *(["best"] if best.any() else [])]
     palette = _palette(len(columns))
-    with _style():
-        fig = _figure((max(2.4 * len(columns) + 1.0, 9.0), 1.9 * len(sc.SHOWN) + 1.2))
+    with plot.style():
+        fig = plot.figure((max(2.4 * len(columns) + 1.0, 9.0), 1.9 * len(sc.SHOWN) + 1.2))
         grid = fig.subplots(len(sc.SHOWN), len(columns), squeeze=False)
         for j, column in enumerate(columns):
             rows = part[best] if column == "best" else part[part["axis"] == column]
@@ -173,7 +161,7 @@ def choices_figure(scenario: str, part: pd.DataFrame, out: Path) -> list[Path]:
             f"{scenario}: each choice averaged over the others, and the best cells\n"
             f"{VALUE_LABELS[PRIMARY]}\n(mean ± s.e. over runs; (n) runs; hatched: not converged)"
         )
-        return _save(fig, out, f"choices_{scenario}")
+        return plot.save(fig, out, f"choices_{scenario}", dpi=DPI)
 
 
 def _palette(n: int) -> list:
@@ -233,9 +221,9 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
     facet = "scenario" if "scenario" in labels and len(labels) > 1 else None
     hue_cols = [c for c in labels if c != facet]
     runs = g.runs[["run", *labels]].copy()
-    runs["hue"] = runs[hue_cols].map(sc._text).agg("/".join, axis=1)
+    runs["hue"] = runs[hue_cols].map(sc.cell_text).agg("/".join, axis=1)
     cells = g.cells.copy()
-    cells["hue"] = cells[hue_cols].map(sc._text).agg("/".join, axis=1)
+    cells["hue"] = cells[hue_cols].map(sc.cell_text).agg("/".join, axis=1)
     mark = {(c[facet] if facet else None, c["hue"]): ("" if c["converged"] == "yes" else " †")
             + ("" if c.get("converged_own", "yes") == "yes" else " *")
             for _, c in cells.iterrows()}  # fmt: skip
@@ -253,8 +241,8 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
             panels.append((value, metric, bands, _dwarfing(bands)))
     extra = any(p[3] is not None for p in panels)
     half = float(df["iteration"].min() + (df["iteration"].max() - df["iteration"].min()) / 2)
-    with _style():
-        fig = _figure((15.0 if extra else 11.0, 3.0 * len(panels) + 0.3 * len(hues) / 4 + 0.8))
+    with plot.style():
+        fig = plot.figure((15.0 if extra else 11.0, 3.0 * len(panels) + 0.3 * len(hues) / 4 + 0.8))
         axes = fig.subplots(len(panels), 3 if extra else 2, squeeze=False)
         for row, (value, metric, bands, dwarf) in zip(axes, panels, strict=True):
             keep = [h for h in hues if h != dwarf and h in set(bands["hue"])]
@@ -297,7 +285,7 @@ def curves_figure(g: Grid, curves: pd.DataFrame, out: Path) -> list[Path]:
                 )
         fig.suptitle(f"grid {g.name}: training curves (sampled actions), mean ± s.e. over "
                      f"seeds, {_n_text(g.cells).replace('bar', 'curve')}")  # fmt: skip
-        return _save(fig, out, f"curves_{g.name}")
+        return plot.save(fig, out, f"curves_{g.name}", dpi=DPI)
 
 
 def _curve_style(runs: pd.DataFrame, hue_cols: list[str], hues: list[str]) -> dict:
@@ -318,8 +306,8 @@ def mean_vs_sampling_figure(t: pd.DataFrame, out: Path) -> list[Path]:
     """``mean_vs_sampling.png``: sampled - mean action, paired mean ± s.e., per run subset."""
     subsets = list(dict.fromkeys(t["runs"]))
     y = np.arange(len(subsets))[::-1]
-    with _style():
-        fig = _figure((15.0, 2.2 + 1.1 * len(subsets)))
+    with plot.style():
+        fig = plot.figure((15.0, 2.2 + 1.1 * len(subsets)))
         axes = fig.subplots(2, 3, sharey=True)
         for i, (ax, m) in enumerate(zip(axes.ravel(), sc.SHOWN, strict=True)):
             part = t[t["metric"] == m].set_index("runs").reindex(subsets)
@@ -345,7 +333,7 @@ def mean_vs_sampling_figure(t: pd.DataFrame, out: Path) -> list[Path]:
             "final evaluation on unseen seeds: sampling against the mean action, paired over "
             "the distinct runs (mean ± s.e. of the difference; p: paired t-test)"
         )
-        return _save(fig, out, "mean_vs_sampling")
+        return plot.save(fig, out, "mean_vs_sampling", dpi=DPI)
 
 
 def _p(p) -> str:
@@ -368,8 +356,8 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
     colours = dict(zip(hues, sns.color_palette(PALETTE, max(len(hues), 1)), strict=False))
     markers = dict(zip(shapes, "osD^vP*X", strict=False))
     both = m["converged"].eq("yes") & m["converged.compared"].eq("yes")
-    with _style():
-        fig = _figure((13.0, 4.4))
+    with plot.style():
+        fig = plot.figure((13.0, 4.4))
         axes = fig.subplots(1, 3)
         for ax, metric in zip(axes, metrics, strict=True):
             for i, r in m.iterrows():
@@ -402,7 +390,7 @@ def compare_figure(a: Analysis, out: Path) -> list[Path]:
         fig.legend(handles=handles, loc="outside right center", frameon=False, fontsize="small")
         fig.suptitle(f"{a.name} against {a.compared_name}: {len(m)} cells with the same choices; "
                      f"{VALUE_LABELS[PRIMARY]}")  # fmt: skip
-        return _save(fig, out, "compare")
+        return plot.save(fig, out, "compare", dpi=DPI)
 
 
 # -------------------------------------------------------------------------------- the files

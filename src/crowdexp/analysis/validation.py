@@ -241,7 +241,7 @@ def fundamental_diagram(policies: list, densities: list[float], seeds: list[int]
     for r in runs:
         rows.append(r)
         if partial is not None:
-            _write(pd.DataFrame(rows), partial)
+            write_table(pd.DataFrame(rows), partial)
         if progress:
             flag = ""
             if not r["stationary"]:
@@ -290,11 +290,9 @@ def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
 
 
 def plot_fd(table: pd.DataFrame, path: Path) -> Path:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from crowdexp.viz import plot
 
-    fig = Figure(figsize=(10.0, 4.5), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = plot.figure((10.0, 4.5))
     axes = fig.subplots(1, 2, sharey=True)
     rho = np.linspace(0.2, MAX_DENSITY, 200)
     summary = fd_summary(table).set_index("policy")
@@ -421,21 +419,19 @@ def plot_bottleneck(table: pd.DataFrame, path: Path) -> Path:
 
 # ------------------------------------------------------------------------------------- output
 def _figure():
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from crowdexp.viz import plot
 
-    fig = Figure(figsize=(6.0, 4.5), layout="constrained")
-    FigureCanvasAgg(fig)
+    fig = plot.figure((6.0, 4.5))
     return fig, fig.add_subplot()
 
 
 def _save(fig, path: Path) -> Path:
-    from crowdexp.viz.files import save_figure
+    from crowdexp.viz import plot
 
-    return save_figure(fig, path, dpi=110)
+    return plot.save_file(fig, path, dpi=110)
 
 
-def _write(table: pd.DataFrame, path: Path) -> Path:
+def write_table(table: pd.DataFrame, path: Path) -> Path:
     write_csv(path, table, index=False, float_format="%.4g")
     return path
 
@@ -446,7 +442,7 @@ FIGURES = {"fd.csv": ("fd.png", plot_fd), "bottleneck.csv": ("bottleneck.png", p
 
 def figure_from_table(table: Path, out: Path | None = None) -> Path:
     """The figure of one check's CSV table (:data:`FIGURES`), drawn from the table as written
-    (rounded as :func:`_write` rounds it), into ``out`` (default: beside the table). ``crowdexp
+    (rounded as :func:`write_table` rounds it), into ``out`` (default: beside the table). ``crowdexp
     validate`` draws its figures this way, so redrawing them from committed tables gives the
     same bytes."""
     name, draw = FIGURES[table.name]

@@ -43,8 +43,8 @@ from crowdexp.experiments.sweep.storage import open_storage, storage_label
 from crowdexp.experiments.sweep.worker import (
     SweepSettings,
     Worker,
-    _worker_process,
     trial_overrides,
+    worker_process,
 )
 from crowdexp.params import SEED, check_name, param, parse_number
 from crowdexp.paths import check_writable_dir
@@ -491,7 +491,7 @@ def sweep_main(args: list[str]) -> int:
             worker.run()
         else:
             ctx = multiprocessing.get_context("spawn")
-            procs = [ctx.Process(target=_worker_process, args=(settings, space, bases, k))
+            procs = [ctx.Process(target=worker_process, args=(settings, space, bases, k))
                      for k in range(opts.n_workers)]  # fmt: skip
             for p in procs:
                 p.start()

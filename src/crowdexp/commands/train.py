@@ -158,9 +158,9 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
     dirs = tuple(facts["config_dirs"])
     jobs = job_overrides(overrides, dirs) if facts["multirun"] else [overrides]
     if not facts["multirun"]:
-        from crowdexp.compose import _parse
+        from crowdexp.compose import parse_overrides
 
-        if any(o.is_sweep_override() for o in _parse(overrides)):
+        if any(o.is_sweep_override() for o in parse_overrides(overrides)):
             raise ConfigError(
                 "a comma list (key=a,b) needs -m/--multirun: crowdexp train -m key=a,b"
             )

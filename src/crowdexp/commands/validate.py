@@ -13,7 +13,6 @@ from crowdexp.analysis.validation import (
     FD_MEASURE,
     FD_RULE,
     FD_WARMUP,
-    _write,
     bottleneck,
     bottleneck_fit,
     check_policy,
@@ -22,6 +21,7 @@ from crowdexp.analysis.validation import (
     fundamental_diagram,
     juelich,
     rimea1,
+    write_table,
 )
 from crowdexp.baselines.evaluate import policy_names
 from crowdexp.errors import ConfigError, check_choice
@@ -135,7 +135,8 @@ def validate_main(args: list[str]) -> int:
             (out / "fd_partial.csv").unlink()
             full = opts.warmup >= FD_WARMUP and opts.measure >= FD_MEASURE
             summary = fd_summary(table, full)
-            written = f"{_write(table, out / 'fd.csv')}, {_write(summary, out / 'fd_summary.csv')}"
+            fd_csv = write_table(table, out / "fd.csv")
+            written = f"{fd_csv}, {write_table(summary, out / 'fd_summary.csv')}"
             plot = figure_from_table(out / "fd.csv")
             print(f"wrote {written} and {plot}")
             for r in table[~table["stationary"]].itertuples():
@@ -149,14 +150,14 @@ def validate_main(args: list[str]) -> int:
                       f"{r.verdict}{note}")  # fmt: skip
         elif name in ("rimea1", "juelich"):
             table = (rimea1 if name == "rimea1" else juelich)(policies, seed, log)
-            print(f"wrote {_write(table, out / f'{name}.csv')}")
+            print(f"wrote {write_table(table, out / f'{name}.csv')}")
             for p, part in table.groupby("policy", sort=False):
                 times = ", ".join(f"{t:.2f} s" for t in part["travel_time_s"])
                 verdict = "pass" if part["passed"].all() else "FAIL"
                 print(f"{name}: {p}: {times}: {verdict}")
         else:
             table = bottleneck(policies, opts.widths, opts.n_agents, seed, log, speed_sd)
-            written = _write(table, out / "bottleneck.csv")
+            written = write_table(table, out / "bottleneck.csv")
             print(f"wrote {written} and {figure_from_table(written)}")
             for p, f in bottleneck_fit(table).items():
                 verdict = "pass" if f["passed"] else "FAIL"

@@ -21,7 +21,7 @@ import torch
 
 from crowdexp.params import param
 from crowdexp.registry import build, option, options, register
-from crowdexp.sim.physics import _const
+from crowdexp.sim.physics import const
 from crowdexp.sim.world import A_MAX, DAMPING, TURN_PER_SUBSTEP, V_MAX, H
 
 
@@ -193,7 +193,7 @@ class _CartAccPlan(Plan):
 
 def _headings(heading, turn, substeps):
     """``[K, B, N]`` headings after each of K substeps turning ``turn [B, N]`` per substep."""
-    k = _const(tuple(float(i) for i in range(1, substeps + 1)), heading)  # 1, ..., K
+    k = const(tuple(float(i) for i in range(1, substeps + 1)), heading)  # 1, ..., K
     return torch.addcmul(heading, turn, k.view(-1, 1, 1))
 
 
@@ -206,7 +206,7 @@ class PolarVel(Dynamics):
 
     def command(self, action):
         # (tanh(a0) * turn, v_max * max(tanh(a1), 0)): clamping after the product is the same
-        cmd = torch.tanh(action) * _const((TURN_PER_SUBSTEP, V_MAX), action)
+        cmd = torch.tanh(action) * const((TURN_PER_SUBSTEP, V_MAX), action)
         cmd[..., 1].clamp_min_(0)
         return cmd
 
@@ -241,7 +241,7 @@ class PolarAcc(Dynamics):
     polar = True
 
     def command(self, action):
-        return torch.tanh(action) * _const((TURN_PER_SUBSTEP, A_MAX), action)  # [B, N, 2]
+        return torch.tanh(action) * const((TURN_PER_SUBSTEP, A_MAX), action)  # [B, N, 2]
 
     def plan(self, cmd, vel, heading, speed, substeps):
         return _PolarAccPlan(cmd, heading, speed, substeps)

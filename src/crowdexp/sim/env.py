@@ -15,7 +15,7 @@ import torch
 
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
 from crowdexp.sim.observations import Observer, Perception, make_perception
-from crowdexp.sim.physics import EPS, ContactSolver, _const, _sq, find_candidates
+from crowdexp.sim.physics import EPS, ContactSolver, const, find_candidates, sq
 from crowdexp.sim.reward import Outcome, RewardConfig, make_reward
 from crowdexp.sim.scenarios import Scenario
 from crowdexp.sim.world import DT, RADIUS, SUBSTEPS, T_MAX, V_MAX, H, world_segments
@@ -267,17 +267,17 @@ def advance(state: State, cmd: torch.Tensor, world: World) -> tuple[State, Motio
     live0 = ~done
     cand = find_candidates(pos, live0, world.segments, state.pillars, RADIUS, REACH)
     live_flat = live0.reshape(-1)
-    alive = torch.where(live_flat, _const(1.0, pos), _const(0.0, pos))  # [B * N] 1: live
+    alive = torch.where(live_flat, const(1.0, pos), const(0.0, pos))  # [B * N] 1: live
     solver = ContactSolver(cand, alive, RADIUS, max_rounds=world.max_contact_rounds,
                            lists_alive=True)  # fmt: skip
     plan = dyn.plan(cmd, state.vel, state.heading, state.speed, k_sub)
     x_all = torch.empty(k_sub + 1, bn, dtype=_complex_of(pos.dtype), device=pos.device)
     x_all[0] = torch.view_as_complex(pos.reshape(-1, 2).contiguous())
-    h, inv_h = _const(H, alive), _const(1 / H, x_all)  # 0-dim constants: faster than floats
-    h_step, no_step = _const(H, x_all), _const(0.0, x_all)
+    h, inv_h = const(H, alive), const(1 / H, x_all)  # 0-dim constants: faster than floats
+    h_step, no_step = const(H, x_all), const(0.0, x_all)
     step = torch.where(live_flat, h_step, no_step)  # [B * N] seconds walked per substep
     # goal boxes enlarged by nothing (goal_half already holds the radius); empty once done
-    live_box, inf = live0[..., None], _const(math.inf, pos)
+    live_box, inf = live0[..., None], const(math.inf, pos)
     lo = torch.where(live_box, goal - goal_half, inf).reshape(-1, 2)
     hi = torch.where(live_box, goal + goal_half, inf).reshape(-1, 2)
     rows = x_all.unbind(0)
@@ -329,22 +329,22 @@ def advance(state: State, cmd: torch.Tensor, world: World) -> tuple[State, Motio
             solver.set_alive(alive)
     # per decision: velocities, energy, path from the displacements [K, B * N]
     disp = x_all[1:] - x_all[:-1]
-    sq = _sq(disp) * _const(1 / H**2, alive)  # squared speed [K, B * N]
+    disp_sq = sq(disp) * const(1 / H**2, alive)  # squared speed [K, B * N]
     vel_c = disp[-1] * inv_h
     heading, speed = plan.finish(vel_c)
-    speed_sq = sq.sum(0)
+    speed_sq = disp_sq.sum(0)
     if n_live is None:  # nobody arrived: the agents live at the start walked every substep
-        walked = alive * _const(k_sub * H, alive)
-        path = (sq + _const(EPS, alive)).sqrt_().sum(0) * (alive * h)
+        walked = alive * const(k_sub * H, alive)
+        path = (disp_sq + const(EPS, alive)).sqrt_().sum(0) * (alive * h)
         arrival_time = torch.zeros_like(alive)
     else:
         walked = n_live * H
         k_idx = torch.arange(k_sub, device=pos.device, dtype=pos.dtype)
         walking = (k_idx[:, None] < n_live).to(pos.dtype)  # [K, B * N]
-        path = ((sq + EPS).sqrt_() * walking).sum(0) * H
+        path = ((disp_sq + EPS).sqrt_() * walking).sum(0) * H
         arrived_now = live0.reshape(-1) & (alive <= 0)
         arrival_time = torch.where(arrived_now, t0 + n_live * H, 0.0)
-    energy = walked * _const(world.e_s, walked) + speed_sq * _const(world.e_w * H, walked)
+    energy = walked * const(world.e_s, walked) + speed_sq * const(world.e_w * H, walked)
     contacts = solver.contacts(bn)
     vel = torch.view_as_real(vel_c).view(b, n, 2)
     pos = torch.view_as_real(x_all[-1]).view(b, n, 2)
@@ -362,7 +362,7 @@ def _can_reach_goal(pos, lo, hi, x0) -> bool:
     """Whether an agent is within ``REACH`` of its goal box ``[lo, hi]`` ``[B * N, 2]`` (one host
     sync): the goal test runs only then. pos ``[B, N, 2]``, x0 the same as complex ``[B * N]``."""
     gap = torch.view_as_complex(torch.clamp(pos.reshape(-1, 2), lo, hi)) - x0
-    return bool((_sq(gap) <= REACH**2).any())
+    return bool((sq(gap) <= REACH**2).any())
 
 
 def _complex_of(dtype: torch.dtype) -> torch.dtype:
@@ -371,5 +371,5 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
     """Wrap to (-pi, pi]."""
-    pi = _const(math.pi, angle)
-    return torch.remainder(angle + pi, _const(2 * math.pi, angle)) - pi
+    pi = const(math.pi, angle)
+    return torch.remainder(angle + pi, const(2 * math.pi, angle)) - pi

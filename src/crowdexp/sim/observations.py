@@ -22,7 +22,7 @@ from crowdexp.errors import check_choice
 from crowdexp.params import param
 from crowdexp.registry import build, option, options, register
 from crowdexp.sim import spatial
-from crowdexp.sim.physics import _const
+from crowdexp.sim.physics import const
 from crowdexp.sim.rays import cast_rays, ray_features
 from crowdexp.sim.world import ARENA_HALF, RADIUS, V_MAX
 
@@ -169,15 +169,15 @@ def proprioception(
     facing: ``_facing(heading)`` when already at hand (egocentric frame).
     """
     angle = torch.stack([heading.cos(), heading.sin()], -1)
-    here = pos / _const(world_half, pos)
+    here = pos / const(world_half, pos)
     if frame == "absolute":
         parts = [here, goal / world_half, angle, vel / VEL_SCALE]
     elif frame == "relative":
         parts = [here, angle, (goal - pos) / POS_SCALE, vel / VEL_SCALE]
     else:  # R_phi (g - p), R_phi v as complex products with exp(-i phi)
         rot = _facing(heading) if facing is None else facing
-        offset = (_cplx(goal) - _cplx(pos)) * (rot * _const(1 / POS_SCALE, rot))
-        v = _cplx(vel) * (rot * _const(1 / VEL_SCALE, rot))
+        offset = (_cplx(goal) - _cplx(pos)) * (rot * const(1 / POS_SCALE, rot))
+        v = _cplx(vel) * (rot * const(1 / VEL_SCALE, rot))
         parts = [here, angle, torch.view_as_real(offset), torch.view_as_real(v)]
     return torch.cat(parts, -1)
 
@@ -214,14 +214,14 @@ def nearest_neighbours(
             hidden = torch.zeros(b, m, dtype=dt, device=pos.device)
             hidden[:, :n].masked_fill_(~live, math.inf)
         else:
-            hidden = torch.where(live, _const(0.0, pos), _const(math.inf, pos))
+            hidden = torch.where(live, const(0.0, pos), const(math.inf, pos))
         d2 = torch.addcmul(hidden[:, None], offset.real, offset.real).addcmul_(
             offset.imag, offset.imag
         )  # [B, N, M]
         d2.diagonal(dim1=1, dim2=2).fill_(math.inf)  # not oneself
         d2k, idx = d2.topk(kk, dim=-1, largest=False, sorted=True)  # [B, N, kk]
         rel = offset.gather(2, idx)  # [B, N, kk]
-    mask = d2k <= _const(sight_radius**2, d2k)
+    mask = d2k <= const(sight_radius**2, d2k)
     # velocities of the K nearest (pillars stand still) [B, N, kk]
     others_vel = (
         torch.cat([_cplx(vel), torch.zeros_like(others[:, n:])], 1) if n_pillars else _cplx(vel)
@@ -234,9 +234,9 @@ def nearest_neighbours(
         rot = (_facing(heading) if facing is None else facing)[:, :, None]
         rel, v = rel * rot, v * rot
     # 1 / scale where perceived, else 0
-    zero = _const(0.0, pos)
-    pos_weight = torch.where(mask, _const(1 / pos_scale, pos), zero)
-    vel_weight = torch.where(mask, _const(1 / VEL_SCALE, pos), zero)
+    zero = const(0.0, pos)
+    pos_weight = torch.where(mask, const(1 / pos_scale, pos), zero)
+    vel_weight = torch.where(mask, const(1 / VEL_SCALE, pos), zero)
     feat = torch.cat([torch.view_as_real(rel * pos_weight), torch.view_as_real(v * vel_weight)], -1)
     if kk < k:  # pad empty slots
         feat = torch.cat([feat, feat.new_zeros(b, n, k - kk, 4)], 2)

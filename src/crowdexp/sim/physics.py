@@ -44,7 +44,7 @@ ACTIVE_GAP = 0.04  # [m] the cut keeps pairs closer than 2r + this
 CLEAR_MARGIN = 1e-4  # relative margin of ContactSolver.may_touch over the contact distance
 
 
-def _sq(z: torch.Tensor) -> torch.Tensor:
+def sq(z: torch.Tensor) -> torch.Tensor:
     """|z|^2 of a complex tensor (a strided real view)."""
     return (z * z.conj()).real
 
@@ -52,7 +52,7 @@ def _sq(z: torch.Tensor) -> torch.Tensor:
 def _norm(z: torch.Tensor) -> torch.Tensor:
     """|z| of a complex tensor: ``abs`` is one op, but hypot is slow on long CPU vectors."""
     if z.shape[0] > 2048:
-        return _sq(z).add_(_TINY).sqrt_()  # never sqrt(0), which takes a slow path on CPU
+        return sq(z).add_(_TINY).sqrt_()  # never sqrt(0), which takes a slow path on CPU
     return z.abs()
 
 
@@ -153,7 +153,7 @@ def find_candidates(
     # Pillars (points, contact at 2r): agents within 2r + reach of a pillar of their environment.
     if n_pillars:
         centres = torch.view_as_complex(pillars.to(dtype).contiguous())  # [B, P]
-        near = _sq(z[:, :, None] - centres[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
+        near = sq(z[:, :, None] - centres[:, None]) < (2 * radius + reach) ** 2  # [B, N, P]
         flat = near.view(-1).nonzero().squeeze(1)  # (b N + i) P + k
         pillar_agent = flat // n_pillars  # [Wp] flat agent index b N + i
         # the pillar's flat index b P + k, with b = (b N + i) // N
@@ -208,15 +208,15 @@ def _dense_pairs(pos_nan: torch.Tensor, cutoff: float) -> tuple[torch.Tensor, to
     z = torch.view_as_complex(pos_nan)  # [B, N]
     # squared distances of the upper triangle (inf on and below the diagonal: each pair once)
     if n <= 32:
-        d2 = _sq(z[:, :, None] - z[:, None]).add(_lower_inf(n, dtype, device))  # [B, N, N]
+        d2 = sq(z[:, :, None] - z[:, None]).add(_lower_inf(n, dtype, device))  # [B, N, N]
     else:  # |a|^2 + |b|^2 - 2 a.b as one batched matmul of [x, y, |p|^2, 1] and
         # [-2x, -2y, 1, |p|^2]: exact enough for a test with a 0.5 m margin
-        sq_norm = _sq(z)[..., None]  # [B, N, 1]
+        sq_norm = sq(z)[..., None]  # [B, N, 1]
         one = torch.ones_like(sq_norm)
         lhs = torch.cat([pos_nan, sq_norm, one], -1)  # [B, N, 4]
         rhs = torch.cat([pos_nan * -2.0, one, sq_norm], -1)  # [B, N, 4]
         d2 = torch.baddbmm(_lower_inf(n, dtype, device), lhs, rhs.transpose(1, 2))  # [B, N, N]
-    flat = (d2 < _const(cutoff**2, d2)).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
+    flat = (d2 < const(cutoff**2, d2)).view(-1).nonzero().squeeze(1)  # (b N + i) N + j
     if d2.numel() > _PAIR_TABLE_MAX:
         pair_i = flat // n  # b N + i
         return pair_i, pair_i - pair_i % n + flat % n  # and b N + j
@@ -304,7 +304,7 @@ def _lower_inf(n: int, dtype, device) -> torch.Tensor:
 _CONSTS: dict = {}
 
 
-def _const(value: float | tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
+def const(value: float | tuple[float, ...], like: torch.Tensor) -> torch.Tensor:
     """A cached 0-dim tensor (``[len(value)]`` for a tuple) of ``like``'s dtype and device:
     arithmetic with it dispatches ~2x faster than with a Python float, with the same result."""
     key = (value, like.dtype, like.device)
@@ -390,13 +390,13 @@ class ContactSolver:
             self.pillar_centre = cplx(static_start[n_segments:].contiguous())  # complex [Wp]
         r = radius
         # distance penalty of a constraint whose agents are all alive (see set_alive)
-        self.tiny_pen = _const(_TINY, alive)
+        self.tiny_pen = const(_TINY, alive)
         # pairs: the push of each agent is off (2r - dist) / (2 dist) = off (r / dist - 1/2),
         # where dist < 2r - tol, i.e. r / dist > pair_hit
-        self.radius_t, self.pair_hit = _const(r, alive), r / (2 * r - tol)
+        self.radius_t, self.pair_hit = const(r, alive), r / (2 * r - tol)
         self.pair_near = r / (2 * r + ACTIVE_GAP)  # pairs kept after round 0
         # distance beyond which a pair is apart by far more than rounding (may_touch)
-        self.pair_clear = _const((2 * r - tol) * (1 + CLEAR_MARGIN), alive)
+        self.pair_clear = const((2 * r - tol) * (1 + CLEAR_MARGIN), alive)
         # limits of what the rounds read back: r / dist of a pair overlapping by `settle`;
         # a static correction f = md / dist - 1 moves by md f / (1 + f), `settle` at
         # f = settle / (md - settle); the squared move a cut pair list allows
@@ -406,12 +406,12 @@ class ContactSolver:
             "pillars": settle / (2 * r - settle),
             "moved": (ACTIVE_GAP / 2) ** 2,
         }
-        self.half = _const(0.5, alive)
+        self.half = const(0.5, alive)
         # segments (contact at r): push = off (r / dist - 1), where r / dist > seg_hit
         self.seg_hit = r / (r - tol)
         # pillars (contact at 2r): push = off (2r / dist - 1), where 2r / dist > pillar_hit
-        self.diameter_t, self.pillar_hit = _const(2 * r, alive), 2 * r / (2 * r - tol)
-        self.one = _const(1.0, alive)
+        self.diameter_t, self.pillar_hit = const(2 * r, alive), 2 * r / (2 * r - tol)
+        self.one = const(1.0, alive)
         # round-0 push factors per substep, for contacts(): (pairs, segments, pillars)
         self.hits: tuple[list, list, list] = ([], [], [])
         self.set_alive(alive, changed=not lists_alive and bool((alive <= 0).any()))
@@ -520,7 +520,7 @@ class ContactSolver:
                 if may_stop and n_statics:
                     reads.update(self.static_top)
                 if x_round0 is not None:
-                    reads["moved"] = _sq(x - x_round0).max()
+                    reads["moved"] = sq(x - x_round0).max()
                 got = _read(reads)
                 if got.get("moved", 0.0) > self.limits["moved"]:  # back to the full list
                     pair_i, pair_j, pair_pen = self.pair_i, self.pair_j, self.pair_pen

@@ -15,7 +15,7 @@ import torch
 
 from crowdexp.params import SCALE_MAX, param
 from crowdexp.registry import build, option, register
-from crowdexp.sim.physics import _const
+from crowdexp.sim.physics import const
 from crowdexp.sim.world import COMFORT_SPEED
 
 TERMS = ("goal", "progress", "comfort", "collision", "urgency", "energy")
@@ -72,7 +72,7 @@ class SpecReward:
     def terms(self, d: Outcome) -> dict[str, torch.Tensor]:
         """Unweighted terms ``[B, N]`` by name, zero where not live."""
         m = d.live.to(d.speed.dtype)
-        comfort = (d.speed - _const(self.cfg.v_0, d.speed)).abs()
+        comfort = (d.speed - const(self.cfg.v_0, d.speed)).abs()
         if self.cfg.c_e != 1.0:  # (x ** 1 is a copy of x)
             comfort = comfort.pow(self.cfg.c_e)
         # the masked terms in one product [5, B, N]
@@ -102,7 +102,7 @@ class SpecReward:
         reward = torch.zeros_like(d.speed)
         paid = {name: w for name, w in self.weights().items() if w != 0.0}
         if paid:  # w * term of every paid term in one product [P, B, N], summed in order
-            w = _const(tuple(paid.values()), reward).view(-1, *[1] * reward.dim())
+            w = const(tuple(paid.values()), reward).view(-1, *[1] * reward.dim())
             for weighted in (torch.stack([terms[name] for name in paid]) * w).unbind(0):
                 reward = reward + weighted
         return reward, terms

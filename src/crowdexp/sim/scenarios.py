@@ -71,7 +71,7 @@ def _too_close(
     return bad
 
 
-def _rejection_sample(
+def rejection_sample(
     sample, min_dist: float, what: str, fixed: torch.Tensor | None = None, reject=None
 ):
     """Draw points with ``sample()`` -> ``[B, n, 2]``, redrawing the ones too close to others.
@@ -140,7 +140,7 @@ class Scenario:
 def _random_pillars(g, batch, count, half, avoid: torch.Tensor | None = None) -> torch.Tensor:
     if count == 0:
         return torch.zeros(batch, 0, 2)
-    return _rejection_sample(
+    return rejection_sample(
         lambda: _uniform(g, (batch, count, 2), -half, half), MIN_GAP, f"{count} pillars", avoid
     )
 
@@ -191,12 +191,10 @@ class Circle(Scenario):
         n, r, e = self.n_agents, self.radius, self.noise
         angle = 2 * math.pi * torch.arange(n) / n
         ring = r * torch.stack([angle.cos(), angle.sin()], -1).expand(batch, n, 2)
-        start = _rejection_sample(
+        start = rejection_sample(
             lambda: ring + _uniform(g, (batch, n, 2), -e, e), MIN_GAP, "starts"
         )
-        goal = _rejection_sample(
-            lambda: -ring + _uniform(g, (batch, n, 2), -e, e), MIN_GAP, "goals"
-        )
+        goal = rejection_sample(lambda: -ring + _uniform(g, (batch, n, 2), -e, e), MIN_GAP, "goals")
         pillars = _random_pillars(g, batch, self.n_pillars, r / 2, torch.cat([start, goal], 1))
         half = torch.full((batch, n, 2), POINT_GOAL_HALF)
         return Layout(start, _heading_to(start, goal), goal, half, pillars)
@@ -240,7 +238,7 @@ class _TwoGroups(Scenario):
         """``[B, n, 2]`` positions in the unit-centred square [-side/2, side/2]^2."""
         h = self.side / 2
         if self.formation == "random":
-            return _rejection_sample(lambda: _uniform(g, (batch, n, 2), -h, h), MIN_GAP, "starts")
+            return rejection_sample(lambda: _uniform(g, (batch, n, 2), -h, h), MIN_GAP, "starts")
         k = math.ceil(math.sqrt(n))
         ticks = torch.linspace(-h, h, k) if k > 1 else torch.zeros(1)
         gx, gy = torch.meshgrid(ticks, ticks, indexing="ij")
@@ -348,8 +346,8 @@ class RandomScenario(Scenario):
             inside = (off.abs() <= POINT_GOAL_HALF + RADIUS + self.goal_margin).all(-1)
             return inside | (off.norm(dim=-1) < self.min_sep)
 
-        start = _rejection_sample(draw, self.min_sep, "starts", pillars)
-        goal = _rejection_sample(draw, self.min_sep, "goals", pillars, near_own_start)
+        start = rejection_sample(draw, self.min_sep, "starts", pillars)
+        goal = rejection_sample(draw, self.min_sep, "goals", pillars, near_own_start)
         heading = _uniform(g, (batch, n), -math.pi, math.pi)
         half = torch.full((batch, n, 2), POINT_GOAL_HALF)
         return Layout(start, heading, goal, half, pillars)

@@ -23,7 +23,7 @@ from crowdexp.sim.scenarios import (
     Layout,
     Scenario,
     ScenarioConfig,
-    _rejection_sample,
+    rejection_sample,
 )
 from crowdexp.sim.world import ARENA_HALF, COMFORT_SPEED, DT, RADIUS
 
@@ -318,7 +318,7 @@ class Bottleneck(Scenario):
         def draw():
             return lo + (hi - lo) * torch.rand(batch, n, 2, generator=g)
 
-        start = _rejection_sample(draw, MIN_GAP, "starts")
+        start = rejection_sample(draw, MIN_GAP, "starts")
         goal = torch.tensor([h - 1.5, 0.0]).expand(batch, n, 2)
         half = torch.tensor([1.0, 3.0]).expand(batch, n, 2)
         heading = torch.zeros(batch, n)

@@ -17,7 +17,6 @@ import torch
 from matplotlib import colormaps
 from matplotlib.animation import PillowWriter
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
@@ -27,7 +26,7 @@ from crowdexp.fileio import atomic_path
 from crowdexp.sim.rays import ray_directions
 from crowdexp.sim.record import record_episode  # noqa: F401  (re-exported)
 from crowdexp.sim.world import ARENA_HALF, RADIUS
-from crowdexp.viz.files import save_figure
+from crowdexp.viz import plot
 
 WALL, BLOCK, PILLAR = "0.15", "0.62", "0.3"  # greys
 HIT, SEEN = "tab:red", "darkorange"
@@ -46,9 +45,7 @@ def agent_colours(n: int) -> np.ndarray:
 
 
 def _new_figure(size=(6.0, 6.0)) -> Figure:
-    fig = Figure(figsize=size, layout="constrained")
-    FigureCanvasAgg(fig)
-    return fig
+    return plot.figure(size)
 
 
 # ------------------------------------------------------------------------ scene parts
@@ -249,7 +246,7 @@ def render_rgb(env, env_index: int = 0) -> np.ndarray:
 
 
 def _save(fig: Figure, path, dpi: int) -> Path:
-    return save_figure(fig, path, dpi=dpi)
+    return plot.save_file(fig, path, dpi=dpi)
 
 
 # ----------------------------------------------------------------------- trajectories

@@ -120,11 +120,12 @@ def write_best(top: pd.DataFrame, results: Path) -> list[Path]:
 def bars(top: pd.DataFrame, out: Path) -> list[Path]:
     """``top5.png``: a column per pair, reward above and energy below, ranks 1-5 as bars with
     their standard errors; the reference trial's bar hatched."""
-    from crowdexp.analysis.figures import LABELS, _figure, _save, _style
+    from crowdexp.viz import plot
+    from crowdexp.viz.plot import LABELS, PAPER_DPI
 
     pairs = list(dict.fromkeys(top["pair"]))
-    with _style():
-        fig = _figure((3.0 * max(len(pairs), 1) + 1.0, 6.0))
+    with plot.style():
+        fig = plot.figure((3.0 * max(len(pairs), 1) + 1.0, 6.0))
         axes = fig.subplots(2, max(len(pairs), 1), squeeze=False)
         for col, pair in enumerate(pairs):
             part = top[top["pair"] == pair]
@@ -147,7 +148,7 @@ def bars(top: pd.DataFrame, out: Path) -> list[Path]:
                     ax.set_ylabel(f"final {LABELS[metric]}")
         fig.suptitle("Top-5 trials per pair: mean over the objective's window ± standard "
                      "error\n(hatched: the reference hyperparameters)", fontsize=9)  # fmt: skip
-        return _save(fig, out, "top5", pdf=False)
+        return plot.save(fig, out, "top5", dpi=PAPER_DPI)
 
 
 def summary_markdown(prog: pd.DataFrame, top: pd.DataFrame) -> str:

@@ -100,7 +100,8 @@ def top5_bars(results: Path, out: Path) -> list[Path]:
     """``top5_<pair>.png``: rank 1-5 of every sweep, reward and energy with standard errors."""
     import numpy as np
 
-    from crowdexp.analysis.figures import LABELS, _figure, _save, _style
+    from crowdexp.viz import plot
+    from crowdexp.viz.plot import LABELS, PAPER_DPI
 
     labels = _labels(results)
     if not labels:
@@ -109,8 +110,8 @@ def top5_bars(results: Path, out: Path) -> list[Path]:
     top = pd.concat([pd.read_csv(results / f"{lb}_top5.csv") for lb in labels], ignore_index=True)
     written = []
     for pair, part in top.groupby("pair", sort=False):
-        with _style():
-            fig = _figure((11.0, 4.2))
+        with plot.style():
+            fig = plot.figure((11.0, 4.2))
             axes = fig.subplots(1, 2)
             width = 0.8 / len(labels)
             for ax, metric in zip(axes, ("reward", "energy"), strict=True):
@@ -127,7 +128,7 @@ def top5_bars(results: Path, out: Path) -> list[Path]:
             axes[0].legend(title="pruner")
             fig.suptitle(f"Sweep top-5 trials, {pair}: mean over the objective's window "
                          "± standard error")  # fmt: skip
-            written += _save(fig, out, f"top5_{pair}", pdf=False)
+            written += plot.save(fig, out, f"top5_{pair}", dpi=PAPER_DPI)
     return written
 
 

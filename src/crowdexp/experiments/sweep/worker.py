@@ -445,7 +445,7 @@ def _restore_sigterm(previous) -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _worker_process(sweep: SweepSettings, space: Space, bases: dict[tuple[str, str], RunConfig],
+def worker_process(sweep: SweepSettings, space: Space, bases: dict[tuple[str, str], RunConfig],
                     index: int) -> None:  # fmt: skip
     import sys
 
