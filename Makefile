@@ -77,6 +77,7 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 #   results/study_small/, results/study_circle12/ tables: make study, make campaign
 #   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (docs/sweep.md: "Measured sweep")
 #   results/sweep_circle12_r4/trials.csv          make sweep-campaign
+#   results/policies/<name>/                      `crowdexp export RUN_DIR name=<name> out=results/policies`
 figures: ## every figure, table and findings file under results/ drawn from committed tables
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
 	$(BIN)/crowdexp show overview=true out=results/figures/scenarios.png

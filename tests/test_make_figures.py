@@ -37,6 +37,7 @@ INPUTS = (
     "results/sweep_circle12_r4/trials.csv",
     "results/sweep_circle12_r4/*.parquet",
     "results/sweep_circle12_r4/*.json",
+    "results/policies/*/*",
 )
 OLD = 1_000_000_000  # the copies' modification time (2001): a file make figures writes is newer
 
