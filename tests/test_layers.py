@@ -31,6 +31,17 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
+def imported_from(node: ast.ImportFrom, package: str) -> str:
+    """The absolute module name of ``from ... import`` in a module of ``package`` (relative
+    imports resolved)."""
+    base = node.module or ""
+    if node.level:
+        parent = package.split(".")
+        parent = parent[: len(parent) - (node.level - 1)]
+        base = ".".join([*parent, base] if base else parent)
+    return base
+
+
 def imported_names(source: str, module: str, is_package: bool = False) -> set[str]:
     """Every module name that ``source`` (the module ``module``) may import, at any depth of
     the tree: ``import a.b`` gives a.b; ``from a import b`` gives a and a.b (b may be a
@@ -41,11 +52,7 @@ def imported_names(source: str, module: str, is_package: bool = False) -> set[st
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parent = package.split(".")
-                parent = parent[: len(parent) - (node.level - 1)]
-                base = ".".join([*parent, base] if base else parent)
+            base = imported_from(node, package)
             names.add(base)
             names.update(f"{base}.{alias.name}" for alias in node.names)
         elif (
@@ -292,11 +299,7 @@ def private_uses(source: str, module: str, is_package: bool = False) -> list[tup
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
-            base = node.module or ""
-            if node.level:
-                parent = package.split(".")
-                parent = parent[: len(parent) - (node.level - 1)]
-                base = ".".join([*parent, base] if base else parent)
+            base = imported_from(node, package)
             if not is_module(base):
                 continue
             for alias in node.names:
