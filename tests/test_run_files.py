@@ -153,6 +153,23 @@ def test_resume_checks_the_identity_stored_in_the_checkpoint(run, capsys):
     assert snapshot(run) == before
 
 
+@pytest.mark.parametrize("command", [["evaluate", "episodes=1"], ["render", "rebuild=true"]])
+def test_a_checkpoint_of_another_run_is_refused_by_its_readers(command, run, capsys):
+    """evaluate and render check checkpoint.pt against config.yaml by the identity stored in the
+    checkpoint, as resume does: a config.yaml edited after training is one line naming both
+    files, and nothing is written."""
+    text = (run / "config.yaml").read_text()
+    (run / "config.yaml").write_text(text.replace("lr: 8.75e-05", "lr: 0.001", 1))
+    before = snapshot(run)
+    assert main([command[0], str(run), *command[1:]]) == 2
+    line = one_line_error(capsys.readouterr().err)
+    assert "disagree" in line and "config.yaml" in line and "checkpoint.pt" in line, line
+    assert "ppo.lr=0.001 (trained: 8.75e-05)" in line, line
+    assert snapshot(run) == before
+    (run / "config.yaml").write_text(text)  # the files belong together again: it evaluates
+    assert main(["evaluate", str(run), "episodes=1"]) == 0
+
+
 def test_resume_without_config_yaml_is_refused(run, capsys):
     (run / "config.yaml").unlink()
     before = snapshot(run)

@@ -70,12 +70,12 @@ def evaluate_run(run_dir: Path, episodes: int, trajectory: bool = False,
 
 def _evaluate(run_dir: Path, episodes: int, trajectory: bool,
               changes: Mapping[str, Any] | None) -> dict:  # fmt: skip
-    cfg = load_run_config(run_dir)
+    own = cfg = load_run_config(run_dir)
     trained_in = cfg.scenario.label()
     if changes:
         cfg = in_other_scenario(cfg, changes)
     env = build_env(cfg)
-    model = load_model(run_dir, cfg, env)
+    model = load_model(run_dir, cfg, env, trained_as=own)
     out = {
         "run_dir": str(run_dir),
         "choices": {**flat_choices(cfg), "trained_in": trained_in},

@@ -192,9 +192,12 @@ def run_identity(cfg) -> dict:
     return {"fingerprint": fingerprint(cfg), "seed": cfg.seed, "config": config}
 
 
-def check_identity(cfg, ckpt: dict, path: Path) -> None:
+def check_identity(cfg, ckpt: dict, path: Path, resuming: bool = True) -> None:
     """A resumed run is the run its checkpoint was trained as: the stored fingerprint, seed and
-    config agree with ``cfg`` (ConfigError naming the differing keys otherwise).
+    config agree with ``cfg`` (ConfigError naming the differing keys otherwise). With
+    ``resuming=False`` (evaluate, render, validate, export: ``cfg`` is the run's
+    ``config.yaml``) a disagreement means the run's files do not belong together, and the error
+    says so.
 
     Checkpoints written before the identity was stored (no ``identity`` key) are accepted: their
     run is checked against ``config.yaml`` only (:func:`check_run_dir`); the first checkpoint
@@ -214,15 +217,28 @@ def check_identity(cfg, ckpt: dict, path: Path) -> None:
     if diff:
         shown = ", ".join(f"{k}={new.get(k)!r} (trained: {old.get(k)!r})" for k in diff[:3])
         more = f" and {len(diff) - 3} more keys" if len(diff) > 3 else ""
+        if not resuming:
+            raise ConfigError(_not_together(path, f"{shown}{more}"))
         raise ConfigError(
             f"resume=true: {path} was trained as another run: {shown}{more}; allowed: the "
             "trained values, or overwrite=true to retrain"
         )
     if stored.get("fingerprint") != mine["fingerprint"]:
+        if not resuming:
+            raise ConfigError(_not_together(
+                path, f"run {mine['fingerprint']!r} (trained: {stored.get('fingerprint')!r})"
+            ))  # fmt: skip
         raise ConfigError(
             f"resume=true: {path} was trained as run {stored.get('fingerprint')!r}, this config "
             f"is {mine['fingerprint']!r}; allowed: the trained config, or overwrite=true"
         )
+
+
+def _not_together(path: Path, shown: str) -> str:
+    return (
+        f"{path.parent / 'config.yaml'} and {path} disagree: config.yaml says {shown}; the run's "
+        "files do not belong together (restore its config.yaml, or retrain the run)"
+    )
 
 
 def check_run_dir(cfg, run_dir: Path) -> None:

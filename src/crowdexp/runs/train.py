@@ -163,9 +163,12 @@ def _save_checkpoint(
     save_torch(path, {**state, "iteration": iteration, **times, **extra})
 
 
-def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
+def load_model(run_dir: Path, cfg: RunConfig, env, trained_as: RunConfig | None = None
+               ) -> ActorCritic:  # fmt: skip
     """The trained network of a run directory (``checkpoint.pt``) or of a shipped policy
-    (``weights.pt``, :mod:`crowdexp.runs.policies`)."""
+    (``weights.pt``, :mod:`crowdexp.runs.policies`). A checkpoint's stored identity is checked
+    against the run's own config, ``trained_as`` (default ``cfg``; pass it where ``cfg`` was
+    changed to evaluate elsewhere): a checkpoint of another run is refused in one line."""
     from crowdexp.runs.policies import WEIGHTS, is_shipped, load_actor, load_weights
 
     model = ActorCritic(env.observation_shapes, 2, cfg.model).to(env.device)
@@ -173,7 +176,9 @@ def load_model(run_dir: Path, cfg: RunConfig, env) -> ActorCritic:
         load_actor(model, load_weights(run_dir, env.device), Path(run_dir) / WEIGHTS)
         return model
     path = run_dir / "checkpoint.pt"
-    load_state(model, load_checkpoint(path, env.device)["model"], path)
+    ckpt = load_checkpoint(path, env.device)
+    check_identity(trained_as or cfg, ckpt, path, resuming=False)
+    load_state(model, ckpt["model"], path)
     return model
 
 
