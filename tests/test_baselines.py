@@ -641,6 +641,18 @@ def test_evaluate_policy_param_from_the_command_line(capsys):
     assert other["choices"]["policy.time_gap"] == 0.8
 
 
+@pytest.mark.parametrize("dynamics", ["polar_vel", "cart_acc", "polar_acc"])
+def test_a_baseline_in_other_dynamics_is_refused(dynamics, capsys):
+    """The baselines drive cart_vel: another dynamics= is one line naming it (it used to be
+    replaced by cart_vel without a word)."""
+    from crowdexp.cli import main
+
+    args = ["evaluate", "policy=orca", f"dynamics={dynamics}", "scenario=circle6", "episodes=1"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"dynamics={dynamics}" in err[0] and "cart_vel" in err[0], err
+
+
 def test_one_list_of_baseline_names(capsys):
     """A policy registered in the group is known to evaluate, validate and the bench alike."""
     import json

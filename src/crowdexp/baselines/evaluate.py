@@ -215,7 +215,10 @@ def evaluate_baseline(cfg, run, episodes: int) -> dict:
     from crowdexp.runs.train import evaluate_policy
 
     if run.dynamics.kind != "cart_vel":
-        raise ConfigError(f"policy={cfg.kind} drives cart_vel dynamics, not {run.dynamics.kind}")
+        raise ConfigError(
+            f"policy={cfg.kind} drives cart_vel dynamics, not dynamics={run.dynamics.kind}; "
+            "allowed: dynamics=cart_vel (the default with policy=)"
+        )
     env = build_env(run)
     metrics = evaluate_policy(env, baseline_policy(cfg, env), episodes)
     params = {f"policy.{k}": v for k, v in parameters(cfg).items()}

@@ -62,7 +62,8 @@ def evaluate_main(args: list[str]) -> dict:
         from crowdexp.compose import compose_run
 
         cfg = baseline_configs([opts.policy], params, "evaluate")[opts.policy]
-        run = compose_run([*overrides, "dynamics=cart_vel"])  # the crowd it walks in
+        # the crowd it walks in; the baselines drive cart_vel, so another dynamics= is refused
+        run = compose_run(["dynamics=cart_vel", *overrides])
         return evaluate_baseline(cfg, run, opts.episodes)
     if params:
         raise ConfigError(
