@@ -256,9 +256,9 @@ def test_evaluate_reads_the_checkpoint_under_the_lock(trained, monkeypatch):
     seen = []
     real = evaluate.load_model
 
-    def load_model(run_dir, cfg, env):
+    def load_model(run_dir, cfg, env, **kwargs):
         seen.append((run_dir / LOCK_NAME).is_file())
-        return real(run_dir, cfg, env)
+        return real(run_dir, cfg, env, **kwargs)
 
     monkeypatch.setattr(evaluate, "load_model", load_model)
     evaluate.evaluate_run(trained, 1, trajectory=True)
