@@ -41,11 +41,10 @@ def _code(text: str) -> str:
 
 
 def _show(value) -> str:
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(map(_show, value)) + "]"
-    return "null" if value is None else str(value)
+    """A value as the command line writes it (``true``, ``null``, ``[64,64]``)."""
+    from crowdexp.config import value_text
+
+    return value_text(value)
 
 
 def _type(contract) -> str:

@@ -68,9 +68,13 @@ def translate(path: str | Path, action: str = "writing", note: str = "") -> Iter
         raise write_error(e, path, action, note) from None
 
 
-def _prepare(path: Path) -> None:
+def _make_parent(path: Path) -> None:
     with translate(path.parent, "creating the folder of", f"nothing was written to {path.name}"):
         path.parent.mkdir(parents=True, exist_ok=True)
+
+
+def _prepare(path: Path) -> None:
+    _make_parent(path)
     if path.is_dir():
         raise WriteFailed(f"{WHAT[errno.EISDIR]} writing {path} (it is a directory); remove it "
                           "or write elsewhere")  # fmt: skip
@@ -116,8 +120,7 @@ def atomic_directory(path: str | Path) -> Iterator[Path]:
     import shutil
 
     path = Path(path)
-    with translate(path.parent, "creating the folder of", f"nothing was written to {path.name}"):
-        path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)  # a directory may stand at path: it is the one replaced
     tmp = temporary_name(path)
     old = path.with_name(f".{path.name}.old")
     try:

@@ -127,44 +127,44 @@ def death_reason(trial, now: float, stale_after: float) -> str | None:
 
 def fail_dead_trials(study, stale_after: float) -> list[int]:
     """Mark RUNNING trials of dead workers FAIL (``fail_kind=died``); return their numbers."""
-    from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
 
     failed, now = [], time.time()
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         why = death_reason(t, now, stale_after)
-        if why is None:
-            continue
-        try:
-            study._storage.set_trial_user_attr(t._trial_id, "fail_kind", "died")
-            study._storage.set_trial_user_attr(t._trial_id, "fail_reason", why)
-            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        if why is not None and _mark_failed(study, t, "died", why):
             failed.append(t.number)
             print(f"[{study.study_name}] trial {t.number} marked failed: {why}", flush=True)
-        except UpdateFinishedTrialError:
-            pass  # another worker got there first
     return failed
+
+
+def _mark_failed(study, trial, kind: str, reason: str) -> bool:
+    """A RUNNING trial FAIL with ``fail_kind`` and ``fail_reason``; False where another process
+    finished it first."""
+    from optuna.exceptions import UpdateFinishedTrialError
+    from optuna.trial import TrialState
+
+    try:
+        study._storage.set_trial_user_attr(trial._trial_id, "fail_kind", kind)
+        study._storage.set_trial_user_attr(trial._trial_id, "fail_reason", reason)
+        study.tell(trial.number, state=TrialState.FAIL, skip_if_finished=True)
+    except UpdateFinishedTrialError:
+        return False
+    return True
 
 
 def fail_trials_of(study, pids: set[int], kind: str, reason: str) -> list[int]:
     """Mark RUNNING trials of this host's processes ``pids`` FAIL (``fail_kind=kind``): what a
     sweep command does for its stopped workers whose own mark did not land (a signal that came
     while the worker held the journal's lock); returns their numbers."""
-    from optuna.exceptions import UpdateFinishedTrialError
     from optuna.trial import TrialState
 
     failed = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         process = t.user_attrs.get("process") or {}
-        if process.get("host") != HOST or process.get("pid") not in pids:
-            continue
-        try:
-            study._storage.set_trial_user_attr(t._trial_id, "fail_kind", kind)
-            study._storage.set_trial_user_attr(t._trial_id, "fail_reason", reason)
-            study.tell(t.number, state=TrialState.FAIL, skip_if_finished=True)
+        mine = process.get("host") == HOST and process.get("pid") in pids
+        if mine and _mark_failed(study, t, kind, reason):
             failed.append(t.number)
-        except UpdateFinishedTrialError:
-            pass
     return failed
 
 
