@@ -82,3 +82,19 @@ def _postgres_server():
         subprocess.run([*as_user, f"{bindir}/pg_ctl", "-D", str(data), "-m", "fast", "-w", "stop"],
                        capture_output=True, timeout=120)  # fmt: skip
         shutil.rmtree(root, ignore_errors=True)
+
+
+@pytest.fixture
+def stub_training(monkeypatch):
+    """``crowdexp.runs.train._train`` records each run instead of training it."""
+    import crowdexp.runs.train
+
+    runs = []
+
+    def fake(cfg, run_dir, on_iteration=None):
+        runs.append((cfg, Path(run_dir)))
+        return {"run_dir": str(run_dir), "sampled": {}}
+
+    monkeypatch.setattr(crowdexp.runs.train, "_train", fake)
+    monkeypatch.delenv("CROWDEXP_TRACEBACK", raising=False)
+    return runs

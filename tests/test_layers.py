@@ -130,8 +130,17 @@ def test_the_learning_code_imports_no_configuration():
 
 
 def test_the_registry_is_a_leaf():
+    """The registry imports only the errors and the field contracts (``build`` checks every
+    config it builds), and the contracts only the errors."""
     path = PACKAGE / "registry.py"
     names = imported_names(path.read_text(), "crowdexp.registry")
+    assert {n for n in names if n.startswith("crowdexp")} <= {
+        "crowdexp.errors",
+        "crowdexp.errors.ConfigError",
+        "crowdexp.params",
+        "crowdexp.params.check_fields",
+    }
+    names = imported_names((PACKAGE / "params.py").read_text(), "crowdexp.params")
     assert {n for n in names if n.startswith("crowdexp")} <= {
         "crowdexp.errors",
         "crowdexp.errors.ConfigError",

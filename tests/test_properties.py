@@ -25,7 +25,6 @@ import typing
 from contextlib import contextmanager
 from pathlib import Path
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -152,22 +151,6 @@ def _num(rule: Rule, x: float) -> str:
 
 
 # ---------------------------------------------------------------------------------- harness
-@pytest.fixture
-def stub_training(monkeypatch):
-    """``crowdexp.runs.train._train`` records each run instead of training it."""
-    import crowdexp.runs.train
-
-    runs = []
-
-    def fake(cfg, run_dir, on_iteration=None):
-        runs.append((cfg, Path(run_dir)))
-        return {"run_dir": str(run_dir), "sampled": {}}
-
-    monkeypatch.setattr(crowdexp.runs.train, "_train", fake)
-    monkeypatch.delenv("CROWDEXP_TRACEBACK", raising=False)
-    return runs
-
-
 @contextmanager
 def sandbox():
     """A fresh directory as the working directory; yields it (``work/`` inside ``root``)."""

@@ -247,6 +247,16 @@ def check_hydra_choices(overrides: list[str], config_dirs: tuple[str, ...] = ())
         _compose(overrides, config_dirs, "config", hydra_config=True)
 
 
+def hydra_settings(overrides: list[str], config_dirs: tuple[str, ...] = ()) -> dict:
+    """Hydra's own config (``hydra.*``) as composed from ``conf/`` (or ``$CROWDEXP_CONF``),
+    ``config_dirs`` and ``overrides``, unresolved (an interpolation stays its text): what a
+    preset or a config tree sets for Hydra's output keys, to check before Hydra uses them."""
+    from omegaconf import OmegaConf
+
+    cfg = _compose(overrides, config_dirs, "config", hydra_config=True)
+    return OmegaConf.to_container(cfg.hydra, resolve=False)
+
+
 def _compose(overrides: list[str], config_dirs: tuple[str, ...], config_name: str,
              hydra_config: bool = False) -> DictConfig:  # fmt: skip
     from hydra import compose as hydra_compose

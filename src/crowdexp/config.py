@@ -26,6 +26,7 @@ from crowdexp.params import (
     COUNT_MAX,
     N_JOBS,
     SEED,
+    STEPS,
     Contract,
     check_device,
     check_fields,
@@ -75,7 +76,7 @@ class RunConfig:
     threads: int = param(1, "torch intra-op threads per run (at most this machine's cores)",
                          ge=1, le=256)  # fmt: skip
     device: str = param("cpu", "cpu | cuda | cuda:K", check=check_device)
-    max_steps: int = param(200, "decisions per episode (T_max)", ge=1, le=100_000)
+    max_steps: int = param(200, "decisions per episode (T_max)", **STEPS)
     out_root: str = param("outputs/runs", "run directories go under this", check=check_path)
     run_dir: str | None = param(None, "explicit run directory (single seed); default: derived",
                                 check=check_path)  # fmt: skip

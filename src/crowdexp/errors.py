@@ -36,3 +36,17 @@ class WriteFailed(RuntimeError):
 
     Not bad input as such: the CLI prints it as one line with exit code 1, like a failed run.
     """
+
+
+def threads_refused(what: str) -> str:
+    """The one line that refuses runs side by side in threads of one process. They share
+    torch's global random generator, which seeds each run's network initialisation
+    (``torch.manual_seed(seed)`` then the layers), and the process's CPU clock, which each run
+    reports as its cost; so a seeded run's numbers would depend on how the threads interleave
+    (measured: a two-seed grid gave other metrics and weights with backend=threading, n_jobs=2
+    than with loky at n_jobs=1 or 2, which agree bit for bit)."""
+    return (
+        f"{what}: runs in threads of one process share torch's random generator and CPU clock, "
+        "so seeded runs would not repeat; allowed: processes (backend=loky, the default, or "
+        "dask workers with one thread each) or n_jobs=1"
+    )

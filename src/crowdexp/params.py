@@ -43,6 +43,7 @@ SCALE_MAX = 1e6
 COUNT_MAX = 1_000_000
 MAX_WIDTH = 65_536  # a hidden layer's width
 SEED = dict(ge=0, le=SEED_MAX)  # the rule of a seed
+STEPS = dict(ge=1, le=100_000)  # decisions per episode (T_max)
 N_JOBS = dict(ge=1, le=4096, also=(-1,))  # parallel jobs; -1: one per core
 BOOL_TEXT = {"true": True, "false": False, "yes": True, "no": False, "1": True, "0": False}
 NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.+-]*")

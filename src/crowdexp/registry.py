@@ -27,6 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from crowdexp.errors import ConfigError
+from crowdexp.params import check_fields
 
 # the groups whose options are classes built from a config, and the modules that register them
 GROUP_MODULES = {
@@ -104,12 +105,16 @@ def parameters(cfg) -> dict:
 
 def build(group: str, cfg, **context):
     """Instantiate the class registered for ``cfg.kind`` in ``group``: ``target(**parameters,
-    **context)``; a class with a ``from_config(cfg, **context)`` classmethod builds itself."""
+    **context)``; a class with a ``from_config(cfg, **context)`` classmethod builds itself.
+    Every field of ``cfg`` is checked against its contract first, whatever route the config came
+    by (the command line's, or one built in Python: ``CrowdEnv(reward=RewardConfig(c_c=nan))``
+    is one ConfigError naming ``reward.c_c``)."""
     opt = option(group, cfg.kind)
     if not isinstance(cfg, opt.config):
         raise ConfigError(
             f"{group}.kind={cfg.kind!r} needs a {opt.config.__name__}, got {type(cfg).__name__}"
         )
+    check_fields(cfg, f"{group}.")
     if isinstance(opt.target, str):  # a choice without parameters, built as its name (frames)
         return opt.target
     if hasattr(opt.target, "from_config"):

@@ -12,8 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.config import Setting
-from crowdexp.errors import ConfigError, check_choice
+from crowdexp.config import RunConfig, Setting
+from crowdexp.errors import ConfigError, check_choice, threads_refused
 from crowdexp.experiments.slurm import SlurmJobs
 from crowdexp.experiments.study import (
     BACKENDS,
@@ -70,6 +70,8 @@ class StudyOptions:
 
     def validate(self) -> None:
         check_choice("backend", self.backend, BACKENDS)
+        if self.backend == "threading" and self.n_jobs != 1:
+            raise ConfigError(threads_refused(f"backend=threading with n_jobs={self.n_jobs}"))
         if self.results:  # the tables' directory: a plain file there is not one
             from crowdexp.paths import check_writable_dir
 
@@ -127,8 +129,9 @@ def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
         else:
             run.append(setting(o))
     sweep = hparams_dir(preset, hparams)
-    best = read_best(sweep) if sweep else None
-    return Study(experiment, compose_run([]), chosen, tuple(run), axes, best, sweep,
+    base = compose_run([])
+    best = read_best(sweep, base) if sweep else None
+    return Study(experiment, base, chosen, tuple(run), axes, best, sweep,
                  int(preset.get("seeds", 1)))  # fmt: skip
 
 
@@ -154,12 +157,44 @@ def read_grids(preset: dict, chosen: list[str] | None = None) -> tuple[Grid, ...
     return tuple(out)
 
 
-def read_best(sweep_dir: Path) -> dict[str, tuple[Setting, ...]]:
+def read_best(sweep_dir: Path, base: RunConfig) -> dict[str, tuple[Setting, ...]]:
     """The best hyperparameters of each pair of a sweep directory as settings
-    (:func:`best_settings` of each ``best/<dynamics>-<frame>.yaml``)."""
+    (:func:`best_settings` of each ``best/<dynamics>-<frame>.yaml``), each file checked on its
+    own before any run uses it: its name a known pair (and its ``pair:`` the same), its keys
+    hyperparameters (none the study sets itself), its values within their contracts on
+    ``base``. A file that fails is one line naming it."""
+    from crowdexp.config import group_names, values_of, with_values
     from crowdexp.experiments.sweep.export import read_best as records
+    from crowdexp.experiments.sweep.space import FORBIDDEN
 
-    return {pair: best_settings(record) for pair, record in records(sweep_dir).items()}
+    pairs = [f"{d}-{f}" for d in group_names("dynamics") for f in group_names("frame")]
+    out = {}
+    for pair, record in records(sweep_dir).items():
+        where = f"hparams={sweep_dir}: best/{pair}.yaml"
+        try:
+            if not isinstance(record, dict) or not isinstance(record.get("values") or {}, dict) \
+                    or not isinstance(record.get("overrides") or [], list):  # fmt: skip
+                raise ConfigError(
+                    "is not a best file; allowed: a mapping with pair:, values: {key: value} "
+                    "and overrides: [key=value, ...] (crowdexp sweep writes them)"
+                )
+            if pair not in pairs or record.get("pair", pair) != pair:
+                raise ConfigError(
+                    f"names the pair {record.get('pair', pair)!r}; allowed: a file "
+                    f"<dynamics>-<frame>.yaml of its own pair ({', '.join(pairs)})"
+                )
+            settings = best_settings(record)
+            study_keys = [s.key for s in settings if s.key.split(".")[0] in (*FORBIDDEN, "seed")]
+            if study_keys:
+                raise ConfigError(
+                    f"sets {study_keys[0]}, which the study sets itself; allowed: hyperparameters "
+                    "(ppo.*, model.*, ...)"
+                )
+            with_values(base, values_of(settings))
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
+        out[pair] = settings
+    return out
 
 
 def best_settings(record: dict) -> tuple[Setting, ...]:

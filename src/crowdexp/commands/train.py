@@ -36,7 +36,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from crowdexp.errors import ConfigError, TrainingDiverged, WriteFailed
+from crowdexp.errors import ConfigError, TrainingDiverged, WriteFailed, threads_refused
 
 if TYPE_CHECKING:
     from crowdexp.config import RunConfig
@@ -171,9 +171,22 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
         cfg = call.checked(plain_values(compose(run_overrides, dirs)))  # once per job
         if facts["cfg"]:
             continue
-        run_dir = _hydra_dir(job, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
+        values = hydra_values(job, dirs)
+        if (
+            facts["multirun"]
+            and cfg.n_jobs != 1
+            and (
+                values.get(HYDRA_THREADS[0]) == "threading"
+                or values.get(HYDRA_THREADS[1]) == "threads"
+            )
+        ):
+            raise ConfigError(
+                threads_refused(f"the joblib launcher in threads, n_jobs={cfg.n_jobs}")
+            )
+        run_dir = _hydra_dir(values, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
         if run_dir is None:
             continue
+        _check_output_subdir(values, run_dir)
         if run_dir in seen:
             raise ConfigError(
                 f"jobs {seen[run_dir]} and {run_overrides} would share {run_dir}; allowed: "
@@ -183,12 +196,56 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
         check_start(cfg, run_dir, create=False)  # nothing is written before every job passes
 
 
-def _hydra_dir(job: list[str], multirun: bool, derived: Path, out_root: Path) -> Path | None:
+HYDRA_PATHS = ("hydra.run.dir", "hydra.sweep.dir", "hydra.sweep.subdir", "hydra.output_subdir")
+HYDRA_THREADS = ("hydra.launcher.backend", "hydra.launcher.prefer")  # the joblib launcher's
+
+
+def hydra_values(job: list[str], config_dirs: tuple[str, ...]) -> dict[str, str | None]:
+    """Hydra's output paths of one job as text (``HYDRA_PATHS``), wherever they are set: the
+    command line (``hydra.run.dir=...``) over a preset or config tree (a ``# @package _global_``
+    file of ``--config-dir``, a ``$CROWDEXP_CONF`` tree), whose values are composed with
+    Hydra's own config, once, only where such a source is in play; the package's own (an
+    interpolation the run-directory resolvers fill) are left out."""
+    import os
+
+    values: dict[str, str | None] = {}
+    if config_dirs or os.environ.get("CROWDEXP_CONF"):
+        from crowdexp.compose import hydra_settings
+
+        tree = hydra_settings([o for o in job if not o.startswith("hydra.")], config_dirs)
+        for key in (*HYDRA_PATHS, *HYDRA_THREADS):
+            node = tree
+            for part in key.split(".")[1:]:
+                node = node.get(part) if isinstance(node, dict) else None
+            if isinstance(node, str) and "${" not in node or node is None and key == HYDRA_PATHS[3]:
+                values[key] = node
+    values.update(
+        {
+            o.split("=", 1)[0]: o.split("=", 1)[1]
+            for o in job
+            if o.startswith((*HYDRA_PATHS, *HYDRA_THREADS))
+        }
+    )
+    return {k: None if v in ("null", "None") else v for k, v in values.items()}
+
+
+def _check_output_subdir(values: dict[str, str | None], run_dir: Path) -> None:
+    """``hydra.output_subdir`` (Hydra's ``.hydra/``, inside the run directory unless absolute;
+    null: none) must be a directory the run can create."""
+    from crowdexp.paths import check_writable_dir
+
+    sub = values.get("hydra.output_subdir", ".hydra")
+    if sub is not None and "${" not in sub:
+        check_writable_dir("hydra.output_subdir", run_dir / sub if sub.strip() else sub)
+
+
+def _hydra_dir(values: dict[str, str | None], multirun: bool, derived: Path,
+               out_root: Path) -> Path | None:  # fmt: skip
     """The directory Hydra will give this job (checked: not empty, inside its sweep directory);
     None where Hydra alone can resolve it (an interpolated ``hydra.sweep.subdir``)."""
     from crowdexp.paths import check_path, check_under
 
-    values = {o.split("=", 1)[0]: o.split("=", 1)[1] for o in job if o.startswith("hydra.")}
+    values = {k: ("" if v is None else v) for k, v in values.items() if k in HYDRA_PATHS[:3]}
     for key in ("hydra.run.dir", "hydra.sweep.dir", "hydra.sweep.subdir"):
         if key in values and "${" not in values[key]:
             check_path(key, values[key])

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from crowdexp.config import RunConfig, Setting, values_of, with_values
-from crowdexp.errors import ConfigError, check_choice
+from crowdexp.errors import ConfigError, check_choice, threads_refused
 from crowdexp.experiments.slurm import SlurmJobs
 from crowdexp.fileio import atomic_open, translate, write_text, write_yaml
 from crowdexp.jsonio import dumps
@@ -203,6 +203,11 @@ def expand(study: Study, *, out_root: Path, seeds: int | None = None,
         grid_seeds = n_seeds if seeds is not None or grid.seeds is None else grid.seeds
         for cell in itertools.product(*axes.values()):
             own = (*grid.settings, *cell, *study.run)
+            if study.run:  # the preset's own settings, checked before the run's mask any
+                try:
+                    with_values(study.base, values_of((*grid.settings, *cell)))
+                except ConfigError as e:
+                    raise ConfigError(f"experiment={study.name}, grid {grid.name}: {e}") from None
             cfg = with_values(study.base, values_of(own))  # a bad setting fails here, at once
             pair = f"{cfg.dynamics.kind}-{cfg.frame.kind}"
             best = () if study.best is None else study.best.get(pair)
@@ -347,8 +352,13 @@ def joblib_backend(where: Backend, runs: int = 1):
             client = Client(n_workers=n, threads_per_worker=1, dashboard_address=None)
     except (OSError, TimeoutError) as e:
         raise ConfigError(f"cannot reach the dask scheduler {where.scheduler!r}: {e}") from None
-    with client, joblib.parallel_config(backend="dask"):
-        yield -1
+    with client:
+        threads = max(client.nthreads().values(), default=1)
+        if threads > 1:
+            raise ConfigError(threads_refused(f"the dask workers of {where.scheduler} have "
+                                              f"{threads} threads each"))  # fmt: skip
+        with joblib.parallel_config(backend="dask"):
+            yield -1
 
 
 def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None) -> list[dict]:

@@ -139,9 +139,23 @@ SCAFFOLD = frozenset({".hydra", ".lock", "train.log", "overrides.yaml", "tb"})
 RUN_CONFIG_KEYS = ("scenario", "perception", "dynamics", "ppo", "seed")
 
 
+HYDRA_FILES = frozenset({"config.yaml", "hydra.yaml", "overrides.yaml"})
+
+
+def _hydra_output(path: Path) -> bool:
+    """Whether ``path`` is Hydra's output subdirectory (``.hydra/``, or the one a preset's
+    ``hydra.output_subdir`` names): a folder of Hydra's three files, ``hydra.yaml`` among them."""
+    try:
+        names = set(os.listdir(path)) if path.is_dir() and not path.is_symlink() else set()
+    except OSError:
+        return False
+    return "hydra.yaml" in names and names <= HYDRA_FILES
+
+
 def check_own_dir(key: str, run_dir: Path) -> None:
     """A run writes only into a new or empty directory, or into a run directory: one holding a
-    crowdexp ``config.yaml``, or only what a run writes before it (:data:`SCAFFOLD`, ``*.tmp``).
+    crowdexp ``config.yaml``, or only what a run writes before it (:data:`SCAFFOLD`, ``*.tmp``,
+    Hydra's output subdirectory wherever ``hydra.output_subdir`` puts it).
 
     Anything else (a folder of the user's own files, results without their ``config.yaml``) is
     refused even with ``overwrite=true``: a retrain deletes ``metrics.csv``, ``checkpoint.pt``,
@@ -162,7 +176,8 @@ def check_own_dir(key: str, run_dir: Path) -> None:
             f"{', '.join(k for k in RUN_CONFIG_KEYS if k not in plain)}); allowed: a new or "
             "empty directory, or a run directory"
         )
-    foreign = [e for e in entries if e not in SCAFFOLD and not e.endswith(".tmp")]
+    foreign = [e for e in entries if e not in SCAFFOLD and not e.endswith(".tmp")
+               and not _hydra_output(run_dir / e)]  # fmt: skip
     if not foreign:
         return
     results = [e for e in foreign if e in RESULT_FILES]

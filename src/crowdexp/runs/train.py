@@ -195,10 +195,12 @@ def _non_finite(stats: dict, model) -> str | None:
 def train(cfg: RunConfig, on_iteration: IterationHook | None = None) -> dict:
     """Train one seeded run; returns its summary (also written to ``summary.json``).
 
-    ``cfg`` is a validated config (:func:`crowdexp.compose.compose_run`, or
-    :meth:`RunConfig.validate` on one built by hand): training trusts it. The run directory and a
-    resumed run's saved config are checked before anything is written; the run directory
-    is locked while this process writes it (:class:`crowdexp.runs.lock.RunLock`).
+    ``cfg`` is checked here by :meth:`RunConfig.validate` (the field contracts, the option
+    classes, the layout, the memory; under a millisecond), whatever route it came by: composed by
+    the command line, derived with :func:`crowdexp.config.with_values`, or built or edited by
+    hand in Python (``cfg.ppo.iterations = 0`` is one ConfigError, nothing written). The run
+    directory and a resumed run's saved config are checked before anything is written; the run
+    directory is locked while this process writes it (:class:`crowdexp.runs.lock.RunLock`).
     Training stops with :class:`TrainingDiverged` at the first non-finite loss or parameter; the
     checkpoint on disk stays the last good one.
 
@@ -207,6 +209,7 @@ def train(cfg: RunConfig, on_iteration: IterationHook | None = None) -> dict:
     ``metrics.csv`` row; an exception it raises stops training there (no final evaluation, no
     ``summary.json``) and propagates. It only observes: the run's numbers are the same with it.
     """
+    cfg.validate()
     run_dir = run_directory(cfg)
     check_start(cfg, run_dir)
     with RunLock(run_dir, "training"):

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from dataclasses import dataclass
 
 import torch
 
+from crowdexp.params import COUNT_MAX, SEED, STEPS, Int
 from crowdexp.sim.dynamics import Dynamics, make_dynamics
 from crowdexp.sim.observations import Observer, Perception, make_perception
 from crowdexp.sim.physics import EPS, ContactSolver, const, find_candidates, sq
@@ -104,6 +106,19 @@ class CrowdEnv:
         max_contact_rounds: int = 20,
         check_actions: bool = True,
     ):
+        arguments = (
+            ("num_envs", num_envs, Int(ge=1, le=COUNT_MAX)),
+            ("max_steps", max_steps, Int(**STEPS)),
+            ("seed", seed, Int(**SEED)),
+            ("max_contact_rounds", max_contact_rounds, Int(ge=1, le=10_000)),
+        )
+        checked = []
+        for key, value, rule in arguments:  # the numbers' contracts, as on the command line
+            if isinstance(value, numbers.Integral) and not isinstance(value, bool):
+                value = int(value)  # a NumPy integer is one
+            rule.check(key, value)
+            checked.append(value)
+        num_envs, max_steps, seed, max_contact_rounds = checked
         self.scenario = scenario
         # moves the goals after every decision (a scenario whose goals move, e.g. the ring)
         self.update_goals = getattr(scenario, "update_goals", None)

@@ -439,8 +439,8 @@ def preset(name: str) -> ScenarioConfig:
 def make_scenario(kind: str, **params) -> Scenario:
     """Build a scenario by kind (``circle``) with its parameters, or by preset name
     (``circle12``, any ``conf/scenario/*.yaml``; ``params`` override the preset's values).
-    The parameters are checked against their contracts (:mod:`crowdexp.params`) first."""
-    from crowdexp.params import check_fields
+    The parameters are checked against their contracts (:mod:`crowdexp.params`) first, by
+    :func:`crowdexp.registry.build`."""
     from crowdexp.registry import build, config_of, parameters
 
     known = scenarios()
@@ -452,7 +452,6 @@ def make_scenario(kind: str, **params) -> Scenario:
         cfg = config_of("scenario", kind, **params)
     except TypeError as e:
         raise ConfigError(f"scenario {kind!r}: {e}") from None
-    check_fields(cfg, "scenario.")
     return build("scenario", cfg)
 
 
