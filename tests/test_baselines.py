@@ -658,7 +658,7 @@ def test_one_list_of_baseline_names(capsys):
     import json
     from dataclasses import dataclass
 
-    from crowdexp.analysis.validation import check_policy, policy_label
+    from crowdexp.analysis.pedestrian.validation import check_policy, policy_label
     from crowdexp.baselines.evaluate import BaselinePolicy, policy_names
     from crowdexp.cli import main
     from crowdexp.commands.validate import ValidateOptions

@@ -13,7 +13,8 @@ import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
-from crowdexp.analysis.aggregate import (
+from crowdexp.analysis.runs.figures import make_figures, sweep_table
+from crowdexp.analysis.runs.table import (
     REWARD_COLUMNS,
     collect,
     final_table,
@@ -22,7 +23,6 @@ from crowdexp.analysis.aggregate import (
     study_runs,
     write_tables,
 )
-from crowdexp.analysis.figures import make_figures, sweep_table
 from crowdexp.cli import main as cli_main
 from crowdexp.config import RunConfig, ScenarioConfig, flat_choices
 from crowdexp.runs.train import METRICS

@@ -15,16 +15,16 @@ import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
-import crowdexp.analysis.figures as figures
-from crowdexp.analysis.aggregate import collect, final_table
-from crowdexp.analysis.final_values import (
+import crowdexp.analysis.runs.figures as figures
+from crowdexp.analysis.runs.final_values import (
     MODES,
     as_metrics,
     final_values,
     metric_names,
     tail_rows,
 )
-from crowdexp.analysis.study_tables import StudyTables
+from crowdexp.analysis.runs.table import collect, final_table
+from crowdexp.analysis.study.tables import StudyTables
 from crowdexp.cli import main
 from crowdexp.config import RunConfig, flat_choices
 from crowdexp.runs.train import METRICS

@@ -12,11 +12,11 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-from crowdexp.analysis import study_cells as sc
-from crowdexp.analysis.contrasts import paired, welch
-from crowdexp.analysis.convergence import run_convergence, tail_trend
-from crowdexp.analysis.final_values import MODES
-from crowdexp.analysis.findings import analyse, render, summary_lines
+from crowdexp.analysis.runs.final_values import MODES
+from crowdexp.analysis.study import cells as sc
+from crowdexp.analysis.study.contrasts import paired, welch
+from crowdexp.analysis.study.convergence import run_convergence, tail_trend
+from crowdexp.analysis.study.findings import analyse, render, summary_lines
 from crowdexp.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]

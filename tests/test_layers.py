@@ -331,7 +331,7 @@ def test_the_private_name_detector_sees_every_spelling():
     source = """
 from crowdexp.sim.physics import _const, EPS
 from ..scenarios import _rejection_sample
-from crowdexp.analysis import study_cells as sc
+from crowdexp.analysis.study import cells as sc
 import crowdexp.sim.world as world
 import crowdexp.sim.reward
 from crowdexp.sim.world import _self_private_of_world
@@ -341,7 +341,7 @@ def f(obj):
 """
     found = private_uses(source, "crowdexp.sim.world.thing")
     assert found == [
-        ("crowdexp.analysis.study_cells", "_text"),
+        ("crowdexp.analysis.study.cells", "_text"),
         ("crowdexp.sim.physics", "_const"),
         ("crowdexp.sim.physics", "_sq"),
         ("crowdexp.sim.reward", "_r"),

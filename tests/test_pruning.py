@@ -14,7 +14,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from crowdexp.analysis.final_values import tail_rows
+from crowdexp.analysis.runs.final_values import tail_rows
 from crowdexp.cli import main
 from crowdexp.commands.sweep import parse
 from crowdexp.compose import compose_run

@@ -219,7 +219,7 @@ def test_the_readme_campaign_progress_is_the_committed_tables():
     holds: the runs committed, and the CPU hours spent and left as `progress` computes them."""
     import pandas as pd
 
-    from crowdexp.analysis.study_tables import progress
+    from crowdexp.analysis.study.tables import progress
 
     final = pd.read_csv(ROOT / "results" / "study_circle12" / "final.csv")
     text = " ".join((DOCS / "experiments.md").read_text().split())

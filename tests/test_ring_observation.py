@@ -1,9 +1,9 @@
 """What a trained policy observes in the fundamental-diagram ring (issue 43: the demo policy walks
 the ring the wrong way round). The ring hands every agent a goal 3 m ahead counter-clockwise after
-each decision, and :func:`crowdexp.analysis.validation.ring_episode` recomputes the goal part of
-the observation by hand: these tests hold that recomputation to the observer's own, and the goal
-to straight ahead in the egocentric frame, so a backwards walk there is the policy's choice, not
-a wrong observation (the measured speed's sign: ``test_validation.py``)."""
+each decision, and :func:`crowdexp.analysis.pedestrian.validation.ring_episode` recomputes the
+goal part of the observation by hand: these tests hold that recomputation to the observer's own,
+and the goal to straight ahead in the egocentric frame, so a backwards walk there is the policy's
+choice, not a wrong observation (the measured speed's sign: ``test_validation.py``)."""
 
 import math
 

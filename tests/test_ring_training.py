@@ -8,7 +8,12 @@ import math
 import pytest
 import torch
 
-from crowdexp.analysis.validation import FD_RING_INNER, FD_RING_SIDES, FD_RING_WIDTH, FD_RULE_RANGE
+from crowdexp.analysis.pedestrian.validation import (
+    FD_RING_INNER,
+    FD_RING_SIDES,
+    FD_RING_WIDTH,
+    FD_RULE_RANGE,
+)
 from crowdexp.cli import main
 from crowdexp.errors import ConfigError
 from crowdexp.sim.env import CrowdEnv

@@ -345,7 +345,7 @@ def test_a_damaged_run_file_is_one_line_naming_it(file, how, command, run, tmp_p
     if command == "render" and file != "trajectory.npz":
         (run / "trajectory.npz").unlink()  # render reads the checkpoint to record one
     if command == "figures":  # figures only: no pictures, the tables are what reads the files
-        import crowdexp.analysis.figures as figures
+        import crowdexp.analysis.runs.figures as figures
 
         monkeypatch.setattr(figures, "make_figures", _tables_only(figures))
     DAMAGE[file][how](run)
@@ -367,7 +367,7 @@ SANE = {("metrics.csv", "empty"), ("metrics.csv", "truncated")}
 
 
 def _tables_only(figures):
-    from crowdexp.analysis.aggregate import final_table
+    from crowdexp.analysis.runs.table import final_table
 
     def make(roots, out, df=None, value="mean_action"):
         final_table(df)
@@ -423,7 +423,7 @@ def test_an_interrupted_extension_is_not_tabled_as_finished(run):
     shorter run's summary.json behind; it is not that run's final evaluation."""
     import yaml
 
-    from crowdexp.analysis.aggregate import collect, final_table
+    from crowdexp.analysis.runs.table import collect, final_table
 
     (done,) = final_table(collect([run.parent])).to_dict("records")
     assert done["finished"] and done["iterations"] == 2 and np.isfinite(done["mean_action.reward"])

@@ -85,7 +85,7 @@ def test_the_circle12_campaign_is_42_runs_at_the_reference_budget(tmp_path):
 
 
 def test_progress_line_counts_runs_and_cpu_hours():
-    from crowdexp.analysis.study_tables import progress
+    from crowdexp.analysis.study.tables import progress
 
     final = pd.DataFrame({"train_time_s": [4000.0, 3700.0], "train_cpu_s": [3600.0, float("nan")]})
     # CPU time 3600 s, wall time where CPU time is missing: 3700 s; mean 3650 s for 40 left

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
-from crowdexp.analysis.pedestrian import (
+from crowdexp.analysis.pedestrian.measures import (
     bottleneck_flow,
     crossing_time,
     density_speed,
@@ -17,7 +17,7 @@ from crowdexp.analysis.pedestrian import (
     stationarity,
     weidmann_speed,
 )
-from crowdexp.analysis.validation import (
+from crowdexp.analysis.pedestrian.validation import (
     FD_PASS_RMSE,
     bottleneck,
     bottleneck_fit,

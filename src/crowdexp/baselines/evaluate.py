@@ -125,7 +125,7 @@ class CfsmConfig:
 class BaselinePolicy:
     """``obs -> action [B, N, 2]`` of a baseline: :meth:`velocity` of the simulator state, as a
     ``cart_vel`` action. ``speed`` replaces the config's desired speed: a number, or per agent
-    ``[B, N, 1]`` (:mod:`crowdexp.analysis.validation` draws one for ``speed_sd``)."""
+    ``[B, N, 1]`` (:mod:`crowdexp.analysis.pedestrian.validation` draws one for ``speed_sd``)."""
 
     def __init__(self, cfg, env, speed: float | torch.Tensor | None = None):
         if env.dynamics.name != "cart_vel":

@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from crowdexp.analysis.pedestrian.validation import figures_from_tables
 from crowdexp.analysis.reward_model import (
     HEADLINE_KEYS,
     RewardModelParams,
@@ -15,8 +16,7 @@ from crowdexp.analysis.reward_model import (
     write_data,
     write_json,
 )
-from crowdexp.analysis.study_figures import study_figures
-from crowdexp.analysis.validation import figures_from_tables
+from crowdexp.analysis.study.figures import study_figures
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import campaign_report
 from crowdexp.experiments.sweep.report import collect, summary_markdown, top5_bars

@@ -6,9 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.analysis.aggregate import collect, write_tables
-from crowdexp.analysis.figures import make_figures, render_run
-from crowdexp.analysis.final_values import PRIMARY, VALUES
+from crowdexp.analysis.runs.figures import make_figures, render_run
+from crowdexp.analysis.runs.final_values import PRIMARY, VALUES
+from crowdexp.analysis.runs.table import collect, write_tables
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.params import param
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import torch
 
-from crowdexp.analysis.validation import (
+from crowdexp.analysis.pedestrian.validation import (
     CHECKS,
     FD_MEASURE,
     FD_RULE,
@@ -103,7 +103,7 @@ def policy_specs(opts: ValidateOptions, params: list[str]) -> list:
             f"validate {opts.check}: policy.desired_speed is set by RiMEA 1 (1.33 m/s) and "
             "Juelich (1 m/s); allowed with fd and bottleneck"
         )
-    from crowdexp.analysis.validation import check_policy
+    from crowdexp.analysis.pedestrian.validation import check_policy
 
     configs = baseline_configs(opts.policy, params, "validate")
     # a trained policy as its directory: a shipped policy's name resolves to its path

@@ -482,14 +482,14 @@ def _results_tables(preset: dict, results: str):
     path = results or str(preset.get("results") or "")
     if not path:
         return None
-    from crowdexp.analysis.study_tables import StudyTables
+    from crowdexp.analysis.study.tables import StudyTables
 
     return StudyTables(Path(path))
 
 
 def _print_progress(experiment: str, tables, runs: list[RunSpec]) -> None:
     """One line: the preset's runs recorded in its tables, CPU hours spent and left."""
-    from crowdexp.analysis.study_tables import progress
+    from crowdexp.analysis.study.tables import progress
 
     names = {r.name for r in runs}
     final = tables.final()

@@ -4,7 +4,7 @@ rotated), and a room emptying through a bottleneck.
 
 Each is a :class:`~crowdexp.sim.scenarios.Scenario` (or a
 :class:`~crowdexp.sim.scenarios.FixedLayout`) with the geometry the measurement needs; the
-measurements themselves live in :mod:`crowdexp.analysis.validation`.
+measurements themselves live in :mod:`crowdexp.analysis.pedestrian.validation`.
 """
 
 from __future__ import annotations
@@ -125,7 +125,8 @@ class Ring(Scenario):
 
 
 # the densities the fundamental diagram measures [1/m^2] (its rule's range,
-# crowdexp.analysis.validation.FD_RULE_RANGE), drawn per episode by the ring training scenario
+# crowdexp.analysis.pedestrian.validation.FD_RULE_RANGE), drawn per episode by the ring training
+# scenario
 RING_DENSITIES = (0.5, 4.0)
 
 

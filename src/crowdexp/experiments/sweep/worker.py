@@ -9,11 +9,11 @@ worker's ``bases``); a trial's config is ``with_values(base, hyperparameters)``
 
 Objective: the mean training episode reward over the last 5% of iterations of ``metrics.csv``
 (at least one iteration; :func:`objective_from_metrics`), the ``tail.reward`` of a run's final
-values (:mod:`crowdexp.analysis.final_values`, one definition): the reward "at the end of training",
-free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run. With a
-pruner (:mod:`crowdexp.experiments.sweep.pruning`) a trial reports the running value of the same
-mean after every iteration and may end early as PRUNED: its run directory then holds ``pruned.json``
-(where and why it stopped; no ``summary.json``, no final evaluation).
+values (:mod:`crowdexp.analysis.runs.final_values`, one definition): the reward "at the end of
+training", free of an extra evaluation and smoothed over ~50 iterations of a 1000-iteration run.
+With a pruner (:mod:`crowdexp.experiments.sweep.pruning`) a trial reports the running value of
+the same mean after every iteration and may end early as PRUNED: its run directory then holds
+``pruned.json`` (where and why it stopped; no ``summary.json``, no final evaluation).
 
 Cap: before ``study.ask`` a worker counts the trials that take a slot (COMPLETE, PRUNED, RUNNING,
 WAITING, and FAIL by an error of the trial itself;
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crowdexp.analysis.final_values import tail_rows
+from crowdexp.analysis.runs.final_values import tail_rows
 from crowdexp.config import RunConfig, with_values
 from crowdexp.errors import ConfigError, WriteFailed, first_lines
 from crowdexp.experiments.sweep import pruning
@@ -71,7 +71,7 @@ BASE_OVERRIDES = ["scenario=circle12_r4", "perception=agents", "reward=default"]
 def objective_from_metrics(path: Path, n: int | None = None) -> dict[str, Any]:
     """Mean (and standard error) of reward, energy, success over the last iterations: the last
     ``n`` rows, by default the tail of the final values
-    (:func:`~crowdexp.analysis.final_values.tail_rows`: ``ceil(5 % x rows)``, >= 1)."""
+    (:func:`~crowdexp.analysis.runs.final_values.tail_rows`: ``ceil(5 % x rows)``, >= 1)."""
     with path.open() as f:
         rows = list(csv.DictReader(f))
     if not rows:

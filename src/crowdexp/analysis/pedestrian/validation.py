@@ -19,7 +19,7 @@ policy.time_gap=0.8``), or a trained run directory (its dynamics, observation mo
 action; it walks at whatever speed it learned), or a shipped policy by name or path
 (:mod:`crowdexp.runs.policies`: ``policy=circle6_demo``). Each check writes a CSV (and a figure)
 under ``out`` (default ``outputs/validation``) and prints one line per policy. Measures come from
-:mod:`crowdexp.analysis.pedestrian` (PedPy).
+:mod:`crowdexp.analysis.pedestrian.measures` (PedPy).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from crowdexp.analysis.pedestrian import (
+from crowdexp.analysis.pedestrian.measures import (
     SPEED_FRAMES,
     bottleneck_flow,
     crossing_time,

@@ -17,8 +17,8 @@ keeps NaN evaluation columns; its tail columns are there all the same. The metri
 :data:`crowdexp.sim.reward.TERMS`) and any other ``total_<name>`` that a run logged or was
 evaluated on (the term of a user's own reward), so no list here names the reward's terms.
 
-:func:`final_values` is the row; :func:`crowdexp.analysis.aggregate.final_table` (``crowdexp
-figures``) and :func:`crowdexp.analysis.study_tables.final_row` (a study's ``final.csv``) put
+:func:`final_values` is the row; :func:`crowdexp.analysis.runs.table.final_table` (``crowdexp
+figures``) and :func:`crowdexp.analysis.study.tables.final_row` (a study's ``final.csv``) put
 their identity columns beside it. :func:`as_metrics` picks one of the three values of a final
 table for a figure.
 """

@@ -2,8 +2,8 @@
 
 ``crowdexp analyze study [results=results/study_small] [out=<results>/figures]
 [compare=<another study>]`` reads ``final.csv`` and ``curves.parquet``
-(:mod:`crowdexp.analysis.study_tables`), computes every table once
-(:func:`crowdexp.analysis.findings.analyse`) and writes:
+(:mod:`crowdexp.analysis.study.tables`), computes every table once
+(:func:`crowdexp.analysis.study.findings.analyse`) and writes:
 
 - ``<grid>.png``: per grid, each cell's reward, energy / straight-line bound, success, contacts
   per agent, energy and mean speed (mean ± s.e. over seeds; hatched: not converged; n per bar);
@@ -31,12 +31,12 @@ import pandas as pd
 import seaborn as sns
 from matplotlib.ticker import MaxNLocator
 
-from crowdexp.analysis import study_cells as sc
-from crowdexp.analysis.convergence import TEST_COLUMNS
-from crowdexp.analysis.final_values import VALUE_LABELS
-from crowdexp.analysis.findings import LABELS, Analysis, Grid, analyse, render
-from crowdexp.analysis.study_cells import sort_cells
-from crowdexp.analysis.study_tables import StudyTables
+from crowdexp.analysis.runs.final_values import VALUE_LABELS
+from crowdexp.analysis.study import cells as sc
+from crowdexp.analysis.study.cells import sort_cells
+from crowdexp.analysis.study.convergence import TEST_COLUMNS
+from crowdexp.analysis.study.findings import LABELS, Analysis, Grid, analyse, render
+from crowdexp.analysis.study.tables import StudyTables
 from crowdexp.errors import ConfigError
 from crowdexp.fileio import write_csv, write_text
 from crowdexp.viz import plot

@@ -2,7 +2,7 @@
 
 - :func:`distinct_runs`: one row per distinct run (a run that several grids share has the same
   choices and the same run directory: it is counted once), with its convergence test
-  (:mod:`crowdexp.analysis.convergence`) and the grids that hold it;
+  (:mod:`crowdexp.analysis.study.convergence`) and the grids that hold it;
 - :func:`cell_summary`: one row per cell (the same choices, any seed): mean and standard error
   over seeds of every reported metric, ``n`` and ``converged``;
 - :func:`grid_cells`: the cells of one grid: every cell whose choices equal the grid's fixed
@@ -24,9 +24,9 @@ import math
 import numpy as np
 import pandas as pd
 
-from crowdexp.analysis.contrasts import axis_contrasts, balanced, paired, welch
-from crowdexp.analysis.convergence import cell_mark, run_convergence
-from crowdexp.analysis.final_values import PRIMARY
+from crowdexp.analysis.runs.final_values import PRIMARY
+from crowdexp.analysis.study.contrasts import axis_contrasts, balanced, paired, welch
+from crowdexp.analysis.study.convergence import cell_mark, run_convergence
 from crowdexp.viz.plot import ORDER
 
 CELL = ["scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e"]
@@ -225,7 +225,7 @@ def _metric_columns() -> list[str]:
 
 
 def contrasts(runs: pd.DataFrame) -> pd.DataFrame:
-    """Every axis's contrasts (:func:`crowdexp.analysis.contrasts.axis_contrasts`) on energy
+    """Every axis's contrasts (:func:`crowdexp.analysis.study.contrasts.axis_contrasts`) on energy
     / bound and on reward, with the convergence of both sides' cells."""
     tables = []
     for axis in AXES:

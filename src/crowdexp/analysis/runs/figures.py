@@ -1,12 +1,12 @@
 """Figures of the study (SPEC section 9) from whatever run directories exist.
 
 ``crowdexp figures [roots=outputs] [out=outputs/figures] [tables=outputs/tables]
-[value=mean_action]`` aggregates every run under ``roots`` (:mod:`crowdexp.analysis.aggregate`),
+[value=mean_action]`` aggregates every run under ``roots`` (:mod:`crowdexp.analysis.runs.table`),
 writes the tables and then each figure that the runs allow; a figure without data is skipped
 with one line naming what is missing. ``crowdexp render RUN_DIR`` draws one run's evaluation
 episode (PNG and GIF).
 
-Every value plotted per run is one of its final values (:mod:`crowdexp.analysis.final_values`):
+Every value plotted per run is one of its final values (:mod:`crowdexp.analysis.runs.final_values`):
 by default its final evaluation on unseen seeds with the mean action (``value=sampled``: with
 sampled actions; ``value=tail``: the mean over the last 5 % of its training iterations), and
 each figure's title and axes say which. The sweep's bars are the exception: a sweep ranks its
@@ -26,16 +26,7 @@ import seaborn as sns
 from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
-from crowdexp.analysis.aggregate import (
-    as_paths,
-    collect,
-    combination,
-    final_table,
-    find_sweeps,
-    main_study,
-    study_runs,
-)
-from crowdexp.analysis.final_values import (
+from crowdexp.analysis.runs.final_values import (
     PRIMARY,
     SHORT_LABELS,
     TAIL,
@@ -43,6 +34,15 @@ from crowdexp.analysis.final_values import (
     VALUES,
     as_metrics,
     tail_rows,
+)
+from crowdexp.analysis.runs.table import (
+    as_paths,
+    collect,
+    combination,
+    final_table,
+    find_sweeps,
+    main_study,
+    study_runs,
 )
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.viz import plot
@@ -203,7 +203,7 @@ def choice_energy_bars(main: pd.DataFrame, scenario: str, out: Path,
 
 
 def _final_reward(curve: pd.DataFrame) -> float:
-    """The reward's training tail (:func:`crowdexp.analysis.final_values.tail_rows`)."""
+    """The reward's training tail (:func:`crowdexp.analysis.runs.final_values.tail_rows`)."""
     curve = curve.sort_values("iteration")
     return float(curve["reward"].tail(tail_rows(len(curve))).mean())
 
@@ -345,9 +345,9 @@ def make_figures(
     value: str = PRIMARY,
 ) -> dict[str, Result]:
     """Every figure the runs under ``roots`` allow (``df``: their :func:`collect` table, when
-    already loaded), each run's ``value`` plotted (:data:`~crowdexp.analysis.final_values.VALUES`:
-    ``mean_action``, ``sampled`` or ``tail``). Returns figure name -> written files, or the
-    message naming what is missing."""
+    already loaded), each run's ``value`` plotted
+    (:data:`~crowdexp.analysis.runs.final_values.VALUES`: ``mean_action``, ``sampled`` or
+    ``tail``). Returns figure name -> written files, or the message naming what is missing."""
     check_choice("value", value, VALUES)
     out = Path(out)
     df = collect(roots) if df is None else df

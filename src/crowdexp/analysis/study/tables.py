@@ -1,12 +1,12 @@
 """The committed tables of a study preset: one row per finished run, and its training curves.
 
 ``<results>/final.csv`` has one row per run of the preset: its grid, design choices and seed, and
-its final values (:mod:`crowdexp.analysis.final_values`): the final evaluation on unseen seeds
+its final values (:mod:`crowdexp.analysis.runs.final_values`): the final evaluation on unseen seeds
 with both action modes, ``mean_action.*`` and ``sampled.*``, and the tail of its training curve,
 ``tail.*`` (rows written before the tail columns existed have none; nothing needs them).
 ``<results>/curves.parquet`` holds the per-iteration training curves of those runs. Both are
 small enough to commit; figures and findings are drawn from them alone
-(:mod:`crowdexp.analysis.study_figures`), and a preset skips every run already in ``final.csv``,
+(:mod:`crowdexp.analysis.study.figures`), and a preset skips every run already in ``final.csv``,
 so nothing finished is trained twice, even on a fresh machine without ``outputs/``.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from crowdexp.analysis.final_values import final_values
+from crowdexp.analysis.runs.final_values import final_values
 from crowdexp.errors import ConfigError
 from crowdexp.fileio import write_csv, write_parquet
 from crowdexp.runs.rundir import read_summary
@@ -29,7 +29,8 @@ CURVE_COLUMNS = ("iteration", "reward", "energy", "efficiency", "success_rate",
 def final_row(spec, summary: dict, metrics: pd.DataFrame) -> dict:
     """The final-table row of one run (`spec`: a :class:`crowdexp.experiments.study.RunSpec`;
     `summary`: its checked ``summary.json``; `metrics`: its ``metrics.csv``): name, grid, choices,
-    budget and time, then its final values (:func:`crowdexp.analysis.final_values.final_values`)."""
+    budget and time, then its final values
+    (:func:`crowdexp.analysis.runs.final_values.final_values`)."""
     cell = dict(spec.cell)
     row = {"run": spec.name, "grid": cell["grid"]}
     row.update({k: summary["choices"].get(k) for k in CHOICES})

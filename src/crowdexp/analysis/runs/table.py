@@ -16,7 +16,7 @@ Columns of :func:`collect`:
   ``charts/*``).
 
 :func:`final_table` reduces it to one row per run, its final values as
-:mod:`crowdexp.analysis.final_values` defines them. Study membership is a matter of grouping:
+:mod:`crowdexp.analysis.runs.final_values` defines them. Study membership is a matter of grouping:
 :func:`study_runs` finds the runs of the exponent study (``reward.c_e`` varied at fixed other
 choices) or of the collision study (``reward.c_c``).
 """
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from crowdexp.analysis.final_values import final_values
+from crowdexp.analysis.runs.final_values import final_values
 from crowdexp.fileio import write_csv, write_parquet
 from crowdexp.registry import options
 from crowdexp.runs.rundir import read_config_dict, read_metrics, read_summary
@@ -169,7 +169,7 @@ def final_table(df: pd.DataFrame) -> pd.DataFrame:
     """One row per run: its configuration, ``iterations`` logged, ``finished`` (a summary that
     agrees with the other run files, :func:`_summary`), ``train_time_s`` and
     ``train_cpu_s`` (NaN without such a summary) and its final values
-    (:func:`crowdexp.analysis.final_values.final_values`): ``mean_action.<metric>`` and
+    (:func:`crowdexp.analysis.runs.final_values.final_values`): ``mean_action.<metric>`` and
     ``sampled.<metric>``, the final evaluation on unseen seeds (NaN for a run without one),
     and ``tail.<metric>``, the mean over the last 5 % of its training iterations."""
     if df.empty:

@@ -1,10 +1,10 @@
 """``findings.md`` of a study: its tables, and sentences that each cite the row they read.
 
-:func:`analyse` computes every table once (:mod:`crowdexp.analysis.study_cells`), and
+:func:`analyse` computes every table once (:mod:`crowdexp.analysis.study.cells`), and
 :func:`render` writes them as Markdown with a summary whose every sentence names its row ids:
 ``R`` rankings, ``S`` the per-scenario choices (SPEC 9.2), ``C`` contrasts, ``M`` mean action
 against sampling, ``V`` the seed-to-seed table, ``X`` the comparison with another study. The
-figures (:mod:`crowdexp.analysis.study_figures`) draw the same tables.
+figures (:mod:`crowdexp.analysis.study.figures`) draw the same tables.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import pandas as pd
 
-from crowdexp.analysis import convergence as conv
-from crowdexp.analysis import study_cells as sc
+from crowdexp.analysis.study import cells as sc
+from crowdexp.analysis.study import convergence as conv
 
 LABELS = {
     "reward": "reward",
