@@ -186,7 +186,6 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
         run_dir = _hydra_dir(values, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
         if run_dir is None:
             continue
-        _check_output_subdir(values, run_dir)
         if run_dir in seen:
             raise ConfigError(
                 f"jobs {seen[run_dir]} and {run_overrides} would share {run_dir}; allowed: "
@@ -194,6 +193,7 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
             )
         seen[run_dir] = run_overrides
         check_start(cfg, run_dir, create=False)  # nothing is written before every job passes
+        _check_output_subdir(values, run_dir)  # after the run directory's own checks
 
 
 HYDRA_PATHS = ("hydra.run.dir", "hydra.sweep.dir", "hydra.sweep.subdir", "hydra.output_subdir")

@@ -344,6 +344,9 @@ def finish(
     cfg: RunConfig, run_dir: Path, env, model, elapsed: float, cpu_elapsed: float | None = None
 ) -> dict:
     """Final evaluation (sampled and mean action), ``summary.json`` and ``trajectory.npz``."""
+    if cfg.eval_episodes == 0:
+        print(f"note: eval_episodes=0: {run_dir} gets no final evaluation (its summary.json "
+              "holds none); crowdexp evaluate RUN_DIR gives one later", flush=True)  # fmt: skip
     summary = {
         "run_dir": str(run_dir),
         "choices": flat_choices(cfg),

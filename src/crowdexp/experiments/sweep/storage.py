@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import random
+import re
 import socket
 import threading
 import time
@@ -82,6 +83,7 @@ def open_storage(storage: str, sweep_dir: Path):
                 "damaged line, or start another sweep with dir=...)"
             ) from None
     storage = storage_url(storage)
+    check_persists(storage)
     kwargs: dict = {}
     if storage.startswith("postgresql"):
         kwargs["engine_kwargs"] = {"connect_args": {"connect_timeout": 10}}
@@ -94,7 +96,45 @@ def open_storage(storage: str, sweep_dir: Path):
             if "OperationalError" in type(e).__name__ or attempt == 3:
                 break  # unreachable server: no point retrying; else a table-creation race
             time.sleep(0.5 + random.random())
-    raise ConfigError(f"cannot open storage {storage_label(storage)}: {first_lines(last, 1)}")
+    # SQLAlchemy prefixes the driver's error class, "(psycopg2.OperationalError) ...": not ours
+    reason = re.sub(r"^\([\w.]+\)\s*", "", first_lines(last, 1))
+    raise ConfigError(f"cannot open storage {storage_label(storage)}: {reason}")
+
+
+RDB_KINDS = ("sqlite", "postgresql", "mysql")  # the databases of Optuna's RDBStorage
+
+
+def check_persists(url: str) -> None:
+    """Refuse a URL of no database Optuna stores studies in, and one whose database lives in
+    one process's memory (``sqlite://``, ``sqlite:///:memory:``): each worker process would see
+    its own, empty, and a stopped sweep could not continue."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        parsed = make_url(url)
+    except ArgumentError as e:
+        raise ConfigError(
+            f"storage={url!r} is not a database URL ({first_lines(e, 1)}); allowed: a journal "
+            "file path (the default), sqlite:///path/to/file.db or postgresql://..."
+        ) from None
+    if parsed.get_backend_name() not in RDB_KINDS:
+        raise ConfigError(
+            f"storage={storage_label(url)!r}: {parsed.get_backend_name()!r} is not a database "
+            f"Optuna stores studies in; allowed: a journal file path (the default), "
+            f"{', '.join(k + '://...' for k in RDB_KINDS)}"
+        )
+    database = parsed.database or ""
+    if parsed.drivername.startswith("sqlite") and (
+        database in ("", ":memory:") or database.startswith("file::memory:")
+        or "mode=memory" in url
+    ):  # fmt: skip
+        raise ConfigError(
+            f"storage={url!r} is an in-memory database, which does not persist: the sweep's "
+            "worker processes would each see their own, and a stopped sweep could not go on; "
+            "allowed: a journal file path (the default), sqlite:///path/to/file.db or "
+            "postgresql://..."
+        )
 
 
 # --------------------------------------------------------------------------------------- studies
