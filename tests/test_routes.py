@@ -32,6 +32,7 @@ from test_properties import (  # the schema walk, its values and the command lin
     RUN_KEYS,
     SETTINGS,
     TINY,
+    _value,
     bad_values,
     check,
     files,
@@ -67,11 +68,8 @@ def _draw(data, hyper_only: bool = False):
 
 
 def _sane(cfg: RunConfig, key: str) -> None:
-    node = cfg
-    for part in key.split("."):
-        node = getattr(node, part)
     if RULES.get(key) is not None:
-        RULES[key].check(key, node)
+        RULES[key].check(key, _value(cfg, key))
 
 
 def _train_property(code, err, key, value, good, runs, root, before):

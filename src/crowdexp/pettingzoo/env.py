@@ -110,8 +110,6 @@ class CrowdParallelEnv(ParallelEnv):
     ):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ConfigError(f"render_mode={render_mode!r} is not known; allowed: 'rgb_array'")
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ConfigError(f"max_steps={max_steps!r}; allowed: an integer >= 1")
         if isinstance(scenario, str):
             scenario = make_scenario(scenario)
         self.env = CrowdEnv(
