@@ -196,6 +196,101 @@ def test_a_real_full_disk_is_one_line_and_leaves_no_partial_file(small_disk, tmp
     assert not (run / LOCK_NAME).exists()
 
 
+def test_a_real_full_disk_before_hydra_writes_its_files_is_one_line(small_disk, tmp_path):
+    """Hydra writes ``.hydra/*.yaml`` itself, before the task: on a disk with no space left
+    that is one line naming the folder, and no half-written YAML is left."""
+    subprocess.run(["dd", "if=/dev/zero", f"of={small_disk / 'fill'}", "bs=1k", "count=64"],
+                   capture_output=True)  # fmt: skip
+    run = small_disk / "run"
+    proc = _cli("train", f"run_dir={run}", *TINY, cwd=tmp_path)
+    out, err = (s.decode() for s in proc.communicate(timeout=300))
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert proc.returncode == 1 and len(lines) == 1, err
+    assert lines[0].startswith(f"error: no space left on device writing {run / '.hydra'}"), err
+    assert "Traceback" not in err and list(run.rglob("*.yaml")) == []
+
+
+# Hydra's own writes of .hydra/*.yaml (builtins.open inside Hydra) put half and fail: ENOSPC
+HYDRA_FULL_DISK = """
+import builtins, errno
+
+_open = builtins.open
+
+
+class _Half:
+    def __init__(self, f):
+        self.f = f
+
+    def write(self, data):
+        self.f.write(data[: len(data) // 2])
+        self.f.flush()
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+def _full(file, mode="r", *args, **kwargs):
+    f = _open(file, mode, *args, **kwargs)
+    return _Half(f) if "/.hydra/" in str(file) and "w" in mode else f
+
+
+builtins.open = _full
+"""
+
+FAIL_SEED_1 = """
+import crowdexp.runs.train as _train
+
+_real = _train.train
+
+
+def _failing(cfg):
+    if cfg.seed == 1:
+        raise RuntimeError("injected failure of seed 1")
+    return _real(cfg)
+
+
+_train.train = _failing
+"""
+
+
+def _injected(tmp_path, code: str, *args: str) -> subprocess.CompletedProcess:
+    inject = tmp_path / "inject"
+    inject.mkdir()
+    (inject / "sitecustomize.py").write_text(code)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(inject), str(SRC)])}
+    for key in ("CROWDEXP_TRACEBACK", "HYDRA_FULL_ERROR"):
+        env.pop(key, None)
+    return subprocess.run([sys.executable, "-m", "crowdexp.cli", *args], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+@pytest.mark.parametrize("multirun", [False, True])
+def test_hydras_own_files_on_a_full_disk_are_one_line_and_no_half_file(tmp_path, multirun):
+    run = tmp_path / "run"
+    where = ["-m", "seed=0", f"hydra.sweep.dir={run}"] if multirun else [f"run_dir={run}"]
+    r = _injected(tmp_path, HYDRA_FULL_DISK, "train", *where, *TINY)
+    lines = [line for line in r.stderr.splitlines() if line.strip() and "[HYDRA]" not in line]
+    assert r.returncode == 1 and len(lines) == 1, r.stderr
+    assert lines[0].startswith("error: no space left on device writing "), r.stderr
+    assert "Hydra's copy of the config was not kept" in lines[0] and "Traceback" not in r.stderr
+    assert list(run.rglob("*.yaml")) == [] and not list(run.rglob("checkpoint.pt"))
+
+
+def test_a_failed_multirun_job_is_one_line_after_hydras_note_of_which(tmp_path):
+    sweep = tmp_path / "sweep"
+    r = _injected(tmp_path, FAIL_SEED_1, "train", "-m", "seed=0,1", *TINY,
+                  f"hydra.sweep.dir={sweep}", "n_jobs=1")  # fmt: skip
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert lines[-1] == "error: injected failure of seed 1", r.stderr
+    assert lines[-2].startswith("Error executing job with overrides: ") and "seed=1" in lines[-2]
+    assert [p.parent.name.split("-")[0] for p in sweep.rglob("summary.json")] == ["seed0"]
+
+
 # ------------------------------------------------------------------------ a closed stdout
 def _cli(*args: str, cwd: Path) -> subprocess.Popen:
     env = {**os.environ, "PYTHONPATH": str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", "")}

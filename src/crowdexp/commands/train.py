@@ -33,6 +33,7 @@ import dataclasses
 import itertools
 import json
 import sys
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -184,6 +185,8 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
                 threads_refused(f"the joblib launcher in threads, n_jobs={cfg.n_jobs}")
             )
         run_dir = _hydra_dir(values, facts["multirun"], run_directory(cfg), Path(cfg.out_root))
+        if facts["multirun"] and "${" not in (values.get("hydra.sweep.dir") or ""):
+            call.sweep_dir = Path(values.get("hydra.sweep.dir") or cfg.out_root)
         if run_dir is None:
             continue
         if run_dir in seen:
@@ -193,7 +196,9 @@ def precheck(call: TrainCall, overrides: list[str], facts: dict) -> None:
             )
         seen[run_dir] = run_overrides
         check_start(cfg, run_dir, create=False)  # nothing is written before every job passes
-        _check_output_subdir(values, run_dir)  # after the run directory's own checks
+        hydra_dir = _check_output_subdir(values, run_dir)  # after the run directory's own checks
+        if hydra_dir is not None:
+            call.hydra_dirs.append(hydra_dir)
 
 
 HYDRA_PATHS = ("hydra.run.dir", "hydra.sweep.dir", "hydra.sweep.subdir", "hydra.output_subdir")
@@ -229,14 +234,18 @@ def hydra_values(job: list[str], config_dirs: tuple[str, ...]) -> dict[str, str 
     return {k: None if v in ("null", "None") else v for k, v in values.items()}
 
 
-def _check_output_subdir(values: dict[str, str | None], run_dir: Path) -> None:
+def _check_output_subdir(values: dict[str, str | None], run_dir: Path) -> Path | None:
     """``hydra.output_subdir`` (Hydra's ``.hydra/``, inside the run directory unless absolute;
-    null: none) must be a directory the run can create."""
+    null: none) must be a directory the run can create; returns it (None: none, or one that
+    only Hydra can resolve)."""
     from crowdexp.paths import check_writable_dir
 
     sub = values.get("hydra.output_subdir", ".hydra")
-    if sub is not None and "${" not in sub:
-        check_writable_dir("hydra.output_subdir", run_dir / sub if sub.strip() else sub)
+    if sub is None or "${" in sub:
+        return None
+    folder = run_dir / sub if sub.strip() else Path(sub)
+    check_writable_dir("hydra.output_subdir", folder)
+    return folder
 
 
 def _hydra_dir(values: dict[str, str | None], multirun: bool, derived: Path,
@@ -278,6 +287,8 @@ class TrainCall:
 
     runs: dict[str, tuple[RunConfig, bool]] = dataclasses.field(default_factory=dict)
     exit_code: int = 0
+    hydra_dirs: list[Path] = dataclasses.field(default_factory=list)  # each job's .hydra/
+    sweep_dir: Path | None = None  # a multirun's hydra.sweep.dir (Hydra writes multirun.yaml)
 
     def checked(self, plain: dict) -> RunConfig:
         """The validated RunConfig of these values (converted once, then remembered)."""
@@ -395,15 +406,71 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
     GlobalHydra.instance().clear()
     call.exit_code = 0
     main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
+    started = time.time()
     try:
-        with _command_line([*flags, *overrides]):
+        with _command_line([*flags, *overrides]), _errors_raised() as asked:
             main(call.task)()
-    except SystemExit as e:  # Hydra's own exits (--help, failed multirun jobs)
+    except SystemExit as e:  # Hydra's own exits (--help)
         return int(e.code or 0) if not isinstance(e.code, str) else 1
+    except OSError as e:  # Hydra's own files: the output directory, .hydra/*.yaml
+        if asked:
+            raise
+        raise _hydra_write_failed(call, e, started) from None
+    except Exception as e:
+        if asked or not any(f in ("-m", "--multirun") for f in flags):
+            raise  # a single run's task reports its own errors; anything else is a bug
+        # a failed multirun job: Hydra logged which ("Error executing job with overrides")
+        print(f"error: {' '.join(str(e).split()) or type(e).__name__}", file=sys.stderr)
+        for note in getattr(e, "__notes__", ()):  # e.g. a submitit job's log (cluster.py)
+            print(note, file=sys.stderr)
+        return 1
     finally:
         for name in resolvers:
             OmegaConf.clear_resolver(name)
     return call.exit_code
+
+
+HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")  # what Hydra writes in .hydra/
+
+
+@contextlib.contextmanager
+def _errors_raised():
+    """Hydra raises what ends its run instead of printing its traceback (``HYDRA_FULL_ERROR``,
+    its documented switch, set while it runs), so the errors are reported in one line here.
+    Yields whether the user had set it (or ``CROWDEXP_TRACEBACK``): then tracebacks stay."""
+    import os
+
+    saved = os.environ.get("HYDRA_FULL_ERROR")
+    asked = bool(saved or os.environ.get("CROWDEXP_TRACEBACK"))
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    try:
+        yield asked
+    finally:
+        if saved is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = saved
+
+
+def _hydra_write_failed(call: TrainCall, e: OSError, started: float) -> WriteFailed:
+    """The one line of a write of Hydra's own that failed (a full disk as Hydra writes
+    ``.hydra/``); the files Hydra wrote there in this call, whole or half, are removed."""
+    from crowdexp.fileio import write_error
+
+    written = [folder / name for folder in call.hydra_dirs for name in HYDRA_FILES]
+    if call.sweep_dir is not None:
+        written.append(call.sweep_dir / "multirun.yaml")
+    for path in written:
+        with contextlib.suppress(OSError):
+            if path.stat().st_mtime >= started:
+                path.unlink()
+    for folder in call.hydra_dirs:
+        with contextlib.suppress(OSError):
+            folder.rmdir()  # only if nothing else is in it
+    where = e.filename or (call.hydra_dirs[0] if len(call.hydra_dirs) == 1 else None)
+    if where is None:
+        where = f"Hydra's files under {call.sweep_dir}" if call.sweep_dir else "Hydra's files"
+    return write_error(e, where, note="Hydra's copy of the config was not kept")
 
 
 @contextlib.contextmanager

@@ -33,6 +33,7 @@ from crowdexp.rl.ppo import (
     make_optimizer,
     ppo_update,
 )
+from crowdexp.runs.events import EventLog
 from crowdexp.runs.identity import run_directory
 from crowdexp.runs.lock import RunLock
 from crowdexp.runs.rundir import (
@@ -246,7 +247,6 @@ def check_start(cfg: RunConfig, run_dir: Path, create: bool = True) -> None:
 
 def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = None) -> dict:
     from omegaconf import OmegaConf
-    from torch.utils.tensorboard import SummaryWriter
 
     configure(cfg.threads)
     summary_path = run_dir / "summary.json"
@@ -278,7 +278,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
     write_yaml(run_dir / "config.yaml", OmegaConf.structured(cfg))  # once the checkpoint fits
     log = MetricsLog(run_dir / "metrics.csv", start)
     saved = start  # iteration of the checkpoint on disk
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start)
+    events = EventLog(run_dir / "tb", start)  # TensorBoard's scalars, through fileio
 
     iterations = cfg.ppo.iterations
     t_run = time.perf_counter()
@@ -295,7 +295,6 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
         stats = ppo_update(model, optimizer, rollout, cfg.ppo, entropy_coef(cfg.ppo, it), gen)
         bad = _non_finite(stats, model)  # stop before logging or checkpointing a broken update
         if bad:
-            writer.close()
             kept = f"{ckpt_path} keeps iteration {saved}" if saved else "no checkpoint yet"
             raise TrainingDiverged(
                 f"{cfg.label()} seed {cfg.seed}: non-finite {bad} at iteration {it + 1}; "
@@ -313,9 +312,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
         row["charts/entropy_coef"] = entropy_coef(cfg.ppo, it)
         row["charts/learning_rate"] = learning_rate(cfg.ppo, it)
         log.append(row)
-        for k, v in row.items():
-            if k != "iteration" and isinstance(v, float) and math.isfinite(v):
-                writer.add_scalar(k if "/" in k else f"episode/{k}", v, it)
+        events.append(it, row)
         if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
             _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed, cpu_elapsed, identity)
             saved = it + 1
@@ -330,12 +327,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
                 flush=True,
             )
         if on_iteration is not None:
-            try:
-                on_iteration(it + 1, row)
-            except BaseException:
-                writer.close()
-                raise
-    writer.close()
+            on_iteration(it + 1, row)
     summary = finish(cfg, run_dir, env, model, elapsed, cpu_elapsed)
     return summary
 
