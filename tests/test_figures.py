@@ -13,12 +13,13 @@ import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
-from crowdexp.analysis.runs.figures import make_figures, sweep_table
+from crowdexp.analysis.figures import make_figures, sweep_table
 from crowdexp.analysis.runs.table import (
     REWARD_COLUMNS,
     collect,
     final_table,
     find_runs,
+    from_run_dirs,
     main_study,
     study_runs,
     write_tables,
@@ -136,7 +137,8 @@ def test_final_table_and_studies(tree, tmp_path):
     collision = study_runs(final, "reward.c_c")
     assert sorted(collision["reward.c_c"].unique()) == [0.0, 0.05, 0.1] and len(collision) == 6
 
-    top = sweep_table(final, [tree])
+    runs, _ = from_run_dirs([tree])  # the exported top5.csv rows in place of their trials
+    top = sweep_table(runs)
     assert top.groupby(["dynamics", "frame"]).size().to_dict() == {
         ("cart_acc", "egocentric"): 5, ("polar_acc", "relative"): 5, ("polar_vel", "egocentric"): 5,
     }  # fmt: skip
@@ -161,7 +163,7 @@ def test_a_pruned_trial_is_not_among_the_top_trials(tmp_path):
     (dirs[0] / "pruned.json").write_text(json.dumps({"iteration": 4, "reason": "median"}))
     final = final_table(collect([tmp_path]))
     assert final.set_index("trial")["pruned"].to_dict() == {0: True, 1: False, 2: False}
-    top = sweep_table(final, [tmp_path])
+    top = sweep_table(from_run_dirs([tmp_path])[0])
     assert sorted(top["trial"].tolist()) == [1, 2] and (top["reward"] < 1e3).all()
 
 
@@ -184,13 +186,13 @@ def test_figures_from_synthetic_runs(tree, tmp_path, capsys):
 def test_missing_data_is_named(tmp_path):
     root = tmp_path / "outputs"
     write_run(root / "runs" / "circle12" / "a" / "seed0")  # one training run, nothing else
-    results = make_figures([root], tmp_path / "figures")
+    results = make_figures(*from_run_dirs([root]), tmp_path / "figures", where=str(root))
     assert "no sweep results" in results["sweep_top5"] and str(root) in results["sweep_top5"]
     assert "reward.c_e" in results["exponent_study"]
     assert "reward.c_c" in results["collision_study"]
     assert all(p.stat().st_size > 0 for p in results["choice_energy_circle12"])
 
-    empty = make_figures([tmp_path / "nothing"], tmp_path / "figures2")
+    empty = make_figures(*from_run_dirs([tmp_path / "nothing"]), tmp_path / "figures2")
     assert "no training runs" in empty["training_curves"]
     assert all(isinstance(v, str) for k, v in empty.items() if k != "scenarios")
 
@@ -218,7 +220,7 @@ def test_real_tiny_run_aggregates_and_renders(tmp_path):
     assert (run_dir / "trajectory.npz").is_file()
     assert (run_dir / "trajectory.gif").stat().st_size > 0
 
-    results = make_figures([tmp_path], tmp_path / "figures")
+    results = make_figures(*from_run_dirs([tmp_path]), tmp_path / "figures")
     expected = ["choice_energy_circle6", "training_curves_circle6", "training_curves_circle6_zoom"]
     for name in expected:
         assert all(p.stat().st_size > 0 for p in results[name]), results[name]

@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 from omegaconf import OmegaConf
 
-import crowdexp.analysis.runs.figures as figures
+import crowdexp.analysis.figures as figures
 from crowdexp.analysis.runs.final_values import (
     MODES,
     as_metrics,
@@ -23,7 +23,7 @@ from crowdexp.analysis.runs.final_values import (
     metric_names,
     tail_rows,
 )
-from crowdexp.analysis.runs.table import collect, final_table
+from crowdexp.analysis.runs.table import collect, final_table, from_run_dirs
 from crowdexp.analysis.study.tables import StudyTables
 from crowdexp.cli import main
 from crowdexp.config import RunConfig, flat_choices
@@ -148,7 +148,7 @@ def test_figures_draw_the_chosen_value_and_say_which(tmp_path, monkeypatch, caps
     monkeypatch.setattr(figures, "scenario_figure", lambda out: [])  # not what is tested here
     root = tmp_path / "outputs"
     write_run(root / "runs" / "circle12" / "seed0", evaluated=False)  # an old run: no summary
-    results = figures.make_figures([root], tmp_path / "f1")
+    results = figures.make_figures(*from_run_dirs([root]), tmp_path / "f1")
     message = results["choice_energy_circle12"]
     assert "mean_action.energy" in message and "value=tail" in message, message
     args = ["figures", f"roots={root}", f"out={tmp_path / 'f3'}", f"tables={tmp_path / 't'}"]

@@ -345,9 +345,9 @@ def test_a_damaged_run_file_is_one_line_naming_it(file, how, command, run, tmp_p
     if command == "render" and file != "trajectory.npz":
         (run / "trajectory.npz").unlink()  # render reads the checkpoint to record one
     if command == "figures":  # figures only: no pictures, the tables are what reads the files
-        import crowdexp.analysis.runs.figures as figures
+        import crowdexp.commands.figures as command
 
-        monkeypatch.setattr(figures, "make_figures", _tables_only(figures))
+        monkeypatch.setattr(command, "make_figures", _tables_only)
     DAMAGE[file][how](run)
     code = main(_command(command, run, tmp_path))
     out, err = capsys.readouterr()
@@ -366,14 +366,9 @@ def test_a_damaged_run_file_is_one_line_naming_it(file, how, command, run, tmp_p
 SANE = {("metrics.csv", "empty"), ("metrics.csv", "truncated")}
 
 
-def _tables_only(figures):
-    from crowdexp.analysis.runs.table import final_table
-
-    def make(roots, out, df=None, value="mean_action"):
-        final_table(df)
-        return {}
-
-    return make
+def _tables_only(runs, curves, out, value="mean_action", where=""):
+    """``make_figures`` drawing nothing: the command has read the run files into its tables."""
+    return {}
 
 
 # ------------------------------------------------------------------------- optuna journal

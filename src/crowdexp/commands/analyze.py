@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from crowdexp.analysis.figures import study_figures, sweep_top5_bars
 from crowdexp.analysis.pedestrian.validation import figures_from_tables
 from crowdexp.analysis.reward_model import (
     HEADLINE_KEYS,
@@ -16,10 +17,10 @@ from crowdexp.analysis.reward_model import (
     write_data,
     write_json,
 )
-from crowdexp.analysis.study.figures import study_figures
+from crowdexp.analysis.runs.table import STUDY_FINAL, from_study, from_sweep
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.sweep import campaign_report
-from crowdexp.experiments.sweep.report import collect, summary_markdown, top5_bars
+from crowdexp.experiments.sweep.report import collect, summary_markdown
 from crowdexp.fileio import write_text
 from crowdexp.params import check_name, param
 
@@ -78,8 +79,14 @@ def study_main(args: list[str]) -> int:
     opts = parse_command(StudyFiguresOptions, args, "analyze study")
     results = Path(opts.results)
     out = Path(opts.out) if opts.out else results / "figures"
-    compare = Path(opts.compare) if opts.compare else None
-    for path in study_figures(results, out, compare):
+    other = None
+    if opts.compare:
+        compare = Path(opts.compare)
+        if not (compare / STUDY_FINAL).exists():
+            raise ConfigError(f"compare={compare}: no final.csv there (a study's results folder)")
+        other = (compare.name, *from_study(compare))
+    runs, curves = from_study(results)
+    for path in study_figures(results.name, runs, curves, out, other):
         print(f"wrote {path}")
     return 0
 
@@ -136,7 +143,7 @@ def report_main(args: list[str]) -> int:
     if not (results / "summary.csv").is_file():
         raise ConfigError(f"results={results}: no summary.csv there; allowed: a directory that "
                           "crowdexp analyze sweep sweeps=... wrote")  # fmt: skip
-    written += top5_bars(results, out)
+    written += sweep_top5_bars(from_sweep(results)[0], out)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / "summary.md", summary_markdown(results))
     for path in [*written, out / "summary.md"]:

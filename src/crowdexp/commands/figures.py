@@ -6,9 +6,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.analysis.runs.figures import make_figures, render_run
+from crowdexp.analysis.figures import make_figures
 from crowdexp.analysis.runs.final_values import PRIMARY, VALUES
-from crowdexp.analysis.runs.table import collect, write_tables
+from crowdexp.analysis.runs.render import render_run
+from crowdexp.analysis.runs.table import as_paths, collect, from_run_dirs, write_tables
 from crowdexp.errors import ConfigError, check_choice
 from crowdexp.params import param
 
@@ -51,7 +52,9 @@ def figures_main(args: list[str]) -> int:
     df = collect(roots)
     tables = write_tables(df, Path(opts.tables))
     print(f"tables: {', '.join(map(str, tables))} ({len(df)} rows)")
-    for name, result in make_figures(roots, out, df, value=opts.value).items():
+    runs, curves = from_run_dirs(roots, df)
+    where = ", ".join(str(r) for r in as_paths(roots))
+    for name, result in make_figures(runs, curves, out, opts.value, where).items():
         text = f"skipped: {result}" if isinstance(result, str) else ", ".join(map(str, result))
         print(f"{name}: {text}")
     return 0

@@ -4,10 +4,12 @@
 its final values (:mod:`crowdexp.analysis.runs.final_values`): the final evaluation on unseen seeds
 with both action modes, ``mean_action.*`` and ``sampled.*``, and the tail of its training curve,
 ``tail.*`` (rows written before the tail columns existed have none; nothing needs them).
-``<results>/curves.parquet`` holds the per-iteration training curves of those runs. Both are
-small enough to commit; figures and findings are drawn from them alone
-(:mod:`crowdexp.analysis.study.figures`), and a preset skips every run already in ``final.csv``,
-so nothing finished is trained twice, even on a fresh machine without ``outputs/``.
+``<results>/curves.parquet`` holds the per-iteration training curves of those runs, in the
+curves table's columns. Both are small enough to commit; figures and findings are drawn from
+them alone, read as the run and curves tables
+(:func:`crowdexp.analysis.runs.table.from_study`), and a preset skips every run already in
+``final.csv``, so nothing finished is trained twice, even on a fresh machine without
+``outputs/``.
 """
 
 from __future__ import annotations
@@ -17,13 +19,13 @@ from pathlib import Path
 import pandas as pd
 
 from crowdexp.analysis.runs.final_values import final_values
+from crowdexp.analysis.runs.table import CHOICES, CURVE_COLUMNS, STUDY_CURVES, STUDY_FINAL
 from crowdexp.errors import ConfigError
 from crowdexp.fileio import write_csv, write_parquet
 from crowdexp.runs.rundir import read_summary
 
-CHOICES = ("scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e", "seed")
-CURVE_COLUMNS = ("iteration", "reward", "energy", "efficiency", "success_rate",
-                 "contacts_per_agent")  # fmt: skip
+RECORDED = (*CHOICES, "reward.c_c", "reward.c_e", "seed")  # a run's choices in final.csv
+METRIC_COLUMNS = CURVE_COLUMNS[1:]  # a curve's columns after its run's name
 
 
 def final_row(spec, summary: dict, metrics: pd.DataFrame) -> dict:
@@ -33,7 +35,7 @@ def final_row(spec, summary: dict, metrics: pd.DataFrame) -> dict:
     (:func:`crowdexp.analysis.runs.final_values.final_values`)."""
     cell = dict(spec.cell)
     row = {"run": spec.name, "grid": cell["grid"]}
-    row.update({k: summary["choices"].get(k) for k in CHOICES})
+    row.update({k: summary["choices"].get(k) for k in RECORDED})
     row["iterations"] = summary.get("iterations")
     row["train_time_s"] = round(float(summary.get("train_time_s") or 0.0), 1)
     cpu = summary.get("train_cpu_s")  # null for a run resumed from a checkpoint without it
@@ -48,7 +50,7 @@ def read_curve(spec) -> pd.DataFrame:
 
     path = Path(spec.run_dir) / "metrics.csv"
     df = read_metrics(path)
-    missing = [c for c in CURVE_COLUMNS if c not in df.columns]
+    missing = [c for c in METRIC_COLUMNS if c not in df.columns]
     if missing and len(df):
         raise ConfigError(f"{path} is damaged: no column {missing[0]}")
     return df
@@ -56,8 +58,8 @@ def read_curve(spec) -> pd.DataFrame:
 
 def curves_of(spec, metrics: pd.DataFrame) -> pd.DataFrame:
     """The training curves of one run (its ``metrics.csv``), the compact columns only."""
-    df = metrics.reindex(columns=list(CURVE_COLUMNS))
-    df = df.astype({c: "float32" for c in CURVE_COLUMNS if c != "iteration"})
+    df = metrics.reindex(columns=list(METRIC_COLUMNS))
+    df = df.astype({c: "float32" for c in METRIC_COLUMNS if c != "iteration"})
     df.insert(0, "run", spec.name)
     return df
 
@@ -67,15 +69,15 @@ class StudyTables:
 
     def __init__(self, root: Path):
         self.root = Path(root)
-        self.final_path = self.root / "final.csv"
-        self.curves_path = self.root / "curves.parquet"
+        self.final_path = self.root / STUDY_FINAL
+        self.curves_path = self.root / STUDY_CURVES
 
     def final(self) -> pd.DataFrame:
         return pd.read_csv(self.final_path) if self.final_path.exists() else pd.DataFrame()
 
     def curves(self) -> pd.DataFrame:
         if not self.curves_path.exists():
-            return pd.DataFrame(columns=["run", *CURVE_COLUMNS])
+            return pd.DataFrame(columns=list(CURVE_COLUMNS))
         return pd.read_parquet(self.curves_path)
 
     def recorded(self) -> set[str]:

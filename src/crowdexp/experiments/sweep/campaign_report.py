@@ -14,7 +14,9 @@ Writes, beside the tables (:mod:`crowdexp.experiments.sweep.campaign`):
   hours left (the trials still to do at the mean CPU time of the finished trials so far,
   pruned ones included); a row ``all`` sums them;
 - ``figures/top5.png``: the SPEC 9.1 bars, reward and energy of the top-5 trials of every pair
-  with their standard errors, the reference trial marked; ``figures/summary.md``.
+  with their standard errors, the reference trial marked
+  (:func:`crowdexp.analysis.figures.campaign_top5_bars`), and ``figures/summary.md``, both
+  drawn from the campaign's run table (:func:`crowdexp.analysis.runs.table.from_sweep`).
 """
 
 from __future__ import annotations
@@ -117,58 +119,33 @@ def write_best(top: pd.DataFrame, results: Path) -> list[Path]:
     return written
 
 
-def bars(top: pd.DataFrame, out: Path) -> list[Path]:
-    """``top5.png``: a column per pair, reward above and energy below, ranks 1-5 as bars with
-    their standard errors; the reference trial's bar hatched."""
-    from crowdexp.viz import plot
-    from crowdexp.viz.plot import LABELS, PAPER_DPI
-
-    pairs = list(dict.fromkeys(top["pair"]))
-    with plot.style():
-        fig = plot.figure((3.0 * max(len(pairs), 1) + 1.0, 6.0))
-        axes = fig.subplots(2, max(len(pairs), 1), squeeze=False)
-        for col, pair in enumerate(pairs):
-            part = top[top["pair"] == pair]
-            for row, metric in enumerate(("reward", "energy")):
-                ax = axes[row][col]
-                se = part[f"{metric}_se"].fillna(0).to_numpy()
-                hatch = ["//" if ref else "" for ref in part["reference"]]
-                drawn = ax.bar(part["rank"], part[metric], 0.7, yerr=se, capsize=3,
-                               color=f"C{row}", edgecolor="black", linewidth=0.5)  # fmt: skip
-                for b, h in zip(drawn, hatch, strict=True):
-                    b.set_hatch(h)
-                for x, trial in zip(part["rank"], part["trial"], strict=True):
-                    ax.annotate(f"#{trial}", (x, 0), ha="center", va="bottom", fontsize=7)
-                ax.set_xticks(range(1, TOP + 1))
-                if row == 0:
-                    ax.set_title(pair, fontsize=9)
-                if row == 1:
-                    ax.set_xlabel("rank (trial number on the bar)")
-                if col == 0:
-                    ax.set_ylabel(f"final {LABELS[metric]}")
-        fig.suptitle("Top-5 trials per pair: mean over the objective's window ± standard "
-                     "error\n(hatched: the reference hyperparameters)", fontsize=9)  # fmt: skip
-        return plot.save(fig, out, "top5", dpi=PAPER_DPI)
+def references(trials: pd.DataFrame) -> set[tuple[str, int]]:
+    """``(pair, trial)`` of the trials that ran the reference hyperparameters."""
+    ref = trials[trials["reference"]]
+    return set(zip(ref["pair"], ref["trial"], strict=True))
 
 
-def summary_markdown(prog: pd.DataFrame, top: pd.DataFrame) -> str:
-    """The progress and the best trial of every pair, as markdown (quoted in docs/sweep.md)."""
+def summary_markdown(prog: pd.DataFrame, best: pd.DataFrame, reference: set) -> str:
+    """The progress and the best trial of every pair, as markdown (quoted in docs/sweep.md);
+    ``best``: :func:`crowdexp.analysis.runs.table.top_trials` of the campaign's run table,
+    ``reference``: :func:`references`."""
     head = ["pair", "trials done", "pruned", "running", "CPU h", "CPU h left (est.)",
             "best trial: objective ± se, energy (J/kg)", "reference trial's rank"]  # fmt: skip
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for _, r in prog.iterrows():
-        mine = top[top["pair"] == r["pair"]]
-        best, ref = "-", "-"
+        mine = best[best["pair"] == r["pair"]]
+        text, ref = "-", "-"
         if len(mine):
             b = mine.iloc[0]
-            se = "" if pd.isna(b["reward_se"]) else f" ± {b['reward_se']:.2f}"
-            best = f"#{int(b['trial'])}: {b['reward']:.2f}{se}, {b['energy']:.1f}"
-            refs = mine[mine["reference"]]
-            ref = str(int(refs.iloc[0]["rank"])) if len(refs) else f"below {TOP}"
+            se = "" if pd.isna(b["tail_se.reward"]) else f" ± {b['tail_se.reward']:.2f}"
+            text = f"#{int(b['trial'])}: {b['tail.reward']:.2f}{se}, {b['tail.energy']:.1f}"
+            refs = [k for k, t in zip(mine["rank"], mine["trial"], strict=True)
+                    if (r["pair"], t) in reference]  # fmt: skip
+            ref = str(int(refs[0])) if refs else f"below {TOP}"
         elif r["pair"] == "all":
-            best = ref = ""
+            text = ref = ""
         cells = [r["pair"], f"{r['done']}/{r['of']}", r["pruned"], r["running"],
-                 f"{r['cpu_h']:.2f}", f"{r['cpu_h_left']:.1f}", best, ref]  # fmt: skip
+                 f"{r['cpu_h']:.2f}", f"{r['cpu_h_left']:.1f}", text, ref]  # fmt: skip
         lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -181,8 +158,13 @@ def report(results: Path, out: Path, cap: int) -> list[Path]:
     write_csv(results / "top5.csv", top, index=False, lineterminator="\n")
     write_csv(results / "progress.csv", prog, index=False, lineterminator="\n")
     written = [results / "top5.csv", results / "progress.csv", *write_best(top, results)]
-    if len(top):
-        written += bars(top, out)
+    from crowdexp.analysis.figures import campaign_top5_bars
+    from crowdexp.analysis.runs.table import from_sweep, top_trials
+
+    runs, _ = from_sweep(results)
+    best, reference = top_trials(runs), references(trials)
+    if len(best):
+        written += campaign_top5_bars(runs, reference, out)
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / "summary.md", summary_markdown(prog, top))
+    write_text(out / "summary.md", summary_markdown(prog, best, reference))
     return [*written, out / "summary.md"]

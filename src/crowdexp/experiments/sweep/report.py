@@ -12,7 +12,10 @@ sweep's top-5 parameter sets were pruned here (a pruned trial has the parameters
 Without ``sweeps=`` (and after it) the figures are drawn from the tables in ``results`` alone:
 ``<results>/figures/top5_<pair>.png``, the top-5 trials of every sweep as the bars of SPEC 9.1
 (final reward and energy; error bars: their standard error over the objective's window of
-iterations), and ``summary.md``.
+iterations), drawn from the run table of the labelled trials
+(:func:`crowdexp.analysis.runs.table.from_sweep`,
+:func:`crowdexp.analysis.figures.sweep_top5_bars`), and ``summary.md``
+(:func:`summary_markdown`, the summary table as markdown).
 """
 
 from __future__ import annotations
@@ -22,7 +25,6 @@ from pathlib import Path
 
 import pandas as pd
 
-from crowdexp.errors import ConfigError
 from crowdexp.fileio import write_csv
 
 SLOT_STATES = ("COMPLETE", "PRUNED")  # the trials Optuna's cap (MaxTrialsCallback) counts
@@ -88,48 +90,6 @@ def summarise(results: Path, labels: list[str]) -> pd.DataFrame:
                 )
             rows.append(row)
     return pd.DataFrame(rows)
-
-
-def _labels(results: Path) -> list[str]:
-    if (results / "summary.csv").is_file():
-        return list(dict.fromkeys(pd.read_csv(results / "summary.csv")["sweep"]))
-    return sorted(p.name[: -len("_top5.csv")] for p in results.glob("*_top5.csv"))
-
-
-def top5_bars(results: Path, out: Path) -> list[Path]:
-    """``top5_<pair>.png``: rank 1-5 of every sweep, reward and energy with standard errors."""
-    import numpy as np
-
-    from crowdexp.viz import plot
-    from crowdexp.viz.plot import LABELS, PAPER_DPI
-
-    labels = _labels(results)
-    if not labels:
-        raise ConfigError(f"results={results}: no <label>_top5.csv there; allowed: a directory "
-                          "that crowdexp analyze sweep sweeps=... wrote")  # fmt: skip
-    top = pd.concat([pd.read_csv(results / f"{lb}_top5.csv") for lb in labels], ignore_index=True)
-    written = []
-    for pair, part in top.groupby("pair", sort=False):
-        with plot.style():
-            fig = plot.figure((11.0, 4.2))
-            axes = fig.subplots(1, 2)
-            width = 0.8 / len(labels)
-            for ax, metric in zip(axes, ("reward", "energy"), strict=True):
-                for k, label in enumerate(labels):
-                    mine = part[part["sweep"] == label].sort_values("rank")
-                    x = mine["rank"].to_numpy() + (k - (len(labels) - 1) / 2) * width
-                    se = mine.get(f"{metric}_se", pd.Series(np.nan, index=mine.index))
-                    ax.bar(x, mine[metric], width, yerr=se.fillna(0).to_numpy(), capsize=3,
-                           label=label)  # fmt: skip
-                    for xi, trial in zip(x, mine["trial"], strict=True):
-                        ax.annotate(f"#{trial}", (xi, 0), ha="center", va="bottom", fontsize=7)
-                ax.set(xlabel="rank in the sweep (trial number on the bar)",
-                       ylabel=f"final {LABELS[metric]}", xticks=range(1, 6))  # fmt: skip
-            axes[0].legend(title="pruner")
-            fig.suptitle(f"Sweep top-5 trials, {pair}: mean over the objective's window "
-                         "± standard error")  # fmt: skip
-            written += plot.save(fig, out, f"top5_{pair}", dpi=PAPER_DPI)
-    return written
 
 
 def summary_markdown(results: Path) -> str:
