@@ -345,9 +345,9 @@ def test_a_damaged_run_file_is_one_line_naming_it(file, how, command, run, tmp_p
     if command == "render" and file != "trajectory.npz":
         (run / "trajectory.npz").unlink()  # render reads the checkpoint to record one
     if command == "figures":  # figures only: no pictures, the tables are what reads the files
-        import crowdexp.commands.figures as command
+        import crowdexp.commands.figures as figures_command
 
-        monkeypatch.setattr(command, "make_figures", _tables_only)
+        monkeypatch.setattr(figures_command, "make_figures", _tables_only)
     DAMAGE[file][how](run)
     code = main(_command(command, run, tmp_path))
     out, err = capsys.readouterr()

@@ -39,7 +39,7 @@ LABELS = {
     "reward.c_e": "comfort-speed exponent $c_e$",
     "reward.c_c": "collision penalty $c_c$ (per contact)",
 }
-# axis labels of the study's figures (crowdexp.analysis.study.figures)
+# axis labels of the study's figures (crowdexp.analysis.figures.study_figures)
 METRIC_LABELS = {
     "efficiency": "energy / straight-line bound",
     "success_rate": "success rate",

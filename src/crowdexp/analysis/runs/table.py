@@ -134,11 +134,7 @@ def conform_curves(curves: pd.DataFrame) -> pd.DataFrame:
 
 def pair_dirs() -> set[str]:
     """Names of the pair folders of a sweep: ``<sweep>/<dynamics>-<frame>/trial_<n>``."""
-    return set(_pairs())
-
-
-def _pairs() -> dict[str, tuple[str, str]]:
-    return {f"{d}-{f}": (d, f) for d in options("dynamics") for f in options("frame")}
+    return {f"{d}-{f}" for d in options("dynamics") for f in options("frame")}
 
 
 # ----------------------------------------------------------------------------------- finding
@@ -371,13 +367,13 @@ def from_sweep(results: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
 def _trial_rows(trials: pd.DataFrame, sweep: str) -> pd.DataFrame:
     """Run-table rows of a sweep's trials (``trials.csv`` or ``top5.csv`` rows)."""
     pair = trials["pair"].astype(str)
-    names = pair.map(lambda p: _pairs().get(p, (None, None)))  # a pair's dynamics and frame
+    names = pair.str.rpartition("-")  # <dynamics>-<frame>: a registered name holds no "-"
     out = pd.DataFrame({
         "run": sweep + "/" + pair + "/trial_" + trials["trial"].astype(str),
         "source": "sweep", "sweep": sweep, "trial": trials["trial"],
         "state": trials.get("state", "COMPLETE"),  # top5.csv lists COMPLETE trials only
-        "dynamics": trials.get("dynamics", names.str[0]),
-        "frame": trials.get("frame", names.str[1]),
+        "dynamics": trials.get("dynamics", names[0]),
+        "frame": trials.get("frame", names[2]),
     }, index=trials.index)  # fmt: skip
     out["pruned"] = out["state"] == "PRUNED"
     out["finished"] = out["state"] == "COMPLETE"

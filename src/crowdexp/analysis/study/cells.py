@@ -25,15 +25,16 @@ import numpy as np
 import pandas as pd
 
 from crowdexp.analysis.runs.final_values import PRIMARY
+from crowdexp.analysis.runs.table import CHOICES
 from crowdexp.analysis.study.contrasts import axis_contrasts, balanced, paired, welch
 from crowdexp.analysis.study.convergence import cell_mark, run_convergence
 from crowdexp.viz.plot import ORDER
 
-CELL = ["scenario", "perception", "frame", "dynamics", "reward.c_c", "reward.c_e"]
-AXES = ["frame", "dynamics", "perception", "reward.c_c", "reward.c_e"]
+REWARD_AXES = ["reward.c_c", "reward.c_e"]  # rewards under different coefficients do not compare
+CELL = [*CHOICES, *REWARD_AXES]  # a cell: the same choices, any seed
+AXES = ["frame", "dynamics", "perception", *REWARD_AXES]
 SHOWN = ["reward", "efficiency", "success_rate", "contacts_per_agent", "energy", "mean_speed"]
 BETTER = {"reward": "high", "efficiency": "low"}  # the two rankings
-REWARD_AXES = ["reward.c_c", "reward.c_e"]  # rewards under different coefficients do not compare
 ARRIVE = 0.95  # energy / bound ranks only cells whose mean success rate reaches this
 SEEDED = ["efficiency", "reward", "success_rate", "contacts_per_agent"]  # seed-to-seed table
 

@@ -4,7 +4,7 @@
 :func:`render` writes them as Markdown with a summary whose every sentence names its row ids:
 ``R`` rankings, ``S`` the per-scenario choices (SPEC 9.2), ``C`` contrasts, ``M`` mean action
 against sampling, ``V`` the seed-to-seed table, ``X`` the comparison with another study. The
-figures (:mod:`crowdexp.analysis.study.figures`) draw the same tables.
+figures (:func:`crowdexp.analysis.figures.study_figures`) draw the same tables.
 """
 
 from __future__ import annotations
