@@ -212,6 +212,31 @@ def test_train_numbers_from_the_schema(data, stub_training, capsys):
                    for p in new), (key, value, sorted(map(str, new))[:5])  # fmt: skip
 
 
+def override_forms(key: str, bad: str) -> list[str]:
+    """Hydra's override grammar on one key of the schema, each form a refusal: removing it
+    (``~key``), adding it again (``+key=1``), forcing a bad value (``++key=<bad>``), adding an
+    unknown key beside it (``+key_x=1``, ``++key_x=1``)."""
+    return [f"~{key}", f"+{key}=1", f"++{key}={bad}", f"+{key}_x=1", f"++{key}_x=1"]
+
+
+@settings(SETTINGS, max_examples=15)
+@given(data=st.data())
+def test_train_refuses_every_override_form_on_the_schema(data, stub_training, capsys):
+    """Removing, re-adding or inventing a key of a structured config is one line naming it,
+    never OmegaConf's or Hydra's own message (``Key 'x' not in 'PPOConfig'``)."""
+    key, kind, choice = data.draw(st.sampled_from(RUN_KEYS), label="key")
+    bad = data.draw(bad_values(RULES.get(key), kind), label="bad value")
+    override = data.draw(st.sampled_from(override_forms(key, bad)), label="override")
+    with sandbox() as root:
+        before = files(root)
+        code, _, err = invoke(capsys, ["train", *TINY, *choice, override, "--cfg", "job"])
+        check(code, err, key, override)
+        assert code == 2, (override, "accepted")
+        assert "not in '" not in err and "full_key" not in err, err
+        assert "allowed" in err or "Either remove + prefix" in err, err  # says what to type
+        assert files(root) == before and stub_training == []
+
+
 def _value(cfg, key: str):
     node = cfg
     for part in key.split("."):

@@ -26,7 +26,8 @@ from crowdexp.config import RunConfig, flat_choices
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "results"
 # the rows of the committed tables, counted from the files (header line left out)
-STUDY_SMALL_RUNS, STUDY_CIRCLE12_RUNS, CAMPAIGN_TRIALS = 68, 42, 25
+STUDY_SMALL_RUNS, STUDY_CIRCLE12_RUNS = 68, 42  # both studies are complete
+CAMPAIGN_TRIALS_AT_LEAST = 25  # the tuning campaign is running: it only adds trials
 
 
 def kind(dtype) -> str:
@@ -95,8 +96,9 @@ def test_the_committed_tables_are_read_whole():
         "study_circle12": csv_rows(RESULTS / "study_circle12" / "final.csv"),
         "sweep_circle12_r4": csv_rows(RESULTS / "sweep_circle12_r4" / "trials.csv"),
     }
-    assert counted == {"study_small": STUDY_SMALL_RUNS, "study_circle12": STUDY_CIRCLE12_RUNS,
-                       "sweep_circle12_r4": CAMPAIGN_TRIALS}  # fmt: skip
+    assert counted["study_small"] == STUDY_SMALL_RUNS
+    assert counted["study_circle12"] == STUDY_CIRCLE12_RUNS
+    assert counted["sweep_circle12_r4"] >= CAMPAIGN_TRIALS_AT_LEAST
     for name in ("study_small", "study_circle12"):
         runs, curves = from_study(RESULTS / name)
         assert len(runs) == counted[name]
@@ -104,7 +106,7 @@ def test_the_committed_tables_are_read_whole():
         assert len(curves) == len(committed) and set(curves["run"]) == set(runs["run"])
         assert (runs["source"] == "train").all() and runs["grid"].notna().all()
     runs, curves = from_sweep(RESULTS / "sweep_circle12_r4")
-    assert len(runs) == CAMPAIGN_TRIALS
+    assert len(runs) == counted["sweep_circle12_r4"]
     assert len(curves) == len(
         pd.read_parquet(RESULTS / "sweep_circle12_r4" / "intermediate.parquet")
     )

@@ -137,35 +137,58 @@ def _contract(node, name: str):
     return contracts(cls).get(name)
 
 
-def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = ()) -> None:
+def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = (),
+               resettable: bool = False) -> None:  # fmt: skip
     """Every value override's key exists in ``typed`` (the composed config its groups chose)
     and its value keeps the field's contract (:mod:`crowdexp.params`); one-line ConfigError
-    otherwise."""
+    otherwise. ``~key`` of a structured config is refused unless ``resettable`` (a command's
+    options, where it sets the key back to its default)."""
     from hydra.core.override_parser.types import OverrideType
 
     for o in overrides:
         key = o.key_or_group
         if key in groups or key.split(".")[0] == "hydra" or o.package:
             continue
-        if o.type in (OverrideType.ADD, OverrideType.FORCE_ADD) and key not in _keys(typed):
-            continue  # adding a key is the user's explicit wish; Hydra checks the schema
+        adding = o.type in (OverrideType.ADD, OverrideType.FORCE_ADD)
         node: Any = typed
         parts = key.split(".")
         for i, part in enumerate(parts):
             where = ".".join(parts[:i])
+            last = i == len(parts) - 1
             if not isinstance(node, DictConfig):
                 raise ConfigError(f"{key}: {where} has no sub-keys; allowed: {where}=<value>")
-            if part not in node:
+            removed = last and o.type == OverrideType.DEL and not resettable
+            if removed and _structured(node) and part in _fields(node):
+                raise ConfigError(
+                    f"~{key}: a key of the run config cannot be removed (every key has a "
+                    f"default); allowed: set it, {key}=<value>"
+                )
+            if last and adding and not _structured(node) and part not in node:
+                break  # +key=v adds a key where the config takes new ones (a free dict)
+            if part not in node or last and adding and part not in _fields(node):
                 kind = node.get("kind") if "kind" in node else None
                 of = f"{where} ({where}={kind})" if kind else (where or "the config")
                 raise ConfigError(
-                    f"unknown key {key!r}; allowed keys of {of}: {', '.join(map(str, node))}"
+                    f"unknown key {key!r}; allowed keys of {of}: {', '.join(_fields(node))}"
                 )
-            if i == len(parts) - 1 and o.type != OverrideType.DEL and not o.is_sweep_override():
+            if last and o.type != OverrideType.DEL and not o.is_sweep_override():
                 contract = _contract(node, part)
                 if contract is not None and not isinstance(node._get_node(part), DictConfig):
                     check_override(key, o.value(), contract)
             node = node._get_node(part) if isinstance(node, DictConfig) else None
+
+
+def _structured(node: DictConfig) -> bool:
+    """A node of a config dataclass (its keys are fixed), not a free dict."""
+    cls = OmegaConf.get_type(node)
+    return cls is not None and dataclasses.is_dataclass(cls)
+
+
+def _fields(node: DictConfig) -> list[str]:
+    """The keys a node may hold: its dataclass's fields (a free dict: the keys it has)."""
+    if not _structured(node):
+        return [str(k) for k in node]
+    return [f.name for f in dataclasses.fields(OmegaConf.get_type(node))]
 
 
 def _keys(cfg: DictConfig, prefix: str = "") -> set[str]:
@@ -391,7 +414,7 @@ def parse_options(schema: type[T], args: list[str], command: str,
     parsed = parse_overrides(overrides)
     check_paths(overrides, {f.name for f in dataclasses.fields(schema)})  # before validate()
     cfg = OmegaConf.structured(schema)
-    check_keys(parsed, cfg)
+    check_keys(parsed, cfg, resettable=True)  # ~key: back to the default
     try:
         apply_values(parsed, cfg)
         opts = OmegaConf.to_object(cfg)
