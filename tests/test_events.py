@@ -18,6 +18,7 @@ from crowdexp.compose import compose_run
 from crowdexp.errors import WriteFailed
 from crowdexp.runs.events import EVENT_FILE, EventLog, read_events, tag
 from crowdexp.runs.train import train
+from test_io_reliability import _FullDisk  # half a write, then the errno
 
 TINY = ["ppo.iterations=3", "ppo.epochs=1", "ppo.minibatch_size=512", "max_steps=12",
         "eval_episodes=1", "scenario=circle6", "ppo.num_envs=1", "progress=false"]  # fmt: skip
@@ -82,22 +83,6 @@ def test_a_fresh_log_starts_empty(tmp_path):
     assert _steps(tb / EVENT_FILE) == []
 
 
-class _FullDisk:
-    def __init__(self, f):
-        self.f = f
-
-    def write(self, data):
-        self.f.write(data[: len(data) // 2])
-        self.f.flush()
-        raise OSError(errno.ENOSPC, "No space left on device")
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.f.close()
-
-
 def test_a_failed_append_is_one_line_and_leaves_whole_records(tmp_path, monkeypatch):
     tb = tmp_path / "tb"
     tb.mkdir()
@@ -105,7 +90,8 @@ def test_a_failed_append_is_one_line_and_leaves_whole_records(tmp_path, monkeypa
     log.append(0, {"reward": 1.0})
     before = (tb / EVENT_FILE).read_bytes()
     real_open = open
-    monkeypatch.setattr(fileio, "open", lambda *a, **k: _FullDisk(real_open(*a, **k)),
+    monkeypatch.setattr(fileio, "open",
+                        lambda *a, **k: _FullDisk(real_open(*a, **k), errno.ENOSPC),
                         raising=False)  # fmt: skip
     with pytest.raises(WriteFailed) as info:
         log.append(1, {"reward": 2.0})
