@@ -163,8 +163,8 @@ def check_keys(overrides, typed: DictConfig, groups: tuple[str, ...] = (),
                     f"~{key}: a key of the run config cannot be removed (every key has a "
                     f"default); allowed: set it, {key}=<value>"
                 )
-            if last and adding and not _structured(node) and part not in node:
-                break  # +key=v adds a key where the config takes new ones (a free dict)
+            if last and adding and part not in node:
+                break  # +key=v left no key: a user's config group (+mine=x), Hydra checks it
             if part not in node or last and adding and part not in _fields(node):
                 kind = node.get("kind") if "kind" in node else None
                 of = f"{where} ({where}={kind})" if kind else (where or "the config")
