@@ -430,9 +430,6 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
     return call.exit_code
 
 
-HYDRA_FILES = ("config.yaml", "hydra.yaml", "overrides.yaml")  # what Hydra writes in .hydra/
-
-
 @contextlib.contextmanager
 def _errors_raised():
     """Hydra raises what ends its run instead of printing its traceback (``HYDRA_FULL_ERROR``,
@@ -456,8 +453,9 @@ def _hydra_write_failed(call: TrainCall, e: OSError, started: float) -> WriteFai
     """The one line of a write of Hydra's own that failed (a full disk as Hydra writes
     ``.hydra/``); the files Hydra wrote there in this call, whole or half, are removed."""
     from crowdexp.fileio import write_error
+    from crowdexp.runs.rundir import HYDRA_FILES
 
-    written = [folder / name for folder in call.hydra_dirs for name in HYDRA_FILES]
+    written = [folder / name for folder in call.hydra_dirs for name in sorted(HYDRA_FILES)]
     if call.sweep_dir is not None:
         written.append(call.sweep_dir / "multirun.yaml")
     for path in written:

@@ -19,14 +19,12 @@ from __future__ import annotations
 
 import io
 import math
-import struct
 import time
 from pathlib import Path
 
 from crowdexp.fileio import appending, write_bytes
 
 EVENT_FILE = "events.out.tfevents.crowdexp"
-_LENGTH = struct.Struct("<Q")  # a record's length; then its masked CRC-32C ("<I"), data, CRC
 
 
 def tag(key: str) -> str:
@@ -68,20 +66,11 @@ def _scalar_event(step: int, values: dict[str, float], wall_time: float):
 
 
 def read_events(path: Path) -> list:
-    """The whole records of one event file as ``Event`` messages (a torn last record, left by
-    a kill mid-append, is dropped)."""
-    from tensorboard.compat.proto.event_pb2 import Event
+    """The whole records of one event file as ``Event`` messages, read by TensorBoard's own
+    loader, unconverted (a torn last record, left by a kill mid-append, is dropped)."""
+    from tensorboard.backend.event_processing.event_file_loader import LegacyEventFileLoader
 
-    data = path.read_bytes()
-    events, at = [], 0
-    while at + 12 <= len(data):
-        (length,) = _LENGTH.unpack_from(data, at)
-        end = at + 12 + length + 4
-        if end > len(data):
-            break
-        events.append(Event.FromString(data[at + 12 : at + 12 + length]))
-        at = end
-    return events
+    return list(LegacyEventFileLoader(str(path)).Load())
 
 
 class EventLog:
