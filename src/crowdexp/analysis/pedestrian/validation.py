@@ -153,15 +153,22 @@ def run_episode(spec, scenario, max_steps: int, seed: int, speed: float | None =
     return record_episode(env, policy, seed)
 
 
-@torch.no_grad()
 def ring_episode(spec, ring: Ring, steps: int, seed: int, speed_sd: float = 0.0) -> dict:
-    """``steps`` decisions of the closed ring driven by ``spec``, the goals moved ahead of every
-    agent after each (:meth:`Ring.move_goals`; the goal part of the observation is recomputed).
-    Returns pos ``[T+1, N, 2]`` and done ``[T+1, N]`` (all False). RuntimeError if an agent
-    arrives or leaves the ring (the density would no longer be the set one)."""
+    """``steps`` decisions of the closed ring driven by ``spec`` (:func:`make_driver`), as
+    :func:`ring_walk`."""
+    env, policy = make_driver(spec, ring, steps, seed, speed_sd=speed_sd)
+    return ring_walk(env, policy, ring, steps, seed, policy_label(spec))
+
+
+@torch.no_grad()
+def ring_walk(env, policy, ring: Ring, steps: int, seed: int, label: str = "policy") -> dict:
+    """``steps`` decisions of the closed ring (``env``, B = 1, on ``ring``) driven by ``policy``
+    (``obs -> action``), the goals moved ahead of every agent after each
+    (:meth:`Ring.move_goals`; the goal part of the observation is recomputed). Returns pos
+    ``[T+1, N, 2]`` and done ``[T+1, N]`` (all False). RuntimeError naming ``label`` if an
+    agent arrives or leaves the ring (the density would no longer be the set one)."""
     from crowdexp.sim.observations import proprioception
 
-    env, policy = make_driver(spec, ring, steps, seed, speed_sd=speed_sd)
     obs = env.reset(seed)
     s = env.state
 
@@ -180,7 +187,7 @@ def ring_episode(spec, ring: Ring, steps: int, seed: int, speed_sd: float = 0.0)
     traj = torch.stack(pos)  # [T+1, N, 2]
     r = traj.norm(dim=-1)
     if bool(done.any()) or not bool(((r > ring.inner) & (r < ring.outer)).all()):
-        raise RuntimeError(f"ring: {policy_label(spec)} lost agents (arrived or left the ring)")
+        raise RuntimeError(f"ring: {label} lost agents (arrived or left the ring)")
     return {"pos": traj.numpy(), "done": np.zeros(traj.shape[:2], dtype=bool)}
 
 
