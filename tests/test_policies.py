@@ -126,6 +126,7 @@ def test_export_writes_a_policy_that_evaluate_render_and_validate_take(
     assert main(argv) == 0
     meta = json.loads((out / "tiny" / "meta.json").read_text())
     assert meta["source"]["fingerprint"] and meta["iterations"] == 1
+    assert meta["source"]["run_dir"] == run.name  # tmp_path lies outside the working directory
     assert sorted(p.name for p in (out / "tiny").iterdir()) == ["config.yaml", "meta.json",
                                                                  "weights.pt"]  # fmt: skip
     capsys.readouterr()
@@ -150,3 +151,14 @@ def test_export_writes_a_policy_that_evaluate_render_and_validate_take(
     assert "ppo:tiny" in (v / "rimea1.csv").read_text()
     assert main(["evaluate", "tiny", "trajectory=true"]) == 2  # read-only
     assert main(["export", str(out / "tiny"), "name=again", f"out={out}"]) == 2
+
+
+def test_committed_policies_name_no_machine_path():
+    """meta.json records where a policy came from without naming the machine it was made on."""
+    shipped = Path(__file__).resolve().parents[1] / "results" / "policies"
+    metas = sorted(shipped.glob("*/meta.json"))
+    assert metas  # circle6_demo at least
+    for meta_path in metas:
+        meta = json.loads(meta_path.read_text())
+        assert not Path(meta["source"]["run_dir"]).is_absolute(), meta_path
+        assert "/tmp/" not in meta_path.read_text() and "/work/" not in meta_path.read_text()

@@ -190,6 +190,17 @@ def record_policy(policy_dir: Path, path: Path) -> Path:
 
 
 # ------------------------------------------------------------------------------------ export
+def _portable(path: Path) -> str:
+    """``path`` as meta.json records it: relative to the working directory when below it, else
+    only its name (an absolute path would name the machine it was exported on)."""
+    if not path.is_absolute():
+        return str(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return path.name
+
+
 def export_run(run_dir: Path, name: str, out: Path, episodes: int = 4,
                overwrite: bool = False) -> dict:  # fmt: skip
     """Write the trained run in ``run_dir`` as the shipped policy ``out/name`` (module
@@ -240,7 +251,7 @@ def export_run(run_dir: Path, name: str, out: Path, episodes: int = 4,
             "format": FORMAT,
             "name": name,
             "source": {
-                "run_dir": str(run_dir),
+                "run_dir": _portable(run_dir),
                 "label": cfg.label(),
                 "fingerprint": identity.get("fingerprint"),
                 "seed": cfg.seed,
