@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
+.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures tuned tuned-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -63,7 +63,8 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 # drawn from committed tables, from those tables alone (no training, no simulation; the scene
 # pictures only reset an environment): the reward model, the scene pictures, the reduced study,
 # the circle12 campaign (beside the reduced study), both sweep demos, the tuning campaign (once
-# results/sweep_circle12_r4/trials.csv is committed) and the validation figures. A minute or two;
+# results/sweep_circle12_r4/trials.csv is committed), tuned against fixed hyperparameters (once
+# results/study_circle12_tuned/final.csv is) and the validation figures. A minute or two;
 # on a clean checkout the tree is clean afterwards, byte for byte (tests/test_make_figures.py).
 # Not part of it, as they need trained runs or simulations (each made by):
 #   results/figures/demo_circle6_trajectory.png   the circle6 training of docs/results.md "Does it learn?"
@@ -77,6 +78,7 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 #   results/study_small/, results/study_circle12/ tables: make study, make campaign
 #   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (docs/sweep.md: "Measured sweep")
 #   results/sweep_circle12_r4/trials.csv          make sweep-campaign
+#   results/study_circle12_tuned/                 tables: make tuned
 #   results/policies/<name>/                      `crowdexp export RUN_DIR name=<name> out=results/policies`
 figures: ## every figure, table and findings file under results/ drawn from committed tables
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
@@ -88,6 +90,7 @@ figures: ## every figure, table and findings file under results/ drawn from comm
 	$(MAKE) study-figures campaign-figures validation-figures sweep-demo-figures
 	$(MAKE) sweep-demo-figures SWEEP_DEMO_RESULTS=results/sweep_demo_small
 	$(if $(wildcard results/sweep_circle12_r4/trials.csv),$(MAKE) sweep-campaign-figures)
+	$(if $(wildcard results/study_circle12_tuned/final.csv),$(MAKE) tuned-figures)
 
 run-figures: ## tables and every figure that the run directories under outputs/ allow -> outputs/
 	$(BIN)/crowdexp figures out=outputs/figures tables=outputs/tables
@@ -103,6 +106,19 @@ campaign: ## the circle12 study at the real budget (42 runs, ~26 CPU-hours; resu
 
 campaign-figures: ## the campaign's figures and findings, beside the reduced study's -> results/study_circle12/figures/
 	$(BIN)/crowdexp analyze study results=results/study_circle12 compare=results/study_small
+
+# issue 38's retraining: each egocentric pair's best of the tuning campaign trained on circle12
+# (R = 6 m) as the campaign's cells, seeds 0-2 at 1000 iterations (conf/experiment/circle12_tuned.yaml):
+# 12 runs, less the pairs whose best is the reference trial (their runs are the campaign's).
+# Refused while a pair has no best file; TUNED_PAIRS=cart_vel,cart_acc runs the ready ones.
+# Resumable, also on a fresh machine from the committed results/study_circle12_tuned/; JOBS runs
+tuned: ## each pair's tuned best on circle12 (12 runs, ~11 CPU-hours; resumable; JOBS=2) -> results/study_circle12_tuned/
+	$(BIN)/crowdexp run experiment=circle12_tuned n_jobs=$(or $(JOBS),1) \
+		$(if $(TUNED_PAIRS),dynamics=$(TUNED_PAIRS))
+
+tuned-figures: ## tuned against fixed hyperparameters, cell by cell, from the committed tables -> results/study_circle12_tuned/figures/
+	$(BIN)/crowdexp analyze tuning fixed=results/study_circle12 tuned=results/study_circle12_tuned \
+		hparams=results/sweep_circle12_r4
 
 study-figures: ## the reduced study's figures and findings from its committed tables alone
 	$(BIN)/crowdexp analyze study results=results/study_small out=results/study_small/figures

@@ -33,8 +33,8 @@ def runs_of(
 
 @pytest.mark.slow  # composes every run of every preset (~900 configs)
 def test_presets_expand_to_the_spec_grids(tmp_path):
-    assert group_options("experiment") == ["all_scenarios", "collision", "exponent",
-                                           "mean_vs_sampling", "study_circle12",
+    assert group_options("experiment") == ["all_scenarios", "circle12_tuned", "collision",
+                                           "exponent", "mean_vs_sampling", "study_circle12",
                                            "study_small"]  # fmt: skip
     runs = runs_of("all_scenarios", out_root=str(tmp_path))
     assert len(runs) == 4 * 3 * 4 * 3 * 8  # scenarios x perceptions x dynamics x frames x seeds

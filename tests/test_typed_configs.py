@@ -136,7 +136,9 @@ def test_a_best_file_reads_the_same_from_values_or_from_overrides(sweep_dir):
     assert [s.override() for s in best_settings(record)] == record["overrides"]
 
 
-CASES = [(name, []) for name in TRAIN_PRESETS] + [
+# a tuned preset refuses the pairs without a best file: the fixture's sweep has polar_vel's
+CASES = [(name, ["dynamics=polar_vel"] if load_preset(name).get("tuned") else [])
+         for name in TRAIN_PRESETS] + [
     ("all_scenarios", ["scenario=circle6", "dynamics=polar_vel,cart_vel", "ppo.num_envs=1",
                        "ppo.gamma=0.9"]),
     ("collision", ["reward.c_c=[0.0,0.07]", "scenario.n_agents=8", "max_steps=50"]),

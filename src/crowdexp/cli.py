@@ -13,6 +13,7 @@
     crowdexp analyze reward-model [c_v=0.5 ...] [--json]
     crowdexp analyze study [results=results/study_small]    # figures from committed tables
     crowdexp analyze sweep [sweeps=none:DIR,median:DIR] [results=results/sweep_demo]
+    crowdexp analyze tuning [fixed=results/study_circle12] [tuned=results/study_circle12_tuned]
     crowdexp analyze validation [results=results/validation]  # figures from its tables
     crowdexp validate fd|rimea1|juelich|bottleneck|all policy=orca,social_force,cfsm,RUN_DIR
 
@@ -107,6 +108,10 @@ COMMANDS = (
             doc="The SPEC 9.1 top-5 bars and tables of sweeps side by side (with and without "
             "pruning, say) or of a sweep campaign (results= holding trials.csv), drawn from "
             "the tables."),
+    Command("analyze tuning", "crowdexp.commands.analyze", "tuning_main", "TuningOptions",
+            doc="A tuned study (a sweep's best retrained) cell by cell beside the fixed-"
+            "hyperparameter study of the same cells, from their committed tables: comparison.csv, "
+            "tuning.png and findings.md (which answers tuning changed)."),
     Command("analyze validation", "crowdexp.commands.analyze", "validation_main",
             "ValidationFiguresOptions", doc="The figures of crowdexp validate (fundamental "
             "diagram, bottleneck flow) from its CSV tables, without running a simulation."),

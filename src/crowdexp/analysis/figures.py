@@ -27,6 +27,9 @@ each family keeps its resolution (:data:`~crowdexp.viz.plot.PAPER_DPI`, :data:`D
   ``contrasts.csv``, ``mean_vs_sampling.csv``, ``seeds.csv`` (and ``compare.csv``,
   ``compare_seeds.csv``). A study with only a few runs gets the same files, with missing
   standard errors and tests said to be missing.
+- :func:`tuning_files` (``crowdexp analyze tuning``, a tuned study beside its fixed one,
+  :mod:`crowdexp.analysis.study.tuning`): ``tuning.png`` (per metric, each dynamics' fixed and
+  tuned bars with their standard errors), ``comparison.csv`` and ``findings.md``.
 - :func:`sweep_top5_bars` (``crowdexp analyze sweep``, sweeps side by side): per pair
   ``top5_<pair>.png``, ranks 1-5 of every sweep; :func:`campaign_top5_bars` (a tuning
   campaign): ``top5.png``, a column per pair, the reference trial hatched.
@@ -56,10 +59,11 @@ from crowdexp.analysis.runs.final_values import (
 )
 from crowdexp.analysis.runs.table import TOP, combination, main_study, study_runs, top_trials
 from crowdexp.analysis.study import cells as sc
-from crowdexp.analysis.study import findings
+from crowdexp.analysis.study import findings, tuning
 from crowdexp.analysis.study.cells import sort_cells
 from crowdexp.analysis.study.convergence import TEST_COLUMNS
 from crowdexp.analysis.study.findings import Analysis, Grid, analyse, render
+from crowdexp.analysis.study.tuning import Comparison
 from crowdexp.errors import check_choice
 from crowdexp.fileio import write_csv, write_text
 from crowdexp.viz import plot
@@ -747,6 +751,52 @@ def study_figures(
     for name, df in tables.items():
         written.append(_csv(df, out / name))
     write_text(out / "findings.md", render(a))
+    return [*written, out / "findings.md"]
+
+
+# ------------------------------------------------------------- crowdexp analyze tuning: files
+def tuning_figure(c: Comparison, out: Path) -> list[Path]:
+    """``tuning.png``: per metric, each dynamics' fixed and tuned bars side by side with their
+    standard errors; hatched: a cell not converged against its runs' own noise; a dynamics
+    without tuned runs says why, one whose best is the reference trial says ``= fixed``."""
+    colours = palette(2)
+    cells = c.table.drop_duplicates("dynamics")
+    names = list(cells["dynamics"])
+    with plot.style():
+        fig = plot.figure((13.0, 3.8))
+        axes = fig.subplots(1, len(tuning.METRICS))
+        for ax, metric in zip(axes, tuning.METRICS, strict=True):
+            part = c.table[c.table["metric"] == metric].set_index("dynamics").loc[names]
+            x = np.arange(len(names))
+            for k, side in enumerate(("fixed", "tuned")):
+                unsettled = [not tuning.settled(v) for v in part[f"{side}_converged_own"]]
+                se_bars(ax, x + (k - 0.5) * 0.4, part[f"{side}_mean"], part[f"{side}_se"], 0.38,
+                        unsettled, color=colours[k], edgecolor="0.25", linewidth=0.6,
+                        capsize=2, label=getattr(c, f"{side}_name"))  # fmt: skip
+            for xi, status in zip(x, part["status"], strict=True):
+                if status != "tuned":
+                    ax.annotate("= fixed" if status == "reference" else status, (xi + 0.2, 0),
+                                xycoords=("data", "axes fraction"), xytext=(0, 3),
+                                textcoords="offset points", ha="center", va="bottom",
+                                rotation=90, fontsize=7, color="0.3")  # fmt: skip
+            ax.set_xticks(x, names, rotation=20)
+            ax.set_ylabel(METRIC_LABELS[metric])
+            if metric == "success_rate":
+                ax.set_ylim(0, 1.05)
+        figure_legend(fig, axes[0], hatch=True)
+        fig.suptitle(f"{c.tuned_name} against {c.fixed_name}, {c.frame} cells: "
+                     f"{VALUE_LABELS[PRIMARY]}, mean ± s.e. over seeds\n(hatched: not every run "
+                     f"of the cell converged against its own noise)", fontsize=10)  # fmt: skip
+        return plot.save(fig, out, "tuning", dpi=DPI)
+
+
+def tuning_files(c: Comparison, out: Path) -> list[Path]:
+    """``tuning.png``, ``comparison.csv`` and ``findings.md`` of a tuned study against its fixed
+    one (:func:`crowdexp.analysis.study.tuning.compare`); returns the written files."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = tuning_figure(c, out)
+    written.append(_csv(c.table, out / "comparison.csv"))
+    write_text(out / "findings.md", tuning.render(c))
     return [*written, out / "findings.md"]
 
 

@@ -1,12 +1,14 @@
-"""``crowdexp analyze reward-model | study | sweep | validation``: the analyses, from their own
-inputs."""
+"""``crowdexp analyze reward-model | study | sweep | tuning | validation``: the analyses, from
+their own inputs."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowdexp.analysis.figures import study_figures, sweep_top5_bars
+import pandas as pd
+
+from crowdexp.analysis.figures import study_figures, sweep_top5_bars, tuning_files
 from crowdexp.analysis.pedestrian.validation import figures_from_tables
 from crowdexp.analysis.reward_model import (
     HEADLINE_KEYS,
@@ -18,7 +20,7 @@ from crowdexp.analysis.reward_model import (
     write_json,
 )
 from crowdexp.analysis.runs.table import STUDY_FINAL, from_study, from_sweep
-from crowdexp.errors import ConfigError
+from crowdexp.errors import ConfigError, check_choice
 from crowdexp.experiments.sweep import campaign_report
 from crowdexp.experiments.sweep.report import collect, summary_markdown
 from crowdexp.fileio import write_text
@@ -87,6 +89,62 @@ def study_main(args: list[str]) -> int:
         other = (compare.name, *from_study(compare))
     runs, curves = from_study(results)
     for path in study_figures(results.name, runs, curves, out, other):
+        print(f"wrote {path}")
+    return 0
+
+
+@dataclass
+class TuningOptions:
+    """Options of ``crowdexp analyze tuning``."""
+
+    fixed: str = param("results/study_circle12", "the fixed-hyperparameter study's tables")
+    tuned: str = param(
+        "results/study_circle12_tuned",
+        "the tuned study's tables (final.csv, curves.parquet); none yet: no tuned runs",
+    )
+    hparams: str = param(
+        "results/sweep_circle12_r4",
+        "the sweep whose best/*.yaml the tuned study trained (reference: true: fixed runs reused)",
+    )
+    frame: str = param("egocentric", "the frame of the pairs-grid cells compared")
+    out: str = param("", "tuning.png, comparison.csv and findings.md; empty: <tuned>/figures")
+
+    def validate(self) -> None:
+        from crowdexp.config import group_names
+
+        check_choice("frame", self.frame, group_names("frame"))
+        if not (Path(self.fixed) / STUDY_FINAL).is_file():
+            raise ConfigError(f"fixed={self.fixed}: no final.csv there; allowed: a study's "
+                              "results folder (final.csv, curves.parquet)")  # fmt: skip
+        if Path(self.tuned).exists() and not Path(self.tuned).is_dir():
+            raise ConfigError(f"tuned={self.tuned} is a file; allowed: a study's results folder "
+                              "(final.csv, curves.parquet), or one not written yet")  # fmt: skip
+        if not (Path(self.hparams) / "best").is_dir():
+            raise ConfigError(f"hparams={self.hparams}: no best/ there; allowed: a sweep "
+                              "directory with best/*.yaml (analyze sweep writes it)")  # fmt: skip
+
+
+def tuning_main(args: list[str]) -> int:
+    """``crowdexp analyze tuning [fixed=...] [tuned=...] [hparams=...] [out=<tuned>/figures]``:
+    the tuned study cell by cell beside the fixed one, from their committed tables."""
+    from crowdexp.analysis.study.tuning import compare
+    from crowdexp.command_options import parse_command
+    from crowdexp.experiments.sweep.export import read_best, reference_pairs
+    from crowdexp.paths import check_writable_dir
+
+    opts = parse_command(TuningOptions, args, "analyze tuning")
+    fixed, tuned, sweep = Path(opts.fixed), Path(opts.tuned), Path(opts.hparams)
+    out = Path(opts.out) if opts.out else tuned / "figures"
+    check_writable_dir("out", out)
+    if (tuned / STUDY_FINAL).is_file():
+        tuned_tables = from_study(tuned)
+    else:
+        print(f"note: no final.csv in {tuned}: no tuned runs yet")
+        tuned_tables = (pd.DataFrame(), pd.DataFrame())
+    c = compare((fixed.name, *from_study(fixed)), (tuned.name, *tuned_tables),
+                best=set(read_best(sweep)), reference=reference_pairs(sweep), frame=opts.frame,
+                sweep=str(opts.hparams))  # fmt: skip
+    for path in tuning_files(c, out):
         print(f"wrote {path}")
     return 0
 

@@ -116,7 +116,8 @@ def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
     defaults, composed here), the chosen ``grids`` (None or empty: all), an override of an axis
     key restricts or replaces that axis (``dynamics=polar_vel,cart_vel``), any other one is a
     setting of every run; ``hparams``: a sweep directory, ``reference``, or empty (the
-    preset's)."""
+    preset's). A ``tuned: true`` preset's study knows the pairs whose best is the reference
+    trial (:func:`crowdexp.experiments.sweep.export.reference_pairs`)."""
     from crowdexp.compose import axis_settings, compose_run, setting
 
     chosen = read_grids(preset, grids)
@@ -128,11 +129,15 @@ def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
             axes[key] = tuple(values)
         else:
             run.append(setting(o))
+    from crowdexp.experiments.sweep.export import reference_pairs
+
     sweep = hparams_dir(preset, hparams)
     base = compose_run([])
     best = read_best(sweep, base) if sweep else None
+    reference = frozenset(reference_pairs(sweep)) if sweep else frozenset()
     return Study(experiment, base, chosen, tuple(run), axes, best, sweep,
-                 int(preset.get("seeds", 1)))  # fmt: skip
+                 int(preset.get("seeds", 1)), bool(preset.get("tuned")),
+                 reference)  # fmt: skip
 
 
 def read_grids(preset: dict, chosen: list[str] | None = None) -> tuple[Grid, ...]:

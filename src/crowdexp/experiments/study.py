@@ -10,6 +10,12 @@ not a Hydra patch of the run config: a grid is not one run). Its keys:
   directories: a study names its runs by their grid cell, and its committed tables list them);
 - ``hparams``: a sweep directory whose ``best/<dynamics>-<frame>.yaml`` give each pair's
   hyperparameters (the reference ones of ``conf/ppo/reference.yaml`` for a pair without one);
+- ``tuned: true``: the preset retrains a sweep's best against a fixed-hyperparameter study of
+  the same cells (``circle12_tuned`` against ``study_circle12``). A pair without a best file is
+  refused (one line naming it and the axis values that are ready), never trained with the
+  reference hyperparameters; a pair whose best is the reference trial (``reference: true``) is
+  not trained again, its runs would be the fixed study's: its cells are skipped with one
+  ``note:`` line, and ``crowdexp analyze tuning`` takes the fixed runs as its tuned runs;
 - ``overrides``: Hydra overrides of every run; ``grids``: ``name -> {overrides, axes}``, where
   ``axes`` maps an override key to its values (the grid is their product);
 - evaluate presets: ``source`` (an experiment name under ``out_root``, or a directory of trained
@@ -58,7 +64,7 @@ from crowdexp.jsonio import dumps
 KINDS = ("train", "evaluate")
 BACKENDS = ("loky", "threading", "dask", "slurm")
 PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides", "grids",
-               "source", "episodes", "results")  # fmt: skip
+               "source", "episodes", "results", "tuned")  # fmt: skip
 CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
 
 
@@ -104,6 +110,8 @@ class Study:
     best: dict[str, tuple[Setting, ...]] | None = None  # '<dynamics>-<frame>' -> hyperparameters
     hparams: Path | None = None  # the sweep directory of ``best`` (None: reference ones)
     seeds: int = 1  # seeded runs per grid cell, the preset's
+    tuned: bool = False  # the preset's ``tuned``: every pair needs a best, reference ones skip
+    reference: frozenset[str] = frozenset()  # pairs of ``best`` whose best is the reference trial
 
 
 @dataclass(frozen=True)
@@ -194,10 +202,11 @@ def expand(study: Study, *, out_root: Path, seeds: int | None = None,
     (``study.best``; the pair is the one the other settings choose), the grid's settings, the
     cell's axis values, the command line's run settings and ``seed=<k>`` (later settings of a
     key win). ``seeds``: runs per cell (None: the preset's or the grid's), seeds ``seed``,
-    ``seed + 1``, ...; each run's directory is ``<out_root>/<study.name>/<name>``.
+    ``seed + 1``, ...; each run's directory is ``<out_root>/<study.name>/<name>``. A ``tuned``
+    study skips the cells of ``study.reference`` and refuses a pair without a best.
     """
     n_seeds = seeds if seeds is not None else study.seeds
-    runs, missing = [], set()
+    runs, missing, reused, ready = [], set(), set(), []
     for grid in study.grids:
         axes = _axes(grid, study.axes)
         grid_seeds = n_seeds if seeds is not None or grid.seeds is None else grid.seeds
@@ -211,6 +220,13 @@ def expand(study: Study, *, out_root: Path, seeds: int | None = None,
             cfg = with_values(study.base, values_of(own))  # a bad setting fails here, at once
             pair = f"{cfg.dynamics.kind}-{cfg.frame.kind}"
             best = () if study.best is None else study.best.get(pair)
+            if study.tuned and (study.best is None or pair not in study.best):
+                missing.add(pair)
+                continue
+            ready.append(cfg.dynamics.kind)
+            if study.tuned and pair in study.reference:
+                reused.add(pair)
+                continue
             if best is None:
                 best = ()
                 missing.add(pair)
@@ -226,10 +242,34 @@ def expand(study: Study, *, out_root: Path, seeds: int | None = None,
                 run_dir = str(out_root / study.name / name)
                 runs.append(RunSpec(name, run_dir, settings, coords,
                                     with_values(cfg, {"seed": run_seed})))  # fmt: skip
+    if study.tuned and missing:
+        raise ConfigError(_untuned(study, missing, ready))
+    if reused:
+        print(
+            f"note: the sweep's best of {', '.join(sorted(reused))} is the reference trial: "
+            "not trained again (its runs are the fixed-hyperparameter study's)",
+            flush=True,
+        )
     if missing:
         print(f"note: no sweep result in {study.hparams} for {', '.join(sorted(missing))}: "
               "reference hyperparameters for those pairs", flush=True)  # fmt: skip
     return _share_duplicates(runs) if len(runs) <= MAX_DEDUPE else runs
+
+
+def _untuned(study: Study, missing: set[str], ready: list[str]) -> str:
+    """The one line that refuses a tuned study's pairs without a best file: which pairs, and
+    the dynamics whose pairs are all ready (an axis restriction that runs them)."""
+    if study.best is None:
+        return (f"experiment={study.name} trains each pair's sweep best, and there is no sweep "
+                "directory (hparams=reference, or no best/ in the preset's); allowed: "
+                "hparams=<a sweep directory with best/*.yaml>")  # fmt: skip
+    blocked = {pair.rsplit("-", 1)[0] for pair in missing}
+    ok = [d for d in dict.fromkeys(ready) if d not in blocked]
+    hint = f"dynamics={','.join(ok)}" if ok else "none yet: run it once the sweep has them"
+    return (f"experiment={study.name}: no best/<pair>.yaml in {study.hparams} for "
+            f"{', '.join(sorted(missing))} (the sweep has not finished them), and it trains no "
+            f"pair with the reference hyperparameters; allowed: the pairs that have one, "
+            f"{hint}")  # fmt: skip
 
 
 # presets up to this size share the runs that repeat another's config; larger ones never did

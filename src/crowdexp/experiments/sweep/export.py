@@ -7,7 +7,9 @@ pruned trial stopped at, CPU seconds, parameters), what a sweep cost and what pr
 ``<dir>/best/<dynamics>-<frame>.yaml``: the best trial's hyperparameters, as typed values
 (``values``: ``{ppo.lr: 0.0003, model.common_layers: [64, 64], ...}``) and as the overrides that
 set them (``overrides``, to read); the study presets (``crowdexp run``) read them through
-:func:`read_best` (files of before ``values`` have only ``overrides``).
+:func:`read_best` (files of before ``values`` have only ``overrides``). A campaign's best file
+(:mod:`crowdexp.experiments.sweep.campaign_report`) also says ``reference: true`` when its best
+trial is the reference hyperparameters (:func:`reference_pairs`).
 """
 
 from __future__ import annotations
@@ -94,3 +96,11 @@ def read_best(sweep_dir: Path) -> dict[str, dict]:
 
     files = sorted((Path(sweep_dir) / "best").glob("*.yaml"))
     return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) or {} for p in files}
+
+
+def reference_pairs(sweep_dir: Path) -> set[str]:
+    """The pairs (``'<dynamics>-<frame>'``) whose ``best/`` file says ``reference: true``: their
+    best trial is the reference hyperparameters, so a run with "the best" is a run with the
+    reference ones."""
+    return {pair for pair, r in read_best(sweep_dir).items()
+            if isinstance(r, dict) and r.get("reference") is True}  # fmt: skip

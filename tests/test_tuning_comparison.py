@@ -1,0 +1,276 @@
+"""Tuned against fixed hyperparameters: the ``circle12_tuned`` preset (a sweep's best retrained
+on study_circle12's cells; reference-best pairs reused, pairs without a best refused) and
+``crowdexp analyze tuning`` (the tuned cells beside the fixed ones, from their tables)."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from omegaconf import OmegaConf
+from scipy import stats
+
+from crowdexp.analysis.runs.table import from_study
+from crowdexp.analysis.study.tuning import compare, render
+from crowdexp.cli import main
+from crowdexp.commands.run import read_study
+from crowdexp.errors import ConfigError
+from crowdexp.experiments.study import expand, load_preset, runs_root
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXED = ROOT / "results" / "study_circle12"
+DYNAMICS = ["cart_vel", "cart_acc", "polar_vel", "polar_acc"]
+TINY = ["ppo.iterations=1", "ppo.epochs=1", "max_steps=10", "ppo.num_envs=1", "eval_episodes=1",
+        "ppo.minibatch_size=512"]  # fmt: skip
+
+
+def sweep_dir(root: Path, best: dict[str, bool]) -> Path:
+    """A sweep directory with ``best/<dynamics>-egocentric.yaml`` for each of ``best``
+    (dynamics -> is its best the reference trial)."""
+    (root / "best").mkdir(parents=True)
+    for dynamics, reference in best.items():
+        tuned = [] if reference else ["ppo.lr=0.00042", "model.activation=relu"]
+        record = {"pair": f"{dynamics}-egocentric", "trial": 0 if reference else 7,
+                  "reference": reference, "reward": 1.0, "energy": 30.0,
+                  "overrides": tuned}  # fmt: skip
+        OmegaConf.save(OmegaConf.create(record), root / "best" / f"{dynamics}-egocentric.yaml")
+    return root
+
+
+def runs_of(name: str, *args: str, hparams: str, out_root: Path, grids=None):
+    preset = load_preset(name)
+    study = read_study(preset, name, list(args), grids=grids, hparams=hparams)
+    return expand(study, out_root=runs_root(preset, str(out_root)))
+
+
+# ------------------------------------------------------------------------------- the preset
+def test_the_preset_trains_the_fixed_studys_egocentric_cells_with_each_pairs_best(tmp_path):
+    sweep = sweep_dir(tmp_path / "sweep", dict.fromkeys(DYNAMICS, False))
+    runs = runs_of("circle12_tuned", hparams=str(sweep), out_root=tmp_path)
+    fixed = runs_of("study_circle12", "frame=egocentric", grids=["pairs"], hparams="reference",
+                    out_root=tmp_path)  # fmt: skip
+    # the same cells, names and directory layout below the preset as study_circle12's pairs
+    assert [r.name for r in runs] == [r.name for r in fixed]
+    assert len(runs) == 4 * 3 and runs[0].name == "pairs/cart_vel/egocentric/seed0"
+    assert {r.cell for r in runs} == {r.cell for r in fixed}
+    assert runs[-1].run_dir == str(tmp_path / "circle12_tuned/pairs/polar_acc/egocentric/seed2")
+    for r in runs:
+        cfg = r.config()
+        assert (cfg.scenario.name, cfg.scenario.radius, cfg.perception.kind, cfg.frame.kind) == (
+            "circle12", 6, "agents", "egocentric")  # fmt: skip
+        assert cfg.ppo.iterations == 1000 and cfg.eval_episodes == 8 and cfg.threads == 1
+        assert cfg.ppo.lr == 0.00042 and cfg.model.activation == "relu"  # the sweep's best
+        assert r.overrides[0] == "ppo.lr=0.00042"
+    # the fixed study's runs of the same cells differ in their hyperparameters only
+    assert fixed[0].config().ppo.lr != runs[0].config().ppo.lr
+
+
+def test_a_reference_best_cell_is_skipped_with_a_note(tmp_path, capsys):
+    sweep = sweep_dir(tmp_path / "sweep", {**dict.fromkeys(DYNAMICS, False), "cart_acc": True})
+    runs = runs_of("circle12_tuned", hparams=str(sweep), out_root=tmp_path)
+    assert len(runs) == 9 and not any("/cart_acc/" in r.name for r in runs)
+    (note,) = [line for line in capsys.readouterr().out.splitlines() if "cart_acc" in line]
+    assert note.startswith("note: ") and "reference trial" in note and "not trained" in note
+
+
+def test_a_pair_without_a_best_is_refused_and_an_axis_restriction_runs_the_ready_ones(
+    tmp_path, capsys
+):
+    sweep = sweep_dir(tmp_path / "sweep", {"cart_vel": False, "cart_acc": True})
+    with pytest.raises(ConfigError) as e:
+        runs_of("circle12_tuned", hparams=str(sweep), out_root=tmp_path)
+    message = str(e.value)
+    assert "\n" not in message
+    for words in ("polar_acc-egocentric", "polar_vel-egocentric", "reference hyperparameters",
+                  "allowed", "dynamics=cart_vel,cart_acc"):  # fmt: skip
+        assert words in message, (words, message)
+    ready = runs_of("circle12_tuned", "dynamics=cart_vel,cart_acc", hparams=str(sweep),
+                    out_root=tmp_path)  # fmt: skip
+    assert [r.name for r in ready] == [f"pairs/cart_vel/egocentric/seed{k}" for k in range(3)]
+    # on the command line: status 2, one line, nothing trained
+    assert main(["run", "experiment=circle12_tuned", f"hparams={sweep}", f"out_root={tmp_path}",
+                 "dry_run=true"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "polar_vel-egocentric" in err
+    assert main(["run", "experiment=circle12_tuned", "hparams=reference",
+                 f"out_root={tmp_path}", "dry_run=true"]) == 2  # fmt: skip
+    assert "hparams=<a sweep directory" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- the comparison
+# reward, energy / bound and contacts of each cell's three seeds (success 1.0 everywhere)
+FIXED_VALUES = {
+    "cart_vel": ([10.0, 11.0, 12.0], [1.10, 1.12, 1.14], [30.0, 32.0, 34.0]),
+    "cart_acc": ([14.0, 15.0, 16.0], [1.05, 1.06, 1.07], [20.0, 21.0, 22.0]),
+    "polar_vel": ([5.0, 6.0, 7.0], [1.08, 1.09, 1.10], [10.0, 11.0, 12.0]),
+    "polar_acc": ([1.0, 2.0, 3.0], [1.20, 1.22, 1.24], [40.0, 41.0, 42.0]),
+}
+TUNED_VALUES = {  # cart_acc: its best is the reference trial; polar_acc: no best file yet
+    "cart_vel": ([20.0, 21.0, 22.0], [1.11, 1.13, 1.15], [30.0, 31.0, 35.0]),
+    "polar_vel": ([5.5, 6.5, 7.5], [1.08, 1.09, 1.10], [9.0, 11.0, 13.0]),
+}
+MOVING = "pairs/polar_vel/egocentric/seed2"  # the one tuned run whose curve still climbs
+
+
+def write_study(root: Path, values: dict, moving: str = "") -> Path:
+    """``final.csv`` and ``curves.parquet`` of a study of egocentric pairs cells, 3 seeds each:
+    20 iterations per curve, flat with alternating noise (converged), or a straight climb for
+    the run ``moving``."""
+    rows, curves = [], []
+    for dynamics, (reward, efficiency, contacts) in values.items():
+        for seed in range(3):
+            run = f"pairs/{dynamics}/egocentric/seed{seed}"
+            row = {"run": run, "grid": "pairs", "scenario": "circle12", "perception": "agents",
+                   "frame": "egocentric", "dynamics": dynamics, "reward.c_c": 0.05,
+                   "reward.c_e": 1.0, "seed": seed, "iterations": 20, "train_time_s": 1.0,
+                   "train_cpu_s": 1.0}  # fmt: skip
+            for mode in ("mean_action", "sampled"):
+                row.update({f"{mode}.reward": reward[seed], f"{mode}.efficiency": efficiency[seed],
+                            f"{mode}.success_rate": 1.0,
+                            f"{mode}.contacts_per_agent": contacts[seed],
+                            f"{mode}.energy": 40.0 * efficiency[seed],
+                            f"{mode}.mean_speed": 1.2})  # fmt: skip
+            rows.append(row)
+            it = np.arange(20)
+            wiggle = np.where(it % 2 == 0, 0.1, -0.1)
+            trend = it * 1.0 if run == moving else wiggle
+            curve = {
+                "run": run,
+                "iteration": it,
+                "reward": trend,
+                "energy": 40.0 + trend,
+                "efficiency": 1.1,
+                "success_rate": 1.0,
+                "contacts_per_agent": 1.0,
+            }
+            curves.append(pd.DataFrame(curve))
+    root.mkdir(parents=True)
+    pd.DataFrame(rows).to_csv(root / "final.csv", index=False)
+    pd.concat(curves, ignore_index=True).to_parquet(root / "curves.parquet", index=False)
+    return root
+
+
+@pytest.fixture
+def comparison(tmp_path):
+    fixed = write_study(tmp_path / "fixed", FIXED_VALUES)
+    tuned = write_study(tmp_path / "tuned", TUNED_VALUES, moving=MOVING)
+    c = compare(("fixed", *from_study(fixed)), ("tuned", *from_study(tuned)),
+                best={"cart_vel-egocentric", "cart_acc-egocentric", "polar_vel-egocentric"},
+                reference={"cart_acc-egocentric"}, sweep="the/sweep")  # fmt: skip
+    return c, c.table.set_index(["dynamics", "metric"])
+
+
+def test_cells_are_compared_by_hand_worked_means_and_welch(comparison, tmp_path):
+    c, t = comparison
+    assert list(c.table["dynamics"].drop_duplicates()) == DYNAMICS  # the registry's order
+    r = t.loc[("cart_vel", "reward")]
+    assert r["status"] == "tuned" and (r["fixed_n"], r["tuned_n"]) == (3, 3)
+    assert r["fixed_mean"] == pytest.approx(11.0) and r["tuned_mean"] == pytest.approx(21.0)
+    assert r["fixed_se"] == pytest.approx(1 / math.sqrt(3)) == r["tuned_se"]
+    assert r["difference"] == pytest.approx(10.0) and r["se"] == pytest.approx(math.sqrt(2 / 3))
+    # Welch by hand: t = 10 / sqrt(2/3), df = (2/3)^2 / (2 (1/3)^2 / 2) = 4; and scipy's
+    assert r["p"] == pytest.approx(2 * stats.t.sf(10 / math.sqrt(2 / 3), 4))
+    assert r["p"] == pytest.approx(stats.ttest_ind([20, 21, 22], [10, 11, 12],
+                                                   equal_var=False).pvalue)  # fmt: skip
+    assert t.loc[("cart_vel", "efficiency"), "p"] > 0.05  # +0.01 against a 0.02 spread
+    assert t.loc[("cart_vel", "success_rate"), "note"] == "no spread"
+    # the reference-best cell: its fixed runs stand as its tuned runs, untested
+    ref = t.loc[("cart_acc", "reward")]
+    assert ref["status"] == "reference" and ref["tuned_n"] == 3
+    assert ref["tuned_mean"] == ref["fixed_mean"] == pytest.approx(15.0)
+    assert math.isnan(ref["p"]) and "same runs" in ref["note"]
+    missing = t.loc[("polar_acc", "reward")]
+    assert missing["status"] == "no best yet" and missing["tuned_n"] == 0
+    assert math.isnan(missing["tuned_mean"])
+    # convergence against each run's own noise: the climbing run is still moving
+    assert t.loc[("polar_vel", "reward"), "tuned_converged_own"] == "2/3"
+    assert t.loc[("polar_vel", "reward"), "fixed_converged_own"] == "3/3"
+    assert t.loc[("polar_acc", "reward"), "tuned_converged_own"] == "-"
+    # a fixed study without pairs cells in the frame asked for: one line
+    fixed = write_study(tmp_path / "fixed2", FIXED_VALUES)
+    with pytest.raises(ConfigError, match="no runs of a pairs grid in frame=absolute"):
+        compare(("fixed", *from_study(fixed)), ("tuned", pd.DataFrame(), pd.DataFrame()),
+                best=set(), reference=set(), frame="absolute")  # fmt: skip
+
+
+def test_a_ranking_that_flips_with_tuning_is_said_and_one_that_holds_too(comparison):
+    c, _ = comparison
+    ranks = {(r["side"], r["metric"]): r for r in c.rankings}
+    assert ranks[("fixed", "reward")]["order"] == ["cart_acc", "cart_vel", "polar_vel",
+                                                   "polar_acc"]  # fmt: skip
+    assert ranks[("tuned", "reward")]["order"] == ["cart_vel", "cart_acc", "polar_vel"]
+    assert ranks[("tuned", "efficiency")]["order"] == ["cart_acc", "polar_vel", "cart_vel"]
+    text = render(c)
+    summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    by_reward = next(s for s in summary.splitlines() if s.startswith("- By reward"))
+    assert "Tuning changed the order (cart_acc > cart_vel > polar_vel → cart_vel > cart_acc > " \
+           "polar_vel); the top is cart_vel with tuning, cart_acc without" in by_reward  # fmt: skip
+    assert "3 dynamics both rank" in by_reward
+    by_energy = next(s for s in summary.splitlines() if s.startswith("- By energy / bound"))
+    assert "Tuning did not change the order" in by_energy
+    answers = next(s for s in summary.splitlines() if s.startswith("- Tuning changed:"))
+    assert "the ranking by reward" in answers.split("It did not")[0]
+    assert "; reward of cart_vel." in answers.split("It did not")[0]
+    kept = answers.split("It did not")[1]
+    assert (
+        "the ranking by energy / bound" in kept and "energy / bound of cart_vel, polar_vel" in kept
+    )
+    assert "every answer of cart_acc (best = the reference trial)" in kept
+    assert "Not answered yet: polar_acc" in answers
+    assert "no best file yet in the/sweep: polar_acc. polar_acc is missing from tuned" in summary
+    assert "cart_acc: its best is the reference trial" in summary
+    assert "polar_vel 3/3 fixed, 2/3 tuned" in summary
+
+
+def test_analyze_tuning_writes_its_files_and_refuses_bad_input_in_one_line(tmp_path, capsys):
+    fixed = write_study(tmp_path / "fixed", FIXED_VALUES)
+    sweep = sweep_dir(tmp_path / "sweep", {"cart_vel": False, "cart_acc": True})
+    args = ["analyze", "tuning", f"fixed={fixed}", f"tuned={tmp_path / 'none yet'}",
+            f"hparams={sweep}", f"out={tmp_path / 'out'}"]  # fmt: skip
+    assert main(args) == 0  # no tuned runs yet: every pair said to be missing, nothing fails
+    assert "no tuned runs yet" in capsys.readouterr().out
+    text = (tmp_path / "out" / "findings.md").read_text()
+    assert "cart_vel: not compared (not trained yet)" in text
+    assert "cart_acc: its best is the reference trial" in text
+    assert "Too few dynamics ranked on both sides (1)" in text
+    assert "Not answered yet: cart_vel, polar_vel, polar_acc" in text
+    assert (tmp_path / "out" / "tuning.png").stat().st_size > 0
+    (tmp_path / "a file").write_text("x")
+    bad = [
+        (["frame=polar"], ["frame", "absolute", "relative", "egocentric"]),
+        ([f"fixed={tmp_path / 'nowhere'}"], ["fixed=", "final.csv", "allowed"]),
+        ([f"hparams={tmp_path / 'nowhere'}"], ["hparams=", "best/", "allowed"]),
+        ([f"tuned={tmp_path / 'a file'}"], ["tuned=", "allowed"]),
+        (["metric=reward"], ["metric"]),
+    ]
+    for extra, words in bad:
+        assert main([*args, *extra]) == 2, extra
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
+        for w in words:
+            assert w in err, (w, err)
+
+
+def test_the_preset_end_to_end_on_a_tiny_budget_then_the_comparison(tmp_path, capsys):
+    sweep = sweep_dir(tmp_path / "sweep", {"cart_vel": False, "cart_acc": True})
+    results, out = tmp_path / "results", tmp_path / "out"
+    args = ["run", "experiment=circle12_tuned", f"hparams={sweep}", "dynamics=cart_vel,cart_acc",
+            f"results={results}", f"out_root={out}", "seeds=2", "n_jobs=1", *TINY]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "reference trial" in printed and "2/2 runs recorded" in printed
+    final = pd.read_csv(results / "final.csv")
+    assert sorted(final["run"]) == ["pairs/cart_vel/egocentric/seed0",
+                                    "pairs/cart_vel/egocentric/seed1"]  # fmt: skip
+    figs = tmp_path / "figs"
+    assert main(["analyze", "tuning", f"fixed={FIXED}", f"tuned={results}", f"hparams={sweep}",
+                 f"out={figs}"]) == 0  # fmt: skip
+    table = pd.read_csv(figs / "comparison.csv").drop_duplicates("dynamics").set_index("dynamics")
+    assert table["status"].to_dict() == {"cart_vel": "tuned", "cart_acc": "reference",
+                                         "polar_vel": "no best yet",
+                                         "polar_acc": "no best yet"}  # fmt: skip
+    assert table.loc["cart_vel", "tuned_n"] == 2 and table.loc["cart_acc", "tuned_n"] == 3
+    text = (figs / "findings.md").read_text()
+    assert "polar_vel, polar_acc are missing from results" in text
+    assert (figs / "tuning.png").stat().st_size > 0
