@@ -40,28 +40,47 @@ def _same(a: dict, b: dict) -> None:
             assert x == pytest.approx(y, rel=1e-6, abs=1e-9), k
 
 
-def test_the_shipped_demo_is_small_weights_only_and_described_by_its_meta():
-    assert "circle6_demo" in shipped_names()
-    assert resolve("circle6_demo") == DEMO
-    meta = json.loads((DEMO / "meta.json").read_text())
-    assert meta["format"] == FORMAT and meta["iterations"] == 60
-    size = (DEMO / "weights.pt").stat().st_size
+SHIPPED = {"circle6_demo": 60, "circle12_main": 1000}  # name -> iterations trained
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_a_shipped_policy_is_small_weights_only_and_described_by_its_meta(name):
+    assert name in shipped_names()
+    where = PROJECT_POLICIES / name
+    assert resolve(name) == where
+    meta = json.loads((where / "meta.json").read_text())
+    assert meta["format"] == FORMAT and meta["iterations"] == SHIPPED[name]
+    size = (where / "weights.pt").stat().st_size
     assert size == meta["weights"]["bytes"] and size < 200_000  # docs/usage.md: 179 KB
-    state = torch.load(DEMO / "weights.pt", weights_only=True)
+    state = torch.load(where / "weights.pt", weights_only=True)
     assert all(torch.is_tensor(v) and k.startswith(ACTOR_KEYS) for k, v in state.items())
     assert sum(v.numel() for v in state.values()) == meta["weights"]["parameters"]
 
 
+@pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_evaluating_the_shipped_policy_by_name_reproduces_its_recorded_numbers(
-    tmp_path, monkeypatch
+    name, tmp_path, monkeypatch
 ):
-    meta = json.loads((DEMO / "meta.json").read_text())
+    where = PROJECT_POLICIES / name
+    meta = json.loads((where / "meta.json").read_text())
     monkeypatch.chdir(tmp_path)  # a name resolves under the project, not the working directory
-    out = evaluate_run(resolve("circle6_demo"), meta["evaluation"]["episodes"])
+    out = evaluate_run(resolve(name), meta["evaluation"]["episodes"])
     for mode in ("mean_action", "sampled"):
         _same(out[mode], meta["evaluation"][mode])
-    assert out["choices"]["trained_in"] == "circle6"
-    assert main(["evaluate", str(DEMO), "episodes=1", "max_steps=10"]) == 0  # and by path
+    assert out["choices"]["trained_in"] == meta["evaluation"]["scenario"]
+    assert main(["evaluate", str(where), "episodes=1", "max_steps=10"]) == 0  # and by path
+
+
+def test_the_shipped_main_policy_is_the_main_jobs_run():
+    """circle12_main is `crowdexp train` with the defaults (the README's main job): its source
+    run's own final evaluation is the committed main-job summary, number for number."""
+    meta = json.loads((PROJECT_POLICIES / "circle12_main" / "meta.json").read_text())
+    summary = json.loads((PROJECT_POLICIES.parent / "train" /
+                          "circle12_reference_summary.json").read_text())  # fmt: skip
+    assert meta["source"]["fingerprint"] in summary["run_dir"]
+    assert meta["iterations"] == summary["iterations"] == 1000
+    for mode in ("mean_action", "sampled"):
+        _same(meta["run_summary"][mode], summary[mode])
 
 
 def test_the_weights_only_load_refuses_a_pickle_with_code(tmp_path, capsys):

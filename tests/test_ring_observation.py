@@ -180,3 +180,21 @@ def test_the_demo_policy_walks_the_mirrored_ring_forwards():
     backwards = _ring_speed(env, policy, ring)
     forwards = _ring_speed(env, _mirrored(policy), ring)  # in its mirror image, goals clockwise
     assert backwards < -0.3 and forwards > 1.0, (backwards, forwards)
+
+
+def test_the_ring_walk_counts_contacts_per_substep():
+    """Contacts along a ring walk (``fd_run``'s ``contacts_per_agent_s``): none for a crowd that
+    stands still where the starts put it (bodies at least 1 cm apart), and at least one per
+    substep (10 per decision) for every agent once a crowd pushing outwards at full speed has
+    pressed against the outer wall."""
+    ring, env = _ring_env("absolute")
+    still = ring_walk(env, lambda obs: torch.zeros(1, ring.n_agents, 2), ring, 24, 0)
+    assert still["contacts"].shape == (25,) and (still["contacts"] == 0).all()
+
+    def outwards(obs):  # absolute frame: own position / W in obs["self"][..., 0:2]
+        p = obs["self"][..., 0:2]
+        return 5.0 * p / p.norm(dim=-1, keepdim=True)  # radial tanh(5) ~ full speed
+
+    pushed = ring_walk(env, outwards, ring, 60, 0)["contacts"]
+    assert (pushed[1:] >= pushed[:-1]).all()  # a running count
+    assert pushed[60] - pushed[36] >= 10 * 24  # the last 2 s: every agent touches every substep

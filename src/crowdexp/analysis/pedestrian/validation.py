@@ -165,8 +165,10 @@ def ring_walk(env, policy, ring: Ring, steps: int, seed: int, label: str = "poli
     """``steps`` decisions of the closed ring (``env``, B = 1, on ``ring``) driven by ``policy``
     (``obs -> action``), the goals moved ahead of every agent after each
     (:meth:`Ring.move_goals`; the goal part of the observation is recomputed). Returns pos
-    ``[T+1, N, 2]`` and done ``[T+1, N]`` (all False). RuntimeError naming ``label`` if an
-    agent arrives or leaves the ring (the density would no longer be the set one)."""
+    ``[T+1, N, 2]``, done ``[T+1, N]`` (all False) and contacts ``[T+1]``, the contacts per
+    agent so far (counted per substep, as :meth:`CrowdEnv.metrics`). RuntimeError naming
+    ``label`` if an agent arrives or leaves the ring (the density would no longer be the set
+    one)."""
     from crowdexp.sim.observations import proprioception
 
     obs = env.reset(seed)
@@ -179,16 +181,18 @@ def ring_walk(env, policy, ring: Ring, steps: int, seed: int, label: str = "poli
         return obs
 
     obs = regoal(obs)
-    pos = [s.pos[0].clone()]
+    pos, contacts = [s.pos[0].clone()], [env.metrics()["contacts_per_agent"][0]]
     for _ in range(steps):
         obs, _, done, _ = env.step(policy(obs))
         obs = regoal(obs)
         pos.append(s.pos[0].clone())
+        contacts.append(env.metrics()["contacts_per_agent"][0])
     traj = torch.stack(pos)  # [T+1, N, 2]
     r = traj.norm(dim=-1)
     if bool(done.any()) or not bool(((r > ring.inner) & (r < ring.outer)).all()):
         raise RuntimeError(f"ring: {label} lost agents (arrived or left the ring)")
-    return {"pos": traj.numpy(), "done": np.zeros(traj.shape[:2], dtype=bool)}
+    return {"pos": traj.numpy(), "done": np.zeros(traj.shape[:2], dtype=bool),
+            "contacts": torch.stack(contacts).numpy()}  # fmt: skip
 
 
 # ------------------------------------------------------------------------ fundamental diagram
@@ -211,7 +215,9 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
            measure: float = FD_MEASURE) -> dict:  # fmt: skip
     """One ring run: ``warmup`` s to forget the start, then ``measure`` s of measurement
     (:func:`ring_measures`) and the stationarity test of the mean speed of everyone
-    (:func:`stationarity`). Returns the row of the table (one torch thread)."""
+    (:func:`stationarity`), and the contacts per agent and second in the measurement window
+    (``contacts_per_agent_s``; counted per substep, so an agent touching one body throughout
+    registers 120 per second). Returns the row of the table (one torch thread)."""
     torch.set_num_threads(1)
     ring = Ring(rho, FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES)
     pieces, outer, inner = ring_geometry(ring)
@@ -219,12 +225,15 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
     traj = ring_episode(spec, ring, steps, seed, speed_sd)
     m = ring_measures(traj, pieces, outer, inner, (warmup, warmup + measure))
     st = stationarity(m.pop("speed_series"), FD_STATIONARY_ABS, FD_STATIONARY_REL)
+    first, last = round(warmup / DT), round((warmup + measure) / DT)  # decisions
+    touches = traj["contacts"][last] - traj["contacts"][first]  # per agent, in the window
     return {
         "policy": policy_label(spec), "seed": seed, "set_density": rho, "n_agents": ring.n_agents,
         **m, "weidmann_speed": float(weidmann_speed(m["density"])),
         "weidmann_voronoi": float(weidmann_speed(m["voronoi_density"])),
         "speed_first_half": st["first_half"], "speed_second_half": st["second_half"],
         "stationary_allowed": st["allowed"], "stationary": st["stationary"],
+        "contacts_per_agent_s": float(touches) / measure,
     }  # fmt: skip
 
 
@@ -272,7 +281,8 @@ def fd_rmse(table: pd.DataFrame, speed: str = "speed", reference: str = "weidman
 def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
     """Per policy: the RMSE to Weidmann of each seed over the set densities in FD_RULE_RANGE
     (classic density and mean speed; and Voronoi), its mean and sd over the seeds, whether
-    every run was stationary, and the verdict of the pass rule (FD_RULE): ``pass``, ``FAIL``,
+    every run was stationary, the mean contacts per agent and second over its runs (NaN for a
+    table of before they were measured), and the verdict of the pass rule (FD_RULE): ``pass``, ``FAIL``,
     or ``no verdict`` when the runs were shorter than the rule asks (``full_length`` False)."""
     lo, hi = FD_RULE_RANGE
     part = table[(table["set_density"] >= lo) & (table["set_density"] <= hi)]
@@ -292,6 +302,8 @@ def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
             "voronoi_rmse_mean": float(np.mean(vor)),
             "voronoi_rmse_sd": float(np.std(vor, ddof=1)) if len(vor) > 1 else 0.0,
             "all_stationary": stationary, "verdict": verdict if full_length else "no verdict",
+            "contacts_per_agent_s": float(pol["contacts_per_agent_s"].mean())
+            if "contacts_per_agent_s" in pol else float("nan"),
         })  # fmt: skip
     return pd.DataFrame(rows)
 
