@@ -282,8 +282,9 @@ def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
     """Per policy: the RMSE to Weidmann of each seed over the set densities in FD_RULE_RANGE
     (classic density and mean speed; and Voronoi), its mean and sd over the seeds, whether
     every run was stationary, the mean contacts per agent and second over its runs (NaN for a
-    table of before they were measured), and the verdict of the pass rule (FD_RULE): ``pass``, ``FAIL``,
-    or ``no verdict`` when the runs were shorter than the rule asks (``full_length`` False)."""
+    table of before they were measured), and the verdict of the pass rule (FD_RULE): ``pass``,
+    ``FAIL``, or ``no verdict`` when the runs were shorter than the rule asks (``full_length``
+    False)."""
     lo, hi = FD_RULE_RANGE
     part = table[(table["set_density"] >= lo) & (table["set_density"] <= hi)]
     rows = []
