@@ -47,8 +47,8 @@ bench-baselines: ## ORCA, social force, cfsm throughput (crowd1000 too) -> resul
 bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu.csv
 	$(BIN)/crowdexp bench scenarios=crowd1000,crowd10000 batches=1 perceptions=physics,agents out=results/bench/crowds
 
-validate: ## pedestrian-science checks of the baselines and the demo policy -> results/validation/
-	$(BIN)/crowdexp validate all policy=orca,social_force,cfsm,outputs/demo/circle6 n_jobs=3 out=results/validation
+validate: ## pedestrian-science checks of the baselines and the shipped policies -> results/validation/
+	$(BIN)/crowdexp validate all policy=orca,social_force,cfsm,circle6_demo,circle12_main n_jobs=3 out=results/validation
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests
