@@ -108,6 +108,15 @@ def _demo() -> str:
     return check_policy("circle6_demo")  # the shipped policy's directory
 
 
+def _alone(env, obs, pos, heading, goal) -> dict:
+    """The egocentric agent observation of agents standing still at ``pos [1, N, 2]`` facing
+    ``heading [1, N]`` with goals ``goal [1, N, 2]``, each seeing no neighbour (``obs``: an
+    observation of ``env`` for the shapes)."""
+    me = proprioception("egocentric", pos, heading, torch.zeros_like(pos), goal, env.world_half)
+    return {"self": me, "neighbours": torch.zeros_like(obs["neighbours"]),
+            "neighbour_mask": torch.zeros_like(obs["neighbour_mask"])}  # fmt: skip
+
+
 def test_the_demo_policy_barely_reads_its_goal_and_turns_clockwise():
     """Alone at (4, 0) m facing +y (counter-clockwise), still: whichever way its goal 3 m away
     lies, the demo walks within a 45 degree fan pointing clockwise (-y), where a policy that reads
@@ -121,15 +130,8 @@ def test_the_demo_policy_barely_reads_its_goal_and_turns_clockwise():
     heading = torch.full((1, n), math.pi / 2)
     way = torch.linspace(0, 2 * math.pi, n + 1)[:-1].unsqueeze(0)  # goal directions [1, N]
     goal = pos + 3.0 * torch.stack([way.cos(), way.sin()], -1)
-    alone = {
-        "self": proprioception(
-            "egocentric", pos, heading, torch.zeros(1, n, 2), goal, env.world_half
-        ),
-        "neighbours": torch.zeros_like(obs["neighbours"]),
-        "neighbour_mask": torch.zeros_like(obs["neighbour_mask"]),
-    }
     with torch.no_grad():
-        v = env.dynamics.command(policy(alone))[0]  # [N, 2] m/s
+        v = env.dynamics.command(policy(_alone(env, obs, pos, heading, goal)))[0]  # [N, 2] m/s
     direction = torch.atan2(v[:, 1], v[:, 0])
     assert (v[:, 1] < -1.0).all()  # clockwise at more than 1 m/s, even with the goal ahead (+y)
     assert float(direction.max() - direction.min()) < math.radians(45)
@@ -198,3 +200,28 @@ def test_the_ring_walk_counts_contacts_per_substep():
     pushed = ring_walk(env, outwards, ring, 60, 0)["contacts"]
     assert (pushed[1:] >= pushed[:-1]).all()  # a running count
     assert pushed[60] - pushed[36] >= 10 * 24  # the last 2 s: every agent touches every substep
+
+
+def test_the_main_policy_turns_towards_its_goal():
+    """The main job's shipped policy (circle12, polar_vel) reads its goal, unlike the demo: alone
+    and still, at four places and headings, it turns (tanh of its first action) towards the side
+    its goal 3 m away lies on, for every goal more than 20 degrees off its heading and off its
+    back; and it walks the ring forwards."""
+    ring = Ring(0.5)
+    env, policy = make_driver(check_policy("circle12_main"), ring, 10, 0)
+    assert env.dynamics.name == "polar_vel" and env.observer.frame == "egocentric"
+    obs = env.reset(0)
+    n = ring.n_agents
+    bearing = torch.linspace(-math.pi, math.pi, n + 2)[1:-1]  # goal direction off the heading
+    aside = (bearing.abs() > math.radians(20)) & (bearing.abs() < math.radians(160))
+    for x, y, facing in [(4, 0, math.pi / 2), (0, 4, math.pi), (-3, -3, 0.3), (1, 2, -2.0)]:
+        pos = torch.tensor([float(x), float(y)]).expand(1, n, 2)
+        heading = torch.full((1, n), facing)
+        way = heading + bearing
+        goal = pos + 3.0 * torch.stack([way.cos(), way.sin()], -1)
+        with torch.no_grad():
+            turn = torch.tanh(
+                policy(_alone(env, obs, pos, heading, goal))[0, :, 0]
+            )  # + turns left (counter-clockwise)
+        assert (torch.sign(turn[aside]) == torch.sign(bearing[aside])).all(), (x, y)
+    assert _ring_speed(env, policy, ring) > 1.0  # measured: 1.33 m/s at 0.5 /m^2
