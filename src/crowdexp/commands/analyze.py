@@ -141,8 +141,9 @@ def tuning_main(args: list[str]) -> int:
     else:
         print(f"note: no final.csv in {tuned}: no tuned runs yet")
         tuned_tables = (pd.DataFrame(), pd.DataFrame())
+    records = read_best(sweep)
     c = compare((fixed.name, *from_study(fixed)), (tuned.name, *tuned_tables),
-                best=set(read_best(sweep)), reference=reference_pairs(sweep), frame=opts.frame,
+                best=set(records), reference=reference_pairs(records), frame=opts.frame,
                 sweep=str(opts.hparams))  # fmt: skip
     for path in tuning_files(c, out):
         print(f"wrote {path}")

@@ -119,6 +119,8 @@ def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
     preset's). A ``tuned: true`` preset's study knows the pairs whose best is the reference
     trial (:func:`crowdexp.experiments.sweep.export.reference_pairs`)."""
     from crowdexp.compose import axis_settings, compose_run, setting
+    from crowdexp.experiments.sweep.export import read_best as records
+    from crowdexp.experiments.sweep.export import reference_pairs
 
     chosen = read_grids(preset, grids)
     axis_keys = {key for g in chosen for key in g.axes}
@@ -129,12 +131,10 @@ def read_study(preset: dict, experiment: str, run_overrides: list[str], *,
             axes[key] = tuple(values)
         else:
             run.append(setting(o))
-    from crowdexp.experiments.sweep.export import reference_pairs
-
     sweep = hparams_dir(preset, hparams)
     base = compose_run([])
     best = read_best(sweep, base) if sweep else None
-    reference = frozenset(reference_pairs(sweep)) if sweep else frozenset()
+    reference = frozenset(reference_pairs(records(sweep))) if sweep else frozenset()
     return Study(experiment, base, chosen, tuple(run), axes, best, sweep,
                  int(preset.get("seeds", 1)), bool(preset.get("tuned")),
                  reference)  # fmt: skip

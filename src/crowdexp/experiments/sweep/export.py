@@ -98,9 +98,9 @@ def read_best(sweep_dir: Path) -> dict[str, dict]:
     return {p.stem: OmegaConf.to_container(OmegaConf.load(p)) or {} for p in files}
 
 
-def reference_pairs(sweep_dir: Path) -> set[str]:
-    """The pairs (``'<dynamics>-<frame>'``) whose ``best/`` file says ``reference: true``: their
-    best trial is the reference hyperparameters, so a run with "the best" is a run with the
-    reference ones."""
-    return {pair for pair, r in read_best(sweep_dir).items()
+def reference_pairs(records: dict[str, dict]) -> set[str]:
+    """The pairs (``'<dynamics>-<frame>'``) of ``records`` (:func:`read_best`) whose best file
+    says ``reference: true``: their best trial is the reference hyperparameters, so a run with
+    "the best" is a run with the reference ones."""
+    return {pair for pair, r in records.items()
             if isinstance(r, dict) and r.get("reference") is True}  # fmt: skip
