@@ -259,3 +259,30 @@ def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
         assert (figs / name).stat().st_size > 0, name
     text = (figs / "findings.md").read_text()
     assert "| polar_vel | egocentric |" in text and "reward.c_c" in text
+
+
+@pytest.mark.parametrize(
+    "line, named",
+    [("colour: red", "unknown keys ['colour']"), ("kind: plot", "kind='plot'"),
+     ("tuned: 1", "tuned=1"), ("ship_policies: 'yes'", "ship_policies='yes'"),
+     ("seeds: 1", "cannot be read"), ("grids: [", "cannot be read")],
+)
+def test_a_bad_preset_key_is_refused_in_one_line_naming_it(tmp_path, monkeypatch, line, named):
+    # every class of bad preset key: unknown, an unknown kind, a switch that is not a boolean,
+    # a key given twice (seeds:), a file that is not YAML
+    from crowdexp.paths import conf_dir
+
+    conf = tmp_path / "conf"
+    shutil.copytree(conf_dir(), conf)
+    text = (conf / "experiment" / "study_small.yaml").read_text()
+    if line.startswith("kind:"):  # replaces the preset's own
+        text = text.replace("kind: train", "")
+    (conf / "experiment" / "broken.yaml").write_text(f"{text}\n{line}\n")
+    monkeypatch.setenv("CROWDEXP_CONF", str(conf))
+    with pytest.raises(ConfigError) as e:
+        load_preset("broken")
+    assert "\n" not in str(e.value) and named in str(e.value) and "preset broken" in str(e.value)
+    if "unknown" in named:
+        assert "ship_policies" in str(e.value)  # the allowed keys are listed
+    elif named.startswith(("tuned", "ship")):
+        assert "allowed values: true, false" in str(e.value)

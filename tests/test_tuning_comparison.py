@@ -3,11 +3,13 @@ on study_circle12's cells; reference-best pairs reused, pairs without a best ref
 ``crowdexp analyze tuning`` (the tuned cells beside the fixed ones, from their tables)."""
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 from omegaconf import OmegaConf
 from scipy import stats
 
@@ -17,6 +19,8 @@ from crowdexp.cli import main
 from crowdexp.commands.run import read_study
 from crowdexp.errors import ConfigError
 from crowdexp.experiments.study import expand, load_preset, runs_root
+from crowdexp.runs.policies import check_shipped, load_weights, read_meta
+from crowdexp.runs.rundir import load_run_config
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXED = ROOT / "results" / "study_circle12"
@@ -263,6 +267,30 @@ def test_the_preset_end_to_end_on_a_tiny_budget_then_the_comparison(tmp_path, ca
     final = pd.read_csv(results / "final.csv")
     assert sorted(final["run"]) == ["pairs/cart_vel/egocentric/seed0",
                                     "pairs/cart_vel/egocentric/seed1"]  # fmt: skip
+    # every finished run's policy is shipped beside the tables (ship_policies: true), and is
+    # the run's own network: its evaluation from the shipped files is the run's own
+    policies = results / "policies"
+    assert sorted(p.name for p in policies.iterdir()) == ["pairs-cart_vel-egocentric-seed0",
+                                                          "pairs-cart_vel-egocentric-seed1"]
+    assert printed.count("shipped pairs/cart_vel/egocentric/seed") == 2
+    for seed in (0, 1):
+        shipped = policies / f"pairs-cart_vel-egocentric-seed{seed}"
+        check_shipped(shipped)
+        run_dir = out / "circle12_tuned" / "pairs" / "cart_vel" / "egocentric" / f"seed{seed}"
+        assert read_meta(shipped)["source"]["seed"] == seed
+        assert (load_weights(shipped)["log_std"]
+                == torch.load(run_dir / "checkpoint.pt", weights_only=False)["model"]["log_std"]
+                ).all()  # fmt: skip
+        assert load_run_config(shipped).ppo.lr == pytest.approx(0.00042)  # the pair's best
+    assert main(["evaluate", str(policies / "pairs-cart_vel-egocentric-seed0"), "episodes=1"]) == 0
+    # a rerun ships nothing again; a fresh machine (no outputs/) keeps the committed policies
+    stamp = {p: p.stat().st_mtime_ns for p in policies.rglob("*")}
+    capsys.readouterr()
+    assert main(args) == 0
+    shutil.rmtree(out)
+    assert main(args) == 0
+    assert "shipped" not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in policies.rglob("*")} == stamp
     figs = tmp_path / "figs"
     assert main(["analyze", "tuning", f"fixed={FIXED}", f"tuned={results}", f"hparams={sweep}",
                  f"out={figs}"]) == 0  # fmt: skip

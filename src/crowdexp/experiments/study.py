@@ -16,6 +16,12 @@ not a Hydra patch of the run config: a grid is not one run). Its keys:
   reference hyperparameters; a pair whose best is the reference trial (``reference: true``) is
   not trained again, its runs would be the fixed study's: its cells are skipped with one
   ``note:`` line, and ``crowdexp analyze tuning`` takes the fixed runs as its tuned runs;
+- ``ship_policies: true`` (with ``results``): every finished run's trained policy is exported
+  as a shipped policy (:mod:`crowdexp.runs.policies`, a small weights-only directory) to
+  ``<results>/policies/<grid>-<axis values>-seed<k>``, as soon as it is recorded, so that a
+  campaign's policies are committed with its tables (``crowdexp evaluate``, ``render`` and
+  ``validate`` take that directory); a run whose checkpoint is gone (recorded on another
+  machine) is not exported again;
 - ``overrides``: Hydra overrides of every run; ``grids``: ``name -> {overrides, axes}``, where
   ``axes`` maps an override key to its values (the grid is their product);
 - evaluate presets: ``source`` (an experiment name under ``out_root``, or a directory of trained
@@ -64,7 +70,7 @@ from crowdexp.jsonio import dumps
 KINDS = ("train", "evaluate")
 BACKENDS = ("loky", "threading", "dask", "slurm")
 PRESET_KEYS = ("kind", "description", "seeds", "out_root", "hparams", "overrides", "grids",
-               "source", "episodes", "results", "tuned")  # fmt: skip
+               "source", "episodes", "results", "tuned", "ship_policies")  # fmt: skip
 CHOICE_KEYS = ("scenario", "perception", "frame", "dynamics", "seed")  # evaluate filters
 
 
@@ -154,7 +160,14 @@ def load_preset(name: str) -> dict:
             f"run needs experiment=<name>; allowed values: {', '.join(preset_names())}"
         )
     check_choice("experiment", name, preset_names())  # one line with the allowed ones
-    preset = OmegaConf.to_container(OmegaConf.load(conf_dir() / "experiment" / f"{name}.yaml"))
+    path = conf_dir() / "experiment" / f"{name}.yaml"
+    try:
+        preset = OmegaConf.to_container(OmegaConf.load(path))
+    except Exception as e:  # noqa: BLE001 - YAML syntax, a duplicate key, an unreadable file
+        why = " ".join(str(e).split())[:160]
+        raise ConfigError(f"preset {name}: {path} cannot be read ({why})") from None
+    if not isinstance(preset, dict):
+        raise ConfigError(f"preset {name}: {path} is not a mapping of preset keys")
     unknown = sorted(set(preset) - set(PRESET_KEYS))
     if unknown:
         raise ConfigError(
@@ -164,6 +177,9 @@ def load_preset(name: str) -> dict:
         raise ConfigError(
             f"preset {name}: kind={preset['kind']!r}; allowed values: train, evaluate"
         )
+    for key in ("tuned", "ship_policies"):
+        if not isinstance(preset.get(key, False), bool):
+            raise ConfigError(f"preset {name}: {key}={preset[key]!r}; allowed values: true, false")
     return preset
 
 
@@ -502,9 +518,12 @@ def run_train(preset: dict, study: Study, *, where: Backend, seeds: int | None =
     if stale:
         print(f"note: {stale} finished runs were trained with other overrides; they are kept "
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
+    ship = _policies_dir(preset, results)
     if tables:
         tables.record([r for r in done if r.name not in recorded])
         _print_progress(experiment, tables, runs)
+    if ship:
+        ship_policies(experiment, done, ship)
     todo = list({r.run_dir: r for r in runs if r not in done}.values())  # duplicates train once
     todo.sort(key=lambda r: int(dict(r.cell)["seed"]))  # every cell's first seed first
     on_done = None
@@ -516,6 +535,8 @@ def run_train(preset: dict, study: Study, *, where: Backend, seeds: int | None =
         def on_done(res: dict) -> None:
             tables.record(by_dir[res["run_dir"]])
             _print_progress(experiment, tables, runs)
+            if ship:
+                ship_policies(experiment, by_dir[res["run_dir"]], ship)
 
     tasks = [delayed(train_one)(r) for r in todo]
     statuses = run_tasks(experiment, tasks, len(todo) + len(done), where, on_done)
@@ -535,6 +556,45 @@ def _results_tables(preset: dict, results: str):
     from crowdexp.analysis.study.tables import StudyTables
 
     return StudyTables(Path(path))
+
+
+def _policies_dir(preset: dict, results: str) -> Path | None:
+    """Where a ``ship_policies: true`` preset ships its runs' policies: ``<results>/policies``;
+    None for a preset that ships none (or has no results tables)."""
+    path = results or str(preset.get("results") or "")
+    return Path(path) / "policies" if path and preset.get("ship_policies") else None
+
+
+def policy_name(spec: RunSpec) -> str:
+    """The shipped policy's name of a study run: its run name with ``/`` as ``-``
+    (``pairs/cart_vel/egocentric/seed0`` -> ``pairs-cart_vel-egocentric-seed0``)."""
+    return spec.name.replace("/", "-")
+
+
+def ship_policies(experiment: str, runs: list[RunSpec], out: Path) -> int:
+    """Export each finished run among ``runs`` (``summary.json`` and ``checkpoint.pt`` in its
+    directory) whose policy is not in ``out`` yet as the shipped policy
+    ``out/<policy_name>`` (:func:`crowdexp.runs.policies.export_run`); returns how many were
+    written. A run that cannot be exported is named in one ``note:`` line; the study goes on."""
+    from crowdexp.runs.policies import META, export_run
+    from crowdexp.runs.rundir import first_line
+
+    shipped = 0
+    for spec in {r.run_dir: r for r in runs}.values():  # a shared run directory ships once
+        run_dir, name = Path(spec.run_dir), policy_name(spec)
+        finished = (run_dir / "summary.json").is_file() and (run_dir / "checkpoint.pt").is_file()
+        if not finished or (out / name / META).is_file():
+            continue
+        try:
+            meta = export_run(run_dir, name, out, overwrite=True)
+        except (ConfigError, OSError) as e:
+            print(f"note: {spec.name}: its policy was not shipped ({first_line(e)[:160]})",
+                  flush=True)  # fmt: skip
+            continue
+        shipped += 1
+        print(f"[{experiment}] shipped {spec.name}'s policy as {out / name} "
+              f"({meta['weights']['bytes']:,} bytes)", flush=True)  # fmt: skip
+    return shipped
 
 
 def _print_progress(experiment: str, tables, runs: list[RunSpec]) -> None:

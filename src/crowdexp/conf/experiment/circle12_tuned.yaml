@@ -12,6 +12,7 @@ seeds: 3
 out_root: outputs/experiments
 hparams: results/sweep_circle12_r4
 results: results/study_circle12_tuned
+ship_policies: true  # each finished run's policy to <results>/policies/ (issue 43)
 overrides: [scenario=circle12, ppo.iterations=1000, eval_episodes=8, threads=1]
 grids:
   pairs:  # the egocentric cells of study_circle12's pairs grid (frame: one value, so the

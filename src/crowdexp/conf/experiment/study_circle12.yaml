@@ -10,6 +10,7 @@ seeds: 3
 out_root: outputs/experiments
 hparams: ""
 results: results/study_circle12
+ship_policies: true  # each finished run's policy to <results>/policies/ (issue 43)
 overrides: [scenario=circle12, ppo.iterations=1000, eval_episodes=8, threads=1]
 grids:
   pairs:  # every (dynamics, frame) pair, agent perception
