@@ -263,9 +263,14 @@ def test_study_small_end_to_end_tables_figures_and_skip(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "line, named",
-    [("colour: red", "unknown keys ['colour']"), ("kind: plot", "kind='plot'"),
-     ("tuned: 1", "tuned=1"), ("ship_policies: 'yes'", "ship_policies='yes'"),
-     ("seeds: 1", "cannot be read"), ("grids: [", "cannot be read")],
+    [
+        ("colour: red", "unknown keys ['colour']"),
+        ("kind: plot", "kind='plot'"),
+        ("tuned: 1", "tuned=1"),
+        ("ship_policies: 'yes'", "ship_policies='yes'"),
+        ("seeds: 1", "cannot be read"),
+        ("grids: [", "cannot be read"),
+    ],
 )
 def test_a_bad_preset_key_is_refused_in_one_line_naming_it(tmp_path, monkeypatch, line, named):
     # every class of bad preset key: unknown, an unknown kind, a switch that is not a boolean,

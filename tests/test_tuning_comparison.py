@@ -270,8 +270,10 @@ def test_the_preset_end_to_end_on_a_tiny_budget_then_the_comparison(tmp_path, ca
     # every finished run's policy is shipped beside the tables (ship_policies: true), and is
     # the run's own network: its evaluation from the shipped files is the run's own
     policies = results / "policies"
-    assert sorted(p.name for p in policies.iterdir()) == ["pairs-cart_vel-egocentric-seed0",
-                                                          "pairs-cart_vel-egocentric-seed1"]
+    assert sorted(p.name for p in policies.iterdir()) == [
+        "pairs-cart_vel-egocentric-seed0",
+        "pairs-cart_vel-egocentric-seed1",
+    ]
     assert printed.count("shipped pairs/cart_vel/egocentric/seed") == 2
     for seed in (0, 1):
         shipped = policies / f"pairs-cart_vel-egocentric-seed{seed}"
