@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures tuned tuned-figures study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
+.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures tuned tuned-figures ring study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -115,6 +115,9 @@ campaign-figures: ## the campaign's figures and findings, beside the reduced stu
 tuned: ## each pair's tuned best on circle12 (12 runs, ~11 CPU-hours; resumable; JOBS=2) -> results/study_circle12_tuned/
 	$(BIN)/crowdexp run experiment=circle12_tuned n_jobs=$(or $(JOBS),1) \
 		$(if $(TUNED_PAIRS),dynamics=$(TUNED_PAIRS))
+
+ring: ## PPO trained in the closed ring, 3 seeds x 250 iterations (~6 CPU-hours; resumable; JOBS=3) -> results/study_ring/
+	$(BIN)/crowdexp run experiment=ring n_jobs=$(or $(JOBS),1) log_every=10
 
 tuned-figures: ## tuned against fixed hyperparameters, cell by cell, from the committed tables -> results/study_circle12_tuned/figures/
 	$(BIN)/crowdexp analyze tuning fixed=results/study_circle12 tuned=results/study_circle12_tuned \

@@ -34,8 +34,8 @@ def runs_of(
 @pytest.mark.slow  # composes every run of every preset (~900 configs)
 def test_presets_expand_to_the_spec_grids(tmp_path):
     assert group_options("experiment") == ["all_scenarios", "circle12_tuned", "collision",
-                                           "exponent", "mean_vs_sampling", "study_circle12",
-                                           "study_small"]  # fmt: skip
+                                           "exponent", "mean_vs_sampling", "ring",
+                                           "study_circle12", "study_small"]  # fmt: skip
     runs = runs_of("all_scenarios", out_root=str(tmp_path))
     assert len(runs) == 4 * 3 * 4 * 3 * 8  # scenarios x perceptions x dynamics x frames x seeds
     assert len({r.run_dir for r in runs}) == len(runs)
@@ -291,3 +291,22 @@ def test_a_bad_preset_key_is_refused_in_one_line_naming_it(tmp_path, monkeypatch
         assert "ship_policies" in str(e.value)  # the allowed keys are listed
     elif named.startswith(("tuned", "ship")):
         assert "allowed values: true, false" in str(e.value)
+
+
+def test_the_ring_preset_trains_the_main_jobs_choices_in_the_ring_and_ships_them(tmp_path):
+    # issue 43: 3 seeds of `crowdexp train scenario=ring` (the main job's choices) at 250
+    # iterations, recorded in results/study_ring with their policies shipped there
+    from crowdexp.compose import compose_run
+    from crowdexp.runs.identity import fingerprint
+
+    preset = load_preset("ring")
+    assert preset["ship_policies"] is True and preset["results"] == "results/study_ring"
+    runs = runs_of("ring", out_root=str(tmp_path))
+    assert [r.name for r in runs] == ["ring/seed0", "ring/seed1", "ring/seed2"]
+    plain = compose_run(["scenario=ring", "ppo.iterations=250"])
+    for k, r in enumerate(runs):
+        cfg = r.config()
+        assert (cfg.scenario.kind, cfg.perception.kind, cfg.frame.kind, cfg.dynamics.kind) == (
+            "ring", "agents", "egocentric", "polar_vel")  # fmt: skip
+        assert (cfg.seed, cfg.ppo.iterations, cfg.ppo.num_envs) == (k, 250, 1)
+        assert fingerprint(cfg) == fingerprint(plain)  # what a plain crowdexp train trains
