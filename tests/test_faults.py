@@ -86,6 +86,55 @@ def test_kill_9_of_training_then_resume_is_bit_identical_and_the_lock_guards(tmp
     assert _same_weights(run, ref)
 
 
+def test_sigterm_stops_training_after_its_iteration_checkpointed_and_resume_is_bit_identical(
+    tmp_path,
+):
+    # checkpoint_every=50: a kill -9 would lose every iteration; SIGTERM loses none
+    args = [*TINY, "checkpoint_every=50", "ppo.iterations=60"]
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    assert main(["train", *args, f"run_dir={ref}"]) == 0
+    proc = _cli("train", *args, f"run_dir={run}", cwd=tmp_path)
+    _wait(lambda: (run / "metrics.csv").exists() and len(_rows(run)) >= 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    done = torch.load(run / "checkpoint.pt", weights_only=True)["iteration"]
+    assert 3 <= done < 60 and len(_rows(run)) == done  # every logged iteration is checkpointed
+    assert f"stopped by signal 15 after iteration {done}/60" in out and "resumes" in out
+    assert not (run / "summary.json").exists() and not (run / ".lock").exists()
+    assert main(["train", *args, f"run_dir={run}", "resume=true"]) == 0
+    assert _rows(run) == _rows(ref)
+    assert _same_weights(run, ref)
+
+
+def test_a_second_sigterm_stops_at_once_and_a_foreign_handler_is_left_alone(monkeypatch):
+    from crowdexp.runs.train import StopAtIteration
+
+    killed = []
+    monkeypatch.setattr(os, "kill", lambda pid, signum: killed.append((pid, signum)))
+    before = signal.getsignal(signal.SIGTERM)
+    assert before is signal.SIG_DFL
+    with StopAtIteration() as stop:
+        handler = signal.getsignal(signal.SIGTERM)
+        handler(signal.SIGTERM, None)  # the first: asked to stop after the iteration
+        assert stop.signum == signal.SIGTERM and killed == []
+        handler(signal.SIGTERM, None)  # the second: the default action, now
+        assert killed == [(os.getpid(), signal.SIGTERM)]
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    assert signal.getsignal(signal.SIGTERM) is before
+
+    def own(signum, frame):  # e.g. a sweep worker's, which stops its trial itself
+        pass
+
+    signal.signal(signal.SIGTERM, own)
+    try:
+        with StopAtIteration() as stop:
+            assert signal.getsignal(signal.SIGTERM) is own
+        assert signal.getsignal(signal.SIGTERM) is own and stop.signum == 0
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
 @pytest.mark.slow
 def test_kill_9_of_a_preset_then_rerun_finishes_bit_identical(tmp_path):
     args = ["run", "experiment=exponent", "grids=circle30", "reward.c_e=1.0,2.0", "seeds=1",

@@ -5,6 +5,11 @@ iteration), ``tb/`` (TensorBoard events), ``checkpoint.pt`` (the latest checkpoi
 ``summary.json`` (the final evaluation, sampled and mean actions) and ``trajectory.npz`` (one
 evaluation episode, for pictures). Each iteration derives its seeds from (run seed, iteration),
 so a resumed run continues exactly as if it had never stopped.
+
+SIGTERM (``kill PID``, SLURM's ``--signal=TERM`` before the wall time) stops a run at the end of
+the iteration in progress, checkpointed, so that it loses no finished iteration (a kill -9
+loses those since the last ``checkpoint_every``); a second SIGTERM stops it at once
+(:class:`StopAtIteration`).
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import csv
 import math
 import os
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict
@@ -192,6 +199,37 @@ def _non_finite(stats: dict, model) -> str | None:
     return None if bool(finite) else "parameters"
 
 
+# --------------------------------------------------------------------- a stop between iterations
+class StopAtIteration:
+    """While a run trains, SIGTERM asks it to stop at the end of the iteration in progress:
+    :func:`train` logs and checkpoints that iteration, prints one line and exits with status
+    ``128 + 15`` (SIGTERM's own), so the same command resumes with no finished iteration lost.
+    A run asked during its last iteration or its final evaluation finishes (summary.json). A
+    second SIGTERM stops the process at once, as SIGTERM's default does. Installed only in a
+    process's main thread whose SIGTERM is still the default: a sweep worker, which stops its
+    trial itself, keeps its own handler."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._previous = None
+
+    def __enter__(self) -> StopAtIteration:
+        if (threading.current_thread() is threading.main_thread()
+                and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):  # fmt: skip
+            self._previous = signal.signal(signal.SIGTERM, self._asked)
+        return self
+
+    def _asked(self, signum, frame) -> None:
+        if self.signum:  # asked twice: stop now
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+        self.signum = signum
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+
 # ------------------------------------------------------------------------------------- training
 def train(cfg: RunConfig, on_iteration: IterationHook | None = None) -> dict:
     """Train one seeded run; returns its summary (also written to ``summary.json``).
@@ -213,8 +251,8 @@ def train(cfg: RunConfig, on_iteration: IterationHook | None = None) -> dict:
     cfg.validate()
     run_dir = run_directory(cfg)
     check_start(cfg, run_dir)
-    with RunLock(run_dir, "training"):
-        return _train(cfg, run_dir, on_iteration)
+    with RunLock(run_dir, "training"), StopAtIteration() as stop:
+        return _train(cfg, run_dir, on_iteration, stop)
 
 
 def check_start(cfg: RunConfig, run_dir: Path, create: bool = True) -> None:
@@ -245,7 +283,8 @@ def check_start(cfg: RunConfig, run_dir: Path, create: bool = True) -> None:
         raise ConfigError(f"cannot create the run directory {run_dir}: {e.strerror}") from None
 
 
-def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = None) -> dict:
+def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = None,
+           stop: StopAtIteration | None = None) -> dict:  # fmt: skip
     from omegaconf import OmegaConf
 
     configure(cfg.threads)
@@ -313,9 +352,15 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
         row["charts/learning_rate"] = learning_rate(cfg.ppo, it)
         log.append(row)
         events.append(it, row)
-        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations:
+        stopping = stop is not None and stop.signum and it + 1 < iterations
+        if (it + 1) % cfg.checkpoint_every == 0 or it + 1 == iterations or stopping:
             _save_checkpoint(ckpt_path, model, optimizer, it + 1, elapsed, cpu_elapsed, identity)
             saved = it + 1
+        if stopping:
+            print(f"[{cfg.label()} seed {cfg.seed}] stopped by signal {stop.signum} after "
+                  f"iteration {it + 1}/{iterations}, checkpointed in {ckpt_path}; the same "
+                  "command resumes it", flush=True)  # fmt: skip
+            raise SystemExit(128 + stop.signum)
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
             eta = (time.perf_counter() - t_run) / done_its * (iterations - it - 1)
