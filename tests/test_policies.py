@@ -19,6 +19,7 @@ from crowdexp.runs.policies import (
     ACTOR_KEYS,
     FORMAT,
     PROJECT_POLICIES,
+    check_shipped,
     load_weights,
     resolve,
     shipped_names,
@@ -172,12 +173,15 @@ def test_export_writes_a_policy_that_evaluate_render_and_validate_take(
     assert main(["export", str(out / "tiny"), "name=again", f"out={out}"]) == 2
 
 
-def test_committed_policies_name_no_machine_path():
-    """meta.json records where a policy came from without naming the machine it was made on."""
-    shipped = Path(__file__).resolve().parents[1] / "results" / "policies"
-    metas = sorted(shipped.glob("*/meta.json"))
-    assert metas  # circle6_demo at least
+def test_committed_policies_name_no_machine_path_and_are_whole():
+    """Every committed policy (results/policies and a campaign's <results>/policies) records
+    where it came from without naming the machine it was made on, and its files agree."""
+    results = Path(__file__).resolve().parents[1] / "results"
+    metas = sorted(results.glob("policies/*/meta.json"))
+    metas += sorted(results.glob("*/policies/*/meta.json"))
+    assert len(metas) >= len(SHIPPED)
     for meta_path in metas:
         meta = json.loads(meta_path.read_text())
         assert not Path(meta["source"]["run_dir"]).is_absolute(), meta_path
         assert "/tmp/" not in meta_path.read_text() and "/work/" not in meta_path.read_text()
+        check_shipped(meta_path.parent)  # weights (size, SHA-256, tensors) and config.yaml
