@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures tuned tuned-figures ring study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
+.PHONY: help install docs test test-fast lint format bench bench-ppo bench-baselines bench-crowds validate cuda-check figures run-figures validation-figures reward-model study campaign campaign-figures tuned tuned-figures ring validate-ring study-figures sweep-demo sweep-demo-none sweep-demo-median sweep-demo-figures sweep-campaign sweep-campaign-figures hashes clean
 
 help: ## list the targets
 	@grep -hE '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | awk 'BEGIN{FS=":.*## "}{printf "  %-14s %s\n", $$1, $$2}'
@@ -49,6 +49,9 @@ bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu
 
 validate: ## pedestrian-science checks of the baselines and the shipped policies -> results/validation/
 	$(BIN)/crowdexp validate all policy=orca,social_force,cfsm,circle6_demo,circle12_main n_jobs=3 out=results/validation
+
+validate-ring: ## the fundamental diagram of the ring-trained policies (make ring's, shipped in results/study_ring) -> results/validation/ring/
+	$(BIN)/crowdexp validate fd policy=$(or $(RING_POLICIES),results/study_ring/policies/ring-seed0) n_jobs=2 out=results/validation/ring
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests

@@ -39,3 +39,16 @@ def test_every_recorded_ring_run_is_in_the_tables_and_ships_its_policy():
         for mode in ("mean_action", "sampled"):
             recorded = meta["run_summary"][mode]["reward"]
             assert recorded == pytest.approx(row[f"{mode}.reward"], rel=1e-5), mode
+
+
+def test_the_ring_policies_fundamental_diagram_is_measured_whole():
+    # make validate-ring: every density and seed of the check for each shipped ring policy
+    fd = pd.read_csv(RING.parent / "validation" / "ring" / "fd.csv")
+    summary = pd.read_csv(RING.parent / "validation" / "ring" / "fd_summary.csv")
+    assert set(fd["policy"]) == set(summary["policy"])
+    assert {p.removeprefix("ppo:") for p in summary["policy"]} <= {
+        p.name for p in (RING / "policies").iterdir()}  # fmt: skip
+    for policy, rows in fd.groupby("policy"):
+        assert sorted(rows["set_density"].unique()) == [0.5, 1, 2, 3, 4], policy
+        assert sorted(rows["seed"].unique()) == [0, 1, 2] and len(rows) == 15, policy
+    assert (summary["seeds"] == 3).all()
