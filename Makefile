@@ -77,11 +77,14 @@ reward-model: ## reward-model analysis (SPEC section 10) -> results/figures/rewa
 #       `crowdexp render RUN_DIR`: its trajectory.png
 #   results/train/circle12_reference_summary.json the main job's summary.json
 #   results/validation/*.csv                      make validate (it draws the figures as well)
+#   results/validation/ring/*.csv                 make validate-ring (its figure as well)
 #   results/bench/                                make bench, bench-ppo, bench-baselines, bench-crowds
 #   results/study_small/, results/study_circle12/ tables: make study, make campaign
 #   results/sweep_demo/, results/sweep_demo_small/ tables: make sweep-demo (docs/sweep.md: "Measured sweep")
 #   results/sweep_circle12_r4/trials.csv          make sweep-campaign
 #   results/study_circle12_tuned/                 tables: make tuned
+#   results/study_ring/                           tables and policies: make ring
+#   results/study_*/policies/<run>/               each ship_policies preset's runs, as it records them
 #   results/policies/<name>/                      `crowdexp export RUN_DIR name=<name> out=results/policies`
 figures: ## every figure, table and findings file under results/ drawn from committed tables
 	$(BIN)/crowdexp analyze reward-model out_dir=results/figures
@@ -98,8 +101,9 @@ figures: ## every figure, table and findings file under results/ drawn from comm
 run-figures: ## tables and every figure that the run directories under outputs/ allow -> outputs/
 	$(BIN)/crowdexp figures out=outputs/figures tables=outputs/tables
 
-validation-figures: ## fd.png and bottleneck.png from the committed results/validation/*.csv
+validation-figures: ## fd.png and bottleneck.png from the committed results/validation/*.csv (and ring/)
 	$(BIN)/crowdexp analyze validation results=results/validation
+	$(if $(wildcard results/validation/ring/fd.csv),$(BIN)/crowdexp analyze validation results=results/validation/ring)
 
 study: ## the reduced study (SPEC 9 on a 2-core budget; resumable) -> results/study_small/
 	$(BIN)/crowdexp run experiment=study_small n_jobs=2

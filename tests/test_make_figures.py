@@ -30,6 +30,7 @@ INPUTS = (
     "results/bench/*",
     "results/train/*",
     "results/validation/*.csv",
+    "results/validation/ring/*.csv",
     "results/figures/*_trajectory.png",
     "results/study_*/final.csv",
     "results/study_*/curves.parquet",
@@ -38,6 +39,7 @@ INPUTS = (
     "results/sweep_circle12_r4/*.parquet",
     "results/sweep_circle12_r4/*.json",
     "results/policies/*/*",
+    "results/study_*/policies/*/*",
 )
 OLD = 1_000_000_000  # the copies' modification time (2001): a file make figures writes is newer
 
@@ -98,6 +100,7 @@ def test_make_figures_rebuilds_the_committed_results_byte_for_byte(tmp_path):
         "results/figures/scenarios.png",
         "results/study_circle12/figures/findings.md",
         "results/validation/fd.png",
+        "results/validation/ring/fd.png",
         "results/sweep_demo_small/figures/summary.md",
     ):
         assert must in rebuilt, f"make figures did not rewrite {must}"  # fmt: skip
