@@ -91,7 +91,7 @@ def stub_training(monkeypatch):
 
     runs = []
 
-    def fake(cfg, run_dir, on_iteration=None):
+    def fake(cfg, run_dir, on_iteration=None, stop=None):
         runs.append((cfg, Path(run_dir)))
         return {"run_dir": str(run_dir), "sampled": {}}
 

@@ -142,9 +142,11 @@ def test_one_train_command_converts_its_config_once(monkeypatch, tmp_path):
     calls = []
     real = RunConfig.validate
     monkeypatch.setattr(RunConfig, "validate", lambda self: (calls.append(1), real(self))[1])
-    monkeypatch.setattr(crowdexp.runs.train, "_train",
-                        lambda cfg, run_dir, on_iteration=None: {"run_dir": str(run_dir),
-                                                                  "sampled": {}})  # fmt: skip
+
+    def fake(cfg, run_dir, on_iteration=None, stop=None):
+        return {"run_dir": str(run_dir), "sampled": {}}
+
+    monkeypatch.setattr(crowdexp.runs.train, "_train", fake)
     monkeypatch.chdir(tmp_path)
     assert main(["train", "+dynamics=polar_vel", "ppo.iterations=1", "progress=false"]) == 0
     assert len(calls) == 2

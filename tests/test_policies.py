@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -185,3 +186,21 @@ def test_committed_policies_name_no_machine_path_and_are_whole():
         assert not Path(meta["source"]["run_dir"]).is_absolute(), meta_path
         assert "/tmp/" not in meta_path.read_text() and "/work/" not in meta_path.read_text()
         check_shipped(meta_path.parent)  # weights (size, SHA-256, tensors) and config.yaml
+    # and all three files are committed (a *.pt the .gitignore swallowed is not in a clone)
+    try:
+        tracked = (
+            subprocess.run(
+                ["git", "ls-files", "-z", "--", "results"],
+                cwd=results.parent,
+                capture_output=True,
+                check=True,
+            )
+            .stdout.decode()
+            .split("\0")
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return  # not a git checkout: the files above are all there is
+    for meta_path in metas:
+        for name in ("weights.pt", "config.yaml", "meta.json"):
+            path = str((meta_path.parent / name).relative_to(results.parent))
+            assert path in tracked, f"{path} is not committed (.gitignore?)"

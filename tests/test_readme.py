@@ -140,6 +140,10 @@ def _arguments(command: str, cwd: Path, run: Path) -> list[str]:
         shutil.copytree(run, cwd / "outputs/demo/circle6")
     if "--config-dir" in words:
         _my_conf(cwd)
+    for committed in re.findall(r"results/[\w./-]+", command):  # typed at the checkout's root
+        src, dst = ROOT / committed, cwd / committed
+        if src.is_dir() and not dst.exists():
+            shutil.copytree(src, dst)
     args = []
     for w in words[1:]:
         if w == "...":  # the run's own config, extended by one iteration
