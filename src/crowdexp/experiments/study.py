@@ -518,7 +518,8 @@ def run_train(preset: dict, study: Study, *, where: Backend, seeds: int | None =
     if stale:
         print(f"note: {stale} finished runs were trained with other overrides; they are kept "
               "(use another out_root= to train them again)", flush=True)  # fmt: skip
-    ship = _policies_dir(preset, results)
+    # a ship_policies preset exports its runs' policies beside its tables
+    ship = tables.root / "policies" if tables and preset.get("ship_policies") else None
     if tables:
         tables.record([r for r in done if r.name not in recorded])
         _print_progress(experiment, tables, runs)
@@ -556,13 +557,6 @@ def _results_tables(preset: dict, results: str):
     from crowdexp.analysis.study.tables import StudyTables
 
     return StudyTables(Path(path))
-
-
-def _policies_dir(preset: dict, results: str) -> Path | None:
-    """Where a ``ship_policies: true`` preset ships its runs' policies: ``<results>/policies``;
-    None for a preset that ships none (or has no results tables)."""
-    path = results or str(preset.get("results") or "")
-    return Path(path) / "policies" if path and preset.get("ship_policies") else None
 
 
 def policy_name(spec: RunSpec) -> str:
