@@ -284,3 +284,82 @@ def test_bad_input_is_one_line_and_exit_2(args, words, capsys):
     assert err.startswith("error:") and len(err.splitlines()) == 1
     for w in words:
         assert w in err, (w, err)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_after(n):
+    """A progress callback that stops the measurement after ``n`` finished ring runs."""
+    seen = []
+
+    def progress(line):
+        if line.startswith("fd cfsm"):
+            seen.append(line)
+            if len(seen) == n:
+                raise _Stop
+
+    return progress
+
+
+def test_an_interrupted_fundamental_diagram_resumes_with_the_same_table(tmp_path, capsys):
+    # a measurement stopped after 2 of its 4 ring runs keeps them: the rerun measures the other
+    # two, and the table, the summary and the figure are byte for byte an uninterrupted run's
+    from crowdexp.analysis.pedestrian.validation import fundamental_diagram
+
+    args = dict(policies=["cfsm"], densities=[1.0, 2.0], seeds=[0, 1], warmup=1.0, measure=2.0)
+    partial = tmp_path / "stopped" / "fd_partial.csv"
+    with pytest.raises(_Stop):
+        fundamental_diagram(**args, progress=_stop_after(2), partial=partial)
+    assert len(pd.read_csv(partial)) == 2
+    cli = ["validate", "fd", "policy=cfsm", "densities=1,2", "seeds=2", "warmup=1", "measure=2"]
+    assert main([*cli, f"out={tmp_path / 'stopped'}"]) == 0
+    text = capsys.readouterr().out
+    assert "fd: 2 of 4 ring runs kept from" in text
+    assert text.count("  fd cfsm rho=") == 2 and not partial.exists()  # only the other two ran
+    assert main([*cli, f"out={tmp_path / 'whole'}"]) == 0
+    assert "kept from" not in capsys.readouterr().out
+    for name in ("fd.csv", "fd_summary.csv", "fd.png"):
+        made = (tmp_path / "whole" / name).read_bytes()
+        assert (tmp_path / "stopped" / name).read_bytes() == made, name
+
+
+def test_a_stopped_measurement_is_kept_only_for_the_same_policy_and_settings(tmp_path):
+    from crowdexp.analysis.pedestrian.validation import fundamental_diagram
+
+    partial = tmp_path / "fd_partial.csv"
+    with pytest.raises(_Stop):
+        fundamental_diagram(["cfsm"], [1.0, 2.0], [0], warmup=1.0, measure=2.0,
+                            progress=_stop_after(1), partial=partial)  # fmt: skip
+    base = dict(policies=["cfsm"], densities=[1.0], seeds=[0], warmup=1.0, measure=2.0)
+    # the same settings keep the run; another warm-up, desired speed spread or density does not
+    for change, kept in ((dict(), True), (dict(warmup=1.5), False), (dict(speed_sd=0.2), False),
+                         (dict(densities=[2.0]), False)):  # fmt: skip
+        copy = tmp_path / "copy.csv"
+        copy.write_bytes(partial.read_bytes())  # the stopped run's row, rho = 1, seed 0
+        lines = []
+        fundamental_diagram(**(base | change), progress=lines.append, partial=copy)
+        assert any("1 of 1 ring runs kept" in line for line in lines) == kept, change
+        assert sum(line.startswith("fd cfsm") for line in lines) == (0 if kept else 1), change
+    # a damaged file is measured over, not a stack trace
+    partial.write_text("not,a\ntable")
+    assert len(fundamental_diagram(["cfsm"], [1.0], [0], warmup=1.0, measure=2.0,
+                                   partial=partial)) == 1  # fmt: skip
+
+
+def test_the_key_of_a_trained_policy_is_its_files_contents(tmp_path):
+    import shutil
+
+    from crowdexp.analysis.pedestrian.validation import fd_task_key
+    from crowdexp.runs.policies import resolve
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    shutil.copytree(resolve("circle6_demo"), a)
+    shutil.copytree(a, b)
+    assert fd_task_key(str(a), 0.0, 30.0, 50.0) == fd_task_key(str(b), 0.0, 30.0, 50.0)
+    assert fd_task_key(str(a), 0.0, 30.0, 50.0) != fd_task_key(str(a), 0.0, 30.0, 40.0)
+    weights = b / "weights.pt"
+    weights.write_bytes(weights.read_bytes()[:-1] + b"x")  # retrained in place
+    assert fd_task_key(str(a), 0.0, 30.0, 50.0) != fd_task_key(str(b), 0.0, 30.0, 50.0)
+    assert fd_task_key("orca", 0.0, 30.0, 50.0) != fd_task_key("cfsm", 0.0, 30.0, 50.0)

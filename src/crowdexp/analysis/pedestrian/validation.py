@@ -18,7 +18,8 @@ agents desired speeds drawn from N(desired_speed, sd), clipped to [0.5, 1.9]) gi
 policy.time_gap=0.8``), or a trained run directory (its dynamics, observation model and mean
 action; it walks at whatever speed it learned), or a shipped policy by name or path
 (:mod:`crowdexp.runs.policies`: ``policy=circle6_demo``). Each check writes a CSV (and a figure)
-under ``out`` (default ``outputs/validation``) and prints one line per policy. Measures come from
+under ``out`` (default ``outputs/validation``) and prints one line per policy; an interrupted
+fundamental diagram resumes from the ring runs it finished (``fd_partial.csv``). Measures come from
 :mod:`crowdexp.analysis.pedestrian.measures` (PedPy).
 """
 
@@ -237,27 +238,74 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
     }  # fmt: skip
 
 
+def fd_task_key(spec, speed_sd: float, warmup: float, measure: float) -> str:
+    """A short hash of everything a ring run's row depends on but its (density, seed): the
+    policy (a baseline's whole config, or the contents of a trained policy's weights and config
+    files) and the run's settings. The rows of an interrupted :func:`fundamental_diagram` are
+    kept only under the same key."""
+    import hashlib
+
+    h = hashlib.sha1(repr((speed_sd, warmup, measure)).encode())
+    cfg = baseline_config(spec)
+    if cfg is not None:
+        h.update(repr(cfg).encode())
+    else:
+        for f in sorted(Path(spec).iterdir()):
+            if f.is_file() and f.suffix in (".pt", ".yaml", ".json"):
+                h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def read_partial(partial: Path) -> pd.DataFrame | None:
+    """The rows an interrupted :func:`fundamental_diagram` wrote to ``partial``, exactly as they
+    were measured (written unrounded, read back round-trip), or None if there is no readable
+    file."""
+    # pandas >= 3 reads floats back exactly by default (and deprecates the argument)
+    exact = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}
+    try:
+        table = pd.read_csv(partial, **exact)
+    except (OSError, ValueError):
+        return None
+    return table if {"task_key", "set_density", "seed"} <= set(table.columns) else None
+
+
 def fundamental_diagram(policies: list, densities: list[float], seeds: list[int],
                         progress=None, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
                         measure: float = FD_MEASURE, n_jobs: int = 1,
                         partial: Path | None = None) -> pd.DataFrame:  # fmt: skip
     """Speed against density in the closed ring, one :func:`fd_run` per policy, density and seed
-    (``n_jobs`` of them at a time, in joblib worker processes when more than one); the rows so
-    far are rewritten to the CSV file ``partial`` after each run, if given."""
+    (``n_jobs`` of them at a time, in joblib worker processes when more than one), in that
+    order. With ``partial``, a CSV file, the rows so far are written there after each run,
+    unrounded, and a rerun keeps those of its runs that a killed one finished (same policy,
+    settings, density and seed, :func:`fd_task_key`): the table is the same as an uninterrupted
+    run's."""
     tasks = [(spec, rho, seed) for spec in policies for rho in densities for seed in seeds]
+    keys = [(fd_task_key(spec, speed_sd, warmup, measure), float(rho), int(seed))
+            for spec, rho, seed in tasks]  # fmt: skip
+    done: dict[tuple, dict] = {}
+    earlier = read_partial(partial) if partial is not None else None
+    if earlier is not None:
+        for row in earlier.to_dict("records"):
+            key = (row["task_key"], float(row["set_density"]), int(row["seed"]))
+            if key in keys:
+                done[key] = row
+        if done and progress:
+            progress(f"fd: {len(done)} of {len(tasks)} ring runs kept from {partial} (a run "
+                     "that was stopped)")  # fmt: skip
+    todo = [(task, key) for task, key in zip(tasks, keys) if key not in done]
     if n_jobs != 1:
         from joblib import Parallel, delayed
 
         runs = Parallel(n_jobs=n_jobs, return_as="generator")(
-            delayed(fd_run)(spec, rho, seed, speed_sd, warmup, measure) for spec, rho, seed in tasks
+            delayed(fd_run)(spec, rho, seed, speed_sd, warmup, measure)
+            for (spec, rho, seed), _ in todo
         )
     else:
-        runs = (fd_run(spec, rho, seed, speed_sd, warmup, measure) for spec, rho, seed in tasks)
-    rows = []
-    for r in runs:
-        rows.append(r)
+        runs = (fd_run(spec, rho, seed, speed_sd, warmup, measure) for (spec, rho, seed), _ in todo)
+    for (_, key), r in zip(todo, runs):
+        done[key] = {**r, "task_key": key[0]}
         if partial is not None:
-            write_table(pd.DataFrame(rows), partial)
+            write_csv(partial, pd.DataFrame([done[k] for k in keys if k in done]), index=False)
         if progress:
             flag = ""
             if not r["stationary"]:
@@ -268,7 +316,7 @@ def fundamental_diagram(policies: list, densities: list[float], seeds: list[int]
             progress(f"fd {r['policy']} rho={r['set_density']:g} seed={r['seed']}: density "
                      f"{r['density']:.2f} (Voronoi {r['voronoi_density']:.2f}) /m^2, speed "
                      f"{r['speed']:.2f} m/s (Weidmann {ref:.2f}){flag}")  # fmt: skip
-    return pd.DataFrame(rows)
+    return pd.DataFrame([done[k] for k in keys]).drop(columns="task_key")
 
 
 def fd_rmse(table: pd.DataFrame, speed: str = "speed", reference: str = "weidmann_speed"):
