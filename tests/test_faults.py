@@ -52,6 +52,12 @@ def _kill(proc: subprocess.Popen) -> None:
     proc.wait()
 
 
+def _group(pgid: int) -> str:
+    """The processes left in process group ``pgid``, as ``ps`` lists them."""
+    return subprocess.run(["ps", "-o", "pid=,args=", "-g", str(pgid)], capture_output=True,
+                          text=True).stdout.strip()  # fmt: skip
+
+
 def _same_weights(a: Path, b: Path) -> bool:
     wa = torch.load(a / "checkpoint.pt", weights_only=True)["model"]
     wb = torch.load(b / "checkpoint.pt", weights_only=True)["model"]
@@ -116,6 +122,7 @@ def test_a_second_sigterm_stops_at_once_and_a_foreign_handler_is_left_alone(monk
     assert before is signal.SIG_DFL
     with StopAtIteration() as stop:
         handler = signal.getsignal(signal.SIGTERM)
+        assert handler is StopAtIteration.asked
         handler(signal.SIGTERM, None)  # the first: asked to stop after the iteration
         assert stop.signum == signal.SIGTERM and killed == []
         handler(signal.SIGTERM, None)  # the second: the default action, now
@@ -153,6 +160,64 @@ def test_kill_9_of_a_preset_then_rerun_finishes_bit_identical(tmp_path):
     for r in runs:
         assert _rows(out / r) == _rows(tmp_path / "ref" / r)
         assert _same_weights(out / r, tmp_path / "ref" / r)
+
+
+# checkpoint_every=50: a run killed at an iteration < 50 would lose all of it
+STUDY = ["run", "experiment=exponent", "grids=circle30", "reward.c_e=1.0,2.0,3.0", "seeds=1",
+         *[a for a in TINY if a not in ("progress=false", "checkpoint_every=1")],
+         "checkpoint_every=50", "ppo.iterations=60"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_study(tmp_path_factory) -> Path:
+    ref = tmp_path_factory.mktemp("uninterrupted")
+    assert main([*STUDY, "n_jobs=1", f"out_root={ref}"]) == 0
+    return ref
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_jobs,target", [(2, "study"), (2, "worker"), (2, "group"), (1, "study")])
+def test_sigterm_of_a_study_stops_its_runs_checkpointed_and_rerun_is_bit_identical(
+    tmp_path, uninterrupted_study, n_jobs, target
+):
+    # a SIGTERM to the study, to one of its loky workers or to all of them stops each run in
+    # flight after its iteration, checkpointed, starts no other and leaves no worker training as
+    # an orphan; the same command then finishes the study bit for bit as an uninterrupted one
+    args, ref = STUDY, uninterrupted_study
+    out = tmp_path / "stopped"
+    proc = _cli(*args, f"n_jobs={n_jobs}", f"out_root={out}", cwd=tmp_path)
+
+    def running():
+        rows = [len(_rows(m.parent)) for m in out.rglob("metrics.csv")]
+        return len(rows) == n_jobs and min(rows) >= 3
+
+    _wait(running, proc)
+    if target == "study":
+        proc.send_signal(signal.SIGTERM)
+    elif target == "group":  # a scheduler's signal to every process: each run still checkpoints
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:  # one loky worker: the study stops all the same
+        worker = subprocess.run(["pgrep", "-f", "-g", str(proc.pid), "LokyProcess"],
+                                capture_output=True, text=True).stdout.split()  # fmt: skip
+        os.kill(int(worker[0]), signal.SIGTERM)
+    text, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert f"stopped by signal 15: {n_jobs} runs in flight checkpointed" in text, text
+    t0 = time.time()  # loky's resource tracker ends when it sees the study gone
+    while (left := _group(proc.pid)) and time.time() - t0 < 15:
+        time.sleep(0.2)
+    assert not left, f"processes of the study outlived it: {left}"
+    stopped = [m.parent for m in out.rglob("metrics.csv")]
+    assert len(stopped) == n_jobs and not list(out.rglob("summary.json"))  # none other started
+    for run in stopped:
+        done = torch.load(run / "checkpoint.pt", weights_only=True)["iteration"]
+        assert 3 <= done < 60 and len(_rows(run)) == done and not (run / ".lock").exists()
+    assert main([*args, f"n_jobs={n_jobs}", f"out_root={out}"]) == 0
+    runs = sorted(p.parent.relative_to(out) for p in out.rglob("summary.json"))
+    assert len(runs) == 3
+    for r in runs:
+        assert _rows(out / r) == _rows(ref / r)
+        assert _same_weights(out / r, ref / r)
 
 
 def test_stale_and_foreign_locks(tmp_path, capsys):

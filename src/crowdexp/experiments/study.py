@@ -45,17 +45,22 @@ the workers need crowdexp installed and ``out_root`` on a shared file system), o
 with ``backend=slurm`` (the same on a dask-jobqueue ``SLURMCluster`` that this command starts:
 ``n_jobs`` jobs, :class:`crowdexp.experiments.slurm.SlurmJobs`; docs/cluster.md). A run whose
 ``summary.json`` exists is skipped, a run with a checkpoint resumes, so an interrupted grid
-continues where it stopped. ``runs.csv`` indexes every finished run.
+continues where it stopped. ``runs.csv`` indexes every finished run. A SIGTERM stops the runs in
+flight after their iteration, checkpointed (:class:`StudyStop`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import itertools
 import json
 import math
+import multiprocessing
 import os
+import signal
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -338,9 +343,11 @@ def hparams_dir(preset: dict, hparams: str = "") -> Path | None:
 def train_one(spec: RunSpec) -> dict:
     """Train one run (resuming a partial one); a short status, never an exception."""
     from crowdexp.runs.lock import RunLock
-    from crowdexp.runs.train import train
+    from crowdexp.runs.train import RunStopped, StopAtIteration, train
 
     t0 = time.time()
+    if StopAtIteration.requested:  # this worker was asked to stop: it starts no other run
+        return {"name": spec.name, "status": "stopped", "error": "not started"}
     try:
         cfg = spec.config()
         run_dir = Path(spec.run_dir)
@@ -352,6 +359,9 @@ def train_one(spec: RunSpec) -> dict:
         reward = summary.get("sampled", {}).get("reward")
         return {"name": spec.name, "status": "done", "seconds": time.time() - t0, "reward": reward,
                 "run_dir": spec.run_dir}  # fmt: skip
+    except RunStopped as e:  # by SIGTERM, checkpointed after an iteration
+        return {"name": spec.name, "status": "stopped", "signal": e.signum,
+                "error": f"stopped by signal {e.signum}, checkpointed"}  # fmt: skip
     except Exception as e:  # noqa: BLE001 - one failed run does not stop the grid
         return {"name": spec.name, "status": "failed", "error": f"{type(e).__name__}: {e}"}
 
@@ -394,6 +404,12 @@ def joblib_backend(where: Backend, runs: int = 1):
             with joblib.parallel_config(backend="dask"):
                 yield -1
         return
+    if where.backend == "loky":  # worker processes stop their runs on SIGTERM, checkpointed
+        from crowdexp.runs.train import stop_runs_on_sigterm
+
+        with joblib.parallel_config(backend="loky", initializer=stop_runs_on_sigterm):
+            yield where.n_jobs
+        return
     if where.backend != "dask":
         with joblib.parallel_config(backend=where.backend):
             yield where.n_jobs
@@ -423,15 +439,22 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
     with the status of each task that finished well. Returns the statuses, in finishing order."""
     from joblib import Parallel
 
+    from crowdexp.runs.train import RunStopped
+
     skipped, results, t0 = total - len(tasks), [], time.time()
     print(f"[{label}] {total} runs: {skipped} finished already, {len(tasks)} to run "
           f"({where.backend})", flush=True)  # fmt: skip
     if not tasks:
         return results
-    with joblib_backend(where, len(tasks)) as n_jobs:
+    with joblib_backend(where, len(tasks)) as n_jobs, StudyStop(where, n_jobs) as stop:
         parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
         for res in parallel(tasks):
             results.append(res)
+            if res["status"] == "stopped":
+                stop.everyone(res.get("signal", signal.SIGTERM))
+                if stop.sequential:
+                    break  # the run in flight was this process's: no other starts
+                continue
             if on_done is not None and res["status"] == "done":
                 on_done(res)
             failed = sum(r["status"] != "done" for r in results)
@@ -441,7 +464,68 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
             print(f"[{label}] {skipped + len(results)}/{total} done ({skipped} skipped, "
                   f"{failed} failed); {res['name']}: {what}; ETA {_duration(eta)}",
                   flush=True)  # fmt: skip
+    if stop.signum:
+        kept = sum(r["status"] == "stopped" and r["error"] != "not started" for r in results)
+        done = sum(r["status"] == "done" for r in results)
+        print(f"[{label}] stopped by signal {stop.signum}: {kept} runs in flight checkpointed "
+              f"after their iteration, {done} finished this time recorded; the same command "
+              "resumes", flush=True)  # fmt: skip
+        raise RunStopped(stop.signum)
     return results
+
+
+class StudyStop:
+    """A SIGTERM to a study (``kill``, a scheduler) stops every run in flight after its
+    iteration, checkpointed, and starts no other; so does a SIGTERM to one of its loky workers.
+    The study's process passes the signal on to each worker once (they stop their runs,
+    :class:`crowdexp.runs.train.StopAtIteration`, installed by the workers' initializer) instead
+    of dying and leaving them training as orphans. A second SIGTERM to the study kills it and
+    its workers at once. In one process (``n_jobs=1``) the run's own handler does it all; other
+    backends keep SIGTERM's default."""
+
+    def __init__(self, where: Backend, n_jobs: int) -> None:
+        from joblib import effective_n_jobs
+
+        loky = where.backend == "loky"
+        self.sequential = loky and effective_n_jobs(n_jobs) == 1  # joblib runs them here
+        self.workers = loky and not self.sequential
+        self.signum, self._told, self._previous = 0, set(), None
+
+    def __enter__(self) -> StudyStop:
+        if self.workers and threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._asked)
+        return self
+
+    def _asked(self, signum, frame) -> None:
+        if self.signum:  # the second: now
+            self._kill_workers()
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+        self.everyone(signum)
+
+    def everyone(self, signum: int) -> None:
+        """Ask every worker, once, to stop its run after the iteration in progress."""
+        self.signum = self.signum or signum
+        if not self.workers:
+            return
+        for p in multiprocessing.active_children():
+            if p.pid not in self._told:
+                self._told.add(p.pid)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGTERM)
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+        if self.signum and self.workers:  # their runs stopped: the idle workers go too
+            self._kill_workers()
+
+    @staticmethod
+    def _kill_workers() -> None:
+        for p in multiprocessing.active_children():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGKILL)
+            p.join(10)
 
 
 def _duration(seconds: float) -> str:

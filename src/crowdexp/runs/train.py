@@ -200,34 +200,68 @@ def _non_finite(stats: dict, model) -> str | None:
 
 
 # --------------------------------------------------------------------- a stop between iterations
+class RunStopped(SystemExit):
+    """A run stopped by :class:`StopAtIteration` after an iteration, checkpointed: exits the
+    process with status ``128 + signum`` unless caught (a study's worker reports it)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(128 + signum)
+        self.signum = signum
+
+
 class StopAtIteration:
     """While a run trains, SIGTERM asks it to stop at the end of the iteration in progress:
-    :func:`train` logs and checkpoints that iteration, prints one line and exits with status
-    ``128 + 15`` (SIGTERM's own), so the same command resumes with no finished iteration lost.
-    A run asked during its last iteration or its final evaluation finishes (summary.json). A
-    second SIGTERM stops the process at once, as SIGTERM's default does. Installed only in a
-    process's main thread whose SIGTERM is still the default: a sweep worker, which stops its
-    trial itself, keeps its own handler."""
+    :func:`train` logs and checkpoints that iteration, prints one line and raises
+    :class:`RunStopped` (exit status ``128 + 15``, SIGTERM's own), so the same command resumes
+    with no finished iteration lost. A run asked during its last iteration or its final
+    evaluation finishes (summary.json). A second SIGTERM stops the process at once, as
+    SIGTERM's default does. Installed only in a process's main thread whose SIGTERM is still the
+    default (and uninstalled after the run); a study's worker process has its own handler for
+    good (:func:`stop_runs_on_sigterm`), and a sweep worker, which stops its trial itself, its
+    own. The request (``requested``) is the process's: a study worker asked between runs starts
+    no other."""
+
+    requested = 0  # the signal that asked this process to stop, 0 if none
 
     def __init__(self) -> None:
-        self.signum = 0
         self._previous = None
+
+    @property
+    def signum(self) -> int:
+        return StopAtIteration.requested
 
     def __enter__(self) -> StopAtIteration:
         if (threading.current_thread() is threading.main_thread()
                 and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):  # fmt: skip
-            self._previous = signal.signal(signal.SIGTERM, self._asked)
+            StopAtIteration.requested = 0
+            self._previous = signal.signal(signal.SIGTERM, StopAtIteration.asked)
         return self
 
-    def _asked(self, signum, frame) -> None:
-        if self.signum:  # asked twice: stop now
+    @staticmethod
+    def asked(signum, frame) -> None:
+        if StopAtIteration.requested:  # asked twice: stop now
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             os.kill(os.getpid(), signal.SIGTERM)
-        self.signum = signum
+        StopAtIteration.requested = signum
 
     def __exit__(self, *exc) -> None:
         if self._previous is not None:
             signal.signal(signal.SIGTERM, self._previous)
+            StopAtIteration.requested = 0
+
+
+def stop_runs_on_sigterm() -> None:
+    """Install a handler of SIGTERM in this process for good: the initializer of a study's worker
+    processes, so that a SIGTERM stops the run they train after its iteration, or the next one
+    before it starts, whenever it comes. Asked again, a worker still stops after the iteration
+    (a scheduler may signal every process of the study and the study passes its own on): it is
+    the study's process that kills its workers at a second SIGTERM."""
+
+    def asked(signum, frame) -> None:
+        StopAtIteration.requested = StopAtIteration.requested or signum
+
+    StopAtIteration.requested = 0
+    signal.signal(signal.SIGTERM, asked)
 
 
 # ------------------------------------------------------------------------------------- training
@@ -360,7 +394,7 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
             print(f"[{cfg.label()} seed {cfg.seed}] stopped by signal {stop.signum} after "
                   f"iteration {it + 1}/{iterations}, checkpointed in {ckpt_path}; the same "
                   "command resumes it", flush=True)  # fmt: skip
-            raise SystemExit(128 + stop.signum)
+            raise RunStopped(stop.signum)
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
             eta = (time.perf_counter() - t_run) / done_its * (iterations - it - 1)

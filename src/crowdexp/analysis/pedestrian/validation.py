@@ -292,7 +292,7 @@ def fundamental_diagram(policies: list, densities: list[float], seeds: list[int]
         if done and progress:
             progress(f"fd: {len(done)} of {len(tasks)} ring runs kept from {partial} (a run "
                      "that was stopped)")  # fmt: skip
-    todo = [(task, key) for task, key in zip(tasks, keys) if key not in done]
+    todo = [(task, key) for task, key in zip(tasks, keys, strict=True) if key not in done]
     if n_jobs != 1:
         from joblib import Parallel, delayed
 
@@ -302,7 +302,7 @@ def fundamental_diagram(policies: list, densities: list[float], seeds: list[int]
         )
     else:
         runs = (fd_run(spec, rho, seed, speed_sd, warmup, measure) for (spec, rho, seed), _ in todo)
-    for (_, key), r in zip(todo, runs):
+    for (_, key), r in zip(todo, runs, strict=True):
         done[key] = {**r, "task_key": key[0]}
         if partial is not None:
             write_csv(partial, pd.DataFrame([done[k] for k in keys if k in done]), index=False)
