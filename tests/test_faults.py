@@ -357,3 +357,17 @@ def test_step_rejects_bad_actions():
     assert torch.isfinite(env.state.pos).all()
     env.check_actions = False  # the switch for speed: the caller's responsibility
     env.step(torch.full((2, 6, 2), math.nan))
+
+
+def test_a_worker_asked_to_stop_starts_no_run_and_no_evaluation(tmp_path, monkeypatch):
+    # a loky worker that got SIGTERM between tasks returns at once: the study drains its queue
+    # without training or evaluating anything more (the study then exits 143)
+    from crowdexp.experiments.study import RunSpec, evaluate_one, train_one
+    from crowdexp.runs.train import StopAtIteration
+
+    monkeypatch.setattr(StopAtIteration, "requested", signal.SIGTERM)
+    spec = RunSpec(name="a/seed0", run_dir=str(tmp_path / "a"), settings=(), cell=(), cfg=None)
+    assert train_one(spec) == {"name": "a/seed0", "status": "stopped", "error": "not started"}
+    out = tmp_path / "e.json"
+    assert evaluate_one(str(tmp_path / "a"), 1, str(out), "a")["status"] == "stopped"
+    assert not (tmp_path / "a").exists() and not out.exists()

@@ -371,8 +371,11 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
     import torch
 
     from crowdexp.runs.evaluate import evaluate_run
+    from crowdexp.runs.train import StopAtIteration
 
     t0 = time.time()
+    if StopAtIteration.requested:  # this worker was asked to stop (SIGTERM, :class:`StudyStop`)
+        return {"name": name, "status": "stopped", "error": "not started"}
     try:
         torch.set_num_threads(1)
         result = evaluate_run(Path(run_dir), episodes, trajectory=False)
