@@ -268,3 +268,26 @@ def test_the_readme_python_example_runs():
     scope: dict = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert set(scope["obs"]) and scope["reward"].shape == (64, 50)
+
+
+def test_the_readme_performance_numbers_are_the_committed_benchmarks():
+    """The README's performance section quotes the benchmark CSVs of results/bench/ as they came
+    out: each throughput ("698k") is a simulator row's agent-decisions per second in thousands,
+    each time ("100 ms") and ratio ("1.61x") a number of the PPO benchmark."""
+    import csv
+
+    text = README.read_text().split("## Performance", 1)[1].split("\n## ", 1)[0]
+    rates = {round(float(r["agent_decisions_per_s"]) / 1000)
+             for f in (ROOT / "results/bench").rglob("sim_cpu.csv")
+             for r in csv.DictReader(f.open())}  # fmt: skip
+    quoted = [int(k) for k in re.findall(r"\b(\d+)k\b", text)]
+    assert len(quoted) >= 5 and set(quoted) <= rates, set(quoted) - rates
+    ppo = [float(v) for r in csv.DictReader((ROOT / "results/bench/ppo_cpu.csv").open())
+           for v in r.values() if re.fullmatch(r"-?\d+(\.\d+)?", v)]  # fmt: skip
+    times = [float(t) for t in re.findall(r"\b(\d+) ms\b", text)]
+    ratios = [float(x) for x in re.findall(r"\b(\d+\.\d+)x\b", text)]
+    assert times and ratios
+    for t in times:  # quoted to the millisecond
+        assert any(abs(v - t) <= 0.5 for v in ppo), t
+    assert set(ratios) <= set(ppo), ratios
+    assert "[Performance](docs/performance.md)" in text
