@@ -396,3 +396,66 @@ def test_sigterm_of_a_sweep_with_two_workers_stops_both_and_marks_their_trials(t
     stopped = [t for t in after if t.user_attrs.get("fail_kind") == "interrupted"]
     assert len(stopped) == 2 and all(t.state == TrialState.FAIL for t in stopped)
     assert "stopped by signal" in (tmp_path / "log").read_text()
+
+
+# a median pruner that never prunes (100 startup trials) makes the trial report every iteration
+RESUME_ARGS = ["pairs=polar_vel:egocentric", "trials=1", "worker=0", "ppo.iterations=40",
+               "ppo.epochs=1", "max_steps=20", "ppo.num_envs=1", "eval_episodes=1",
+               "checkpoint_every=5", "pruner=median", "pruner.n_startup_trials=100"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def unstopped_trial(tmp_path_factory):
+    """Trial 0 of a sweep of :data:`RESUME_ARGS` that was never stopped."""
+    ref = tmp_path_factory.mktemp("unstopped")
+    r = subprocess.run(sweep_cmd(*RESUME_ARGS, f"dir={ref}"), cwd=ref, capture_output=True,
+                       text=True, timeout=240)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    (trial,) = sum(studies(open_storage("", ref)).values(), [])
+    return trial
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stop", ["sigterm", "kill"])
+def test_a_trial_stopped_mid_way_resumes_from_its_checkpoint_to_the_unstopped_result(
+    tmp_path, unstopped_trial, stop
+):
+    """A trial in flight at a stop (SIGTERM of the sweep, or kill -9 of its worker) is resumed by
+    the next command: its parameters are enqueued once, and the trial that takes them trains on
+    in its directory from the checkpoint to the value, and the intermediate values, of the same
+    trial in a sweep that was never stopped."""
+    args, d = RESUME_ARGS, tmp_path / "sweep"
+    log = (tmp_path / "first.log").open("w")
+    proc = subprocess.Popen(sweep_cmd(*args, f"dir={d}"), cwd=tmp_path, stdout=log,
+                            stderr=subprocess.STDOUT)  # fmt: skip
+    metrics = d / "polar_vel-egocentric" / "trial_0" / "metrics.csv"
+
+    def far_enough(done, running):  # past the checkpoint of iteration 10
+        return running and metrics.exists() and len(metrics.read_text().splitlines()) > 13
+
+    wait_for_trials(proc, d, 180, far_enough)
+    assert proc.poll() is None, (tmp_path / "first.log").read_text()
+    os.kill(proc.pid, signal.SIGTERM if stop == "sigterm" else signal.SIGKILL)
+    proc.wait(timeout=120)
+    r = subprocess.run(sweep_cmd(*args, f"dir={d}"), cwd=tmp_path, capture_output=True,
+                       text=True, timeout=240)  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "trial 0 was stopped mid-way: its parameters are enqueued" in r.stdout
+    trials = sum(studies(open_storage("", d)).values(), [])
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.COMPLETE]
+    stopped, resumed = trials
+    assert stopped.user_attrs["fail_kind"] == ("interrupted" if stop == "sigterm" else "died")
+    assert resumed.user_attrs["enqueued"] == "resume 0"
+    assert resumed.user_attrs["run_dir"] == stopped.user_attrs["run_dir"] == str(metrics.parent)
+    assert resumed.params == stopped.params == unstopped_trial.params
+    assert resumed.value == unstopped_trial.value  # bit for bit
+    assert resumed.intermediate_values == unstopped_trial.intermediate_values
+    assert len(resumed.intermediate_values) == 40
+    assert resumed.user_attrs["trial_cpu_s"] > resumed.user_attrs["train_cpu_s"] > 0
+    if stop == "kill":
+        return
+    # resumed once: another command finds the study at its cap and enqueues nothing again
+    r = subprocess.run(sweep_cmd(*args, f"dir={d}"), cwd=tmp_path, capture_output=True,
+                       text=True, timeout=240)  # fmt: skip
+    assert r.returncode == 0 and "enqueued" not in r.stdout
+    assert len(sum(studies(open_storage("", d)).values(), [])) == 2

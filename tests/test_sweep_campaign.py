@@ -55,6 +55,39 @@ def test_trial_0_is_the_reference_hyperparameters(tmp_path):
     assert sum(t.user_attrs.get("enqueued") == "reference" for t in trials_of(tmp_path)) == 1
 
 
+def test_a_stopped_reference_trial_resumes_as_the_reference_and_once(tmp_path):
+    # the reference trial stopped mid-way with a checkpoint: the next command enqueues its resume,
+    # tagged as the reference, so enqueue=reference adds no fresh one; a trial that has resumed
+    # it (the same directory, later) is not resumed again; one without a checkpoint is not
+    from crowdexp.experiments.sweep.campaign import REFERENCE, enqueue_reference
+    from crowdexp.experiments.sweep.worker import enqueue_resumes, resume_dir
+
+    study = optuna.create_study(storage=optuna.storages.InMemoryStorage())
+    dist = optuna.distributions.FloatDistribution(1e-5, 1e-3, log=True)
+    runs = {n: tmp_path / f"trial_{n}" for n in range(3)}
+    for n, (tag, kind) in enumerate([(REFERENCE, "interrupted"), (None, "died"),
+                                     (None, "error")]):  # fmt: skip
+        runs[n].mkdir()
+        (runs[n] / "checkpoint.pt").write_bytes(b"")
+        attrs = {"run_dir": str(runs[n]), "fail_kind": kind, **({"enqueued": tag} if tag else {})}
+        study.add_trial(optuna.trial.create_trial(
+            state=TrialState.FAIL, params={"lr": 1e-4 * (n + 1)}, distributions={"lr": dist},
+            user_attrs=attrs))  # fmt: skip
+    assert enqueue_resumes(study, cap=1) == []  # the error of trial 2 takes the one slot
+    assert enqueue_resumes(study, cap=3) == [0, 1]  # an error of the trial itself is no stop
+    assert not enqueue_reference(study, {"lr": 8.75e-5})
+    waiting = study.get_trials(states=(TrialState.WAITING,))
+    assert [t.user_attrs["enqueued"] for t in waiting] == [REFERENCE, "resume 1"]
+    assert [resume_dir(t) for t in waiting] == [runs[0], runs[1]]
+    assert [t.system_attrs["fixed_params"] for t in waiting] == [{"lr": 1e-4}, {"lr": 2e-4}]
+    assert enqueue_resumes(study, cap=4) == []  # once
+    (runs[1] / "checkpoint.pt").unlink()  # elsewhere: trial 1 is not resumable here
+    fresh = optuna.create_study(storage=optuna.storages.InMemoryStorage())
+    for t in study.get_trials(states=(TrialState.FAIL,)):
+        fresh.add_trial(t)
+    assert enqueue_resumes(fresh, cap=3) == [0]
+
+
 def test_a_reference_outside_the_space_is_refused_in_one_line(tmp_path, capsys):
     assert run_sweep(tmp_path, 1, "space.lr=[1e-3,1e-2]") == 2
     err = capsys.readouterr().err.strip()

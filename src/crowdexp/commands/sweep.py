@@ -43,6 +43,7 @@ from crowdexp.experiments.sweep.storage import open_storage, storage_label
 from crowdexp.experiments.sweep.worker import (
     SweepSettings,
     Worker,
+    announce_resumes,
     trial_overrides,
     worker_process,
 )
@@ -489,6 +490,8 @@ def sweep_main(args: list[str]) -> int:
                       f"{settings.results / campaign.TRIALS}", flush=True)  # fmt: skip
         for pair in pairs:  # fail fast on a study started with other overrides or space
             study = worker.open_study(storage, pair)
+            # first: a stopped reference trial resumes as the reference (enqueues no other)
+            announce_resumes(study, opts.trials)
             if opts.enqueue == "reference" and campaign.enqueue_reference(
                 study, worker.reference_point(pair)
             ):

@@ -108,15 +108,33 @@ class Reporter:
         self.trial, self.rewards, self.iterations = trial, deque(maxlen=rows), iterations
         self.last: tuple[int, float] | None = None
 
-    def __call__(self, done: int, row: dict) -> None:
-        import optuna
+    def replay(self, metrics, iterations: int) -> None:
+        """Report again the first ``iterations`` rows of a resumed run's ``metrics`` (a CSV
+        path), as the stopped trial reported them, without asking the pruner: the trial's
+        intermediate values are then those of a trial that was never stopped."""
+        from crowdexp.runs.rundir import read_metrics_rows
 
+        if iterations <= 0:
+            return
+        _, rows = read_metrics_rows(metrics, drop_torn_tail=True)  # checked: 0, 1, 2, ...
+        for row in rows[:iterations]:
+            self._report(int(row["iteration"]) + 1, row)
+
+    def _report(self, done: int, row: dict) -> float | None:
         self.rewards.append(float(row.get("reward", math.nan)))
         finite = [r for r in self.rewards if math.isfinite(r)]
         if not finite:
-            return
+            return None
         value = statistics.fmean(finite)
         self.trial.report(value, step=done)
         self.last = (done, value)
+        return value
+
+    def __call__(self, done: int, row: dict) -> None:
+        import optuna
+
+        value = self._report(done, row)
+        if value is None:
+            return
         if done < self.iterations and self.trial.should_prune():
             raise optuna.TrialPruned(f"pruned after iteration {done} (running reward {value:.4g})")

@@ -29,6 +29,9 @@ A trial's run directory is ``<dir>/<dynamics>-<frame>/trial_<number>`` (``config
 ``train``; ``overrides.yaml``, the overrides that compose to the same config on the command line;
 metrics, summary); its hyperparameters (as values and as overrides), overrides, result and
 worker are Optuna user attributes.
+
+A trial stopped mid-way (SIGTERM, kill -9) is resumed from its checkpoint by a trial with its
+parameters (:func:`enqueue_resumes`), which trains on in the stopped trial's directory.
 """
 
 from __future__ import annotations
@@ -227,6 +230,7 @@ class Worker:
                 self.sweep.trials
             ):
                 return ran
+            announce_resumes(study, self.sweep.trials)
             trial = study.ask()
             process = {"host": HOST, "pidns": PID_NS, "pid": os.getpid(),
                        "start": process_start(os.getpid())}  # fmt: skip
@@ -258,7 +262,8 @@ class Worker:
         """One trial in its run directory, holding the directory's lock (RunLock)."""
         t0, c0 = time.time(), time.process_time()
         reporter = None
-        run_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
+        own = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
+        run_dir = resume_dir(trial) or own
         lock = RunLock(run_dir, "training a sweep trial in")
         try:
             self._run_trial(study, trial, pair, run_dir, lock, reporter, t0, c0)
@@ -282,17 +287,22 @@ class Worker:
             trial.set_user_attr("run_dir", str(run_dir))
             cfg = with_values(self.bases[pair], values)
             # a trial starts fresh in its own directory (overwrite: a directory left by a trial
-            # of the same number, e.g. a sweep of this directory with another storage)
+            # of the same number, e.g. a sweep of this directory with another storage); one that
+            # resumes a stopped trial continues in that trial's directory from its checkpoint
+            resumed = resume_dir(trial) is not None
             cfg = dataclasses.replace(
-                cfg, run_dir=str(run_dir), resume=False, overwrite=True, seeds=1
+                cfg, run_dir=str(run_dir), resume=resumed, overwrite=not resumed, seeds=1
             )
             with translate(run_dir, "creating"):
                 run_dir.mkdir(parents=True, exist_ok=True)
             lock.acquire()  # the trial's files, pruned.json included, are written under it
             write_yaml(run_dir / "overrides.yaml", {"overrides": overrides})
+            done_before, cpu_before = checkpointed(run_dir) if resumed else (0, 0.0)
+            c0 -= cpu_before  # a resumed trial's CPU time includes its checkpointed training
             if self.sweep.pruner != "none":
                 rows = tail_rows(cfg.ppo.iterations)
                 reporter = pruning.Reporter(trial, rows, cfg.ppo.iterations)
+                reporter.replay(run_dir / "metrics.csv", done_before)
             summary = train(cfg, on_iteration=_stoppable(reporter))
             result = objective_from_metrics(run_dir / "metrics.csv")
             result["eval_reward"] = summary.get("sampled", {}).get("reward")
@@ -387,6 +397,82 @@ class Worker:
             return sum(self.fill(self.open_study(storage, p), p) for p in order)
         finally:
             _restore_sigterm(previous)
+
+
+# ------------------------------------------------------------------ resuming a stopped trial
+RESUME = "resume "  # the user attribute ``enqueued`` of a trial that resumes trial N: "resume N"
+RESUMABLE = ("interrupted", "died")  # FAIL kinds of a trial stopped from outside, mid-way
+
+
+def enqueue_resumes(study, cap: int) -> list[int]:
+    """Enqueue, once, the parameters of every trial stopped from outside mid-way (FAIL,
+    ``interrupted`` or ``died``) whose run directory on this host holds a checkpoint: the worker
+    that asks for it trains it on in that directory from the checkpoint (``resume_dir``), so
+    the stop costs only the iterations since the last checkpoint, and the trial's result is the
+    one an unstopped trial gets (the resume is bit-identical). The new trial is tagged
+    ``enqueued="resume N"``, or keeps the stopped trial's tag (the reference trial stays the
+    reference: :func:`crowdexp.experiments.sweep.campaign.enqueue_reference` then adds no other).
+    A trial is resumed once: not when a later trial has (or will have) its directory. One
+    worker enqueues each, under the directory's lock. A trial whose checkpoint is elsewhere (a
+    fresh machine, another host) is not resumed: a new trial takes its slot, as before. A study
+    at its ``cap`` of trials (WAITING ones included) gets none. Returns the numbers of the
+    trials enqueued."""
+    from optuna.trial import TrialState
+
+    from crowdexp.errors import RunLocked
+
+    def place(t) -> Path | None:
+        where = t.user_attrs.get("resume_dir") or t.user_attrs.get("run_dir")
+        return Path(where).resolve() if where else None
+
+    enqueued = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.FAIL,)):
+        if sum(map(takes_slot, study.get_trials(deepcopy=False))) >= cap:
+            break
+        run_dir = t.user_attrs.get("run_dir")
+        if (t.user_attrs.get("fail_kind") not in RESUMABLE or not run_dir
+                or not (Path(run_dir) / "checkpoint.pt").is_file()):  # fmt: skip
+            continue
+        lock = RunLock(run_dir, "enqueueing the resume of")
+        try:
+            lock.acquire()
+        except RunLocked:
+            continue  # being resumed or enqueued by another worker right now
+        try:
+            later = [u for u in study.get_trials(deepcopy=False) if u.number > t.number]
+            if all(place(u) != place(t) for u in later):
+                tag = t.user_attrs.get("enqueued")
+                tag = tag if tag and not tag.startswith(RESUME) else f"{RESUME}{t.number}"
+                study.enqueue_trial(t.params, user_attrs={"enqueued": tag, "resume_dir": run_dir},
+                                    skip_if_exists=False)  # fmt: skip
+                enqueued.append(t.number)
+        finally:
+            lock.release()
+    return enqueued
+
+
+def announce_resumes(study, cap: int) -> None:
+    """:func:`enqueue_resumes`, a line for each trial enqueued."""
+    for n in enqueue_resumes(study, cap):
+        print(f"[{study.study_name}] trial {n} was stopped mid-way: its parameters are enqueued "
+              "to resume from its checkpoint", flush=True)  # fmt: skip
+
+
+def resume_dir(trial) -> Path | None:
+    """The run directory a trial enqueued by :func:`enqueue_resumes` continues, else None."""
+    where = trial.user_attrs.get("resume_dir")
+    return Path(where) if where else None
+
+
+def checkpointed(run_dir: Path) -> tuple[int, float]:
+    """Iterations and training CPU seconds in the checkpoint of ``run_dir`` (0, 0.0 if none)."""
+    import torch
+
+    path = run_dir / "checkpoint.pt"
+    if not path.is_file():
+        return 0, 0.0
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    return int(ckpt["iteration"]), float(ckpt.get("cpu_elapsed") or 0.0)
 
 
 def _stoppable(reporter):
