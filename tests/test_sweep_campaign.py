@@ -1,6 +1,6 @@
 """The sweep as a campaign: the reference trial first, committed tables, a fresh storage rebuilt
-from them (a finished trial is never trained again, one in flight restarts), and the preset of the
-SPEC 9.1 sweep at the real budget."""
+from them (a finished trial is never trained again, one in flight resumes from its checkpoint
+where it has one), and the preset of the SPEC 9.1 sweep at the real budget."""
 
 import csv
 import dataclasses
@@ -117,18 +117,21 @@ def test_the_tables_rebuild_a_fresh_storage_and_nothing_finished_is_trained_agai
             assert a.user_attrs.get(k) == b.user_attrs.get(k), k
     assert read_trials(results) == rows  # rewritten identically
 
-    # a trial in flight at a stop comes back as FAIL (died) and is trained again
+    # a trial in flight at a stop comes back as FAIL (died) and, with no checkpoint on this
+    # machine, is trained again as a new trial (one with a checkpoint resumes: test_sweep.py)
     rows[-1]["state"] = "RUNNING"
     with (results / TRIALS).open("w", newline="") as f:
         w = csv.DictWriter(f, list(rows[0]), lineterminator="\n")
         w.writeheader()
         w.writerows(rows)
     (tmp_path / "sweep" / "journal.log").unlink()
+    (tmp_path / "sweep" / PAIR / "trial_5" / "checkpoint.pt").unlink(missing_ok=True)
     assert run_sweep(tmp_path, 7) == 0
     final = trials_of(tmp_path)
     assert final[5].state == TrialState.FAIL and final[5].user_attrs["fail_kind"] == "died"
     assert len(final) == 8 and final[6].state.is_finished() and final[7].state.is_finished()
     assert sum(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in final) == 7
+    assert not any(t.user_attrs.get("enqueued", "").startswith("resume") for t in final)
     trained = {p.name for p in (tmp_path / "sweep" / PAIR).iterdir()}
     assert {"trial_6", "trial_7"} <= trained  # the two new ones; 0-4 never again (same dirs)
 
