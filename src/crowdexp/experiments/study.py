@@ -492,7 +492,7 @@ class StudyStop:
         loky = where.backend == "loky"
         self.sequential = loky and effective_n_jobs(n_jobs) == 1  # joblib runs them here
         self.workers = loky and not self.sequential
-        self.signum, self._told, self._previous = 0, set(), None
+        self.signum, self._told, self._previous, self._asked_before = 0, set(), None, False
 
     def __enter__(self) -> StudyStop:
         if self.workers and threading.current_thread() is threading.main_thread():
@@ -500,10 +500,11 @@ class StudyStop:
         return self
 
     def _asked(self, signum, frame) -> None:
-        if self.signum:  # the second: now
+        if self._asked_before:  # the second to this process: now
             self._kill_workers()
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
             os.kill(os.getpid(), signal.SIGTERM)
+        self._asked_before = True
         self.everyone(signum)
 
     def everyone(self, signum: int) -> None:
