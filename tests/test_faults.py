@@ -376,7 +376,7 @@ def test_a_worker_asked_to_stop_starts_no_run_and_no_evaluation(tmp_path, monkey
 def test_a_study_tells_each_worker_once_and_kills_them_at_its_own_second_sigterm(monkeypatch):
     import multiprocessing
 
-    from crowdexp.experiments.study import Backend, StudyStop
+    from crowdexp.runs.train import StopAtIteration, StopEveryRun
 
     class Worker:
         def __init__(self, pid):
@@ -389,16 +389,14 @@ def test_a_study_tells_each_worker_once_and_kills_them_at_its_own_second_sigterm
     monkeypatch.setattr(os, "kill", lambda pid, signum: sent.append((pid, signum)))
     monkeypatch.setattr(multiprocessing, "active_children", lambda: [Worker(11), Worker(12)])
     before = signal.getsignal(signal.SIGTERM)
-    with StudyStop(Backend("loky", "", 2), 2) as stop:
-        assert stop.workers and not stop.sequential
+    with StopEveryRun() as stop:
         handler = signal.getsignal(signal.SIGTERM)
-        stop.everyone(signal.SIGTERM)  # a worker's run came back stopped: tell the others
+        stop.stop(signal.SIGTERM)  # a worker's run came back stopped: tell the others
         assert sent == [(11, signal.SIGTERM), (12, signal.SIGTERM)] and stop.signum == 15
+        assert StopAtIteration.requested == 15  # and a run of this process
         handler(signal.SIGTERM, None)  # the study's first SIGTERM: everyone is told already
         assert len(sent) == 2
         handler(signal.SIGTERM, None)  # its second: the workers are killed, then the study
         assert sent[2:] == [(11, signal.SIGKILL), (12, signal.SIGKILL), (os.getpid(), 15)]
         signal.signal(signal.SIGTERM, handler)
-    assert signal.getsignal(signal.SIGTERM) is before
-    with StudyStop(Backend("loky", "", 1), 1) as stop:  # one process: the run's own handler
-        assert stop.sequential and signal.getsignal(signal.SIGTERM) is before
+    assert signal.getsignal(signal.SIGTERM) is before and StopAtIteration.requested == 0

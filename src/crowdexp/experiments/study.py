@@ -46,7 +46,7 @@ with ``backend=slurm`` (the same on a dask-jobqueue ``SLURMCluster`` that this c
 ``n_jobs`` jobs, :class:`crowdexp.experiments.slurm.SlurmJobs`; docs/cluster.md). A run whose
 ``summary.json`` exists is skipped, a run with a checkpoint resumes, so an interrupted grid
 continues where it stopped. ``runs.csv`` indexes every finished run. A SIGTERM stops the runs in
-flight after their iteration, checkpointed (:class:`StudyStop`).
+flight after their iteration, checkpointed (:class:`crowdexp.runs.train.StopEveryRun`).
 """
 
 from __future__ import annotations
@@ -57,10 +57,8 @@ import dataclasses
 import itertools
 import json
 import math
-import multiprocessing
 import os
 import signal
-import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -442,21 +440,22 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
     with the status of each task that finished well. Returns the statuses, in finishing order."""
     from joblib import Parallel
 
-    from crowdexp.runs.train import RunStopped
+    from crowdexp.runs.train import RunStopped, StopEveryRun
 
     skipped, results, t0 = total - len(tasks), [], time.time()
     print(f"[{label}] {total} runs: {skipped} finished already, {len(tasks)} to run "
           f"({where.backend})", flush=True)  # fmt: skip
     if not tasks:
         return results
-    with joblib_backend(where, len(tasks)) as n_jobs, StudyStop(where, n_jobs) as stop:
+    # loky: a SIGTERM stops every run after its iteration (StopEveryRun); others: the default
+    stopping = StopEveryRun() if where.backend == "loky" else contextlib.nullcontext()
+    with joblib_backend(where, len(tasks)) as n_jobs, stopping as stop:
         parallel = Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1)
         for res in parallel(tasks):
             results.append(res)
-            if res["status"] == "stopped":
-                stop.everyone(res.get("signal", signal.SIGTERM))
-                if stop.sequential:
-                    break  # the run in flight was this process's: no other starts
+            if res["status"] == "stopped":  # the others stop too; the queue drains at once
+                if stop is not None:
+                    stop.stop(res.get("signal", signal.SIGTERM))
                 continue
             if on_done is not None and res["status"] == "done":
                 on_done(res)
@@ -467,7 +466,7 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
             print(f"[{label}] {skipped + len(results)}/{total} done ({skipped} skipped, "
                   f"{failed} failed); {res['name']}: {what}; ETA {_duration(eta)}",
                   flush=True)  # fmt: skip
-    if stop.signum:
+    if stop is not None and stop.signum:
         kept = sum(r["status"] == "stopped" and r["error"] != "not started" for r in results)
         done = sum(r["status"] == "done" for r in results)
         print(f"[{label}] stopped by signal {stop.signum}: {kept} runs in flight checkpointed "
@@ -475,61 +474,6 @@ def run_tasks(label: str, tasks: list, total: int, where: Backend, on_done=None)
               "resumes", flush=True)  # fmt: skip
         raise RunStopped(stop.signum)
     return results
-
-
-class StudyStop:
-    """A SIGTERM to a study (``kill``, a scheduler) stops every run in flight after its
-    iteration, checkpointed, and starts no other; so does a SIGTERM to one of its loky workers.
-    The study's process passes the signal on to each worker once (they stop their runs,
-    :class:`crowdexp.runs.train.StopAtIteration`, installed by the workers' initializer) instead
-    of dying and leaving them training as orphans. A second SIGTERM to the study kills it and
-    its workers at once. In one process (``n_jobs=1``) the run's own handler does it all; other
-    backends keep SIGTERM's default."""
-
-    def __init__(self, where: Backend, n_jobs: int) -> None:
-        from joblib import effective_n_jobs
-
-        loky = where.backend == "loky"
-        self.sequential = loky and effective_n_jobs(n_jobs) == 1  # joblib runs them here
-        self.workers = loky and not self.sequential
-        self.signum, self._told, self._previous, self._asked_before = 0, set(), None, False
-
-    def __enter__(self) -> StudyStop:
-        if self.workers and threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGTERM, self._asked)
-        return self
-
-    def _asked(self, signum, frame) -> None:
-        if self._asked_before:  # the second to this process: now
-            self._kill_workers()
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-            os.kill(os.getpid(), signal.SIGTERM)
-        self._asked_before = True
-        self.everyone(signum)
-
-    def everyone(self, signum: int) -> None:
-        """Ask every worker, once, to stop its run after the iteration in progress."""
-        self.signum = self.signum or signum
-        if not self.workers:
-            return
-        for p in multiprocessing.active_children():
-            if p.pid not in self._told:
-                self._told.add(p.pid)
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(p.pid, signal.SIGTERM)
-
-    def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGTERM, self._previous)
-        if self.signum and self.workers:  # their runs stopped: the idle workers go too
-            self._kill_workers()
-
-    @staticmethod
-    def _kill_workers() -> None:
-        for p in multiprocessing.active_children():
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(p.pid, signal.SIGKILL)
-            p.join(10)
 
 
 def _duration(seconds: float) -> str:

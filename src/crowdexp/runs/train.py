@@ -14,6 +14,7 @@ loses those since the last ``checkpoint_every``); a second SIGTERM stops it at o
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -248,6 +249,61 @@ class StopAtIteration:
         if self._previous is not None:
             signal.signal(signal.SIGTERM, self._previous)
             StopAtIteration.requested = 0
+
+
+class StopEveryRun:
+    """A process that runs runs itself or through worker processes (a study, a multirun):
+    while it does, a SIGTERM to it asks every run to stop after its iteration, checkpointed:
+    the runs of this process (:attr:`StopAtIteration.requested`) and those of each of its child
+    processes, told once each by SIGTERM (their own handler, :func:`stop_runs_on_sigterm`, stops
+    them); none starts after that. A second SIGTERM to it kills its children and itself at once.
+    :meth:`stop` asks the same without a signal (a worker's run came back stopped). At the end
+    of a stop the idle children are killed (no worker outlives the process as an orphan).
+    ``signum``: the signal that stopped the runs, 0 if none."""
+
+    def __init__(self) -> None:
+        self.signum, self._told, self._previous, self._asked_before = 0, set(), None, False
+
+    def __enter__(self) -> StopEveryRun:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._asked)
+        return self
+
+    def _asked(self, signum, frame) -> None:
+        if self._asked_before:  # the second to this process: now
+            self._kill_children()
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+        self._asked_before = True
+        self.stop(signum)
+
+    def stop(self, signum: int) -> None:
+        """Ask every run, here and in each child process (once), to stop after its iteration."""
+        import multiprocessing
+
+        self.signum = self.signum or signum
+        StopAtIteration.requested = StopAtIteration.requested or signum
+        for p in multiprocessing.active_children():
+            if p.pid not in self._told:
+                self._told.add(p.pid)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(p.pid, signal.SIGTERM)
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+        if self.signum:  # the runs stopped: the idle workers go too
+            self._kill_children()
+            StopAtIteration.requested = 0
+
+    @staticmethod
+    def _kill_children() -> None:
+        import multiprocessing
+
+        for p in multiprocessing.active_children():
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signal.SIGKILL)
+            p.join(10)
 
 
 def stop_runs_on_sigterm() -> None:
