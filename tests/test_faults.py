@@ -106,7 +106,8 @@ def test_sigterm_stops_training_after_its_iteration_checkpointed_and_resume_is_b
     assert proc.returncode == 128 + signal.SIGTERM, err
     done = torch.load(run / "checkpoint.pt", weights_only=True)["iteration"]
     assert 3 <= done < 60 and len(_rows(run)) == done  # every logged iteration is checkpointed
-    assert f"stopped by signal 15 after iteration {done}/60" in out and "resumes" in out
+    assert f"stopped by signal 15 after iteration {done}/60" in out
+    assert "the same command with resume=true resumes it" in out
     assert not (run / "summary.json").exists() and not (run / ".lock").exists()
     assert main(["train", *args, f"run_dir={run}", "resume=true"]) == 0
     assert _rows(run) == _rows(ref)
@@ -215,6 +216,51 @@ def test_sigterm_of_a_study_stops_its_runs_checkpointed_and_rerun_is_bit_identic
     assert main([*args, f"n_jobs={n_jobs}", f"out_root={out}"]) == 0
     runs = sorted(p.parent.relative_to(out) for p in out.rglob("summary.json"))
     assert len(runs) == 3
+    for r in runs:
+        assert _rows(out / r) == _rows(ref / r)
+        assert _same_weights(out / r, ref / r)
+
+
+MULTIRUN = ["train", "-m", "seed=0,1,2", *[a for a in TINY if a != "checkpoint_every=1"],
+            "checkpoint_every=50", "ppo.iterations=60"]  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n_jobs", [2, 1])
+def test_sigterm_of_a_multirun_stops_its_jobs_checkpointed_and_rerun_is_bit_identical(
+    tmp_path, n_jobs
+):
+    # Hydra's joblib launcher, in its worker processes or in this one: a SIGTERM to the command
+    # stops each job in flight after its iteration, checkpointed, starts no other, exits 143 and
+    # leaves no worker behind; the same command then finishes every job bit for bit
+    ref, out = tmp_path / "ref", tmp_path / "stopped"
+    assert main([*MULTIRUN, "n_jobs=1", f"out_root={ref}"]) == 0
+    proc = _cli(*MULTIRUN, f"n_jobs={n_jobs}", f"out_root={out}", cwd=tmp_path)
+
+    def running():
+        rows = [len(_rows(m.parent)) for m in out.rglob("metrics.csv")]
+        return len(rows) == n_jobs and min(rows) >= 3
+
+    _wait(running, proc)
+    proc.send_signal(signal.SIGTERM)
+    text, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "stopped by signal 15: the runs in flight were checkpointed" in text, text
+    assert "not started (stopped by signal 15)" in text
+    t0 = time.time()
+    while (left := _group(proc.pid)) and time.time() - t0 < 15:
+        time.sleep(0.2)
+    assert not left, f"processes of the multirun outlived it: {left}"
+    stopped = [m.parent for m in out.rglob("metrics.csv")]
+    assert len(stopped) == n_jobs and not list(out.rglob("summary.json"))
+    for run in stopped:
+        done = torch.load(run / "checkpoint.pt", weights_only=True)["iteration"]
+        assert 3 <= done < 60 and len(_rows(run)) == done and not (run / ".lock").exists()
+    assert "the same command with resume=true resumes them" in text
+    assert main([*MULTIRUN, f"n_jobs={n_jobs}", f"out_root={out}", "resume=true"]) == 0
+    runs = sorted(p.parent.relative_to(out) for p in out.rglob("summary.json"))
+    assert len(runs) == 3 and runs == sorted(p.parent.relative_to(ref)
+                                             for p in ref.rglob("summary.json"))  # fmt: skip
     for r in runs:
         assert _rows(out / r) == _rows(ref / r)
         assert _same_weights(out / r, ref / r)

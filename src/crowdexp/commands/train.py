@@ -335,13 +335,22 @@ class TrainCall:
 
         from crowdexp.compose import plain_values
         from crowdexp.jsonio import dumps
-        from crowdexp.runs.train import train
+        from crowdexp.runs.train import RunStopped, train
 
         hydra_cfg = HydraConfig.get()
         multirun = hydra_cfg.mode.name == "MULTIRUN"
+        # Hydra's joblib launcher runs the jobs here or in its worker processes: a stop there
+        # stops every job (StopEveryRun); other launchers' jobs report a stop as their failure
+        joblib = multirun and "joblib" in str(hydra_cfg.launcher.get("_target_", ""))
+        if joblib and _stopped_job(hydra_cfg.runtime.output_dir):
+            return None
         try:
             run = self.checked(plain_values(cfg))  # the precheck's, unless no job had these values
             summary = train(dataclasses.replace(run, run_dir=hydra_cfg.runtime.output_dir))
+        except RunStopped:
+            if joblib:  # checkpointed; the launcher's other jobs are stopped too, none starts
+                return None
+            raise
         except (ConfigError, TrainingDiverged, WriteFailed) as e:
             if multirun:
                 raise  # Hydra reports the failed job and exits with status 1
@@ -350,6 +359,24 @@ class TrainCall:
             return None
         print(dumps({"run_dir": summary["run_dir"], "sampled": summary["sampled"]}, default=str))
         return summary
+
+
+def _stopped_job(run_dir: str) -> bool:
+    """In a job of Hydra's joblib launcher: its worker process stops its runs on SIGTERM for
+    good (:func:`crowdexp.runs.train.stop_runs_on_sigterm`; in the command's own process
+    :class:`~crowdexp.runs.train.StopEveryRun` already does), and a job of a multirun asked to
+    stop does not start (True, with a line saying so)."""
+    import signal
+    import threading
+
+    from crowdexp.runs.train import StopAtIteration, stop_runs_on_sigterm
+
+    if (threading.current_thread() is threading.main_thread()
+            and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL):  # fmt: skip
+        stop_runs_on_sigterm()
+    if StopAtIteration.requested:
+        print(f"not started (stopped by signal {StopAtIteration.requested}): {run_dir}", flush=True)
+    return bool(StopAtIteration.requested)
 
 
 def _content_key(plain: dict) -> str:
@@ -398,6 +425,7 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
 
     from crowdexp.compose import store
     from crowdexp.paths import conf_dir
+    from crowdexp.runs.train import StopEveryRun
 
     store()
     resolvers = {"crowdexp.run_dir": call.run_dir, "crowdexp.run_subdir": call.run_subdir}
@@ -407,9 +435,18 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
     call.exit_code = 0
     main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
     started = time.time()
+    multirun = any(f in ("-m", "--multirun") for f in flags)
+    stopping = StopEveryRun() if multirun else contextlib.nullcontext()
     try:
-        with _command_line([*flags, *overrides]), _errors_raised() as asked:
+        with _command_line([*flags, *overrides]), _errors_raised() as asked, stopping as stop:
             main(call.task)()
+        if stop is not None and stop.signum:
+            again = "the same command" + ("" if "resume=true" in overrides else
+                                          " with resume=true")  # fmt: skip
+            print(f"stopped by signal {stop.signum}: the runs in flight were checkpointed after "
+                  f"their iteration, and no other job started; {again} resumes them",
+                  flush=True)  # fmt: skip
+            return 128 + stop.signum
     except SystemExit as e:  # Hydra's own exits (--help)
         return int(e.code or 0) if not isinstance(e.code, str) else 1
     except OSError as e:  # Hydra's own files: the output directory, .hydra/*.yaml
@@ -417,7 +454,7 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
             raise
         raise _hydra_write_failed(call, e, started) from None
     except Exception as e:
-        if asked or not any(f in ("-m", "--multirun") for f in flags):
+        if asked or not multirun:
             raise  # a single run's task reports its own errors; anything else is a bug
         # a failed multirun job: Hydra logged which ("Error executing job with overrides")
         print(f"error: {' '.join(str(e).split()) or type(e).__name__}", file=sys.stderr)

@@ -201,6 +201,11 @@ def _non_finite(stats: dict, model) -> str | None:
 
 
 # --------------------------------------------------------------------- a stop between iterations
+# how a stopped run goes on: a study resumes its runs itself, ``crowdexp train`` when told to
+RESUME_HINT = {True: "the same command resumes it",
+               False: "the same command with resume=true resumes it"}  # fmt: skip
+
+
 class RunStopped(SystemExit):
     """A run stopped by :class:`StopAtIteration` after an iteration, checkpointed: exits the
     process with status ``128 + signum`` unless caught (a study's worker reports it)."""
@@ -213,14 +218,15 @@ class RunStopped(SystemExit):
 class StopAtIteration:
     """While a run trains, SIGTERM asks it to stop at the end of the iteration in progress:
     :func:`train` logs and checkpoints that iteration, prints one line and raises
-    :class:`RunStopped` (exit status ``128 + 15``, SIGTERM's own), so the same command resumes
-    with no finished iteration lost. A run asked during its last iteration or its final
-    evaluation finishes (summary.json). A second SIGTERM stops the process at once, as
-    SIGTERM's default does. Installed only in a process's main thread whose SIGTERM is still the
-    default (and uninstalled after the run); a study's worker process has its own handler for
-    good (:func:`stop_runs_on_sigterm`), and a sweep worker, which stops its trial itself, its
-    own. The request (``requested``) is the process's: a study worker asked between runs starts
-    no other."""
+    :class:`RunStopped` (exit status ``128 + 15``, SIGTERM's own), so the run resumes (a
+    study's by the same command, ``crowdexp train`` with ``resume=true``) with no finished
+    iteration lost. A run asked during its last iteration or its final evaluation finishes
+    (summary.json). A second SIGTERM stops the process at once, as SIGTERM's default does.
+    Installed only in a process's main thread whose SIGTERM is still the default (and
+    uninstalled after the run); a process that runs many runs has its own handler
+    (:class:`StopEveryRun`, and its workers :func:`stop_runs_on_sigterm`), and a sweep worker,
+    which stops its trial itself, its own. The request (``requested``) is the process's: a
+    worker asked between runs starts no other."""
 
     requested = 0  # the signal that asked this process to stop, 0 if none
 
@@ -448,8 +454,8 @@ def _train(cfg: RunConfig, run_dir: Path, on_iteration: IterationHook | None = N
             saved = it + 1
         if stopping:
             print(f"[{cfg.label()} seed {cfg.seed}] stopped by signal {stop.signum} after "
-                  f"iteration {it + 1}/{iterations}, checkpointed in {ckpt_path}; the same "
-                  "command resumes it", flush=True)  # fmt: skip
+                  f"iteration {it + 1}/{iterations}, checkpointed in {ckpt_path}; "
+                  f"{RESUME_HINT[cfg.resume]}", flush=True)  # fmt: skip
             raise RunStopped(stop.signum)
         if cfg.progress and ((it + 1) % cfg.log_every == 0 or it + 1 == iterations or it == start):
             done_its = it + 1 - start
