@@ -436,7 +436,11 @@ def _hydra(call: TrainCall, flags: list[str], overrides: list[str]) -> int:
     main = hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
     started = time.time()
     multirun = any(f in ("-m", "--multirun") for f in flags)
-    stopping = StopEveryRun() if multirun else contextlib.nullcontext()
+    # Hydra's joblib launcher (the default) runs the jobs here or in its workers: a SIGTERM stops
+    # them all after their iteration; another launcher's jobs (submitit's) handle their own
+    named = [o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("hydra/launcher=")]
+    joblib = "joblib" in (named[-1] if named else "crowdexp_joblib")
+    stopping = StopEveryRun() if multirun and joblib else contextlib.nullcontext()
     try:
         with _command_line([*flags, *overrides]), _errors_raised() as asked, stopping as stop:
             main(call.task)()
