@@ -372,7 +372,7 @@ def evaluate_one(run_dir: str, episodes: int, out_path: str, name: str) -> dict:
     from crowdexp.runs.train import StopAtIteration
 
     t0 = time.time()
-    if StopAtIteration.requested:  # this worker was asked to stop (SIGTERM, :class:`StudyStop`)
+    if StopAtIteration.requested:  # this worker was asked to stop (SIGTERM, StopEveryRun)
         return {"name": name, "status": "stopped", "error": "not started"}
     try:
         torch.set_num_threads(1)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import math
+import multiprocessing
 import os
 import shutil
 import signal
@@ -285,8 +286,6 @@ class StopEveryRun:
 
     def stop(self, signum: int) -> None:
         """Ask every run, here and in each child process (once), to stop after its iteration."""
-        import multiprocessing
-
         self.signum = self.signum or signum
         StopAtIteration.requested = StopAtIteration.requested or signum
         for p in multiprocessing.active_children():
@@ -304,8 +303,6 @@ class StopEveryRun:
 
     @staticmethod
     def _kill_children() -> None:
-        import multiprocessing
-
         for p in multiprocessing.active_children():
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p.pid, signal.SIGKILL)

@@ -262,8 +262,8 @@ class Worker:
         """One trial in its run directory, holding the directory's lock (RunLock)."""
         t0, c0 = time.time(), time.process_time()
         reporter = None
-        own = self.sweep.dir / f"{pair[0]}-{pair[1]}" / f"trial_{trial.number}"
-        run_dir = resume_dir(trial) or own
+        pair_dir = self.sweep.dir / f"{pair[0]}-{pair[1]}"
+        run_dir = resume_dir(trial) or pair_dir / f"trial_{trial.number}"
         lock = RunLock(run_dir, "training a sweep trial in")
         try:
             self._run_trial(study, trial, pair, run_dir, lock, reporter, t0, c0)
@@ -466,12 +466,12 @@ def resume_dir(trial) -> Path | None:
 
 def checkpointed(run_dir: Path) -> tuple[int, float]:
     """Iterations and training CPU seconds in the checkpoint of ``run_dir`` (0, 0.0 if none)."""
-    import torch
+    from crowdexp.runs.rundir import load_checkpoint
 
     path = run_dir / "checkpoint.pt"
     if not path.is_file():
         return 0, 0.0
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    ckpt = load_checkpoint(path, "cpu")  # checked: a damaged one fails the trial in one line
     return int(ckpt["iteration"]), float(ckpt.get("cpu_elapsed") or 0.0)
 
 
