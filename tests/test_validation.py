@@ -23,6 +23,7 @@ from crowdexp.analysis.pedestrian.validation import (
     bottleneck_fit,
     fd_rmse,
     fd_summary,
+    fundamental_diagram,
     juelich,
     rimea1,
     ring_episode,
@@ -179,6 +180,16 @@ def test_bottleneck_flow_grows_with_width():
     assert flow[1] > 1.5 * flow[0]
     fit = bottleneck_fit(table)["social_force"]
     assert fit["slope"] > 0 and fit["r2"] == pytest.approx(1.0)  # two points: a line
+
+
+def test_fd_and_bottleneck_tables_do_not_depend_on_how_many_runs_at_a_time():
+    one = fundamental_diagram(["cfsm"], [1.0, 2.0], [0], warmup=1.0, measure=2.0)
+    two = fundamental_diagram(["cfsm"], [1.0, 2.0], [0], warmup=1.0, measure=2.0, n_jobs=2)
+    pd.testing.assert_frame_equal(one, two)
+    one = bottleneck(["orca"], [1.0, 1.2], n_agents=10)
+    two = bottleneck(["orca"], [1.0, 1.2], n_agents=10, n_jobs=2)
+    pd.testing.assert_frame_equal(one, two)
+    assert list(two["width"]) == [1.0, 1.2] and (two["crossed"] == 10).all()
 
 
 def test_bottleneck_scenario_geometry():

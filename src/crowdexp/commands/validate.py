@@ -59,7 +59,7 @@ class ValidateOptions:
     threads: int = param(1, "torch threads", ge=1, le=1024)
     n_jobs: int = param(
         1,
-        "fd: ring runs at a time (worker processes, one thread each; -1: cores)",
+        "fd, bottleneck: runs at a time (worker processes, one thread each; -1: cores)",
         **N_JOBS,
     )
 
@@ -156,7 +156,8 @@ def validate_main(args: list[str]) -> int:
                 verdict = "pass" if part["passed"].all() else "FAIL"
                 print(f"{name}: {p}: {times}: {verdict}")
         else:
-            table = bottleneck(policies, opts.widths, opts.n_agents, seed, log, speed_sd)
+            table = bottleneck(policies, opts.widths, opts.n_agents, seed, log, speed_sd,
+                               opts.n_jobs)  # fmt: skip
             written = write_table(table, out / "bottleneck.csv")
             print(f"wrote {written} and {figure_from_table(written)}")
             for p, f in bottleneck_fit(table).items():

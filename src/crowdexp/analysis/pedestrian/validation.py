@@ -1,7 +1,7 @@
 """``crowdexp validate``: pedestrian-science checks of trained policies and of the baselines.
 
     crowdexp validate fd policy=[orca,social_force,cfsm,RUN_DIR] [densities=[0.5,1,2,3,4]]
-                                               # closed ring, seeds=3, 30 s + 50 s, n_jobs=1
+                                               # closed ring, seeds=3, 30 s + 50 s
     crowdexp validate rimea1 policy=...        # one walker, 2 m x 40 m: 26-34 s
     crowdexp validate juelich policy=...       # 10 m at 1 m/s in 10 s, also rotated by 45 deg
     crowdexp validate bottleneck policy=... [widths=[0.8,1.0,1.2,1.6,2.0,2.4]] [n_agents=100]
@@ -18,7 +18,8 @@ agents desired speeds drawn from N(desired_speed, sd), clipped to [0.5, 1.9]) gi
 policy.time_gap=0.8``), or a trained run directory (its dynamics, observation model and mean
 action; it walks at whatever speed it learned), or a shipped policy by name or path
 (:mod:`crowdexp.runs.policies`: ``policy=circle6_demo``). Each check writes a CSV (and a figure)
-under ``out`` (default ``outputs/validation``) and prints one line per policy; an interrupted
+under ``out`` (default ``outputs/validation``) and prints one line per policy; ``n_jobs=`` runs
+of fd and of the bottleneck at a time give the same tables as one at a time; an interrupted
 fundamental diagram resumes from the ring runs it finished (``fd_partial.csv``). Measures come from
 :mod:`crowdexp.analysis.pedestrian.measures` (PedPy).
 """
@@ -269,6 +270,17 @@ def read_partial(partial: Path) -> pd.DataFrame | None:
     return table if {"task_key", "set_density", "seed"} <= set(table.columns) else None
 
 
+def in_order(run, tasks: list[tuple], n_jobs: int = 1):
+    """``run(*task)`` for each task, yielded in the order of ``tasks`` as each finishes: in this
+    process, or ``n_jobs`` at a time in joblib worker processes (-1: one per core). Every task is
+    seeded, so the results do not depend on ``n_jobs``."""
+    if n_jobs == 1:
+        return (run(*task) for task in tasks)
+    from joblib import Parallel, delayed
+
+    return Parallel(n_jobs=n_jobs, return_as="generator")(delayed(run)(*t) for t in tasks)
+
+
 def fundamental_diagram(policies: list, densities: list[float], seeds: list[int],
                         progress=None, speed_sd: float = 0.0, warmup: float = FD_WARMUP,
                         measure: float = FD_MEASURE, n_jobs: int = 1,
@@ -293,15 +305,7 @@ def fundamental_diagram(policies: list, densities: list[float], seeds: list[int]
             progress(f"fd: {len(done)} of {len(tasks)} ring runs kept from {partial} (a run "
                      "that was stopped)")  # fmt: skip
     todo = [(task, key) for task, key in zip(tasks, keys, strict=True) if key not in done]
-    if n_jobs != 1:
-        from joblib import Parallel, delayed
-
-        runs = Parallel(n_jobs=n_jobs, return_as="generator")(
-            delayed(fd_run)(spec, rho, seed, speed_sd, warmup, measure)
-            for (spec, rho, seed), _ in todo
-        )
-    else:
-        runs = (fd_run(spec, rho, seed, speed_sd, warmup, measure) for (spec, rho, seed), _ in todo)
+    runs = in_order(fd_run, [(*task, speed_sd, warmup, measure) for task, _ in todo], n_jobs)
     for (_, key), r in zip(todo, runs, strict=True):
         done[key] = {**r, "task_key": key[0]}
         if partial is not None:
@@ -429,21 +433,27 @@ def juelich(policies: list, seed: int = 0, progress=None) -> pd.DataFrame:
 
 
 # ---------------------------------------------------------------------------------- bottleneck
+def bottleneck_run(spec, width: float, n_agents: int, seed: int, speed_sd: float = 0.0) -> dict:
+    """One policy's flow through a bottleneck ``width`` m wide, ``n_agents`` starting in the
+    room: one row of :func:`bottleneck`."""
+    sc = Bottleneck(n_agents, width)
+    traj = run_episode(spec, sc, BOTTLENECK_STEPS, seed, speed_sd=speed_sd)
+    flow = bottleneck_flow(traj, [(sc.depth, -width / 2), (sc.depth, width / 2)])
+    return {"policy": policy_label(spec), "width": width, "n_agents": n_agents, **flow,
+            "specific_flow": flow["flow"] / width}  # fmt: skip
+
+
 def bottleneck(policies: list, widths: list[float], n_agents: int = 100, seed: int = 0,
-               progress=None, speed_sd: float = 0.0) -> pd.DataFrame:  # fmt: skip
-    """Flow through a bottleneck against its width (PedPy N(t) at the bottleneck's exit)."""
+               progress=None, speed_sd: float = 0.0, n_jobs: int = 1) -> pd.DataFrame:  # fmt: skip
+    """Flow through a bottleneck against its width (PedPy N(t) at the bottleneck's exit), one
+    :func:`bottleneck_run` per policy and width (``n_jobs`` of them at a time), in that order."""
+    tasks = [(spec, w, n_agents, seed, speed_sd) for spec in policies for w in widths]
     rows = []
-    for spec in policies:
-        for w in widths:
-            sc = Bottleneck(n_agents, w)
-            traj = run_episode(spec, sc, BOTTLENECK_STEPS, seed, speed_sd=speed_sd)
-            line = [(sc.depth, -w / 2), (sc.depth, w / 2)]
-            flow = bottleneck_flow(traj, line)
-            rows.append({"policy": policy_label(spec), "width": w, "n_agents": n_agents, **flow,
-                         "specific_flow": flow["flow"] / w})  # fmt: skip
-            if progress:
-                progress(f"bottleneck {policy_label(spec)} w={w}: flow {flow['flow']:.2f}/s, "
-                         f"{flow['crossed']}/{n_agents} through")  # fmt: skip
+    for row in in_order(bottleneck_run, tasks, n_jobs):
+        rows.append(row)
+        if progress:
+            progress(f"bottleneck {row['policy']} w={row['width']}: flow {row['flow']:.2f}/s, "
+                     f"{row['crossed']}/{n_agents} through")  # fmt: skip
     return pd.DataFrame(rows)
 
 
