@@ -227,20 +227,21 @@ def test_the_report_of_a_campaign_is_hand_checked(tmp_path):
 
 def test_the_committed_campaign_report_is_what_its_tables_give_and_the_docs_quote_it(tmp_path):
     """``results/sweep_circle12_r4``: the report regenerates byte for byte from ``trials.csv``,
-    and the progress block of the manual's sweep page (docs/sweep.md) is its ``summary.md`` (until
-    the first trial lands: a note)."""
+    and the progress blocks of the manual's sweep page (docs/sweep.md) and of the README are its
+    ``summary.md`` (until the first trial lands: a note)."""
     import shutil
     from pathlib import Path
 
     from crowdexp.experiments.sweep.campaign_report import report
 
     root = Path(__file__).resolve().parents[1]
-    page = (root / "docs" / "sweep.md").read_text()
-    block = page.split("<!-- sweep-campaign-progress -->", 1)[1]
-    block = block.split("<!-- /sweep-campaign-progress -->", 1)[0]
+    blocks = []  # the manual's sweep page and the front page's headline results
+    for page in (root / "docs" / "sweep.md", root / "README.md"):
+        block = page.read_text().split("<!-- sweep-campaign-progress -->", 1)[1]
+        blocks.append(block.split("<!-- /sweep-campaign-progress -->", 1)[0])
     committed = root / "results" / "sweep_circle12_r4"
     if not (committed / TRIALS).exists():
-        assert "No trial has finished yet" in block
+        assert all("No trial has finished yet" in block for block in blocks)
         return
     copy = tmp_path / "r"
     shutil.copytree(committed, copy)
@@ -249,4 +250,5 @@ def test_the_committed_campaign_report_is_what_its_tables_give_and_the_docs_quot
         assert (copy / name).read_text() == (committed / name).read_text(), name
     for best in (committed / "best").glob("*.yaml"):
         assert (copy / "best" / best.name).read_text() == best.read_text()
-    assert (committed / "figures" / "summary.md").read_text().strip() in block
+    for block in blocks:
+        assert (committed / "figures" / "summary.md").read_text().strip() in block
