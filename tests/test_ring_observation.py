@@ -12,6 +12,7 @@ the mirror image of the ring (goals clockwise) it walks forwards at about its fr
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -200,6 +201,22 @@ def test_the_ring_walk_counts_contacts_per_substep():
     pushed = ring_walk(env, outwards, ring, 60, 0)["contacts"]
     assert (pushed[1:] >= pushed[:-1]).all()  # a running count
     assert pushed[60] - pushed[36] >= 10 * 24  # the last 2 s: every agent touches every substep
+
+
+def test_the_ring_walk_scores_a_crowd_with_the_environment_reward_by_hand():
+    """The reward along a ring walk (``fd_run``'s ``reward_per_agent_s``): a crowd that stands
+    still earns no progress and touches nothing, so each agent pays the comfort term for its
+    whole comfort speed, c_v * v_0 = 0.75 * 1.33 per decision, and the urgency term, c_t = 0.005:
+    -1.0025 per decision, -12.03 per second; the paid terms sum to the total at every step."""
+    ring, env = _ring_env("absolute")
+    still = ring_walk(env, lambda obs: torch.zeros(1, ring.n_agents, 2), ring, 24, 0)["reward"]
+    assert set(still) == {"total", "goal", "progress", "comfort", "collision", "urgency"}
+    assert still["total"][0] == 0 and still["total"].shape == (25,)
+    assert still["total"][24] / 24 == pytest.approx(-(0.75 * 1.33 + 0.005), rel=1e-6)
+    assert still["comfort"][24] / 24 == pytest.approx(-0.75 * 1.33, rel=1e-6)
+    assert still["progress"][24] == pytest.approx(0, abs=1e-6) and still["collision"][24] == 0
+    parts = sum(v for name, v in still.items() if name != "total")
+    assert np.allclose(parts, still["total"], atol=1e-5)
 
 
 def test_the_main_policy_turns_towards_its_goal():

@@ -167,14 +167,17 @@ def ring_walk(env, policy, ring: Ring, steps: int, seed: int, label: str = "poli
     """``steps`` decisions of the closed ring (``env``, B = 1, on ``ring``) driven by ``policy``
     (``obs -> action``), the goals moved ahead of every agent after each
     (:meth:`Ring.move_goals`; the goal part of the observation is recomputed). Returns pos
-    ``[T+1, N, 2]``, done ``[T+1, N]`` (all False) and contacts ``[T+1]``, the contacts per
-    agent so far (counted per substep, as :meth:`CrowdEnv.metrics`). RuntimeError naming
-    ``label`` if an agent arrives or leaves the ring (the density would no longer be the set
-    one)."""
+    ``[T+1, N, 2]``, done ``[T+1, N]`` (all False), contacts ``[T+1]``, the contacts per
+    agent so far (counted per substep, as :meth:`CrowdEnv.metrics`), and ``reward``, a dict of
+    ``[T+1]`` arrays: the environment's reward per agent so far (``total``) and each paid term
+    of it, weighted and signed (``progress``, ``comfort``, ...). RuntimeError naming ``label``
+    if an agent arrives or leaves the ring (the density would no longer be the set one)."""
     from crowdexp.sim.observations import proprioception
 
     obs = env.reset(seed)
     s = env.state
+    paid = {name: w for name, w in env.reward.weights().items() if w != 0.0}
+    earned = {"total": [0.0], **{name: [0.0] for name in paid}}  # per agent, so far
 
     def regoal(obs):
         ring.move_goals(s)
@@ -185,16 +188,20 @@ def ring_walk(env, policy, ring: Ring, steps: int, seed: int, label: str = "poli
     obs = regoal(obs)
     pos, contacts = [s.pos[0].clone()], [env.metrics()["contacts_per_agent"][0]]
     for _ in range(steps):
-        obs, _, done, _ = env.step(policy(obs))
+        obs, reward, done, info = env.step(policy(obs))
         obs = regoal(obs)
         pos.append(s.pos[0].clone())
         contacts.append(env.metrics()["contacts_per_agent"][0])
+        earned["total"].append(earned["total"][-1] + float(reward[0].mean()))
+        for name, w in paid.items():
+            earned[name].append(earned[name][-1] + w * float(info["terms"][name][0].mean()))
     traj = torch.stack(pos)  # [T+1, N, 2]
     r = traj.norm(dim=-1)
     if bool(done.any()) or not bool(((r > ring.inner) & (r < ring.outer)).all()):
         raise RuntimeError(f"ring: {label} lost agents (arrived or left the ring)")
     return {"pos": traj.numpy(), "done": np.zeros(traj.shape[:2], dtype=bool),
-            "contacts": torch.stack(contacts).numpy()}  # fmt: skip
+            "contacts": torch.stack(contacts).numpy(),
+            "reward": {name: np.array(v) for name, v in earned.items()}}  # fmt: skip
 
 
 # ------------------------------------------------------------------------ fundamental diagram
@@ -219,7 +226,10 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
     (:func:`ring_measures`) and the stationarity test of the mean speed of everyone
     (:func:`stationarity`), and the contacts per agent and second in the measurement window
     (``contacts_per_agent_s``; counted per substep, so an agent touching one body throughout
-    registers 120 per second). Returns the row of the table (one torch thread)."""
+    registers 120 per second), and the reward the crowd earns there, per agent and second
+    (``reward_per_agent_s``; the environment's reward: the SPEC's 5-term reward for a baseline,
+    a trained run's own) and each paid term of it (``reward_<term>_per_agent_s``, weighted and
+    signed, summing to it). Returns the row of the table (one torch thread)."""
     torch.set_num_threads(1)
     ring = Ring(rho, FD_RING_INNER, FD_RING_WIDTH, FD_RING_SIDES)
     pieces, outer, inner = ring_geometry(ring)
@@ -229,13 +239,20 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
     st = stationarity(m.pop("speed_series"), FD_STATIONARY_ABS, FD_STATIONARY_REL)
     first, last = round(warmup / DT), round((warmup + measure) / DT)  # decisions
     touches = traj["contacts"][last] - traj["contacts"][first]  # per agent, in the window
+    earned = {f"reward_{name}_per_agent_s": float(v[last] - v[first]) / measure
+              for name, v in traj["reward"].items() if name != "total"}  # fmt: skip
+    earned = {
+        "reward_per_agent_s": float(traj["reward"]["total"][last] - traj["reward"]["total"][first])
+        / measure,
+        **earned,
+    }
     return {
         "policy": policy_label(spec), "seed": seed, "set_density": rho, "n_agents": ring.n_agents,
         **m, "weidmann_speed": float(weidmann_speed(m["density"])),
         "weidmann_voronoi": float(weidmann_speed(m["voronoi_density"])),
         "speed_first_half": st["first_half"], "speed_second_half": st["second_half"],
         "stationary_allowed": st["allowed"], "stationary": st["stationary"],
-        "contacts_per_agent_s": float(touches) / measure,
+        "contacts_per_agent_s": float(touches) / measure, **earned,
     }  # fmt: skip
 
 
@@ -333,10 +350,10 @@ def fd_rmse(table: pd.DataFrame, speed: str = "speed", reference: str = "weidman
 def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
     """Per policy: the RMSE to Weidmann of each seed over the set densities in FD_RULE_RANGE
     (classic density and mean speed; and Voronoi), its mean and sd over the seeds, whether
-    every run was stationary, the mean contacts per agent and second over its runs (NaN for a
-    table of before they were measured), and the verdict of the pass rule (FD_RULE): ``pass``,
-    ``FAIL``, or ``no verdict`` when the runs were shorter than the rule asks (``full_length``
-    False)."""
+    every run was stationary, the mean contacts and reward per agent and second over its runs
+    (NaN for a table of before they were measured), and the verdict of the pass rule
+    (FD_RULE): ``pass``, ``FAIL``, or ``no verdict`` when the runs were shorter than the rule
+    asks (``full_length`` False)."""
     lo, hi = FD_RULE_RANGE
     part = table[(table["set_density"] >= lo) & (table["set_density"] <= hi)]
     rows = []
@@ -355,8 +372,8 @@ def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
             "voronoi_rmse_mean": float(np.mean(vor)),
             "voronoi_rmse_sd": float(np.std(vor, ddof=1)) if len(vor) > 1 else 0.0,
             "all_stationary": stationary, "verdict": verdict if full_length else "no verdict",
-            "contacts_per_agent_s": float(pol["contacts_per_agent_s"].mean())
-            if "contacts_per_agent_s" in pol else float("nan"),
+            **{col: float(pol[col].mean()) if col in pol else float("nan")
+               for col in ("contacts_per_agent_s", "reward_per_agent_s")},
         })  # fmt: skip
     return pd.DataFrame(rows)
 
