@@ -379,17 +379,23 @@ def fd_summary(table: pd.DataFrame, full_length: bool = True) -> pd.DataFrame:
 
 
 def plot_fd(table: pd.DataFrame, path: Path) -> Path:
+    """Speed against density (classic and Voronoi) beside Weidmann's curve, and, for a table
+    with ``reward_per_agent_s``, a third panel: the reward each crowd earns in the ring against
+    the set density."""
     from crowdexp.viz import plot
 
-    fig = plot.figure((10.0, 4.5))
-    axes = fig.subplots(1, 2, sharey=True)
+    earned = "reward_per_agent_s" in table
+    fig = plot.figure((15.0 if earned else 10.0, 4.5))
+    axes = fig.subplots(1, 3 if earned else 2)
+    axes[1].sharey(axes[0])  # speeds on one scale, labelled on the left
+    axes[1].tick_params(labelleft=False)
     rho = np.linspace(0.2, MAX_DENSITY, 200)
     summary = fd_summary(table).set_index("policy")
     kinds = [
         ("density", "speed", "rmse", "classic density, mean speed"),
         ("voronoi_density", "voronoi_speed", "voronoi_rmse", "Voronoi density and speed"),
     ]
-    for ax, (dcol, vcol, rcol, title) in zip(axes, kinds, strict=True):
+    for ax, (dcol, vcol, rcol, title) in zip(axes[:2], kinds, strict=True):
         ax.plot(rho, weidmann_speed(rho), color="black", lw=2, label="Weidmann (1993)")
         for name, part in table.groupby("policy", sort=False):
             g = part.groupby("set_density")
@@ -406,6 +412,18 @@ def plot_fd(table: pd.DataFrame, path: Path) -> Path:
         ax.set_title(f"closed ring, 3 m wide: {title}", fontsize=10)
         ax.legend(fontsize=7)
     axes[0].set_ylabel("mean speed along the ring [m/s] (mean, sd over seeds)")
+    if earned:
+        ax = axes[2]
+        for name, part in table.groupby("policy", sort=False):
+            g = part.groupby("set_density")["reward_per_agent_s"]
+            ax.errorbar(g.mean().index, g.mean(), yerr=g.std(), fmt="o-", capsize=3, ms=4,
+                        label=name)  # fmt: skip
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_xlabel("set density [1/m$^2$]")
+        ax.set_xlim(0, MAX_DENSITY)
+        ax.set_ylabel("reward per agent and second (mean, sd over seeds)")
+        ax.set_title("the reward each crowd earns in the ring", fontsize=10)
+        ax.legend(fontsize=7)
     return _save(fig, path)
 
 
