@@ -225,6 +225,11 @@ def test_validate_fd_prints_the_rule_and_writes_the_tables(tmp_path, capsys):
     assert "fd: cfsm: RMSE to Weidmann" in text and "over 2 seeds" in text and "no verdict" in text
     table = pd.read_csv(out / "fd.csv")
     assert list(table["seed"]) == [0, 1] and (out / "fd.png").stat().st_size > 0
+    reward = pd.read_csv(out / "fd_summary.csv")["reward_per_agent_s"].iloc[0]
+    assert f"reward {reward:.3g} per agent and second" in text
+    terms = table.filter(regex=r"^reward_\w+_per_agent_s$")  # goal, progress, comfort, ...
+    assert len(terms.columns) == 5 and np.allclose(terms.sum(axis=1), table["reward_per_agent_s"],
+                                                   atol=0.02)  # fmt: skip  (4 digits)
     assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.15)
     assert pd.read_csv(out / "fd_summary.csv")["verdict"].tolist() == ["no verdict"]
     # the figure is drawn from the table as written: redrawn from it alone, the same bytes

@@ -146,8 +146,9 @@ def validate_main(args: list[str]) -> int:
                 note = "" if full else " (runs shorter than the rule asks)"
                 print(f"fd: {r.policy}: RMSE to Weidmann {r.rmse_mean:.3f} +- {r.rmse_sd:.3f} m/s "
                       f"over {r.seeds} seeds (Voronoi {r.voronoi_rmse_mean:.3f} +- "
-                      f"{r.voronoi_rmse_sd:.3f}), stationary: {r.all_stationary}: "
-                      f"{r.verdict}{note}")  # fmt: skip
+                      f"{r.voronoi_rmse_sd:.3f}), stationary: {r.all_stationary}, contacts "
+                      f"{r.contacts_per_agent_s:.3g} and reward {r.reward_per_agent_s:.3g} per "
+                      f"agent and second: {r.verdict}{note}")  # fmt: skip
         elif name in ("rimea1", "juelich"):
             table = (rimea1 if name == "rimea1" else juelich)(policies, seed, log)
             print(f"wrote {write_table(table, out / f'{name}.csv')}")
