@@ -228,8 +228,8 @@ def test_validate_fd_prints_the_rule_and_writes_the_tables(tmp_path, capsys):
     reward = pd.read_csv(out / "fd_summary.csv")["reward_per_agent_s"].iloc[0]
     assert f"reward {reward:.3g} per agent and second" in text
     terms = table.filter(regex=r"^reward_\w+_per_agent_s$")  # goal, progress, comfort, ...
-    assert len(terms.columns) == 5 and np.allclose(terms.sum(axis=1), table["reward_per_agent_s"],
-                                                   atol=0.02)  # fmt: skip  (4 digits)
+    total = table["reward_per_agent_s"]
+    assert len(terms.columns) == 5 and np.allclose(terms.sum(axis=1), total, atol=0.02)  # 4 digits
     assert table["density"].iloc[0] == pytest.approx(1.0, rel=0.15)
     assert pd.read_csv(out / "fd_summary.csv")["verdict"].tolist() == ["no verdict"]
     # the figure is drawn from the table as written: redrawn from it alone, the same bytes
