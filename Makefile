@@ -50,8 +50,9 @@ bench-crowds: ## crowd1000 and crowd10000 at B=1 -> results/bench/crowds/sim_cpu
 validate: ## pedestrian-science checks of the baselines and the shipped policies -> results/validation/
 	$(BIN)/crowdexp validate all policy=orca,social_force,cfsm,circle6_demo,circle12_main n_jobs=3 out=results/validation
 
-validate-ring: ## the fundamental diagram of the ring-trained policies (make ring's, shipped in results/study_ring) -> results/validation/ring/
-	$(BIN)/crowdexp validate fd policy=$(or $(RING_POLICIES),results/study_ring/policies/ring-seed0) n_jobs=2 out=results/validation/ring
+RING_POLICIES ?= results/study_ring/policies/ring-seed0,results/study_ring/policies/ring-seed1,results/study_ring/policies/ring-seed2
+validate-ring: ## the fundamental diagram of the ring-trained policies (make ring's 3 seeds, shipped in results/study_ring) -> results/validation/ring/
+	$(BIN)/crowdexp validate fd policy=$(RING_POLICIES) n_jobs=2 out=results/validation/ring
 
 cuda-check: ## on a GPU machine: the CUDA tests, then simulator and training throughput on cuda
 	$(BIN)/pytest -q -k "cuda or CUDA" tests
