@@ -1,17 +1,17 @@
 pair: polar_acc-egocentric
-trial: 4
+trial: 22
 reference: false
-reward: 13.469330654144287
-energy: 28.544799728393556
+reward: 13.954321537017822
+energy: 28.754511833190918
 overrides:
-- ppo.lr=0.0001585293677836402
-- ppo.gamma=0.9995888451592788
-- ppo.gae_lambda=0.8573585075722756
-- ppo.clip_coef=0.13959622606762578
-- ppo.target_kl=0.04398019886864368
-- ppo.ent_coef=0.004847727069368624
+- ppo.lr=0.00037063974868632385
+- ppo.gamma=0.9998419236822599
+- ppo.gae_lambda=0.8931072919782717
+- ppo.clip_coef=0.09913788811198462
+- ppo.target_kl=0.047640636309896775
+- ppo.ent_coef=0.019084010434166902
 - model.activation=leaky_relu
-- model.proprio_layers=[32,32,32]
+- model.proprio_layers=[64,64]
 - model.neighbour_layers=[64,64]
 - model.common_layers=[32,32,32]
 - ppo.epochs=20
