@@ -239,13 +239,9 @@ def fd_run(spec, rho: float, seed: int, speed_sd: float = 0.0, warmup: float = F
     st = stationarity(m.pop("speed_series"), FD_STATIONARY_ABS, FD_STATIONARY_REL)
     first, last = round(warmup / DT), round((warmup + measure) / DT)  # decisions
     touches = traj["contacts"][last] - traj["contacts"][first]  # per agent, in the window
-    earned = {f"reward_{name}_per_agent_s": float(v[last] - v[first]) / measure
-              for name, v in traj["reward"].items() if name != "total"}  # fmt: skip
-    earned = {
-        "reward_per_agent_s": float(traj["reward"]["total"][last] - traj["reward"]["total"][first])
-        / measure,
-        **earned,
-    }
+    window = {name: float(v[last] - v[first]) / measure for name, v in traj["reward"].items()}
+    earned = {"reward_per_agent_s": window.pop("total"),
+              **{f"reward_{name}_per_agent_s": v for name, v in window.items()}}  # fmt: skip
     return {
         "policy": policy_label(spec), "seed": seed, "set_density": rho, "n_agents": ring.n_agents,
         **m, "weidmann_speed": float(weidmann_speed(m["density"])),
