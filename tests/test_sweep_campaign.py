@@ -218,11 +218,18 @@ def test_the_report_of_a_campaign_is_hand_checked(tmp_path):
     assert top[["pair", "rank", "trial", "reference"]].values.tolist() == [
         ["a-egocentric", 1, 0, False], ["b-egocentric", 1, 0, True]
     ]  # fmt: skip
-    best = OmegaConf.load(tmp_path / "best" / "b-egocentric.yaml")
-    assert best.reference and list(best.overrides) == ["ppo.lr=0.001", "ppo.epochs=20"]
     assert (tmp_path / "figures" / "top5.png").stat().st_size > 10_000
     summary = (tmp_path / "figures" / "summary.md").read_text()
     assert "| b-egocentric | 1/4 | 0 | 0 | 1.00 | 2.5 | #0: 2.00 ± 0.50, 30.0 | 1 |" in summary
+    # best files: only of the pairs with all their trials done (no retraining takes the best
+    # of a pair's first few trials); here neither has its 4
+    assert not list((tmp_path / "best").glob("*.yaml"))
+    report(tmp_path, tmp_path / "figures", cap=1)  # both pairs done
+    best = OmegaConf.load(tmp_path / "best" / "b-egocentric.yaml")
+    assert best.reference and list(best.overrides) == ["ppo.lr=0.001", "ppo.epochs=20"]
+    assert not OmegaConf.load(tmp_path / "best" / "a-egocentric.yaml").reference
+    report(tmp_path, tmp_path / "figures", cap=2)  # a has 2 done, b 1: b's file goes
+    assert sorted(p.name for p in (tmp_path / "best").glob("*.yaml")) == ["a-egocentric.yaml"]
 
 
 def test_the_committed_campaign_report_is_what_its_tables_give_and_the_docs_quote_it(tmp_path):
@@ -248,7 +255,9 @@ def test_the_committed_campaign_report_is_what_its_tables_give_and_the_docs_quot
     report(copy, copy / "figures", cap=20)
     for name in ("top5.csv", "progress.csv", "figures/summary.md"):
         assert (copy / name).read_text() == (committed / name).read_text(), name
-    for best in (committed / "best").glob("*.yaml"):
-        assert (copy / "best" / best.name).read_text() == best.read_text()
+    names = sorted(p.name for p in (committed / "best").glob("*.yaml"))
+    assert sorted(p.name for p in (copy / "best").glob("*.yaml")) == names
+    for name in names:
+        assert (copy / "best" / name).read_text() == (committed / "best" / name).read_text()
     for block in blocks:
         assert (committed / "figures" / "summary.md").read_text().strip() in block

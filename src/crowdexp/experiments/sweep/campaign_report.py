@@ -6,8 +6,11 @@ Writes, beside the tables (:mod:`crowdexp.experiments.sweep.campaign`):
 - ``top5.csv``: per pair the 5 best COMPLETE trials by the objective (rank, trial, reward and
   its standard error over the objective's window, energy and its standard error, success, the
   final evaluation in both action modes, whether it is the reference trial, the overrides);
-- ``best/<dynamics>-<frame>.yaml``: each pair's best trial as Hydra overrides (``overrides``),
-  what ``crowdexp run ... hparams=results/sweep_circle12_r4`` trains with;
+- ``best/<dynamics>-<frame>.yaml``: each finished pair's best trial as Hydra overrides
+  (``overrides``), what ``crowdexp run ... hparams=results/sweep_circle12_r4`` trains with. A
+  pair gets its file once all its trials are done (the cap), so that the retraining never
+  takes a best of a few trials for the sweep's answer; until then its best so far is in
+  ``top5.csv`` and ``summary.md``, and a file left from before is removed;
 - ``progress.csv``: per pair of the campaign (``studies.json``) the trials done (COMPLETE and
   PRUNED, the slots of the cap), pruned, running, failed, iterations trained, CPU hours spent
   (every finished trial's own process: training and evaluation) and an estimate of the CPU
@@ -103,12 +106,16 @@ def progress(trials: pd.DataFrame, cap: int, pairs: list[str] | None = None) -> 
     return pd.DataFrame(rows)
 
 
-def write_best(top: pd.DataFrame, results: Path) -> list[Path]:
-    """``best/<pair>.yaml`` of every pair with a COMPLETE trial (read by
-    :func:`crowdexp.experiments.sweep.export.read_best`)."""
-
+def write_best(top: pd.DataFrame, prog: pd.DataFrame, results: Path) -> list[Path]:
+    """``best/<pair>.yaml`` of every pair that has all its trials done (``prog``:
+    :func:`progress`) and a COMPLETE one (read by
+    :func:`crowdexp.experiments.sweep.export.read_best`); the file of a pair not finished is
+    removed."""
+    finished = set(prog.loc[prog["done"] >= prog["of"], "pair"])
+    for pair in set(prog["pair"]) - finished - {"all"}:
+        (results / "best" / f"{pair}.yaml").unlink(missing_ok=True)
     written = []
-    for _, r in top[top["rank"] == 1].iterrows():
+    for _, r in top[(top["rank"] == 1) & top["pair"].isin(finished)].iterrows():
         path = results / "best" / f"{r['pair']}.yaml"
         path.parent.mkdir(parents=True, exist_ok=True)
         record = {"pair": r["pair"], "trial": int(r["trial"]), "reference": bool(r["reference"]),
@@ -157,7 +164,7 @@ def report(results: Path, out: Path, cap: int) -> list[Path]:
     prog = progress(trials, cap, pairs_of(results, trials))
     write_csv(results / "top5.csv", top, index=False, lineterminator="\n")
     write_csv(results / "progress.csv", prog, index=False, lineterminator="\n")
-    written = [results / "top5.csv", results / "progress.csv", *write_best(top, results)]
+    written = [results / "top5.csv", results / "progress.csv", *write_best(top, prog, results)]
     from crowdexp.analysis.figures import campaign_top5_bars
     from crowdexp.analysis.runs.table import from_sweep, top_trials
 
