@@ -208,8 +208,13 @@ def test_a_ranking_that_flips_with_tuning_is_said_and_one_that_holds_too(compari
     text = render(c)
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
     by_reward = next(s for s in summary.splitlines() if s.startswith("- By reward"))
+    # the swapped pair, cart_acc [14, 15, 16] against cart_vel [10, 11, 12] fixed (t = 4 /
+    # sqrt(2/3), df = 4) and against the tuned cart_vel [20, 21, 22] (t = 6 / sqrt(2/3))
+    p_fixed, p_tuned = (2 * stats.t.sf(d / math.sqrt(2 / 3), 4) for d in (4.0, 6.0))
+    assert f"{p_fixed:.2g}" == "0.008" and f"{p_tuned:.2g}" == "0.0018"
     assert "Tuning changed the order (cart_acc > cart_vel > polar_vel → cart_vel > cart_acc > " \
-           "polar_vel); the top is cart_vel with tuning, cart_acc without" in by_reward  # fmt: skip
+           "polar_vel), beyond noise (cart_acc against cart_vel: p = 0.008 fixed, p = 0.0018 " \
+           "tuned); the top is cart_vel with tuning, cart_acc without" in by_reward  # fmt: skip
     assert "3 dynamics both rank" in by_reward
     by_energy = next(s for s in summary.splitlines() if s.startswith("- By energy / bound"))
     assert "Tuning did not change the order" in by_energy
@@ -225,6 +230,33 @@ def test_a_ranking_that_flips_with_tuning_is_said_and_one_that_holds_too(compari
     assert "no best file yet in the/sweep: polar_acc. polar_acc is missing from tuned" in summary
     assert "cart_acc: its best is the reference trial" in summary
     assert "polar_vel 3/3 fixed, 2/3 tuned" in summary
+
+
+def test_an_order_that_moves_within_noise_on_both_sides_is_not_a_changed_answer(tmp_path):
+    # cart_acc 1 ahead of cart_vel without tuning, cart_vel 1 ahead with: each side's two cells
+    # [m - 2, m, m + 2], so t = 1 / sqrt(8/3) with df = 4 on both sides
+    fixed = write_study(tmp_path / "fixed", {
+        "cart_vel": ([10.0, 12.0, 14.0], [1.10, 1.12, 1.14], [30.0, 32.0, 34.0]),
+        "cart_acc": ([11.0, 13.0, 15.0], [1.05, 1.06, 1.07], [20.0, 21.0, 22.0])})  # fmt: skip
+    tuned = write_study(tmp_path / "tuned", {
+        "cart_vel": ([12.0, 14.0, 16.0], [1.10, 1.12, 1.14], [30.0, 32.0, 34.0]),
+        "cart_acc": ([11.0, 13.0, 15.0], [1.05, 1.06, 1.07], [20.0, 21.0, 22.0])})  # fmt: skip
+    c = compare(("fixed", *from_study(fixed)), ("tuned", *from_study(tuned)),
+                best={"cart_vel-egocentric", "cart_acc-egocentric"}, reference=set())  # fmt: skip
+    swaps = next(r for r in c.rankings if (r["side"], r["metric"]) == ("tuned", "reward"))["swaps"]
+    p = 2 * stats.t.sf(1 / math.sqrt(8 / 3), 4)
+    assert [(s["first"], s["second"]) for s in swaps] == [("cart_acc", "cart_vel")]
+    assert swaps[0]["p_fixed"] == pytest.approx(p) and swaps[0]["p_tuned"] == pytest.approx(p)
+    summary = render(c).split("## Summary", 1)[1].split("\n## ", 1)[0]
+    by_reward = next(s for s in summary.splitlines() if s.startswith("- By reward"))
+    assert (f"Tuning changed the order (cart_acc > cart_vel → cart_vel > cart_acc), but within "
+            f"noise: no swapped pair differs beyond noise on either side (cart_acc against "
+            f"cart_vel: p = {p:.2g} fixed, p = {p:.2g} tuned)") in by_reward  # fmt: skip
+    answers = next(s for s in summary.splitlines() if s.startswith("- Tuning changed:"))
+    changed, kept = answers.split("It did not")
+    assert "ranking" not in changed and "nothing beyond noise" in changed
+    assert "the ranking by reward (its order moved, within noise)" in kept
+    assert "the ranking by energy / bound;" in kept  # the same order on both sides
 
 
 def test_analyze_tuning_writes_its_files_and_refuses_bad_input_in_one_line(tmp_path, capsys):

@@ -18,7 +18,9 @@ action): mean ± standard error over seeds on each side, Welch's test of tuned a
 (:func:`contrasts.welch`), and each side's convergence against each run's own noise
 (:mod:`crowdexp.analysis.study.convergence`, ``converged_own``). Per ranking criterion
 (:data:`cells.BETTER`: reward, and energy / bound among the cells where the agents arrive), the
-order of the dynamics on each side and the test between the top two (:func:`cells.ranking`).
+order of the dynamics on each side and the test between the top two (:func:`cells.ranking`);
+where tuning swaps two dynamics, Welch's test between them on either side (:func:`swaps`): a
+changed order is a changed answer only where a swapped pair differs beyond noise on a side.
 :func:`render` writes ``findings.md``: which answers tuning changed and which it did not.
 """
 
@@ -142,7 +144,34 @@ def compare(fixed: Study, tuned: Study, *, best: set[str], reference: set[str],
                     **tests.get(metric, {}),
                 }
             )
+    for metric in sc.BETTER:
+        fixed_r, tuned_r = (next(r for r in comparison.rankings
+                                 if r["side"] == s and r["metric"] == metric)
+                            for s in ("fixed", "tuned"))  # fmt: skip
+        tuned_r["swaps"] = swaps(fixed_r["order"], tuned_r["order"], sides, metric)
     return comparison
+
+
+def swaps(fixed_order: list[str], tuned_order: list[str], sides: dict[str, list],
+          metric: str) -> list[dict]:  # fmt: skip
+    """The pairs of dynamics that tuning swapped in the order by ``metric`` (``first`` ahead of
+    ``second`` without tuning, behind it with), each with Welch's test between the two on either
+    side (``p_fixed``, ``p_tuned``): a swap is beyond noise where either is below :data:`ALPHA`.
+    ``sides``: per side the runs of each dynamics."""
+    runs = {side: pd.concat(parts) if parts else None for side, parts in sides.items()}
+    common = [d for d in fixed_order if d in tuned_order]
+    out = []
+    for i, first in enumerate(common):
+        for second in common[i + 1 :]:
+            if tuned_order.index(second) > tuned_order.index(first):
+                continue
+            row = {"first": first, "second": second}
+            for side, r in runs.items():
+                values = r[f"{PRIMARY}.{metric}"]
+                row[f"p_{side}"] = welch(values[r["dynamics"] == first],
+                                         values[r["dynamics"] == second])["p"]  # fmt: skip
+            out.append(row)
+    return out
 
 
 def _keys(runs: pd.DataFrame) -> pd.Series:
@@ -278,8 +307,18 @@ def ranking_sentences(c: Comparison) -> tuple[list[str], list[str], list[str]]:
             text += "Tuning did not change the order"
             kept.append(name)
         else:
+            moved = tuned.get("swaps", [])
+            beyond = [s for s in moved if s["p_fixed"] < ALPHA or s["p_tuned"] < ALPHA]
+            tests = "; ".join(f"{s['first']} against {s['second']}: {p_is(s['p_fixed'])} fixed, "
+                              f"{p_is(s['p_tuned'])} tuned" for s in moved)  # fmt: skip
             text += f"Tuning changed the order ({' > '.join(common)} → {' > '.join(both)})"
-            changed.append(name)
+            if beyond or not moved:
+                text += f", beyond noise ({tests})" if moved else ""
+                changed.append(name)
+            else:
+                text += (f", but within noise: no swapped pair differs beyond noise on either "
+                         f"side ({tests})")  # fmt: skip
+                kept.append(f"{name} (its order moved, within noise)")
         if common and both and common[0] != both[0]:
             text += f"; the top is {both[0]} with tuning, {common[0]} without"
         text += f". Fixed: {_top_test(fixed)}; tuned: {_top_test(tuned)}."
