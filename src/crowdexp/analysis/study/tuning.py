@@ -130,8 +130,9 @@ def compare(fixed: Study, tuned: Study, *, best: set[str], reference: set[str],
     unmatched = list(t_runs.loc[~t_keys.isin(sc.cell_keys(f_cells)), "run"])
     comparison = Comparison(fixed_name, tuned_name, frame, pd.DataFrame(rows), [], unmatched,
                             sweep)  # fmt: skip
-    for side, parts in sides.items():
-        runs = pd.concat(parts) if parts else f_runs.iloc[:0]
+    side_runs = {side: pd.concat(parts) if parts else f_runs.iloc[:0]
+                 for side, parts in sides.items()}  # fmt: skip
+    for side, runs in side_runs.items():
         cells = sc.sort_cells(sc.cell_summary(runs), ["dynamics"]) if len(runs) else f_cells[:0]
         tests = {r["metric"]: r for r in sc.ranking(runs, cells, ["dynamics"])} if len(runs) else {}
         for metric in sc.BETTER:
@@ -145,20 +146,22 @@ def compare(fixed: Study, tuned: Study, *, best: set[str], reference: set[str],
                 }
             )
     for metric in sc.BETTER:
-        fixed_r, tuned_r = (next(r for r in comparison.rankings
-                                 if r["side"] == s and r["metric"] == metric)
-                            for s in ("fixed", "tuned"))  # fmt: skip
-        tuned_r["swaps"] = swaps(fixed_r["order"], tuned_r["order"], sides, metric)
+        fixed_r, tuned_r = (ranking_of(comparison, side, metric) for side in ("fixed", "tuned"))
+        tuned_r["swaps"] = swaps(fixed_r["order"], tuned_r["order"], side_runs, metric)
     return comparison
 
 
-def swaps(fixed_order: list[str], tuned_order: list[str], sides: dict[str, list],
+def ranking_of(c: Comparison, side: str, metric: str) -> dict:
+    """The ranking of ``c`` on ``side`` (fixed, tuned) by ``metric``."""
+    return next(r for r in c.rankings if r["side"] == side and r["metric"] == metric)
+
+
+def swaps(fixed_order: list[str], tuned_order: list[str], runs: dict[str, pd.DataFrame],
           metric: str) -> list[dict]:  # fmt: skip
     """The pairs of dynamics that tuning swapped in the order by ``metric`` (``first`` ahead of
     ``second`` without tuning, behind it with), each with Welch's test between the two on either
     side (``p_fixed``, ``p_tuned``): a swap is beyond noise where either is below :data:`ALPHA`.
-    ``sides``: per side the runs of each dynamics."""
-    runs = {side: pd.concat(parts) if parts else None for side, parts in sides.items()}
+    ``runs``: per side the runs of its dynamics."""
     common = [d for d in fixed_order if d in tuned_order]
     out = []
     for i, first in enumerate(common):
@@ -282,8 +285,7 @@ def ranking_sentences(c: Comparison) -> tuple[list[str], list[str], list[str]]:
     """The sentences on the rankings, and the rankings that tuning changed and did not."""
     out, changed, kept = [], [], []
     for metric in sc.BETTER:
-        fixed, tuned = (next(r for r in c.rankings if r["side"] == s and r["metric"] == metric)
-                        for s in ("fixed", "tuned"))  # fmt: skip
+        fixed, tuned = (ranking_of(c, side, metric) for side in ("fixed", "tuned"))
         name = f"the ranking by {_criterion(metric)}"
         if not tuned["order"]:
             out.append(f"By {_criterion(metric)}: fixed {' > '.join(fixed['order']) or '-'}; no "
@@ -307,13 +309,13 @@ def ranking_sentences(c: Comparison) -> tuple[list[str], list[str], list[str]]:
             text += "Tuning did not change the order"
             kept.append(name)
         else:
-            moved = tuned.get("swaps", [])
+            moved = tuned["swaps"]  # not empty: the order changed
             beyond = [s for s in moved if s["p_fixed"] < ALPHA or s["p_tuned"] < ALPHA]
             tests = "; ".join(f"{s['first']} against {s['second']}: {p_is(s['p_fixed'])} fixed, "
                               f"{p_is(s['p_tuned'])} tuned" for s in moved)  # fmt: skip
             text += f"Tuning changed the order ({' > '.join(common)} → {' > '.join(both)})"
-            if beyond or not moved:
-                text += f", beyond noise ({tests})" if moved else ""
+            if beyond:
+                text += f", beyond noise ({tests})"
                 changed.append(name)
             else:
                 text += (f", but within noise: no swapped pair differs beyond noise on either "
