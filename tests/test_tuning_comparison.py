@@ -117,10 +117,10 @@ TUNED_VALUES = {  # cart_acc: its best is the reference trial; polar_acc: no bes
 MOVING = "pairs/polar_vel/egocentric/seed2"  # the one tuned run whose curve still climbs
 
 
-def write_study(root: Path, values: dict, moving: str = "") -> Path:
+def write_study(root: Path, values: dict, moving: str = "", detour: float = 0.0) -> Path:
     """``final.csv`` and ``curves.parquet`` of a study of egocentric pairs cells, 3 seeds each:
     20 iterations per curve, flat with alternating noise (converged), or a straight climb for
-    the run ``moving``."""
+    the run ``moving``; seed k walks 12 + 0.1 k + ``detour`` m in 9 + 0.1 k + ``detour`` s."""
     rows, curves = [], []
     for dynamics, (reward, efficiency, contacts) in values.items():
         for seed in range(3):
@@ -134,7 +134,9 @@ def write_study(root: Path, values: dict, moving: str = "") -> Path:
                             f"{mode}.success_rate": 1.0,
                             f"{mode}.contacts_per_agent": contacts[seed],
                             f"{mode}.energy": 40.0 * efficiency[seed],
-                            f"{mode}.mean_speed": 1.2})  # fmt: skip
+                            f"{mode}.mean_speed": 1.2,
+                            f"{mode}.path_length": 12.0 + 0.1 * seed + detour,
+                            f"{mode}.time_to_goal": 9.0 + 0.1 * seed + detour})  # fmt: skip
             rows.append(row)
             it = np.arange(20)
             wiggle = np.where(it % 2 == 0, 0.1, -0.1)
@@ -158,7 +160,7 @@ def write_study(root: Path, values: dict, moving: str = "") -> Path:
 @pytest.fixture
 def comparison(tmp_path):
     fixed = write_study(tmp_path / "fixed", FIXED_VALUES)
-    tuned = write_study(tmp_path / "tuned", TUNED_VALUES, moving=MOVING)
+    tuned = write_study(tmp_path / "tuned", TUNED_VALUES, moving=MOVING, detour=0.5)
     c = compare(("fixed", *from_study(fixed)), ("tuned", *from_study(tuned)),
                 best={"cart_vel-egocentric", "cart_acc-egocentric", "polar_vel-egocentric"},
                 reference={"cart_acc-egocentric"}, sweep="the/sweep")  # fmt: skip
@@ -179,6 +181,11 @@ def test_cells_are_compared_by_hand_worked_means_and_welch(comparison, tmp_path)
                                                    equal_var=False).pvalue)  # fmt: skip
     assert t.loc[("cart_vel", "efficiency"), "p"] > 0.05  # +0.01 against a 0.02 spread
     assert t.loc[("cart_vel", "success_rate"), "note"] == "no spread"
+    # how the crowd walks: 0.5 m (s) longer on spreads of 0.1, t = 0.5 / sqrt(0.02/3), df = 4
+    for m in ("path_length", "time_to_goal"):
+        walk = t.loc[("polar_vel", m)]
+        assert walk["difference"] == pytest.approx(0.5)
+        assert walk["p"] == pytest.approx(2 * stats.t.sf(0.5 / math.sqrt(0.02 / 3), 4))
     # the reference-best cell: its fixed runs stand as its tuned runs, untested
     ref = t.loc[("cart_acc", "reward")]
     assert ref["status"] == "reference" and ref["tuned_n"] == 3
@@ -220,7 +227,8 @@ def test_a_ranking_that_flips_with_tuning_is_said_and_one_that_holds_too(compari
     assert "Tuning did not change the order" in by_energy
     answers = next(s for s in summary.splitlines() if s.startswith("- Tuning changed:"))
     assert "the ranking by reward" in answers.split("It did not")[0]
-    assert "; reward of cart_vel." in answers.split("It did not")[0]
+    assert "; reward of cart_vel; path length [m] of cart_vel, polar_vel; time to goal [s] of " \
+           "cart_vel, polar_vel." in answers.split("It did not")[0]  # fmt: skip
     kept = answers.split("It did not")[1]
     assert (
         "the ranking by energy / bound" in kept and "energy / bound of cart_vel, polar_vel" in kept

@@ -763,8 +763,8 @@ def tuning_figure(c: Comparison, out: Path) -> list[Path]:
     cells = c.table.drop_duplicates("dynamics")
     names = list(cells["dynamics"])
     with plot.style():
-        fig = plot.figure((13.0, 3.8))
-        axes = fig.subplots(1, len(tuning.METRICS))
+        fig = plot.figure((13.0, 7.2))
+        axes = fig.subplots(2, len(tuning.METRICS) // 2).ravel()
         for ax, metric in zip(axes, tuning.METRICS, strict=True):
             part = c.table[c.table["metric"] == metric].set_index("dynamics").loc[names]
             x = np.arange(len(names))

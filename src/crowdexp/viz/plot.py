@@ -47,6 +47,8 @@ METRIC_LABELS = {
     "energy": "energy [J/kg]",
     "reward": "episode reward",
     "mean_speed": "mean speed [m/s]",
+    "path_length": "path length [m]",
+    "time_to_goal": "time to goal [s]",
 }
 
 

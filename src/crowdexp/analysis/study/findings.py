@@ -24,6 +24,8 @@ LABELS = {
     "contacts_per_agent": "contacts / agent",
     "energy": "energy [J/kg]",
     "mean_speed": "mean speed [m/s]",
+    "path_length": "path length [m]",
+    "time_to_goal": "time to goal [s]",
 }
 GRID_ORDER = ["pairs", "perception", "collision", "exponent"]
 LABEL_ORDER = ["scenario", "dynamics", "frame", "perception", "reward.c_c", "reward.c_e"]

@@ -36,7 +36,10 @@ from crowdexp.analysis.study.contrasts import NAN, welch
 from crowdexp.analysis.study.findings import LABELS, markdown, mean_se, p_is, pval
 from crowdexp.errors import ConfigError
 
-METRICS = ("reward", "efficiency", "success_rate", "contacts_per_agent")
+# the answers (reward, energy / bound, success, contacts), then how the crowd walks: the path
+# an agent takes and its time to goal (a crowd can earn the same reward on other paths)
+METRICS = ("reward", "efficiency", "success_rate", "contacts_per_agent", "path_length",
+           "time_to_goal")  # fmt: skip
 GRID = "pairs"  # the grid of the cells compared, in both studies
 ALPHA = 0.05  # a difference is beyond noise below this p
 USED = ("tuned", "reference")  # statuses with tuned runs (their own, or the fixed ones)
