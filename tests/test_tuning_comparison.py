@@ -341,6 +341,70 @@ def test_the_preset_end_to_end_on_a_tiny_budget_then_the_comparison(tmp_path, ca
                                          "polar_vel": "no best yet",
                                          "polar_acc": "no best yet"}  # fmt: skip
     assert table.loc["cart_vel", "tuned_n"] == 2 and table.loc["cart_acc", "tuned_n"] == 3
+    pairwise = pd.read_csv(figs / "pairwise.csv")  # every two dynamics of a side, per criterion
+    assert len(pairwise[pairwise["side"] == "fixed"]) == 2 * 6  # 4 dynamics: 6 pairs
+    assert set(pairwise.loc[pairwise["side"] == "tuned", "ahead"]) <= {"cart_vel", "cart_acc"}
     text = (figs / "findings.md").read_text()
     assert "polar_vel, polar_acc are missing from results" in text
     assert (figs / "tuning.png").stat().st_size > 0
+
+
+def test_every_two_dynamics_are_tested_and_the_gaps_tuning_moved_are_named(tmp_path):
+    # each cell [m - 1, m, m + 1]: two cells d apart give t = d / sqrt(2/3) with df = 4, so
+    # d = 1 is within noise (p = 0.29) and d >= 3 beyond it (p <= 0.021)
+    def cells(means: dict) -> dict:
+        return {d: ([m - 1.0, m, m + 1.0],
+                    [1.05, 1.06, 1.07] if d == "cart_vel" else [1.10, 1.11, 1.12],
+                    [1.0, 2.0, 3.0]) for d, m in means.items()}  # fmt: skip
+
+    fixed = write_study(
+        tmp_path / "fixed",
+        cells({"cart_vel": 11.0, "cart_acc": 15.0, "polar_vel": 14.0, "polar_acc": 20.0}),
+    )
+    tuned = write_study(
+        tmp_path / "tuned",
+        cells({"cart_vel": 14.0, "cart_acc": 15.0, "polar_vel": 19.0, "polar_acc": 5.0}),
+    )
+    c = compare(("fixed", *from_study(fixed)), ("tuned", *from_study(tuned)),
+                best={f"{d}-egocentric" for d in DYNAMICS}, reference=set())  # fmt: skip
+    p_of = {d: 2 * stats.t.sf(d / math.sqrt(2 / 3), 4) for d in (1, 4)}
+    assert p_of[1] > 0.05 > p_of[4]
+    gaps = {(r["side"], r["metric"]): r["gaps"] for r in c.rankings}
+    fixed_reward = {(g["ahead"], g["behind"]): g for g in gaps[("fixed", "reward")]}
+    assert list(fixed_reward) == [
+        ("polar_acc", "cart_acc"),
+        ("polar_acc", "polar_vel"),
+        ("polar_acc", "cart_vel"),
+        ("cart_acc", "polar_vel"),
+        ("cart_acc", "cart_vel"),
+        ("polar_vel", "cart_vel"),
+    ]
+    g = fixed_reward[("cart_acc", "cart_vel")]
+    assert (g["ahead_mean"], g["behind_mean"]) == (pytest.approx(15.0), pytest.approx(11.0))
+    assert g["lead"] == pytest.approx(4.0) and g["se"] == pytest.approx(math.sqrt(2 / 3))
+    assert g["p"] == pytest.approx(p_of[4])
+    assert fixed_reward[("cart_acc", "polar_vel")]["p"] == pytest.approx(p_of[1])
+    # energy / bound is better low: cart_vel leads every other cell by +0.05
+    energy = gaps[("tuned", "efficiency")]
+    assert [(g["ahead"], g["behind"]) for g in energy][:3] == [
+        ("cart_vel", d) for d in ("cart_acc", "polar_vel", "polar_acc")
+    ]
+    assert all(g["lead"] == pytest.approx(0.05) for g in energy[:3])
+    summary = render(c).split("## Summary", 1)[1].split("\n## ", 1)[0]
+    by_reward = next(s for s in summary.splitlines()
+                     if s.startswith("- Every two dynamics by reward"))  # fmt: skip
+    # cart_acc over cart_vel: d 4 -> 1 (removed); polar_vel over cart_acc: 1 behind -> 4 ahead
+    # (brought, named as it points with tuning); polar_vel over cart_vel: 3 -> 5 (kept);
+    # polar_acc: first by 5, 6 and 9 without tuning, last by 10, 14 and 9 with (reversed)
+    assert by_reward.endswith(
+        "Of these gaps tuning removed cart_acc over cart_vel; brought polar_vel over cart_acc; "
+        "kept polar_vel over cart_vel; reversed polar_acc over cart_acc, polar_acc over polar_vel "
+        "and polar_acc over cart_vel.")  # fmt: skip
+    assert f"cart_acc ahead of cart_vel (p = {p_of[4]:.2g})" in by_reward.split("tuned:")[0]
+    by_energy = next(s for s in summary.splitlines()
+                     if s.startswith("- Every two dynamics by energy / bound"))  # fmt: skip
+    assert "Of these gaps tuning kept cart_vel over cart_acc, cart_vel over polar_vel and " \
+           "cart_vel over polar_acc." in by_energy  # fmt: skip
+    table = render(c).split("## Every two dynamics", 1)[1]
+    assert f"| reward | fixed | cart_acc | cart_vel | 4 ± 0.82 | {p_of[4]:.2g} | yes |" in table
+    assert f"| reward | fixed | cart_acc | polar_vel | 1 ± 0.82 | {p_of[1]:.2g} | no |" in table

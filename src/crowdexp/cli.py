@@ -111,7 +111,7 @@ COMMANDS = (
     Command("analyze tuning", "crowdexp.commands.analyze", "tuning_main", "TuningOptions",
             doc="A tuned study (a sweep's best retrained) cell by cell beside the fixed-"
             "hyperparameter study of the same cells, from their committed tables: comparison.csv, "
-            "tuning.png and findings.md (which answers tuning changed)."),
+            "pairwise.csv, tuning.png and findings.md (which answers tuning changed)."),
     Command("analyze validation", "crowdexp.commands.analyze", "validation_main",
             "ValidationFiguresOptions", doc="The figures of crowdexp validate (fundamental "
             "diagram, bottleneck flow) from its CSV tables, without running a simulation."),

@@ -29,7 +29,8 @@ each family keeps its resolution (:data:`~crowdexp.viz.plot.PAPER_DPI`, :data:`D
   standard errors and tests said to be missing.
 - :func:`tuning_files` (``crowdexp analyze tuning``, a tuned study beside its fixed one,
   :mod:`crowdexp.analysis.study.tuning`): ``tuning.png`` (per metric, each dynamics' fixed and
-  tuned bars with their standard errors), ``comparison.csv`` and ``findings.md``.
+  tuned bars with their standard errors), ``comparison.csv``, ``pairwise.csv`` (every two
+  dynamics of a side) and ``findings.md``.
 - :func:`sweep_top5_bars` (``crowdexp analyze sweep``, sweeps side by side): per pair
   ``top5_<pair>.png``, ranks 1-5 of every sweep; :func:`campaign_top5_bars` (a tuning
   campaign): ``top5.png``, a column per pair, the reference trial hatched.
@@ -791,11 +792,13 @@ def tuning_figure(c: Comparison, out: Path) -> list[Path]:
 
 
 def tuning_files(c: Comparison, out: Path) -> list[Path]:
-    """``tuning.png``, ``comparison.csv`` and ``findings.md`` of a tuned study against its fixed
-    one (:func:`crowdexp.analysis.study.tuning.compare`); returns the written files."""
+    """``tuning.png``, ``comparison.csv``, ``pairwise.csv`` and ``findings.md`` of a tuned study
+    against its fixed one (:func:`crowdexp.analysis.study.tuning.compare`); returns the written
+    files."""
     out.mkdir(parents=True, exist_ok=True)
     written = tuning_figure(c, out)
     written.append(_csv(c.table, out / "comparison.csv"))
+    written.append(_csv(tuning.gap_table(c), out / "pairwise.csv"))
     write_text(out / "findings.md", tuning.render(c))
     return [*written, out / "findings.md"]
 

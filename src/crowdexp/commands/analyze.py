@@ -107,7 +107,9 @@ class TuningOptions:
         "the sweep whose best/*.yaml the tuned study trained (reference: true: fixed runs reused)",
     )
     frame: str = param("egocentric", "the frame of the pairs-grid cells compared")
-    out: str = param("", "tuning.png, comparison.csv and findings.md; empty: <tuned>/figures")
+    out: str = param(
+        "", "tuning.png, comparison.csv, pairwise.csv and findings.md; empty: <tuned>/figures"
+    )
 
     def validate(self) -> None:
         from crowdexp.config import group_names

@@ -21,6 +21,9 @@ action): mean ± standard error over seeds on each side, Welch's test of tuned a
 order of the dynamics on each side and the test between the top two (:func:`cells.ranking`);
 where tuning swaps two dynamics, Welch's test between them on either side (:func:`swaps`): a
 changed order is a changed answer only where a swapped pair differs beyond noise on a side.
+Every two dynamics a side ranks are tested against each other too (:func:`gaps`, uncorrected
+for the number of tests), and :func:`gap_changes` says which gaps beyond noise tuning removed,
+brought, kept or reversed.
 :func:`render` writes ``findings.md``: which answers tuning changed and which it did not.
 """
 
@@ -151,7 +154,16 @@ def compare(fixed: Study, tuned: Study, *, best: set[str], reference: set[str],
     for metric in sc.BETTER:
         fixed_r, tuned_r = (ranking_of(comparison, side, metric) for side in ("fixed", "tuned"))
         tuned_r["swaps"] = swaps(fixed_r["order"], tuned_r["order"], side_runs, metric)
+        for side, r in (("fixed", fixed_r), ("tuned", tuned_r)):
+            r["gaps"] = gaps(r["order"], side_runs[side], metric)
     return comparison
+
+
+def gap_table(c: Comparison) -> pd.DataFrame:
+    """Every side's :func:`gaps`, one row per (criterion, side, two dynamics)."""
+    rows = [{"side": r["side"], **g} for r in c.rankings for g in r.get("gaps", [])]
+    return pd.DataFrame(rows, columns=["side", "metric", "ahead", "behind", "ahead_mean",
+                                       "behind_mean", "lead", "se", "p", "note"])  # fmt: skip
 
 
 def ranking_of(c: Comparison, side: str, metric: str) -> dict:
@@ -177,6 +189,46 @@ def swaps(fixed_order: list[str], tuned_order: list[str], runs: dict[str, pd.Dat
                 row[f"p_{side}"] = welch(values[r["dynamics"] == first],
                                          values[r["dynamics"] == second])["p"]  # fmt: skip
             out.append(row)
+    return out
+
+
+def gaps(ranked: list[str], runs: pd.DataFrame, metric: str) -> list[dict]:
+    """Every two dynamics of ``ranked`` (best first by ``metric``), ``ahead`` of ``behind``:
+    their means, ``ahead``'s lead (``lead``, in the direction ``metric`` is better, with its
+    ``se``) and Welch's ``p`` between their runs (``runs``: one side's)."""
+    values = runs[f"{PRIMARY}.{metric}"] if len(runs) else pd.Series(dtype=float)
+    sign = 1.0 if sc.BETTER[metric] == "high" else -1.0
+    out = []
+    for i, ahead in enumerate(ranked):
+        for behind in ranked[i + 1 :]:
+            test = welch(values[runs["dynamics"] == behind], values[runs["dynamics"] == ahead])
+            out.append({"metric": metric, "ahead": ahead, "behind": behind,
+                        "ahead_mean": test["mean_b"], "behind_mean": test["mean_a"],
+                        "lead": sign * test["difference"], "se": test["se"], "p": test["p"],
+                        "note": test["note"]})  # fmt: skip
+    return out
+
+
+def _beyond(gap: dict) -> bool:
+    return not pd.isna(gap["p"]) and gap["p"] < ALPHA
+
+
+def gap_changes(fixed: list[dict], tuned: list[dict]) -> dict[str, list[tuple[dict, dict]]]:
+    """The pairs of dynamics ranked on both sides whose gap (:func:`gaps`) is beyond noise on
+    a side, as ``(fixed gap, tuned gap)``: ``removed`` (beyond noise without tuning only),
+    ``brought`` (with tuning only), ``kept`` (both, the same one ahead), ``reversed`` (both,
+    the other one ahead)."""
+    tuned_by = {frozenset((g["ahead"], g["behind"])): g for g in tuned}
+    out: dict[str, list[tuple[dict, dict]]] = {k: [] for k in ("removed", "brought", "kept",
+                                                              "reversed")}  # fmt: skip
+    for f in fixed:
+        t = tuned_by.get(frozenset((f["ahead"], f["behind"])))
+        if t is None or not (_beyond(f) or _beyond(t)):
+            continue
+        if _beyond(f) and _beyond(t):
+            out["kept" if f["ahead"] == t["ahead"] else "reversed"].append((f, t))
+        else:
+            out["removed" if _beyond(f) else "brought"].append((f, t))
     return out
 
 
@@ -331,6 +383,37 @@ def ranking_sentences(c: Comparison) -> tuple[list[str], list[str], list[str]]:
     return out, changed, kept
 
 
+def _listed(items: list[str]) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    return " and ".join([", ".join(items[:-1]), items[-1]]) if len(items) > 1 else "".join(items)
+
+
+def gap_sentences(c: Comparison) -> list[str]:
+    """Per criterion: the gaps beyond noise between two dynamics on each side, and which of
+    them tuning removed, brought, kept or reversed (:func:`gap_changes`)."""
+    out = []
+    for metric in sc.BETTER:
+        fixed, tuned = (ranking_of(c, side, metric) for side in ("fixed", "tuned"))
+        if not tuned["order"]:
+            continue
+        n = max(len(fixed["gaps"]), len(tuned["gaps"]))
+        sides = []
+        for side, r in (("fixed", fixed), ("tuned", tuned)):
+            beyond = [f"{g['ahead']} ahead of {g['behind']} ({p_is(g['p'])})"
+                      for g in r["gaps"] if _beyond(g)]  # fmt: skip
+            sides.append(f"{side}: {_listed(beyond) or 'none'}")
+        moved = gap_changes(fixed["gaps"], tuned["gaps"])
+        # a gap is named the way it points where it is beyond noise (brought: with tuning)
+        bits = [kind + " " + _listed([f"{g['ahead']} over {g['behind']}" for g in
+                                      (t if kind == "brought" else f for f, t in pairs)])
+                for kind, pairs in moved.items() if pairs]  # fmt: skip
+        out.append(f"Every two dynamics by {_criterion(metric)} (Welch's test between their "
+                   f"runs, uncorrected, up to {n} tests a side), the gaps beyond noise: "
+                   + "; ".join(sides) + ". Of these gaps tuning "
+                   + ("; ".join(bits) if bits else "changed none") + ".")  # fmt: skip
+    return out
+
+
 def answers_sentence(c: Comparison, changed_rankings: list[str], kept_rankings: list[str]) -> str:
     """Which answers tuning changed (beyond noise) and which it did not, metric by metric."""
     changed, kept = list(changed_rankings), list(kept_rankings)
@@ -361,6 +444,7 @@ def render(c: Comparison) -> str:
     summary = [coverage_sentence(c)]
     summary += [pair_sentence(d, rows) for d, rows in c.table.groupby("dynamics", sort=False)]
     summary += rank_lines
+    summary += gap_sentences(c)
     summary.append(convergence_sentence(c))
     summary.append(answers_sentence(c, changed, kept))
     head = ["dynamics", "status", "metric", f"fixed ({c.fixed_name})", f"tuned ({c.tuned_name})",
@@ -374,6 +458,10 @@ def render(c: Comparison) -> str:
     rank_rows = [[_criterion(r["metric"]), r["side"], " > ".join(r["order"]) or "-",
                   mean_se(r.get("best_mean"), r.get("best_se")) if r.get("best") else "-",
                   _top_test(r)] for r in c.rankings]  # fmt: skip
+    gap_rows = [[_criterion(g["metric"]), r["side"], g["ahead"], g["behind"],
+                 mean_se(g["lead"], g["se"]), pval(g["p"]),
+                 "-" if pd.isna(g["p"]) else ("yes" if _beyond(g) else "no")]
+                for r in c.rankings for g in r.get("gaps", [])]  # fmt: skip
     text = [
         f"# Tuned against fixed hyperparameters: {c.tuned_name} against {c.fixed_name}",
         "",
@@ -399,6 +487,15 @@ def render(c: Comparison) -> str:
         "",
         markdown(["ranked by", "side", "order", "top: mean ± s.e.", "top against runner-up"],
                  rank_rows),
+        "",
+        "## Every two dynamics",
+        "",
+        "Each side's every two ranked dynamics, the one ahead first: its lead (in the direction "
+        "the criterion is better) ± s.e. and Welch's test between their runs, uncorrected for "
+        f"the number of tests (p < {ALPHA}: beyond noise).",
+        "",
+        markdown(["ranked by", "side", "ahead", "behind", "lead ± s.e.", "p (Welch)",
+                  "beyond noise"], gap_rows),  # fmt: skip
         "",
         "## Convergence",
         "",
