@@ -14,7 +14,9 @@ GB = 1e9
 # Calibrated on peak RSS over the RSS after imports (one CPU thread, 5 steps after a reset;
 # tests/test_memory_estimate.py): a fixed first-use cost, a cost per agent, and per pair or
 # per neighbour where the dense [B, N, N + P] searches or the cell lists run.
-SIM_OVERHEAD = 32e6  # allocator pools and first-use buffers of torch (measured 29-38 MB)
+# The first-use cost is what differs most between machines: circle12 at B = 64 peaked at 33.7 MB
+# on one and 17.3-18.3 MB on another (the same torch); 22 MB keeps both within the factor of two.
+SIM_OVERHEAD = 22e6  # allocator pools and first-use buffers of torch (measured 16-38 MB)
 AGENT_BYTES = 2_000  # state, physics through cell lists, rewards (measured 1.75-1.85 kB)
 PAIR_BYTES = 64  # per agent pair of a dense search (16 float32 temporaries)
 KNN_GRID_BYTES = 400  # per agent and neighbour through cell lists (measured ~3.8 kB at K = 10)
@@ -25,7 +27,8 @@ RAY_PAIR_BYTES = 60  # per agent and disc (or wall) a ray fan is tested against
 def sim_bytes(batch: int, agents: int, pillars: int = 0, k: int = 0, rays: int = 0,
               segments: int = 4, ray_agents: bool = True) -> float:  # fmt: skip
     """Peak bytes of a simulator reset and step (float32, temporaries included), within a
-    factor of two of the measured peak from 12 to 10,000 agents (tests/test_memory_estimate).
+    factor of two of the measured peak from 12 to 10,000 agents with agent perception or none
+    (tests/test_memory_estimate); a ray fan is over-estimated, up to 3.3 times at 1,000 agents.
 
     Dense searches (``[B, N, N + P]``) run below :data:`crowdexp.sim.spatial.PAIRS_GRID_MIN`
     (contacts, layouts) and :data:`~crowdexp.sim.spatial.KNN_GRID_MIN` agents (K nearest);
