@@ -19,11 +19,11 @@ action): mean ± standard error over seeds on each side, Welch's test of tuned a
 (:mod:`crowdexp.analysis.study.convergence`, ``converged_own``). Per ranking criterion
 (:data:`cells.BETTER`: reward, and energy / bound among the cells where the agents arrive), the
 order of the dynamics on each side and the test between the top two (:func:`cells.ranking`);
-where tuning swaps two dynamics, Welch's test between them on either side (:func:`swaps`): a
-changed order is a changed answer only where a swapped pair differs beyond noise on a side.
-Every two dynamics a side ranks are tested against each other too (:func:`gaps`, uncorrected
+every two dynamics a side ranks tested against each other (:func:`gaps`, Welch, uncorrected
 for the number of tests), and :func:`gap_changes` says which gaps beyond noise tuning removed,
-brought, kept or reversed.
+brought, kept or reversed. Where tuning swaps two dynamics (:func:`swaps`, their tests on either
+side), a changed order is a changed answer only where a swapped pair differs beyond noise on a
+side.
 :func:`render` writes ``findings.md``: which answers tuning changed and which it did not.
 """
 
@@ -153,15 +153,15 @@ def compare(fixed: Study, tuned: Study, *, best: set[str], reference: set[str],
             )
     for metric in sc.BETTER:
         fixed_r, tuned_r = (ranking_of(comparison, side, metric) for side in ("fixed", "tuned"))
-        tuned_r["swaps"] = swaps(fixed_r["order"], tuned_r["order"], side_runs, metric)
         for side, r in (("fixed", fixed_r), ("tuned", tuned_r)):
             r["gaps"] = gaps(r["order"], side_runs[side], metric)
+        tuned_r["swaps"] = swaps(fixed_r["gaps"], tuned_r["gaps"])
     return comparison
 
 
 def gap_table(c: Comparison) -> pd.DataFrame:
     """Every side's :func:`gaps`, one row per (criterion, side, two dynamics)."""
-    rows = [{"side": r["side"], **g} for r in c.rankings for g in r.get("gaps", [])]
+    rows = [{"side": r["side"], **g} for r in c.rankings for g in r["gaps"]]
     return pd.DataFrame(rows, columns=["side", "metric", "ahead", "behind", "ahead_mean",
                                        "behind_mean", "lead", "se", "p", "note"])  # fmt: skip
 
@@ -171,25 +171,12 @@ def ranking_of(c: Comparison, side: str, metric: str) -> dict:
     return next(r for r in c.rankings if r["side"] == side and r["metric"] == metric)
 
 
-def swaps(fixed_order: list[str], tuned_order: list[str], runs: dict[str, pd.DataFrame],
-          metric: str) -> list[dict]:  # fmt: skip
-    """The pairs of dynamics that tuning swapped in the order by ``metric`` (``first`` ahead of
-    ``second`` without tuning, behind it with), each with Welch's test between the two on either
-    side (``p_fixed``, ``p_tuned``): a swap is beyond noise where either is below :data:`ALPHA`.
-    ``runs``: per side the runs of its dynamics."""
-    common = [d for d in fixed_order if d in tuned_order]
-    out = []
-    for i, first in enumerate(common):
-        for second in common[i + 1 :]:
-            if tuned_order.index(second) > tuned_order.index(first):
-                continue
-            row = {"first": first, "second": second}
-            for side, r in runs.items():
-                values = r[f"{PRIMARY}.{metric}"]
-                row[f"p_{side}"] = welch(values[r["dynamics"] == first],
-                                         values[r["dynamics"] == second])["p"]  # fmt: skip
-            out.append(row)
-    return out
+def swaps(fixed: list[dict], tuned: list[dict]) -> list[dict]:
+    """The pairs of dynamics that tuning swapped (``first`` ahead of ``second`` without tuning,
+    behind it with), from each side's :func:`gaps`, with Welch's p between the two on either
+    side (``p_fixed``, ``p_tuned``): a swap is beyond noise where either is below :data:`ALPHA`."""
+    return [{"first": f["ahead"], "second": f["behind"], "p_fixed": f["p"], "p_tuned": t["p"]}
+            for f, t in _matched(fixed, tuned) if f["ahead"] != t["ahead"]]  # fmt: skip
 
 
 def gaps(ranked: list[str], runs: pd.DataFrame, metric: str) -> list[dict]:
@@ -213,17 +200,23 @@ def _beyond(gap: dict) -> bool:
     return not pd.isna(gap["p"]) and gap["p"] < ALPHA
 
 
+def _matched(fixed: list[dict], tuned: list[dict]) -> list[tuple[dict, dict]]:
+    """The gaps of the pairs of dynamics both sides rank, as ``(fixed gap, tuned gap)``, in
+    the fixed order."""
+    tuned_by = {frozenset((g["ahead"], g["behind"])): g for g in tuned}
+    pairs = ((f, tuned_by.get(frozenset((f["ahead"], f["behind"])))) for f in fixed)
+    return [(f, t) for f, t in pairs if t is not None]
+
+
 def gap_changes(fixed: list[dict], tuned: list[dict]) -> dict[str, list[tuple[dict, dict]]]:
     """The pairs of dynamics ranked on both sides whose gap (:func:`gaps`) is beyond noise on
     a side, as ``(fixed gap, tuned gap)``: ``removed`` (beyond noise without tuning only),
     ``brought`` (with tuning only), ``kept`` (both, the same one ahead), ``reversed`` (both,
     the other one ahead)."""
-    tuned_by = {frozenset((g["ahead"], g["behind"])): g for g in tuned}
     out: dict[str, list[tuple[dict, dict]]] = {k: [] for k in ("removed", "brought", "kept",
                                                               "reversed")}  # fmt: skip
-    for f in fixed:
-        t = tuned_by.get(frozenset((f["ahead"], f["behind"])))
-        if t is None or not (_beyond(f) or _beyond(t)):
+    for f, t in _matched(fixed, tuned):
+        if not (_beyond(f) or _beyond(t)):
             continue
         if _beyond(f) and _beyond(t):
             out["kept" if f["ahead"] == t["ahead"] else "reversed"].append((f, t))
@@ -461,7 +454,7 @@ def render(c: Comparison) -> str:
     gap_rows = [[_criterion(g["metric"]), r["side"], g["ahead"], g["behind"],
                  mean_se(g["lead"], g["se"]), pval(g["p"]),
                  "-" if pd.isna(g["p"]) else ("yes" if _beyond(g) else "no")]
-                for r in c.rankings for g in r.get("gaps", [])]  # fmt: skip
+                for r in c.rankings for g in r["gaps"]]  # fmt: skip
     text = [
         f"# Tuned against fixed hyperparameters: {c.tuned_name} against {c.fixed_name}",
         "",
